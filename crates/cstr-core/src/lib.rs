@@ -1,0 +1,26 @@
+//! `cstr-core`: the CSTR stereo-depth model (Context-Enhanced Stereo Transformer, Guo et al.,
+//! ECCV 2022) as a Rust inference engine on burn's CPU backends.
+//!
+//! ```no_run
+//! use cstr_core::{Backend, Model};
+//! let model = Model::load("cstr.safetensors", Backend::Flex)?;
+//! let left = image::open("left.png").unwrap();
+//! let right = image::open("right.png").unwrap();
+//! let out = model.predict(&left, &right)?;
+//! println!("disparity at (0,0): {} px", out.disparity[0]);
+//! # Ok::<(), cstr_core::Error>(())
+//! ```
+
+pub mod backend;
+pub mod error;
+pub mod formats;
+pub mod input;
+pub mod model;
+pub mod predictor;
+pub mod weights;
+
+pub use backend::{set_num_threads, Backend};
+pub use error::{Error, Result};
+pub use input::{load_image, NormalizedImage};
+pub use predictor::{Model, Prediction};
+pub use weights::{HostTensor, StateDict};

@@ -1,0 +1,317 @@
+//! Building blocks shared by the model parts: convolutions with BatchNorm or weight-norm folded
+//! in at load time, per-channel affine maps, LayerNorm, linear maps, and the exact index maths of
+//! PyTorch's `interpolate` (bilinear / linear with `align_corners=False`, and `nearest`).
+//!
+//! Nothing here imports from the model parts above it.
+
+use burn::tensor::activation::relu;
+use burn::tensor::module::conv2d;
+use burn::tensor::ops::ConvOptions;
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::error::Result;
+use crate::weights::WeightTaker;
+
+/// BatchNorm and LayerNorm epsilon of every norm in the official model.
+pub const NORM_EPS: f64 = 1e-5;
+
+pub fn tensor<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+/// Copies a tensor to the host as a row-major `Vec<f32>`.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("a float tensor converts to f32")
+}
+
+/// `y = x·scale + shift` per channel of an NCHW tensor: BatchNorm with running statistics.
+#[derive(Debug, Clone)]
+pub struct Affine {
+    scale: Tensor<4>,
+    shift: Tensor<4>,
+}
+
+/// BatchNorm folded to a per-channel (scale, shift), computed in f64.
+fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    let shape = [channels];
+    let gamma = w.take(&format!("{prefix}.weight"), &shape)?;
+    let beta = w.take(&format!("{prefix}.bias"), &shape)?;
+    let mean = w.take(&format!("{prefix}.running_mean"), &shape)?;
+    let var = w.take(&format!("{prefix}.running_var"), &shape)?;
+    let scale: Vec<f64> = (0..channels)
+        .map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt())
+        .collect();
+    let shift = (0..channels).map(|c| beta[c] as f64 - mean[c] as f64 * scale[c]).collect();
+    Ok((scale, shift))
+}
+
+impl Affine {
+    pub fn load_batch_norm(w: &mut WeightTaker, prefix: &str, channels: usize, device: &Device) -> Result<Self> {
+        let (scale, shift) = batch_norm_scale_shift(w, prefix, channels)?;
+        let to = |v: Vec<f64>| tensor(v.into_iter().map(|x| x as f32).collect(), [1, channels, 1, 1], device);
+        Ok(Self {
+            scale: to(scale),
+            shift: to(shift),
+        })
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        x * self.scale.clone() + self.shift.clone()
+    }
+}
+
+/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride.
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: usize,
+    padding: usize,
+}
+
+/// Shape of one convolution as the state dict stores it.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl ConvSpec {
+    pub const fn new(in_channels: usize, out_channels: usize, kernel: usize) -> Self {
+        Self {
+            in_channels,
+            out_channels,
+            kernel,
+            stride: 1,
+            padding: kernel / 2,
+        }
+    }
+
+    pub const fn stride(mut self, stride: usize) -> Self {
+        self.stride = stride;
+        self
+    }
+
+    fn weight_shape(&self) -> [usize; 4] {
+        [self.out_channels, self.in_channels, self.kernel, self.kernel]
+    }
+}
+
+impl Conv2d {
+    fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Self {
+        Self {
+            weight: tensor(weight, spec.weight_shape(), device),
+            bias: bias.map(|b| tensor(b, [spec.out_channels], device)),
+            stride: spec.stride,
+            padding: spec.padding,
+        }
+    }
+
+    /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
+    pub fn load(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool, device: &Device) -> Result<Self> {
+        let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
+        let bias = match bias {
+            true => Some(w.take(&format!("{prefix}.bias"), &[spec.out_channels])?),
+            false => None,
+        };
+        Ok(Self::from_parts(spec, weight, bias, device))
+    }
+
+    /// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one conv.
+    pub fn load_with_batch_norm(
+        w: &mut WeightTaker,
+        prefix: &str,
+        bn_prefix: &str,
+        spec: ConvSpec,
+        device: &Device,
+    ) -> Result<Self> {
+        let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
+        let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
+        let per_out = weight.len() / spec.out_channels;
+        let folded = weight
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32)
+            .collect();
+        let bias = shift.into_iter().map(|b| b as f32).collect();
+        Ok(Self::from_parts(spec, folded, Some(bias), device))
+    }
+
+    /// A weight-normalised convolution (`weight_g`, `weight_v`, `bias`): `w = g·v/‖v‖`, the norm
+    /// taken per output channel over the other three axes, computed in f64.
+    pub fn load_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, device: &Device) -> Result<Self> {
+        let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
+        let v = w.take(&format!("{prefix}.weight_v"), &spec.weight_shape())?;
+        let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
+        let per_out = v.len() / spec.out_channels;
+        let mut weight = Vec::with_capacity(v.len());
+        for (o, chunk) in v.chunks(per_out).enumerate() {
+            let norm = chunk.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+            let factor = g[o] as f64 / norm;
+            weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
+        }
+        Ok(Self::from_parts(spec, weight, Some(bias), device))
+    }
+
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
+        conv2d(x, self.weight.clone(), self.bias.clone(), options)
+    }
+
+    pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
+        relu(self.forward(x))
+    }
+}
+
+/// LayerNorm over the last axis (`weight`, `bias`).
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor<1>,
+    bias: Tensor<1>,
+}
+
+impl LayerNorm {
+    pub fn load(w: &mut WeightTaker, prefix: &str, dim: usize, device: &Device) -> Result<Self> {
+        Ok(Self {
+            weight: tensor(w.take(&format!("{prefix}.weight"), &[dim])?, [dim], device),
+            bias: tensor(w.take(&format!("{prefix}.bias"), &[dim])?, [dim], device),
+        })
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let (var, mean) = x.clone().var_mean_bias(D - 1);
+        let normed = (x - mean) / (var + NORM_EPS).sqrt();
+        let shape = broadcast_last::<D>(self.weight.dims()[0]);
+        normed * self.weight.clone().reshape(shape) + self.bias.clone().reshape(shape)
+    }
+}
+
+/// `[1, …, 1, n]`: the shape that broadcasts a vector over the last axis of a rank-D tensor.
+fn broadcast_last<const D: usize>(n: usize) -> [usize; D] {
+    let mut shape = [1; D];
+    shape[D - 1] = n;
+    shape
+}
+
+/// `y = x·Wᵀ + b` on the last axis; `weight` in PyTorch layout `[out, in]`, kept transposed.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight_t: Tensor<2>,
+    bias: Tensor<1>,
+}
+
+impl Linear {
+    pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize, device: &Device) -> Self {
+        Self {
+            weight_t: tensor(weight, [out_dim, in_dim], device).transpose(),
+            bias: tensor(bias, [out_dim], device),
+        }
+    }
+
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dims = x.dims();
+        let in_dim = dims[D - 1];
+        let rows = x.shape().num_elements() / in_dim;
+        let [_, out_dim] = self.weight_t.dims();
+        let y = x.reshape([rows, in_dim]).matmul(self.weight_t.clone()) + self.bias.clone().unsqueeze::<2>();
+        let mut out_shape = dims;
+        out_shape[D - 1] = out_dim;
+        y.reshape(out_shape)
+    }
+}
+
+/// Source taps of PyTorch's linear interpolation with `align_corners=False` from `input` to
+/// `output` samples: for each output index, `(i0, i1, λ)` with value `(1−λ)·x[i0] + λ·x[i1]`.
+pub fn linear_taps(input: usize, output: usize) -> Vec<(usize, usize, f64)> {
+    let scale = input as f64 / output as f64;
+    (0..output)
+        .map(|o| {
+            let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+            let i0 = (src.floor() as usize).min(input - 1);
+            let i1 = (i0 + 1).min(input - 1);
+            (i0, i1, src - i0 as f64)
+        })
+        .collect()
+}
+
+/// The `[input, output]` matrix `M` with `x·M` = linear interpolation of the rows of `x`.
+pub fn linear_interpolation_matrix(input: usize, output: usize) -> Vec<f32> {
+    let mut m = vec![0f64; input * output];
+    for (o, (i0, i1, lambda)) in linear_taps(input, output).into_iter().enumerate() {
+        m[i0 * output + o] += 1.0 - lambda;
+        m[i1 * output + o] += lambda;
+    }
+    m.into_iter().map(|v| v as f32).collect()
+}
+
+/// Bilinear resize (`align_corners=False`) of an NCHW tensor as two interpolation matmuls.
+pub fn resize_bilinear(x: Tensor<4>, out_h: usize, out_w: usize) -> Tensor<4> {
+    let [n, c, h, w] = x.dims();
+    let device = x.device();
+    let along_w = tensor(linear_interpolation_matrix(w, out_w), [w, out_w], &device);
+    let along_h = tensor(linear_interpolation_matrix(h, out_h), [h, out_h], &device);
+    // [n·c·h, w] · [w, out_w] → [n, c, h, out_w]
+    let x = x.reshape([n * c * h, w]).matmul(along_w).reshape([n, c, h, out_w]);
+    // [n·c, out_w, h] · [h, out_h] → [n, c, out_w, out_h] → swap back to [n, c, out_h, out_w]
+    let x = x.swap_dims(2, 3).reshape([n * c * out_w, h]).matmul(along_h);
+    x.reshape([n, c, out_w, out_h]).swap_dims(2, 3)
+}
+
+/// PyTorch's `nearest` source index for each of `output` samples from `input` ones:
+/// `min(⌊dst · (in/out)⌋, in−1)`, with the scale computed in f32 as PyTorch does.
+pub fn nearest_indices(input: usize, output: usize) -> Vec<usize> {
+    let scale = input as f32 / output as f32;
+    (0..output)
+        .map(|o| ((o as f32 * scale).floor() as usize).min(input - 1))
+        .collect()
+}
+
+/// Nearest resize of a row-major `[h, w]` plane.
+pub fn resize_nearest(plane: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
+    let rows = nearest_indices(h, out_h);
+    let cols = nearest_indices(w, out_w);
+    let mut out = Vec::with_capacity(out_h * out_w);
+    for &r in &rows {
+        let src = &plane[r * w..(r + 1) * w];
+        out.extend(cols.iter().map(|&c| src[c]));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_taps_match_pytorch_half_pixel_rule() {
+        // Upsampling 2 → 4: PyTorch gives sources 0, 0.25, 0.75, 1 (clamped at both ends).
+        let taps = linear_taps(2, 4);
+        let value = |(i0, i1, l): (usize, usize, f64)| [10.0, 20.0][i0] * (1.0 - l) + [10.0, 20.0][i1] * l;
+        let got: Vec<f64> = taps.into_iter().map(value).collect();
+        assert_eq!(got, vec![10.0, 12.5, 17.5, 20.0]);
+    }
+
+    #[test]
+    fn interpolation_matrix_columns_sum_to_one() {
+        for (i, o) in [(1, 5), (7, 3), (26, 53), (53, 53)] {
+            let m = linear_interpolation_matrix(i, o);
+            for col in 0..o {
+                let s: f32 = (0..i).map(|r| m[r * o + col]).sum();
+                assert!((s - 1.0).abs() < 1e-6, "{i}->{o} column {col} sums to {s}");
+            }
+        }
+    }
+
+    #[test]
+    fn nearest_indices_floor_the_scaled_position() {
+        assert_eq!(nearest_indices(3, 6), vec![0, 0, 1, 1, 2, 2]);
+        assert_eq!(nearest_indices(36, 34), (0..34).map(|o| (o * 36) / 34).collect::<Vec<_>>());
+        assert_eq!(nearest_indices(5, 5), vec![0, 1, 2, 3, 4]);
+    }
+}

@@ -1,0 +1,191 @@
+//! CSTR: Context-Enhanced Stereo Transformer (Guo et al., ECCV 2022), inference only.
+//!
+//! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
+//! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
+//! → context adjustment. One module per official submodule, layered bottom-up:
+//! `blocks` ← `backbone`, `tokenizer`, `position_encoding`, `attention` ← `transformer` ←
+//! `regression_head`, `context_adjustment` ← this file.
+
+pub mod attention;
+pub mod backbone;
+pub mod blocks;
+pub mod context_adjustment;
+pub mod position_encoding;
+pub mod regression_head;
+pub mod tokenizer;
+pub mod transformer;
+
+use burn::tensor::{Device, Tensor};
+
+use self::backbone::SppBackbone;
+use self::blocks::{resize_nearest, tensor, to_vec};
+use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
+use self::position_encoding::{context_encoding_width, relative_sine_encoding};
+use self::regression_head::{convex_upsample, regress, RegressionHead, SCALE};
+use self::tokenizer::Tokenizer;
+use self::transformer::{Encodings, Transformer};
+use crate::error::{Error, Result};
+use crate::weights::{StateDict, WeightTaker};
+
+/// Smallest height and width the official network accepts: below it the 1/8 map is smaller
+/// than the 16×16 SPP pool (⌈121/8⌉ = 16).
+pub const MIN_INPUT_SIZE: usize = 121;
+
+/// Architecture hyper-parameters (official defaults; the layer count comes from the weights).
+#[derive(Debug, Clone, Copy)]
+pub struct CstrConfig {
+    pub channel_dim: usize,
+    pub num_heads: usize,
+    pub num_attn_layers: usize,
+    pub cal: CalConfig,
+}
+
+impl CstrConfig {
+    pub fn with_layers(num_attn_layers: usize) -> Self {
+        Self {
+            channel_dim: 128,
+            num_heads: 4,
+            num_attn_layers,
+            cal: CalConfig::default(),
+        }
+    }
+}
+
+/// Intermediate results of one forward pass, for stage-by-stage checks against the official
+/// code. Tensors are row-major host copies, shapes as in the official code (batch of one pair).
+#[derive(Debug, Clone, Default)]
+pub struct Trace {
+    /// `[2, 64, h/4, w/4]`, `[2, 128, h/8, w/8]`, `[2, 128, h/16, w/16]`
+    pub backbone: Vec<Vec<f32>>,
+    /// `[2, 128, h4, w4]`
+    pub tokens: Vec<f32>,
+    /// `[2, 128, h4, ⌊w4/2⌋]`
+    pub tokens_ctx: Vec<f32>,
+    pub pos_x: Vec<f32>,
+    pub pos_y: Vec<f32>,
+    pub pos_x_ctx: Vec<f32>,
+    /// `[h4, w4, w4]`
+    pub attn_raw: Vec<f32>,
+    /// `[h4, w4+1, w4+1]`
+    pub attn_ot: Vec<f32>,
+    /// `[144, h4, w4]`
+    pub upsample_mask: Vec<f32>,
+}
+
+/// Full-resolution and 1/4-resolution outputs for one pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawOutput {
+    pub disparity: Vec<f32>,
+    pub occlusion: Vec<f32>,
+    pub disparity_low_res: Vec<f32>,
+    pub low_res_h: usize,
+    pub low_res_w: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct Cstr {
+    config: CstrConfig,
+    backbone: SppBackbone,
+    tokenizer: Tokenizer,
+    transformer: Transformer,
+    regression_head: RegressionHead,
+    cal: ContextAdjustmentLayer,
+    device: Device,
+}
+
+impl Cstr {
+    /// Builds the model from an official state dict; strict about names and shapes.
+    pub fn from_state_dict(dict: &StateDict, device: &Device) -> Result<Self> {
+        let layers = dict.num_attention_layers();
+        if layers == 0 {
+            return Err(Error::MissingTensor {
+                key: "transformer.self_attn_layers.0.self_attn1.in_proj_weight".into(),
+                expected: vec![384, 128],
+            });
+        }
+        let config = CstrConfig::with_layers(layers);
+        let mut w = WeightTaker::new(dict);
+        let model = Self {
+            backbone: SppBackbone::load(&mut w, device)?,
+            tokenizer: Tokenizer::load(&mut w, config.channel_dim, device)?,
+            transformer: Transformer::load(&mut w, layers, config.channel_dim, config.num_heads, device)?,
+            regression_head: RegressionHead::load(&mut w, config.channel_dim, device)?,
+            cal: ContextAdjustmentLayer::load(&mut w, config.cal, device)?,
+            config,
+            device: device.clone(),
+        };
+        w.finish()?;
+        Ok(model)
+    }
+
+    pub fn config(&self) -> &CstrConfig {
+        &self.config
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    fn encodings(&self, h4: usize, w4: usize) -> (Encodings, [Vec<f32>; 3]) {
+        let c = self.config.channel_dim;
+        let wc = context_encoding_width(w4);
+        let x = relative_sine_encoding(w4, c);
+        let y = relative_sine_encoding(h4, c);
+        let xc = relative_sine_encoding(wc, c);
+        let d = &self.device;
+        let t = |v: &Vec<f32>, n: usize| tensor(v.clone(), [2 * n - 1, c], d);
+        let enc = Encodings {
+            x: t(&x, w4),
+            x_flipped: t(&x, w4).flip([0]),
+            y: t(&y, h4),
+            x_context: t(&xc, wc),
+            x_context_flipped: t(&xc, wc).flip([0]),
+        };
+        (enc, [x, y, xc])
+    }
+
+    /// One pair of normalised images, `[3, h, w]` each (h, w ≥ [`MIN_INPUT_SIZE`]).
+    pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize, mut trace: Option<&mut Trace>) -> RawOutput {
+        debug_assert!(h >= MIN_INPUT_SIZE && w >= MIN_INPUT_SIZE);
+        let d = &self.device;
+        let mut stereo = Vec::with_capacity(left.len() * 2);
+        stereo.extend_from_slice(left);
+        stereo.extend_from_slice(right);
+        let images = tensor(stereo, [2, 3, h, w], d);
+
+        let features = self.backbone.forward(images.clone());
+        let tokens = self.tokenizer.forward(&features);
+        let [_, _, h4, w4] = tokens.main.dims();
+        let (enc, pos) = self.encodings(h4, w4);
+        if let Some(t) = trace.as_deref_mut() {
+            t.backbone = [&features.quarter, &features.eighth, &features.sixteenth]
+                .map(|f| to_vec(f.clone()))
+                .to_vec();
+            t.tokens = to_vec(tokens.main.clone());
+            t.tokens_ctx = to_vec(tokens.context.clone());
+            [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
+        }
+        let left_tokens = tokens.main.clone().narrow(0, 0, 1);
+        let logits = to_vec(self.transformer.forward(tokens.main, tokens.context, &enc));
+
+        let low = regress(&logits, h4, w4, self.regression_head.phi, trace.is_some());
+        let mask = to_vec(self.regression_head.upsample_mask(left_tokens));
+        let up = convex_upsample(&mask, &low.disparity, h4, w4);
+        let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);
+        let occlusion = resize_nearest(&low.occlusion, h4, w4, h, w);
+        let left_image: Tensor<4> = images.narrow(0, 0, 1);
+        let (disparity, occlusion) = self.cal.forward(&disparity, &occlusion, left_image);
+        if let Some(t) = trace {
+            t.attn_raw = logits;
+            t.attn_ot = low.plans.clone().unwrap_or_default();
+            t.upsample_mask = mask;
+        }
+        RawOutput {
+            disparity,
+            occlusion,
+            disparity_low_res: low.disparity,
+            low_res_h: h4,
+            low_res_w: w4,
+        }
+    }
+}

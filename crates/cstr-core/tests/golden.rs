@@ -1,0 +1,153 @@
+//! Parity with the official CSTR forward pass, stage by stage and end to end, on both backends.
+//!
+//! Fixtures: `tests/fixtures/syn-136x212-L2` (committed) and, when the folder exists, every set
+//! in `../shared/golden`. Each holds seeded random weights, the inputs, the official fp32
+//! intermediates and the outputs of the same weights run in float64.
+//!
+//! Tolerances: final outputs are held to the project's bar against the f64 truth
+//! (max|Δ| ≤ 1e-5·max|ref| for both disparities, ≤ 1e-5 for occlusion). Intermediates are
+//! compared with the official *fp32* dumps, whose own rounding differs from ours (different
+//! summation orders in convolutions and matmuls, BatchNorm folded into weights), so they get
+//! 1e-4·max|ref|: far below any real bug, far above fp32 reordering noise.
+
+use std::path::{Path, PathBuf};
+
+use cstr_core::model::Trace;
+use cstr_core::{Backend, Model, NormalizedImage, StateDict};
+
+const OUTPUT_REL_TOL: f32 = 1e-5;
+const OCCLUSION_ABS_TOL: f32 = 1e-5;
+const STAGE_REL_TOL: f32 = 1e-4;
+
+fn fixture_sets() -> Vec<PathBuf> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut sets = vec![root.join("tests/fixtures/syn-136x212-L2")];
+    let shared = root.join("../../../shared/golden");
+    match std::fs::read_dir(&shared) {
+        Ok(entries) => {
+            let mut extra: Vec<PathBuf> = entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.join("io.safetensors").is_file())
+                .filter(|p| !sets.iter().any(|s| s.file_name() == p.file_name()))
+                .collect();
+            extra.sort();
+            sets.extend(extra);
+        }
+        Err(_) => eprintln!("note: {} not found; checking the committed fixture only", shared.display()),
+    }
+    sets
+}
+
+struct Golden {
+    io: StateDict,
+}
+
+impl Golden {
+    fn load(dir: &Path) -> Self {
+        Self {
+            io: StateDict::from_safetensors_file(&dir.join("io.safetensors")).expect("io.safetensors"),
+        }
+    }
+
+    fn get(&self, key: &str) -> &[f32] {
+        &self.io.get(key).unwrap_or_else(|| panic!("fixture lacks {key}")).data
+    }
+
+    fn shape(&self, key: &str) -> &[usize] {
+        &self.io.get(key).unwrap().shape
+    }
+
+    fn image(&self, key: &str) -> NormalizedImage {
+        let s = self.shape(key);
+        NormalizedImage::from_normalized(self.get(key).to_vec(), s[3], s[2]).unwrap()
+    }
+}
+
+fn max_abs(v: &[f32]) -> f32 {
+    v.iter().filter(|x| x.is_finite()).fold(0f32, |m, x| m.max(x.abs()))
+}
+
+/// Max |got − want| over finite entries; the positions of non-finite entries must agree.
+fn max_diff(name: &str, got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len(), "{name}: length");
+    let mut worst = 0f32;
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        if w.is_finite() {
+            assert!(g.is_finite(), "{name}[{i}]: got {g}, want {w}");
+            worst = worst.max((g - w).abs());
+        } else {
+            assert_eq!(g, w, "{name}[{i}]: non-finite mismatch");
+        }
+    }
+    worst
+}
+
+fn assert_rel(set: &str, name: &str, got: &[f32], want: &[f32], tol: f32) {
+    let (diff, scale) = (max_diff(name, got, want), max_abs(want));
+    eprintln!("{set} {name}: max|Δ| = {diff:.3e}, max|ref| = {scale:.3e}, ratio {:.2e}", diff / scale);
+    assert!(diff <= tol * scale, "{set} {name}: max|Δ| {diff:e} > {tol:e} × {scale:e}");
+}
+
+fn assert_abs(set: &str, name: &str, got: &[f32], want: &[f32], tol: f32) {
+    let diff = max_diff(name, got, want);
+    eprintln!("{set} {name}: max|Δ| = {diff:.3e}");
+    assert!(diff <= tol, "{set} {name}: max|Δ| {diff:e} > {tol:e}");
+}
+
+fn check_stages(set: &str, g: &Golden, t: &Trace) {
+    for (i, got) in t.backbone.iter().enumerate() {
+        assert_rel(set, &format!("backbone.{i}"), got, g.get(&format!("backbone.{i}")), STAGE_REL_TOL);
+    }
+    assert_rel(set, "tokens", &t.tokens, g.get("tokens"), STAGE_REL_TOL);
+    assert_rel(set, "tokens_ctx", &t.tokens_ctx, g.get("tokens_ctx"), STAGE_REL_TOL);
+    // The official encodings take sin/cos of f32 arguments up to w−1: their own error is about
+    // one ulp of the argument (4e-6 at 53). Ours are computed in f64 and rounded once.
+    for key in ["pos_x", "pos_y", "pos_x_ctx"] {
+        let got = match key {
+            "pos_x" => &t.pos_x,
+            "pos_y" => &t.pos_y,
+            _ => &t.pos_x_ctx,
+        };
+        assert_abs(set, key, got, g.get(key), 2e-5);
+    }
+    assert_rel(set, "attn_raw", &t.attn_raw, g.get("attn_raw"), STAGE_REL_TOL);
+    assert_abs(set, "attn_ot", &t.attn_ot, g.get("attn_ot"), 1e-4);
+    assert_rel(set, "upsample_mask", &t.upsample_mask, g.get("upsample_mask"), STAGE_REL_TOL);
+}
+
+fn check_set(dir: &Path, backend: Backend) {
+    let set = format!("{}[{backend}]", dir.file_name().unwrap().to_string_lossy());
+    let g = Golden::load(dir);
+    let model = Model::load(dir.join("weights.safetensors"), backend).expect("weights load");
+
+    // The PNGs normalise to the official input tensors.
+    let left_png = NormalizedImage::from_image(&image::open(dir.join("left.png")).unwrap());
+    let right_png = NormalizedImage::from_image(&image::open(dir.join("right.png")).unwrap());
+    assert_abs(&set, "left", &left_png.data, g.get("left"), 1e-6);
+    assert_abs(&set, "right", &right_png.data, g.get("right"), 1e-6);
+
+    let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
+    check_stages(&set, &g, &trace);
+    assert_rel(&set, "disp_pred_low_res", &pred.disparity_low_res, g.get("disp_pred_low_res_f64"), OUTPUT_REL_TOL);
+    assert_rel(&set, "disp_pred", &pred.disparity, g.get("disp_pred_f64"), OUTPUT_REL_TOL);
+    assert_abs(&set, "occ_pred", &pred.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
+
+    // End to end from the PNGs gives the same result as from the official tensors.
+    let from_png = model.predict_normalized(&left_png, &right_png).unwrap();
+    assert_rel(&set, "disp_pred (png)", &from_png.disparity, g.get("disp_pred_f64"), OUTPUT_REL_TOL);
+    assert_abs(&set, "occ_pred (png)", &from_png.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
+}
+
+#[test]
+fn golden_sets_match_official_on_flex() {
+    for dir in fixture_sets() {
+        check_set(&dir, Backend::Flex);
+    }
+}
+
+#[test]
+fn golden_sets_match_official_on_ndarray() {
+    for dir in fixture_sets() {
+        check_set(&dir, Backend::NdArray);
+    }
+}
