@@ -6,13 +6,14 @@
 //! (with bias, `q_r` scaled like `q`) of the encoding row `(L−1−i)+j`.
 //!
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
-//! the `2L−1` distinct rows are projected once and the `[L, 2L−1]` products are "skewed" into
-//! `[L, L]` by a reshape: the same products, summed in a different order.
+//! the `2L−1` distinct rows are projected once per call, and the logits, softmax and value
+//! product run in the fused host kernel of `attention_kernel.rs`, one sequence and head at a
+//! time: the same products, summed in a different order, and never all rows' `L×L` at once.
 
-use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor};
 
-use super::blocks::{tensor, Linear};
+use super::attention_kernel::{self, Projections, Shape};
+use super::blocks::{tensor, to_vec, Linear};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -34,167 +35,74 @@ pub struct MultiheadAttentionRelative {
     num_heads: usize,
 }
 
-/// Attention budget: bytes of logits (and their same-sized temporaries) held at once.
-const LOGIT_BUDGET_BYTES: usize = 256 << 20;
-
 impl MultiheadAttentionRelative {
     pub fn load(w: &mut WeightTaker, p: &str, dim: usize, num_heads: usize, device: &Device) -> Result<Self> {
         let weight = w.take(&format!("{p}.in_proj_weight"), &[3 * dim, dim])?;
         let bias = w.take(&format!("{p}.in_proj_bias"), &[3 * dim])?;
-        let block = |i: usize| {
-            let rows = weight[i * dim * dim..(i + 1) * dim * dim].to_vec();
-            Linear::from_parts(rows, bias[i * dim..(i + 1) * dim].to_vec(), dim, dim, device)
-        };
         let out_w = w.take(&format!("{p}.out_proj.weight"), &[dim, dim])?;
         let out_b = w.take(&format!("{p}.out_proj.bias"), &[dim])?;
-        Ok(Self {
+        Ok(Self::from_parts(&weight, &bias, out_w, out_b, dim, num_heads, device))
+    }
+
+    /// From the raw PyTorch tensors: `in_proj_weight` `[3C, C]`, `in_proj_bias` `[3C]`,
+    /// `out_proj.weight` `[C, C]`, `out_proj.bias` `[C]`.
+    pub fn from_parts(
+        in_proj_weight: &[f32],
+        in_proj_bias: &[f32],
+        out_weight: Vec<f32>,
+        out_bias: Vec<f32>,
+        dim: usize,
+        num_heads: usize,
+        device: &Device,
+    ) -> Self {
+        let block = |i: usize| {
+            let rows = in_proj_weight[i * dim * dim..(i + 1) * dim * dim].to_vec();
+            Linear::from_parts(rows, in_proj_bias[i * dim..(i + 1) * dim].to_vec(), dim, dim, device)
+        };
+        Self {
             in_proj_q: block(0),
             in_proj_k: block(1),
             in_proj_v: block(2),
-            out_proj: Linear::from_parts(out_w, out_b, dim, dim, device),
+            out_proj: Linear::from_parts(out_weight, out_bias, dim, dim, device),
             num_heads,
-        })
+        }
     }
 
     fn scaling(&self, dim: usize) -> f64 {
         ((dim / self.num_heads) as f64).powf(-0.5)
     }
 
-    /// `[B, L, C]` → `[B, E, L, D]` (E heads of D channels).
-    fn split_heads(&self, x: Tensor<3>) -> Tensor<4> {
-        let [b, l, c] = x.dims();
-        x.reshape([b, l, self.num_heads, c / self.num_heads]).swap_dims(1, 2)
-    }
-
-    /// Projects the first `2L−1` rows of `pos`: returns (q_r, k_r) as `[E, D, 2L−1]` each.
-    fn project_positions(&self, pos: Tensor<2>, len: usize) -> (Tensor<4>, Tensor<4>) {
+    /// Projects the first `2L−1` rows of `pos`: returns (q_r, k_r), `[2L−1, C]` each on the host.
+    fn project_positions(&self, pos: Tensor<2>, len: usize) -> (Vec<f32>, Vec<f32>) {
         let [_, c] = pos.dims();
         let pos = pos.narrow(0, 0, 2 * len - 1);
-        let to_heads = |t: Tensor<2>| t.reshape([1, 2 * len - 1, self.num_heads, c / self.num_heads]).permute([0, 2, 3, 1]);
         let q_r = self.in_proj_q.forward(pos.clone()) * self.scaling(c);
-        let k_r = self.in_proj_k.forward(pos);
-        (to_heads(q_r), to_heads(k_r))
+        (to_vec(q_r), to_vec(self.in_proj_k.forward(pos)))
     }
 
-    /// Masked, unsoftmaxed logits `[B, E, L, L]` and the values `[B, E, L, D]`.
-    fn logits(&self, query: Tensor<3>, kv: Tensor<3>, q_r: Tensor<4>, k_r: Tensor<4>, mask: Mask) -> (Tensor<4>, Tensor<4>) {
-        let [_, len, c] = query.dims();
-        let q = self.split_heads(self.in_proj_q.forward(query) * self.scaling(c));
-        let k = self.split_heads(self.in_proj_k.forward(kv.clone()));
-        let v = self.split_heads(self.in_proj_v.forward(kv));
-        let content = q.clone().matmul(k.clone().swap_dims(2, 3));
-        // q_i · k_r[(L−1−i)+j]
-        let query_pos = skew(q.matmul(k_r));
-        // k_j · q_r[(L−1−i)+j], skewed with rows j, then transposed to rows i.
-        let key_pos = skew(k.matmul(q_r.flip([3]))).swap_dims(2, 3);
-        let mut logits = content + query_pos + key_pos;
-        if mask == Mask::FutureKeys {
-            logits = logits + future_mask(len, &v.device());
-        }
-        (logits, v)
+    /// Runs `f` on the projections of `query` (scaled) and `kv`.
+    fn with_projections<T>(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>, f: impl FnOnce(Shape, &Projections) -> T) -> T {
+        let [batch, len, dim] = query.dims();
+        let (q_r, k_r) = self.project_positions(pos, len);
+        let q = to_vec(self.in_proj_q.forward(query) * self.scaling(dim));
+        let k = to_vec(self.in_proj_k.forward(kv.clone()));
+        let v = to_vec(self.in_proj_v.forward(kv));
+        let shape = Shape { batch, len, dim, heads: self.num_heads };
+        f(shape, &Projections { q: &q, k: &k, v: &v, q_r: &q_r, k_r: &k_r })
     }
 
     /// Attention output `[B, L, C]` for queries `query` over keys/values `kv` (both `[B, L, C]`),
     /// with relative encodings `pos` (`[≥2L−1, C]`, row `(L−1−i)+j` for query i, key j).
     pub fn forward(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>) -> Tensor<3> {
-        let [b, len, c] = query.dims();
-        let (q_r, k_r) = self.project_positions(pos, len);
-        let chunk = chunk_size(b, len, self.num_heads);
-        let outputs = (0..b)
-            .step_by(chunk)
-            .map(|start| {
-                let n = chunk.min(b - start);
-                let (logits, v) = self.logits(
-                    query.clone().narrow(0, start, n),
-                    kv.clone().narrow(0, start, n),
-                    q_r.clone(),
-                    k_r.clone(),
-                    Mask::None,
-                );
-                // [n, E, L, D] → [n, L, E·D]
-                let heads = softmax(logits, 3).matmul(v).swap_dims(1, 2).reshape([n, len, c]);
-                self.out_proj.forward(heads)
-            })
-            .collect();
-        Tensor::cat(outputs, 0)
+        let dims = query.dims();
+        let device = query.device();
+        let heads = self.with_projections(query, kv, pos, |s, p| attention_kernel::attend(s, p));
+        self.out_proj.forward(tensor(heads, dims, &device))
     }
 
-    /// The masked logits summed over heads, `[B, L, L]`: what the last layer hands to the
-    /// regression head.
-    pub fn raw_logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>, mask: Mask) -> Tensor<3> {
-        let [b, len, _] = query.dims();
-        let (q_r, k_r) = self.project_positions(pos, len);
-        let chunk = chunk_size(b, len, self.num_heads);
-        let outputs = (0..b)
-            .step_by(chunk)
-            .map(|start| {
-                let n = chunk.min(b - start);
-                let (logits, _) = self.logits(
-                    query.clone().narrow(0, start, n),
-                    kv.clone().narrow(0, start, n),
-                    q_r.clone(),
-                    k_r.clone(),
-                    mask,
-                );
-                logits.sum_dim(1).reshape([n, len, len])
-            })
-            .collect();
-        Tensor::cat(outputs, 0)
-    }
-}
-
-/// Sequences per chunk so that a chunk's logits stay within the budget.
-fn chunk_size(batch: usize, len: usize, heads: usize) -> usize {
-    // Per sequence: the [E, L, 2L−1] position products dominate, about 4 such tensors live.
-    let per_sequence = 4 * heads * len * (2 * len) * std::mem::size_of::<f32>();
-    (LOGIT_BUDGET_BYTES / per_sequence.max(1)).clamp(1, batch.max(1))
-}
-
-/// `[…, L, 2L−1]` → `[…, L, L]` with `out[i, j] = a[i, (L−1−i)+j]`.
-///
-/// In the flattened rows, element (i, (L−1−i)+j) sits at `(L−1) + i·(2L−2) + j`: a view with
-/// row stride `2L−2` starting at `L−1`, which fits inside the `L·(2L−1)` elements.
-pub fn skew(a: Tensor<4>) -> Tensor<4> {
-    let [b, e, l, p] = a.dims();
-    debug_assert_eq!(p, 2 * l - 1);
-    if l == 1 {
-        return a;
-    }
-    a.reshape([b, e, l * p])
-        .narrow(2, l - 1, l * (p - 1))
-        .reshape([b, e, l, p - 1])
-        .narrow(3, 0, l)
-}
-
-/// `[1, 1, L, L]`: 0 where key ≤ query, −inf where key > query.
-fn future_mask(len: usize, device: &Device) -> Tensor<4> {
-    let data = (0..len * len)
-        .map(|idx| if idx % len > idx / len { f32::NEG_INFINITY } else { 0.0 })
-        .collect();
-    tensor(data, [1, 1, len, len], device)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn skew_matches_gather_definition() {
-        let device = Device::flex();
-        for l in [1usize, 2, 3, 7] {
-            let p = 2 * l - 1;
-            let data: Vec<f32> = (0..2 * l * p).map(|v| v as f32).collect();
-            let a = tensor(data.clone(), [1, 2, l, p], &device);
-            let got = super::super::blocks::to_vec(skew(a));
-            let mut want = Vec::new();
-            for e in 0..2 {
-                for i in 0..l {
-                    for j in 0..l {
-                        want.push(data[e * l * p + i * p + (l - 1 - i) + j]);
-                    }
-                }
-            }
-            assert_eq!(got, want, "L = {l}");
-        }
+    /// The masked logits summed over heads, `[B, L, L]` on the host: what the last layer hands
+    /// to the regression head.
+    pub fn raw_logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>, mask: Mask) -> Vec<f32> {
+        self.with_projections(query, kv, pos, |s, p| attention_kernel::summed_logits(s, p, mask))
     }
 }

@@ -7,6 +7,7 @@
 //! `regression_head`, `context_adjustment` ← this file.
 
 pub mod attention;
+pub mod attention_kernel;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
@@ -166,7 +167,7 @@ impl Cstr {
             [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
         }
         let left_tokens = tokens.main.clone().narrow(0, 0, 1);
-        let logits = to_vec(self.transformer.forward(tokens.main, tokens.context, &enc));
+        let logits = self.transformer.forward(tokens.main, tokens.context, &enc);
 
         let low = regress(&logits, h4, w4, self.regression_head.phi, trace.is_some());
         let mask = to_vec(self.regression_head.upsample_mask(left_tokens));

@@ -154,7 +154,7 @@ impl TransformerCrossAttnLayer {
     }
 
     /// The masked left-update logits of the last layer, summed over heads: `[h, w, w]`.
-    fn forward_last(&self, feat: Tensor<4>, enc: &Encodings) -> Tensor<3> {
+    fn forward_last(&self, feat: Tensor<4>, enc: &Encodings) -> Vec<f32> {
         let (_, left_n, right) = self.update_right(feat, enc);
         self.cross_attn.raw_logits(left_n, self.norm1.forward(right), enc.x.clone(), Mask::FutureKeys)
     }
@@ -202,7 +202,7 @@ impl Transformer {
 
     /// `main`: `[2, C, h, w]`, `context`: `[2, C, h, wc]` (left, right). Returns the last
     /// layer's masked cross-attention logits summed over heads, `[h, w, w]` (left × right).
-    pub fn forward(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings) -> Tensor<3> {
+    pub fn forward(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings) -> Vec<f32> {
         let mut feat = main.permute([0, 2, 3, 1]);
         let mut ctx = context.permute([0, 2, 3, 1]);
         let last = self.num_layers() - 1;

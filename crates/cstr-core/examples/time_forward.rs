@@ -1,0 +1,20 @@
+//! Times one forward pass at a given size on synthetic input: `time_forward WEIGHTS H W [backend]`.
+use std::time::Instant;
+
+use cstr_core::{Backend, Model, NormalizedImage};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().collect();
+    let (h, w): (usize, usize) = (args[2].parse()?, args[3].parse()?);
+    let backend: Backend = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or_default();
+    let model = Model::load(&args[1], backend)?;
+    let img = |shift: usize| {
+        let data = (0..3 * h * w).map(|i| (((i % w + shift) * 7 + i / w) % 23) as f32 / 11.0 - 1.0).collect();
+        NormalizedImage::from_normalized(data, w, h)
+    };
+    let (l, r) = (img(0)?, img(5)?);
+    let t = Instant::now();
+    let p = model.predict_normalized(&l, &r)?;
+    println!("{h}x{w} {} layers on {backend}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
+    Ok(())
+}
