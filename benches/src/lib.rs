@@ -1,1 +1,71 @@
+//! Shared inputs for the criterion benchmarks (built outside the timed loops).
 
+use std::path::{Path, PathBuf};
+
+use cstr_core::{HostTensor, NormalizedImage, StateDict};
+
+/// The committed two-layer fixture's weights.
+pub fn fixture_weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../crates/cstr-core/tests/fixtures/syn-136x212-L2/weights.safetensors")
+}
+
+/// A state dict with the released checkpoint's depth (6 layers), made from the two-layer
+/// fixture by repeating its transformer layers: the cost of the real model, random values.
+pub fn six_layer_weights() -> StateDict {
+    let two = StateDict::from_safetensors_file(&fixture_weights()).expect("fixture weights");
+    let mut dict = StateDict::new();
+    for (key, tensor) in two.tensors() {
+        match layer_of(key) {
+            Some((prefix, layer, rest)) => {
+                for target in (0..6).filter(|t| t % 2 == layer) {
+                    dict.insert(format!("{prefix}{target}{rest}"), tensor.clone());
+                }
+            }
+            None => dict.insert(key.clone(), tensor.clone()),
+        }
+    }
+    dict
+}
+
+/// Splits `transformer.self_attn_layers.1.norm1.weight` into (`…layers.`, 1, `.norm1.weight`).
+fn layer_of(key: &str) -> Option<(&str, usize, &str)> {
+    ["transformer.self_attn_layers.", "transformer.cross_attn_layers."]
+        .iter()
+        .find_map(|prefix| {
+            let rest = key.strip_prefix(prefix)?;
+            let (index, _) = rest.split_once('.')?;
+            Some((&key[..prefix.len()], index.parse().ok()?, &rest[index.len()..]))
+        })
+}
+
+/// A deterministic textured stereo pair of `h × w` (the right image shifted by `shift` px).
+pub fn synthetic_pair(h: usize, w: usize, shift: usize) -> (NormalizedImage, NormalizedImage) {
+    let image = |offset: usize| {
+        let data = (0..3 * h * w)
+            .map(|i| {
+                let (c, y, x) = (i / (h * w), (i / w) % h, i % w + offset);
+                (((x * 7 + y * 3 + c * 5) % 23) as f32 / 11.0 - 1.0) * 0.8
+            })
+            .collect();
+        NormalizedImage::from_normalized(data, w, h).expect("valid size")
+    };
+    (image(shift), image(0))
+}
+
+/// Deterministic pseudo-random values in [−1, 1).
+pub fn noise(n: usize, seed: u64) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        })
+        .collect()
+}
+
+pub fn host(shape: Vec<usize>, seed: u64) -> HostTensor {
+    let n = shape.iter().product();
+    HostTensor::new(shape, noise(n, seed))
+}

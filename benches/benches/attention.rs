@@ -1,0 +1,47 @@
+//! Relative-position multi-head attention (projections, fused kernel, output projection) at the
+//! KITTI 375×1242 shapes: the main path's row attention (188 sequences of 311: 94 rows of each
+//! image) and the context path's (188 sequences of 155).
+//!
+//! Throughput is reported as elements/s where one element is one FLOP of the computation as
+//! this engine performs it (see `attention_flops`), so "Gelem/s" reads as GFLOP/s.
+
+use std::hint::black_box;
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use cstr_benches::noise;
+use cstr_core::model::attention::MultiheadAttentionRelative;
+use cstr_core::model::blocks::tensor;
+use cstr_core::model::position_encoding::relative_sine_encoding;
+use cstr_core::Backend;
+
+const DIM: usize = 128;
+const HEADS: usize = 4;
+
+/// FLOPs of one call on `batch` sequences of `len`: q/k/v and output projections, the two
+/// positional projections of the 2L−1 encodings, and per head the content logits, the two
+/// `[L, 2L−1]` positional products and the value product.
+fn attention_flops(batch: usize, len: usize) -> u64 {
+    let (b, l, c) = (batch as u64, len as u64, DIM as u64);
+    let projections = 4 * 2 * b * l * c * c + 2 * 2 * (2 * l - 1) * c * c;
+    let per_sequence = 2 * l * l * c + 2 * 2 * l * (2 * l - 1) * c + 2 * l * l * c;
+    projections + b * per_sequence
+}
+
+fn bench_attention(c: &mut Criterion) {
+    let device = Backend::Flex.device();
+    let weights = (noise(3 * DIM * DIM, 1), noise(3 * DIM, 2), noise(DIM * DIM, 3), noise(DIM, 4));
+    let scale = |v: Vec<f32>| v.into_iter().map(|x| x * 0.1).collect::<Vec<_>>();
+    let attn = MultiheadAttentionRelative::from_parts(&scale(weights.0), &weights.1, scale(weights.2), weights.3, DIM, HEADS, &device);
+    let mut group = c.benchmark_group("attention");
+    group.sample_size(10);
+    for (name, batch, len) in [("kitti_main_311x188", 188, 311), ("kitti_context_155x188", 188, 155)] {
+        let x = tensor(noise(batch * len * DIM, 5), [batch, len, DIM], &device);
+        let pos = tensor(relative_sine_encoding(len, DIM), [2 * len - 1, DIM], &device);
+        group.throughput(Throughput::Elements(attention_flops(batch, len)));
+        group.bench_function(name, |b| b.iter(|| black_box(attn.forward(x.clone(), x.clone(), pos.clone()))));
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_attention);
+criterion_main!(benches);

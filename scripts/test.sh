@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The whole test suite: Rust crates (golden parity on both backends, formats, CLI), the
+# benchmarks' build, and the Python wheel in a fresh venv. Run from anywhere.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Release mode: the model's forward pass is far too slow unoptimised.
+cargo test --release --locked
+cargo bench --locked --no-run
+if [ -f scripts/python-test.sh ]; then
+    bash scripts/python-test.sh
+fi
