@@ -59,11 +59,13 @@ unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_rs: usize, lhs
     }
 }
 
+/// Rows per block of the positional products. Row i only needs the `L` encodings
+/// `(L−1−i)..(2L−1−i)`, so a block of R rows needs `L+R−1` of them rather than all `2L−1`.
+const BLOCK: usize = 32;
+
 struct Scratch {
-    /// `[L, 2L−1]`: q_i · k_r[t]
-    query_pos: Vec<f32>,
-    /// `[L, 2L−1]`: k_j · q_r[t]
-    key_pos: Vec<f32>,
+    /// `[BLOCK, L+BLOCK−1]`: a block of q_i · k_r[t] or k_j · q_r[t]
+    positional: Vec<f32>,
     /// `[L, L]`: logits, then probabilities
     logits: Vec<f32>,
 }
@@ -71,8 +73,7 @@ struct Scratch {
 impl Scratch {
     fn new(s: Shape) -> Self {
         Self {
-            query_pos: vec![0.0; s.len * s.positions()],
-            key_pos: vec![0.0; s.len * s.positions()],
+            positional: vec![0.0; BLOCK * (s.len + BLOCK - 1)],
             logits: vec![0.0; s.len * s.len],
         }
     }
@@ -82,25 +83,38 @@ impl Scratch {
 fn head_logits(s: Shape, p: &Projections, b: usize, e: usize, mask: Mask, scratch: &mut Scratch) {
     let (l, c, d, np) = (s.len, s.dim, s.head_dim(), s.positions());
     assert!(p.q.len() >= s.batch * l * c && p.k.len() >= s.batch * l * c && p.q_r.len() >= np * c && p.k_r.len() >= np * c);
-    let q = p.q[b * l * c + e * d..].as_ptr();
-    let k = p.k[b * l * c + e * d..].as_ptr();
-    let (q_r, k_r) = (p.q_r[e * d..].as_ptr(), p.k_r[e * d..].as_ptr());
-    // SAFETY: the largest index reached is (rows−1)·c + (d−1) past each pointer, inside the
-    // slices by the assert above; the destinations are the scratch buffers sized in `new`.
-    unsafe {
-        // [L, D] · [D, 2L−1]: the transposed encodings read with strides (1, C)
-        matmul(l, np, d, scratch.query_pos.as_mut_ptr(), np, q, c, 1, k_r, 1, c);
-        matmul(l, np, d, scratch.key_pos.as_mut_ptr(), np, k, c, 1, q_r, 1, c);
-        matmul(l, l, d, scratch.logits.as_mut_ptr(), l, q, c, 1, k, 1, c);
-    }
-    for i in 0..l {
-        let row = &mut scratch.logits[i * l..(i + 1) * l];
-        let query_pos = &scratch.query_pos[i * np + (l - 1 - i)..][..l];
-        for (j, (x, qp)) in row.iter_mut().zip(query_pos).enumerate() {
-            *x += qp + scratch.key_pos[j * np + (l - 1 - i) + j];
+    let q = &p.q[b * l * c + e * d..];
+    let k = &p.k[b * l * c + e * d..];
+    let (q_r, k_r) = (&p.q_r[e * d..], &p.k_r[e * d..]);
+    // SAFETY (all matmuls below): operands are read at (row·c + ch) for rows inside the block
+    // and ch < d, inside the slices by the assert; destinations are scratch buffers sized in
+    // `new` (logits L×L, positional BLOCK×(L+BLOCK−1)).
+    // Content: [L, D] · [D, L], keys read transposed with strides (1, C).
+    unsafe { matmul(l, l, d, scratch.logits.as_mut_ptr(), l, q.as_ptr(), c, 1, k.as_ptr(), 1, c) };
+    for start in (0..l).step_by(BLOCK) {
+        let rows = BLOCK.min(l - start);
+        let width = l + rows - 1;
+        let out = scratch.positional.as_mut_ptr();
+        // Queries start..start+rows against encodings from t0 = L − (start+rows).
+        let t0 = l - start - rows;
+        unsafe { matmul(rows, width, d, out, width, q[start * c..].as_ptr(), c, 1, k_r[t0 * c..].as_ptr(), 1, c) };
+        for r in 0..rows {
+            let i = start + r;
+            let pos = &scratch.positional[r * width + (l - 1 - i - t0)..][..l];
+            scratch.logits[i * l..(i + 1) * l].iter_mut().zip(pos).for_each(|(x, v)| *x += v);
         }
-        if mask == Mask::FutureKeys {
-            row[i + 1..].fill(f32::NEG_INFINITY);
+        // Keys start..start+rows against encodings from t0 = start: key j, query i reads t = L−1−i+j.
+        unsafe { matmul(rows, width, d, out, width, k[start * c..].as_ptr(), c, 1, q_r[start * c..].as_ptr(), 1, c) };
+        for i in 0..l {
+            let row = &mut scratch.logits[i * l + start..i * l + start + rows];
+            for (r, x) in row.iter_mut().enumerate() {
+                *x += scratch.positional[r * width + (l - 1 - i) + r];
+            }
+        }
+    }
+    if mask == Mask::FutureKeys {
+        for i in 0..l {
+            scratch.logits[i * l + i + 1..(i + 1) * l].fill(f32::NEG_INFINITY);
         }
     }
 }
@@ -208,7 +222,7 @@ mod tests {
 
     #[test]
     fn fused_kernel_matches_naive_reference_on_random_shapes() {
-        for (seed, (batch, len, heads, head_dim)) in [(1, 1, 1, 4), (3, 5, 2, 3), (2, 17, 4, 8), (4, 9, 1, 16)].into_iter().enumerate() {
+        for (seed, (batch, len, heads, head_dim)) in [(1, 1, 1, 4), (3, 5, 2, 3), (2, 17, 4, 8), (4, 9, 1, 16), (2, 70, 2, 8)].into_iter().enumerate() {
             let s = Shape { batch, len, dim: heads * head_dim, heads };
             let n = batch * len * s.dim;
             let np = s.positions() * s.dim;
