@@ -1,0 +1,133 @@
+//! Strict weight loading: every malformed state dict is refused with an error naming the key.
+
+use std::path::{Path, PathBuf};
+
+use cstr_core::{Backend, Error, HostTensor, Model, StateDict};
+
+fn fixture_weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/syn-136x212-L2/weights.safetensors")
+}
+
+fn dict() -> StateDict {
+    StateDict::from_safetensors_file(&fixture_weights()).unwrap()
+}
+
+fn load(d: &StateDict) -> Result<Model, Error> {
+    Model::from_state_dict(d, Backend::Flex)
+}
+
+#[test]
+fn the_fixture_loads_with_its_layer_count() {
+    let d = dict();
+    assert_eq!(d.num_attention_layers(), 2);
+    assert_eq!(load(&d).unwrap().num_layers(), 2);
+}
+
+#[test]
+fn a_missing_tensor_is_named_with_its_shape() {
+    let mut d = dict();
+    d.remove("regression_head.masknet.0.weight");
+    match load(&d).unwrap_err() {
+        Error::MissingTensor { key, expected } => {
+            assert_eq!(key, "regression_head.masknet.0.weight");
+            assert_eq!(expected, vec![256, 128, 3, 3]);
+        }
+        other => panic!("unexpected {other}"),
+    }
+}
+
+#[test]
+fn several_missing_tensors_are_all_listed() {
+    let mut d = dict();
+    d.remove("backbone.in_conv.0.weight");
+    d.remove("tokenizer.up.1.convTrans.bias");
+    let msg = load(&d).unwrap_err().to_string();
+    assert!(msg.contains("backbone.in_conv.0.weight") && msg.contains("tokenizer.up.1.convTrans.bias"), "{msg}");
+}
+
+#[test]
+fn an_unknown_tensor_is_refused() {
+    let mut d = dict();
+    d.insert("regression_head.extra.weight", HostTensor::new(vec![2], vec![0.0, 1.0]));
+    assert!(matches!(load(&d).unwrap_err(), Error::UnknownTensor { key, .. } if key == "regression_head.extra.weight"));
+}
+
+#[test]
+fn a_wrong_shape_names_both_shapes() {
+    let mut d = dict();
+    d.insert("transformer.cross_attn_layers.0.norm1.weight", HostTensor::new(vec![64], vec![1.0; 64]));
+    let err = load(&d).unwrap_err();
+    assert!(matches!(&err, Error::ShapeMismatch { expected, found, .. } if expected == &vec![128] && found == &vec![64]));
+    assert!(err.to_string().contains("[64]") && err.to_string().contains("[128]"));
+}
+
+#[test]
+fn an_integer_tensor_where_floats_belong_is_refused() {
+    let mut d = dict();
+    d.remove("regression_head.phi");
+    d.insert_non_float("regression_head.phi", "I64", vec![]);
+    assert!(matches!(load(&d).unwrap_err(), Error::BadDtype { key, .. } if key == "regression_head.phi"));
+}
+
+#[test]
+fn unused_official_tensors_are_ignored() {
+    let mut d = dict();
+    d.insert("transformer.norm.weight", HostTensor::new(vec![128], vec![1.0; 128]));
+    d.insert("transformer.norm.bias", HostTensor::new(vec![128], vec![0.0; 128]));
+    assert!(load(&d).is_ok());
+}
+
+#[test]
+fn half_precision_files_load_as_f32() {
+    // Re-encode the fixture in f16 and bf16: the model loads and predicts close to f32.
+    let d = dict();
+    let f32_bytes = d.to_safetensors_bytes().unwrap();
+    let st = safetensors::SafeTensors::deserialize(&f32_bytes).unwrap();
+    for dtype in [safetensors::Dtype::F16, safetensors::Dtype::BF16] {
+        let encoded: Vec<(String, Vec<usize>, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(name, view)| {
+                let bytes = view
+                    .data()
+                    .chunks_exact(4)
+                    .flat_map(|b| {
+                        let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                        match dtype {
+                            safetensors::Dtype::F16 => half::f16::from_f32(v).to_le_bytes(),
+                            _ => half::bf16::from_f32(v).to_le_bytes(),
+                        }
+                    })
+                    .collect();
+                (name, view.shape().to_vec(), bytes)
+            })
+            .collect();
+        let views: Vec<_> = encoded
+            .iter()
+            .map(|(n, s, b)| (n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).unwrap()))
+            .collect();
+        let bytes = safetensors::serialize(views, None).unwrap();
+        let half = StateDict::from_safetensors_bytes(&bytes, Path::new("mem")).unwrap();
+        let key = "backbone.in_conv.0.weight";
+        let (a, b) = (&d.get(key).unwrap().data, &half.get(key).unwrap().data);
+        assert!(a.iter().zip(b.iter()).all(|(x, y)| (x - y).abs() <= 1e-2 * x.abs().max(1e-3)), "{dtype:?}");
+        assert!(load(&half).is_ok(), "{dtype:?}");
+    }
+}
+
+#[test]
+fn garbage_and_truncated_files_are_not_safetensors() {
+    let dir = std::env::temp_dir().join(format!("cstr-weights-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let garbage = dir.join("garbage.safetensors");
+    std::fs::write(&garbage, b"definitely not a tensor file").unwrap();
+    assert!(matches!(Model::load(&garbage, Backend::Flex).unwrap_err(), Error::NotSafetensors { .. }));
+    let bytes = std::fs::read(fixture_weights()).unwrap();
+    let truncated = dir.join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    assert!(matches!(Model::load(&truncated, Backend::Flex).unwrap_err(), Error::NotSafetensors { .. }));
+    let missing = dir.join("missing.safetensors");
+    let err = Model::load(&missing, Backend::Flex).unwrap_err();
+    assert!(matches!(err, Error::Io { .. }) && err.to_string().contains("missing.safetensors"));
+    std::fs::remove_dir_all(&dir).ok();
+}
