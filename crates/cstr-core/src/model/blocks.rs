@@ -9,6 +9,7 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::conv_kernel::{conv2d_same, ConvShape};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -68,6 +69,9 @@ impl Affine {
 pub struct Conv2d {
     weight: Tensor<4>,
     bias: Option<Tensor<1>>,
+    /// Host copies for the tiled kernel.
+    weight_host: Vec<f32>,
+    bias_host: Option<Vec<f32>>,
     stride: usize,
     padding: usize,
 }
@@ -106,8 +110,10 @@ impl ConvSpec {
 impl Conv2d {
     fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Self {
         Self {
-            weight: tensor(weight, spec.weight_shape(), device),
-            bias: bias.map(|b| tensor(b, [spec.out_channels], device)),
+            weight: tensor(weight.clone(), spec.weight_shape(), device),
+            bias: bias.clone().map(|b| tensor(b, [spec.out_channels], device)),
+            weight_host: weight,
+            bias_host: bias,
             stride: spec.stride,
             padding: spec.padding,
         }
@@ -160,6 +166,16 @@ impl Conv2d {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let [cout, cin, kernel, _] = self.weight.dims();
+        if self.stride == 1 && self.padding == kernel / 2 && kernel % 2 == 1 {
+            // Stride-1 "same" convs go to the tiled host kernel (bounded memory at any size).
+            let [batch, _, h, w] = x.dims();
+            let shape = ConvShape { batch, cin, cout, h, w, kernel };
+            let device = x.device();
+            let bias = self.bias_host.as_deref();
+            let y = conv2d_same(&to_vec(x), &self.weight_host, bias, shape);
+            return tensor(y, [batch, cout, h, w], &device);
+        }
         let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
         conv2d(x, self.weight.clone(), self.bias.clone(), options)
     }

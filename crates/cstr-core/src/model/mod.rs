@@ -11,6 +11,7 @@ pub mod attention_kernel;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
+pub mod conv_kernel;
 pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;

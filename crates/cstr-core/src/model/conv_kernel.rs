@@ -1,0 +1,187 @@
+//! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3) that carry
+//! most of the model's convolution FLOPs: the path-fusion merges, the masknet, the dense and
+//! residual blocks, and the full-resolution context adjustment layer.
+//!
+//! Output rows are cut into tiles of about [`TILE_COLUMNS`] pixels; each tile builds its own
+//! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
+//! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
+//! with the `gemm` crate straight into the output planes. Tiles run in parallel.
+//! `reference` is the naive twin the tests compare against.
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Pixels per tile: patch of `cin·k²` × this many floats per thread.
+const TILE_COLUMNS: usize = 1024;
+
+/// Geometry of one convolution over an NCHW batch.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvShape {
+    pub batch: usize,
+    pub cin: usize,
+    pub cout: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kernel: usize,
+}
+
+/// Output pointer shared by the tiles, which write disjoint column ranges of each plane.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: each tile writes only its own rows of each output plane (see `conv2d_same`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// Fills `patch` (`[cin·k², rows·w]`) for output rows `y0..y0+rows` of one image `x` (`[cin, h, w]`).
+fn im2col(x: &[f32], s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
+    let (h, w, k) = (s.h, s.w, s.kernel);
+    let pad = k / 2;
+    let cols = rows * w;
+    for ci in 0..s.cin {
+        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        for ky in 0..k {
+            for kx in 0..k {
+                let dst = &mut patch[((ci * k + ky) * k + kx) * cols..][..cols];
+                for r in 0..rows {
+                    let out_row = &mut dst[r * w..(r + 1) * w];
+                    let sy = (y0 + r + ky) as isize - pad as isize;
+                    if sy < 0 || sy >= h as isize {
+                        out_row.fill(0.0);
+                        continue;
+                    }
+                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+                    // out_row[x] = src[x + kx − pad], zero outside
+                    match kx as isize - pad as isize {
+                        0 => out_row.copy_from_slice(src),
+                        shift if shift < 0 => {
+                            let n = (-shift) as usize;
+                            out_row[..n.min(w)].fill(0.0);
+                            if n < w {
+                                out_row[n..].copy_from_slice(&src[..w - n]);
+                            }
+                        }
+                        shift => {
+                            let n = shift as usize;
+                            if n < w {
+                                out_row[..w - n].copy_from_slice(&src[n..]);
+                            }
+                            out_row[w.saturating_sub(n)..].fill(0.0);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
+/// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
+pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    let (hw, kk) = (s.h * s.w, s.cin * s.kernel * s.kernel);
+    assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
+    assert_eq!(weight.len(), s.cout * kk, "conv weight size");
+    let mut out = vec![0f32; s.batch * s.cout * hw];
+    if let Some(b) = bias {
+        for plane in 0..s.batch * s.cout {
+            out[plane * hw..(plane + 1) * hw].fill(b[plane % s.cout]);
+        }
+    }
+    let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
+    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let out_ptr = OutPtr(out.as_mut_ptr());
+    tiles.par_iter().for_each_init(
+        || vec![0f32; kk * rows_per_tile * s.w],
+        |patch, &(n, y0)| {
+            let out_ptr = out_ptr;
+            let rows = rows_per_tile.min(s.h - y0);
+            let cols = rows * s.w;
+            let image = &x[n * s.cin * hw..(n + 1) * s.cin * hw];
+            let rhs = if s.kernel == 1 {
+                // A 1×1 conv reads the input rows directly: plane stride hw.
+                (image[y0 * s.w..].as_ptr(), hw)
+            } else {
+                im2col(image, s, y0, rows, patch);
+                (patch.as_ptr(), cols)
+            };
+            // SAFETY: dst rows are planes of `out` (stride hw) at columns y0·w..y0·w+cols of
+            // image n, written by this tile only; lhs is the [cout, kk] weight; rhs is the
+            // [kk, cols] patch (or input rows), all inside their buffers.
+            unsafe {
+                let dst = out_ptr.0.add(n * s.cout * hw + y0 * s.w);
+                gemm::gemm(
+                    s.cout, cols, kk,
+                    dst, 1, hw as isize, true,
+                    weight.as_ptr(), 1, kk as isize,
+                    rhs.0, 1, rhs.1 as isize,
+                    1.0, 1.0, false, false, false, Parallelism::None,
+                );
+            }
+        },
+    );
+    out
+}
+
+/// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.
+pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    let (h, w, k) = (s.h as isize, s.w as isize, s.kernel as isize);
+    let pad = k / 2;
+    let mut out = Vec::with_capacity(s.batch * s.cout * s.h * s.w);
+    for n in 0..s.batch {
+        for co in 0..s.cout {
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut acc = bias.map_or(0.0, |b| b[co] as f64);
+                    for ci in 0..s.cin {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let (sy, sx) = (y + ky - pad, xx + kx - pad);
+                                if sy >= 0 && sy < h && sx >= 0 && sx < w {
+                                    let xi = ((n * s.cin + ci) as isize * h + sy) * w + sx;
+                                    let wi = ((co * s.cin + ci) as isize * k + ky) * k + kx;
+                                    acc += x[xi as usize] as f64 * weight[wi as usize] as f64;
+                                }
+                            }
+                        }
+                    }
+                    out.push(acc as f32);
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn noise(n: usize, seed: u64) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..n)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tiled_conv_matches_naive_reference_on_random_shapes() {
+        // Includes widths above TILE_COLUMNS (one row per tile), 1-pixel images, both kernels.
+        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (1, 2, 3, 40, 50, 3)];
+        for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
+            let s = ConvShape { batch, cin, cout, h, w, kernel };
+            let x = noise(batch * cin * h * w, seed as u64);
+            let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
+            let bias = noise(cout, 200 + seed as u64);
+            for b in [None, Some(bias.as_slice())] {
+                let got = conv2d_same(&x, &weight, b, s);
+                let want = reference(&x, &weight, b, s);
+                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+                assert!(worst < 1e-5, "{s:?} bias={}: max |Δ| {worst}", b.is_some());
+            }
+        }
+    }
+}
