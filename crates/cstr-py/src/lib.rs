@@ -1,1 +1,32 @@
+//! `cstr_rs`: Python bindings for the CSTR stereo-depth engine in `cstr-core`.
+//!
+//! Thin by design: each binding extracts its arguments, calls the core and converts the
+//! result. The native module is `cstr_rs._native`; `python/cstr_rs/__init__.py` re-exports it.
 
+use pyo3::prelude::*;
+
+mod arrays;
+mod errors;
+#[cfg(feature = "formats-ext")]
+mod ext;
+mod formats;
+mod model;
+
+#[pymodule]
+#[pyo3(name = "_native")]
+fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("CstrError", m.py().get_type::<errors::CstrError>())?;
+    m.add_class::<model::PyModel>()?;
+    m.add_class::<model::PyPrediction>()?;
+    m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
+    m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;
+    #[cfg(feature = "formats-ext")]
+    {
+        m.add_function(wrap_pyfunction!(ext::convert_checkpoint, m)?)?;
+        m.add_function(wrap_pyfunction!(ext::read_kitti_disparity, m)?)?;
+        m.add_function(wrap_pyfunction!(ext::write_kitti_disparity, m)?)?;
+        m.add_function(wrap_pyfunction!(ext::metrics, m)?)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,151 @@
+"""Type stubs for cstr_rs, the Python bindings of the CSTR stereo-depth engine."""
+
+import os
+from typing import Iterator, List, Literal, Optional, Sequence, Tuple, TypedDict, Union
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+_Path = Union[str, "os.PathLike[str]"]
+_Image = Union[npt.NDArray[np.uint8], npt.NDArray[np.float32]]
+_Key = Literal["disparity", "occlusion", "disparity_low_res"]
+
+class CstrError(Exception):
+    """An engine error that is not a bad argument or a missing file: weights that are not a
+    CSTR state dict, a corrupt PFM file, and the like."""
+
+class Prediction:
+    """What the model predicts for one pair. Dict-like: ``pred["disparity"]``, ``pred.keys()``,
+    ``dict(pred)``.
+
+    Example:
+        >>> pred = model.predict(left, right)
+        >>> pred.disparity.shape == left.shape[:2]
+        True
+    """
+
+    @property
+    def disparity(self) -> npt.NDArray[np.float32]:
+        """``(H, W)`` disparity in pixels of the input."""
+    @property
+    def occlusion(self) -> npt.NDArray[np.float32]:
+        """``(H, W)`` probability that the left pixel is occluded in the right image."""
+    @property
+    def disparity_low_res(self) -> npt.NDArray[np.float32]:
+        """``(ceil(H/4), ceil(W/4))`` disparity before upsampling, in full-size pixels."""
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    def __getitem__(self, key: _Key) -> npt.NDArray[np.float32]: ...
+    def __contains__(self, key: object) -> bool: ...
+    def __len__(self) -> int: ...
+    def __iter__(self) -> Iterator[str]: ...
+    def keys(self) -> List[str]:
+        """``["disparity", "occlusion", "disparity_low_res"]``."""
+
+class Model:
+    """A CSTR model loaded from a ``.safetensors`` file with the official parameter names.
+
+    Args:
+        path: the weights file.
+        backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+        threads: size of the process-wide compute thread pool; ``None`` keeps the default
+            (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        CstrError: the file is not CSTR weights.
+        ValueError: unknown backend or bad thread count.
+
+    Example:
+        >>> import numpy as np, cstr_rs
+        >>> model = cstr_rs.Model("cstr.safetensors")
+        >>> pred = model.predict(left, right)       # (H, W, 3) uint8 arrays
+        >>> pred.disparity.shape
+        (375, 1242)
+    """
+
+    def __init__(self, path: _Path, backend: Literal["flex", "ndarray"] = "flex", threads: Optional[int] = None) -> None: ...
+    @property
+    def num_layers(self) -> int:
+        """Number of transformer attention layers in the weights."""
+    @property
+    def backend(self) -> str:
+        """``"flex"`` or ``"ndarray"``."""
+    def predict(self, left: _Image, right: _Image) -> Prediction:
+        """Predicts one rectified pair: ``(H, W, 3)`` RGB or ``(H, W)`` grayscale, ``uint8``
+        (0-255) or ``float32`` (0-1), both of one size. Runs without the GIL.
+
+        Raises:
+            ValueError: bad shape or dtype, different sizes, non-finite or out-of-range floats.
+
+        Example:
+            >>> pred = model.predict(left, right)
+            >>> depth_m = focal_px * baseline_m / pred.disparity
+        """
+    def predict_batch(self, pairs: Sequence[Tuple[_Image, _Image]]) -> List[Prediction]:
+        """Predicts several ``(left, right)`` pairs; each result equals ``predict`` on that pair.
+
+        Example:
+            >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
+        """
+
+def read_pfm(path: _Path) -> npt.NDArray[np.float32]:
+    """Reads a PFM file as an ``(H, W)`` float32 array, rows top-down.
+
+    Example:
+        >>> gt = cstr_rs.read_pfm("disp0GT.pfm")
+    """
+
+def write_pfm(path: _Path, array: npt.NDArray[np.float32]) -> None:
+    """Writes an ``(H, W)`` float32 array as a little-endian PFM (atomically replaced).
+
+    Example:
+        >>> cstr_rs.write_pfm("disp.pfm", pred.disparity)
+    """
+
+# Available when the wheel is built with the `formats-ext` cargo feature.
+
+class Metrics(TypedDict):
+    epe: float
+    px3: float
+    d1: float
+    occ_iou: Optional[float]
+    n_valid: int
+
+def convert_checkpoint(src: _Path, dst: _Path) -> None:
+    """Converts an official PyTorch checkpoint to ``.safetensors``.
+
+    Example:
+        >>> cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+    """
+
+def read_kitti_disparity(path: _Path) -> npt.NDArray[np.float32]:
+    """Reads a KITTI 16-bit disparity PNG in pixels; ``0`` marks pixels without ground truth.
+
+    Example:
+        >>> gt = cstr_rs.read_kitti_disparity("disp_occ_0/000000_10.png")
+    """
+
+def write_kitti_disparity(path: _Path, array: npt.NDArray[np.float32]) -> None:
+    """Writes an ``(H, W)`` float32 disparity as a KITTI 16-bit PNG.
+
+    Example:
+        >>> cstr_rs.write_kitti_disparity("000000_10.png", pred.disparity)
+    """
+
+def metrics(
+    pred: npt.NDArray[np.float32],
+    gt: npt.NDArray[np.float32],
+    valid: Optional[npt.NDArray[np.bool_]] = None,
+    occlusion: Optional[npt.NDArray[np.float32]] = None,
+    gt_occlusion: Optional[npt.NDArray[np.bool_]] = None,
+) -> Metrics:
+    """End-point error, >3 px and D1 outlier rates, occlusion IoU over the valid pixels.
+
+    Example:
+        >>> cstr_rs.metrics(pred.disparity, gt, valid=gt > 0)["epe"]
+    """

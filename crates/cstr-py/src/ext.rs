@@ -1,0 +1,108 @@
+//! Bindings for KITTI disparity files, checkpoint conversion and metrics (feature `formats-ext`).
+//!
+//! Thin wrappers over Rust functions that the CLI branch adds to `cstr-core`, written against
+//! the agreed signatures:
+//! `cstr_core::convert::convert_checkpoint(&Path, &Path) -> Result<ConvertReport>`,
+//! `cstr_core::formats::kitti::{read_disparity, write_disparity}` (assumed to mirror
+//! `formats::pfm`: `read_disparity(&Path) -> Result<{width, height, data}>`,
+//! `write_disparity(&Path, width, height, &[f32]) -> Result<()>`), and
+//! `cstr_core::metrics::compute(pred, gt, valid, pred_occ, gt_occ) -> Metrics`.
+
+use std::path::PathBuf;
+
+use numpy::PyArray2;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::arrays::{plane, to_numpy, Plane};
+use crate::errors::to_py;
+
+/// Converts an official PyTorch checkpoint (``.pth``/``.pth.tar``) to ``.safetensors``.
+///
+/// Example:
+///     >>> cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+#[pyfunction]
+pub fn convert_checkpoint(py: Python<'_>, src: PathBuf, dst: PathBuf) -> PyResult<()> {
+    py.detach(|| cstr_core::convert::convert_checkpoint(&src, &dst)).map_err(to_py)?;
+    Ok(())
+}
+
+/// Reads a KITTI 16-bit disparity PNG as an ``(H, W)`` float32 array in pixels; ``0`` marks
+/// pixels without ground truth (``valid = gt > 0``).
+///
+/// Example:
+///     >>> gt = cstr_rs.read_kitti_disparity("disp_occ_0/000000_10.png")
+#[pyfunction]
+pub fn read_kitti_disparity<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let d = py.detach(|| cstr_core::formats::kitti::read_disparity(&path)).map_err(to_py)?;
+    to_numpy(py, d.data, d.height, d.width)
+}
+
+/// Writes an ``(H, W)`` float32 disparity array as a KITTI 16-bit PNG (``round(d * 256)``).
+///
+/// Example:
+///     >>> cstr_rs.write_kitti_disparity("000000_10.png", pred.disparity)
+#[pyfunction]
+pub fn write_kitti_disparity(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyAny>) -> PyResult<()> {
+    let p = plane::<f32>(array, "array")?;
+    py.detach(|| cstr_core::formats::kitti::write_disparity(&path, p.width, p.height, &p.data)).map_err(to_py)
+}
+
+/// Stereo metrics of a predicted disparity against ground truth.
+///
+/// Args:
+///     pred, gt: ``(H, W)`` float32 disparities.
+///     valid: optional ``(H, W)`` bool mask of pixels to score.
+///     occlusion: optional ``(H, W)`` float32 predicted occlusion probability.
+///     gt_occlusion: optional ``(H, W)`` bool ground-truth occlusion mask (for ``occ_iou``).
+///
+/// Returns:
+///     dict with ``epe``, ``px3``, ``d1``, ``occ_iou`` and ``n_valid``.
+///
+/// Example:
+///     >>> cstr_rs.metrics(pred.disparity, gt, valid=gt > 0)["epe"]
+#[pyfunction]
+#[pyo3(signature = (pred, gt, valid = None, occlusion = None, gt_occlusion = None))]
+pub fn metrics<'py>(
+    py: Python<'py>,
+    pred: &Bound<'py, PyAny>,
+    gt: &Bound<'py, PyAny>,
+    valid: Option<&Bound<'py, PyAny>>,
+    occlusion: Option<&Bound<'py, PyAny>>,
+    gt_occlusion: Option<&Bound<'py, PyAny>>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let pred = plane::<f32>(pred, "pred")?;
+    let gt = same_size(&pred, plane::<f32>(gt, "gt")?, "gt")?;
+    let valid = optional(&pred, valid, "valid")?;
+    let occlusion = optional(&pred, occlusion, "occlusion")?;
+    let gt_occlusion = optional(&pred, gt_occlusion, "gt_occlusion")?;
+    let m = cstr_core::metrics::compute(
+        &pred.data,
+        &gt.data,
+        valid.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
+        occlusion.as_ref().map(|p: &Plane<f32>| p.data.as_slice()),
+        gt_occlusion.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
+    );
+    let out = PyDict::new(py);
+    out.set_item("epe", m.epe)?;
+    out.set_item("px3", m.px3)?;
+    out.set_item("d1", m.d1)?;
+    out.set_item("occ_iou", m.occ_iou)?;
+    out.set_item("n_valid", m.n_valid)?;
+    Ok(out)
+}
+
+fn optional<T: numpy::Element + Copy>(pred: &Plane<f32>, obj: Option<&Bound<'_, PyAny>>, name: &str) -> PyResult<Option<Plane<T>>> {
+    obj.map(|o| plane::<T>(o, name).and_then(|p| same_size(pred, p, name))).transpose()
+}
+
+fn same_size<T>(pred: &Plane<f32>, other: Plane<T>, name: &str) -> PyResult<Plane<T>> {
+    if (other.height, other.width) != (pred.height, pred.width) {
+        return Err(PyValueError::new_err(format!(
+            "pred is ({}, {}) but {name} is ({}, {})",
+            pred.height, pred.width, other.height, other.width
+        )));
+    }
+    Ok(other)
+}

@@ -1,0 +1,197 @@
+//! `cstr_rs.Model` and `cstr_rs.Prediction`.
+//!
+//! Inputs are converted while holding the GIL (they borrow numpy memory); the forward pass
+//! then runs with the GIL released, so other Python threads, and other predictions on the same
+//! model, proceed in parallel.
+
+use std::path::PathBuf;
+
+use cstr_core::{Backend, Model, NormalizedImage, Prediction};
+use numpy::PyArray2;
+use pyo3::exceptions::PyKeyError;
+use pyo3::prelude::*;
+use pyo3::types::PyList;
+
+use crate::arrays::{image, to_numpy};
+use crate::errors::{to_py, with_context};
+
+/// The names of a prediction's arrays, in `keys()` order.
+const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
+
+/// A CSTR model loaded from a `.safetensors` file with the official parameter names.
+///
+/// Args:
+///     path: the weights file (``str`` or ``os.PathLike``).
+///     backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+///     threads: size of the process-wide compute thread pool; ``None`` keeps the default
+///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+///
+/// Example:
+///     >>> import numpy as np, cstr_rs
+///     >>> model = cstr_rs.Model("cstr.safetensors")
+///     >>> left = np.zeros((136, 212, 3), np.uint8); right = left.copy()
+///     >>> pred = model.predict(left, right)
+///     >>> pred.disparity.shape
+///     (136, 212)
+#[pyclass(name = "Model", module = "cstr_rs", frozen)]
+pub struct PyModel {
+    inner: Model,
+    path: PathBuf,
+}
+
+#[pymethods]
+impl PyModel {
+    #[new]
+    #[pyo3(signature = (path, backend = "flex", threads = None))]
+    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>) -> PyResult<Self> {
+        let backend: Backend = backend.parse().map_err(to_py)?;
+        if let Some(threads) = threads {
+            cstr_core::set_num_threads(threads).map_err(to_py)?;
+        }
+        let inner = py.detach(|| Model::load(&path, backend)).map_err(to_py)?;
+        Ok(Self { inner, path })
+    }
+
+    /// Predicts disparity and occlusion for one rectified stereo pair.
+    ///
+    /// Args:
+    ///     left, right: ``(H, W, 3)`` RGB or ``(H, W)`` grayscale arrays, ``uint8`` (0-255)
+    ///         or ``float32`` (0-1), of one size. Any strides; read-only arrays are fine.
+    ///
+    /// Returns:
+    ///     Prediction: ``disparity`` and ``occlusion`` ``(H, W)`` float32 arrays, and
+    ///     ``disparity_low_res`` ``(ceil(H/4), ceil(W/4))``.
+    ///
+    /// Raises:
+    ///     ValueError: bad shape or dtype, different sizes, non-finite or out-of-range floats.
+    ///
+    /// Example:
+    ///     >>> pred = model.predict(left, right)
+    ///     >>> depth_m = focal_px * baseline_m / pred.disparity
+    fn predict(&self, py: Python<'_>, left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<PyPrediction> {
+        let (left, right) = (image(left, "left")?, image(right, "right")?);
+        let prediction = py.detach(|| self.inner.predict_normalized(&left, &right)).map_err(to_py)?;
+        PyPrediction::new(py, prediction)
+    }
+
+    /// Predicts several pairs; each result equals what ``predict`` gives for that pair alone.
+    ///
+    /// Args:
+    ///     pairs: a sequence of ``(left, right)`` tuples (pairs may differ in size).
+    ///
+    /// Returns:
+    ///     list[Prediction], in the order of ``pairs``.
+    ///
+    /// Example:
+    ///     >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
+    ///     >>> [p.disparity.mean() for p in preds]
+    fn predict_batch(&self, py: Python<'_>, pairs: Vec<(Bound<'_, PyAny>, Bound<'_, PyAny>)>) -> PyResult<Vec<PyPrediction>> {
+        let inputs = pairs
+            .iter()
+            .enumerate()
+            .map(|(i, (l, r))| batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}"))))
+            .collect::<PyResult<Vec<_>>>()?;
+        let predictions = py.detach(|| self.inner.predict_batch(&inputs)).map_err(to_py)?;
+        predictions.into_iter().map(|p| PyPrediction::new(py, p)).collect()
+    }
+
+    /// Number of transformer attention layers in the loaded weights.
+    #[getter]
+    fn num_layers(&self) -> usize {
+        self.inner.num_layers()
+    }
+
+    /// The compute backend, ``"flex"`` or ``"ndarray"``.
+    #[getter]
+    fn backend(&self) -> &'static str {
+        self.inner.backend().name()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Model('{}', backend='{}', num_layers={})",
+            self.path.display(),
+            self.inner.backend().name(),
+            self.inner.num_layers()
+        )
+    }
+}
+
+/// One pair of a batch, normalised and size-checked (so the error can name the pair).
+fn batch_pair(left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<(NormalizedImage, NormalizedImage)> {
+    let (left, right) = (image(left, "left")?, image(right, "right")?);
+    cstr_core::input::check_pair(&left, &right).map_err(to_py)?;
+    Ok((left, right))
+}
+
+/// What the model predicts for one pair: float32 numpy arrays, also reachable as
+/// ``pred["disparity"]`` (``keys()`` lists them, ``dict(pred)`` copies them out).
+#[pyclass(name = "Prediction", module = "cstr_rs", frozen)]
+pub struct PyPrediction {
+    /// ``(H, W)`` disparity in pixels of the input (left image's x minus matched right x).
+    #[pyo3(get)]
+    disparity: Py<PyArray2<f32>>,
+    /// ``(H, W)`` probability that the left pixel is occluded in the right image.
+    #[pyo3(get)]
+    occlusion: Py<PyArray2<f32>>,
+    /// ``(ceil(H/4), ceil(W/4))`` raw disparity before upsampling, already in full-size pixels.
+    #[pyo3(get)]
+    disparity_low_res: Py<PyArray2<f32>>,
+    /// Input width.
+    #[pyo3(get)]
+    width: usize,
+    /// Input height.
+    #[pyo3(get)]
+    height: usize,
+}
+
+impl PyPrediction {
+    fn new(py: Python<'_>, p: Prediction) -> PyResult<Self> {
+        Ok(Self {
+            disparity: to_numpy(py, p.disparity, p.height, p.width)?.unbind(),
+            occlusion: to_numpy(py, p.occlusion, p.height, p.width)?.unbind(),
+            disparity_low_res: to_numpy(py, p.disparity_low_res, p.low_res_height, p.low_res_width)?.unbind(),
+            width: p.width,
+            height: p.height,
+        })
+    }
+
+    fn get(&self, key: &str) -> Option<&Py<PyArray2<f32>>> {
+        match key {
+            "disparity" => Some(&self.disparity),
+            "occlusion" => Some(&self.occlusion),
+            "disparity_low_res" => Some(&self.disparity_low_res),
+            _ => None,
+        }
+    }
+}
+
+#[pymethods]
+impl PyPrediction {
+    fn __getitem__(&self, py: Python<'_>, key: &str) -> PyResult<Py<PyArray2<f32>>> {
+        self.get(key)
+            .map(|a| a.clone_ref(py))
+            .ok_or_else(|| PyKeyError::new_err(format!("{key:?} (keys: {})", KEYS.join(", "))))
+    }
+
+    fn __contains__(&self, key: &str) -> bool {
+        self.get(key).is_some()
+    }
+
+    fn __len__(&self) -> usize {
+        KEYS.len()
+    }
+
+    fn __iter__<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        PyList::new(py, KEYS)?.try_iter().map(Bound::into_any)
+    }
+
+    /// The array names: ``["disparity", "occlusion", "disparity_low_res"]``.
+    fn keys(&self) -> Vec<&'static str> {
+        KEYS.to_vec()
+    }
+
+    fn __repr__(&self) -> String {
+        format!("Prediction(height={}, width={}, keys={:?})", self.height, self.width, KEYS).replace('"', "'")
+    }
+}

@@ -1,0 +1,98 @@
+"""File formats and package metadata."""
+
+import ast
+import importlib.metadata
+import importlib.resources
+import struct
+
+import numpy as np
+import pytest
+
+import cstr_rs
+
+has_ext = pytest.mark.skipif(not hasattr(cstr_rs, "metrics"), reason="wheel built without the formats-ext feature")
+
+
+def test_pfm_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    disp = rng.normal(50, 20, (7, 5)).astype(np.float32)
+    disp[0, 0], disp[6, 4] = np.inf, np.nan  # PFM stores invalid pixels as inf/NaN
+    path = tmp_path / "disp.pfm"
+    cstr_rs.write_pfm(path, disp)
+    back = cstr_rs.read_pfm(str(path))
+    assert back.dtype == np.float32 and back.shape == (7, 5)
+    np.testing.assert_array_equal(back, disp)
+
+
+def test_pfm_layout_is_little_endian_bottom_up(tmp_path):
+    disp = np.arange(6, dtype=np.float32).reshape(2, 3)
+    cstr_rs.write_pfm(tmp_path / "d.pfm", disp[:, ::-1])  # a non-contiguous view
+    data = (tmp_path / "d.pfm").read_bytes()
+    assert data.startswith(b"Pf\n3 2\n-1.0\n")
+    body = np.frombuffer(data[len(b"Pf\n3 2\n-1.0\n"):], "<f4")
+    np.testing.assert_array_equal(body, [5, 4, 3, 2, 1, 0])
+
+
+def test_pfm_writes_fortran_ordered_arrays_in_c_order(tmp_path):
+    disp = np.asfortranarray(np.arange(6, dtype=np.float32).reshape(2, 3))
+    cstr_rs.write_pfm(tmp_path / "f.pfm", disp)
+    np.testing.assert_array_equal(cstr_rs.read_pfm(tmp_path / "f.pfm"), [[0, 1, 2], [3, 4, 5]])
+
+
+def test_reads_big_endian_pfm(tmp_path):
+    path = tmp_path / "be.pfm"
+    path.write_bytes(b"Pf\n2 2\n1.0\n" + struct.pack(">4f", 3.0, 4.0, 1.0, 2.0))
+    np.testing.assert_array_equal(cstr_rs.read_pfm(path), [[1.0, 2.0], [3.0, 4.0]])
+
+
+def test_version_matches_the_installed_wheel():
+    assert cstr_rs.__version__ == importlib.metadata.version("cstr_rs")
+
+
+def test_package_is_typed_and_stubs_cover_the_api():
+    package = importlib.resources.files("cstr_rs")
+    assert (package / "py.typed").is_file()
+    stub = ast.parse((package / "__init__.pyi").read_text())
+    declared = {n.name for n in stub.body if isinstance(n, (ast.ClassDef, ast.FunctionDef))}
+    declared |= {n.target.id for n in stub.body if isinstance(n, ast.AnnAssign)}
+    assert set(cstr_rs.__all__) <= declared
+
+
+def test_docstrings_have_examples():
+    for obj in (cstr_rs.Model, cstr_rs.Model.predict, cstr_rs.Model.predict_batch, cstr_rs.read_pfm, cstr_rs.write_pfm):
+        assert ">>>" in obj.__doc__, obj
+
+
+@has_ext
+def test_kitti_disparity_round_trip(tmp_path):
+    disp = np.array([[0.0, 1.5], [100.25, 255.0]], np.float32)
+    cstr_rs.write_kitti_disparity(tmp_path / "d.png", disp)
+    back = cstr_rs.read_kitti_disparity(tmp_path / "d.png")
+    assert back.dtype == np.float32 and back.shape == (2, 2)
+    np.testing.assert_allclose(back, disp, atol=1 / 256)
+
+
+@has_ext
+def test_metrics_epe_and_valid_mask():
+    gt = np.full((4, 4), 10.0, np.float32)
+    pred = gt.copy()
+    pred[0] += 4.0  # 4 of 16 pixels off by 4 px
+    all_pixels = cstr_rs.metrics(pred, gt)
+    assert all_pixels["n_valid"] == 16
+    assert all_pixels["epe"] == pytest.approx(1.0)
+    valid = np.ones((4, 4), bool)
+    valid[0] = False
+    masked = cstr_rs.metrics(pred, gt, valid=valid)
+    assert masked["n_valid"] == 12 and masked["epe"] == pytest.approx(0.0)
+
+
+@has_ext
+def test_metrics_size_mismatch_is_value_error():
+    with pytest.raises(ValueError, match=r"pred is \(4, 4\) but gt is \(4, 5\)"):
+        cstr_rs.metrics(np.zeros((4, 4), np.float32), np.zeros((4, 5), np.float32))
+
+
+@has_ext
+def test_convert_checkpoint_missing_source(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        cstr_rs.convert_checkpoint(tmp_path / "missing.pth", tmp_path / "out.safetensors")

@@ -1,0 +1,125 @@
+"""Inference through the bindings: parity with the official outputs, input layouts, threads."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import cstr_rs
+from conftest import WEIGHTS, assert_matches_reference, assert_same
+
+
+def test_matches_official_outputs(baseline, reference):
+    assert baseline.disparity.dtype == np.float32 and baseline.occlusion.dtype == np.float32
+    assert (baseline.height, baseline.width) == (136, 212)
+    assert_matches_reference(baseline, reference)
+
+
+def test_ndarray_backend_matches_official_outputs(pair, reference):
+    model = cstr_rs.Model(str(WEIGHTS), backend="ndarray")
+    assert model.backend == "ndarray"
+    assert_matches_reference(model.predict(*pair), reference)
+
+
+def test_float_input_matches_official_outputs(model, pair, reference):
+    left, right = (image.astype(np.float32) / 255 for image in pair)
+    assert_matches_reference(model.predict(left, right), reference)
+
+
+def test_non_contiguous_and_read_only_inputs(model, pair, baseline):
+    left, right = pair
+    wide = np.zeros((136, 2 * 212, 3), np.uint8)
+    wide[:, ::2] = left
+    strided = wide[:, ::2]  # every other column: not contiguous
+    fortran = np.asfortranarray(right)
+    fortran.flags.writeable = False
+    assert not strided.flags.c_contiguous and not fortran.flags.c_contiguous
+    assert not pair[0].flags.writeable  # the fixture itself is read-only
+    assert_same(model.predict(strided, fortran), baseline)
+
+
+def test_reversed_strides(model, pair, baseline):
+    left, right = (np.ascontiguousarray(image[::-1, ::-1])[::-1, ::-1] for image in pair)
+    assert left.strides[0] < 0 and left.strides[1] < 0
+    assert_same(model.predict(left, right), baseline)
+
+
+def test_grayscale_is_replicated_to_rgb(model, pair):
+    gray = [image[:, :, 1] for image in pair]
+    as_rgb = model.predict(*(np.repeat(g[:, :, None], 3, axis=2) for g in gray))
+    assert_same(model.predict(*gray), as_rgb)
+    assert_same(model.predict(*(g[:, :, None] for g in gray)), as_rgb)
+
+
+def test_two_threads_predict_at_once(model, pair, baseline):
+    results, start = [None, None], threading.Barrier(2)
+
+    def work(i):
+        start.wait()
+        results[i] = model.predict(*pair)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert_same(results[0], results[1])
+    assert_same(results[0], baseline)
+
+
+def test_predict_releases_the_gil(model, pair):
+    ticks, done = [0], threading.Event()
+
+    def count():
+        while not done.is_set():
+            ticks[0] += 1
+
+    counter = threading.Thread(target=count)
+    counter.start()
+    try:
+        before = ticks[0]
+        model.predict(*pair)
+        during = ticks[0] - before
+    finally:
+        done.set()
+        counter.join()
+    # With the GIL held for the whole forward pass the counter would barely move.
+    assert during > 10_000
+
+
+def test_predict_batch_equals_single_predictions(model, pair, baseline):
+    left, right = pair
+    small = (left[:130, :150], right[:130, :150])
+    first, second = model.predict_batch([pair, small])
+    assert_same(first, baseline)
+    assert second.disparity.shape == (130, 150) and second.disparity_low_res.shape == (33, 38)
+    assert_same(second, model.predict(*small))
+    assert model.predict_batch([]) == []
+
+
+def test_image_below_minimum_size_is_padded_and_cropped(model, pair):
+    left, right = (image[:40, :50] for image in pair)
+    pred = model.predict(left, right)
+    assert pred.disparity.shape == (40, 50) and pred.occlusion.shape == (40, 50)
+    assert pred.disparity_low_res.shape == (10, 13)
+    assert np.isfinite(pred.disparity).all()
+    assert ((pred.occlusion >= 0) & (pred.occlusion <= 1)).all()
+
+
+def test_prediction_is_dict_like(baseline):
+    assert baseline.keys() == ["disparity", "occlusion", "disparity_low_res"]
+    assert list(baseline) == baseline.keys() and len(baseline) == 3
+    assert "occlusion" in baseline and "depth" not in baseline
+    assert baseline["disparity"] is not None
+    np.testing.assert_array_equal(baseline["occlusion"], baseline.occlusion)
+    as_dict = dict(baseline)
+    assert set(as_dict) == {"disparity", "occlusion", "disparity_low_res"}
+    with pytest.raises(KeyError, match="depth"):
+        baseline["depth"]
+    assert repr(baseline) == "Prediction(height=136, width=212, keys=['disparity', 'occlusion', 'disparity_low_res'])"
+
+
+def test_model_attributes(model):
+    assert model.num_layers == 2
+    assert model.backend == "flex"
+    assert repr(model) == f"Model('{WEIGHTS}', backend='flex', num_layers=2)"

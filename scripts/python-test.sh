@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Builds the cstr_rs wheel and runs its pytest suite in a fresh virtual environment.
+#
+# Usage: scripts/python-test.sh [pytest args...]
+# Env:   CARGO_TARGET_DIR  shared cargo target (default: <repo>/target); the release build of
+#                          the workspace there is reused, so only the binding crate compiles.
+#        PYTHON            interpreter for the venv (default: python3)
+#        KEEP_VENV=1       keep the venv (its path is printed) instead of deleting it
+set -euo pipefail
+
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$repo"
+
+venv="$(mktemp -d "${TMPDIR:-/tmp}/cstr-py-venv.XXXXXX")"
+cleanup() { if [[ "${KEEP_VENV:-0}" == 1 ]]; then echo "venv kept at $venv"; else rm -rf "$venv"; fi; }
+trap cleanup EXIT
+
+echo "== venv: $venv"
+"${PYTHON:-python3}" -m venv "$venv"
+py="$venv/bin/python"
+"$py" -m pip install --quiet --disable-pip-version-check --upgrade pip
+"$py" -m pip install --quiet --disable-pip-version-check "maturin>=1.9,<2" numpy pytest
+
+echo "== building the wheel (release)"
+wheels="$repo/target/wheels"
+mkdir -p "$wheels"
+rm -f "$wheels"/cstr_rs-*.whl # exactly one wheel to install below
+"$venv/bin/maturin" build --release -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$py"
+shopt -s nullglob
+built=("$wheels"/cstr_rs-*.whl)
+if [[ ${#built[@]} -ne 1 ]]; then
+    echo "expected one cstr_rs wheel in $wheels, found ${#built[@]}" >&2
+    exit 1
+fi
+"$py" -m pip install --quiet --disable-pip-version-check "${built[0]}"
+
+echo "== pytest"
+# Run from outside the source tree so that `import cstr_rs` is the installed wheel.
+cd "$venv"
+"$py" -m pytest -q -p no:cacheprovider "$repo/crates/cstr-py/tests" "$@"
