@@ -5,7 +5,10 @@
 
 use cstr_core::NormalizedImage;
 use numpy::ndarray::Array2;
-use numpy::{Element, IntoPyArray, PyArray2, PyArrayDescrMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::{
+    Element, IntoPyArray, PyArray2, PyArrayDescrMethods, PyReadonlyArrayDyn, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
@@ -63,19 +66,35 @@ pub fn plane<T: Element + Copy>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<
             array.dtype()
         )));
     }
-    Ok(Plane { width, height, data: values::<T>(obj)? })
+    Ok(Plane {
+        width,
+        height,
+        data: values::<T>(obj)?,
+    })
 }
 
 /// A fresh `height × width` float32 array that takes ownership of `data` (no copy).
-pub fn to_numpy<'py>(py: Python<'py>, data: Vec<f32>, height: usize, width: usize) -> PyResult<Bound<'py, PyArray2<f32>>> {
+pub fn to_numpy<'py>(
+    py: Python<'py>,
+    data: Vec<f32>,
+    height: usize,
+    width: usize,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
     let array = Array2::from_shape_vec((height, width), data)
         .map_err(|e| PyValueError::new_err(format!("internal: {height}x{width} plane: {e}")))?;
     Ok(array.into_pyarray(py))
 }
 
-fn untyped<'a, 'py>(obj: &'a Bound<'py, PyAny>, name: &str) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
+fn untyped<'a, 'py>(
+    obj: &'a Bound<'py, PyAny>,
+    name: &str,
+) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
     obj.cast::<PyUntypedArray>().map_err(|_| {
-        let type_name = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
+        let type_name = obj
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_default();
         PyTypeError::new_err(format!("{name} must be a numpy.ndarray, got {type_name}"))
     })
 }
@@ -89,7 +108,7 @@ fn image_shape(shape: &[usize], name: &str) -> PyResult<(usize, usize, usize)> {
             return Err(PyValueError::new_err(format!(
                 "{name} image has shape {}; expected (H, W, 3) RGB or (H, W) grayscale",
                 shape_str(shape)
-            )))
+            )));
         }
     };
     if dims.0 == 0 || dims.1 == 0 {
@@ -133,7 +152,9 @@ fn to_planar(values: &[f32], channels: usize) -> Vec<f32> {
 /// Float images must be finite and in `[0, 1]`; 0-255 floats would otherwise run silently wrong.
 fn check_unit_range(values: &[f32], name: &str) -> PyResult<()> {
     if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
-        return Err(PyValueError::new_err(format!("{name} image holds a non-finite value ({bad})")));
+        return Err(PyValueError::new_err(format!(
+            "{name} image holds a non-finite value ({bad})"
+        )));
     }
     if let Some(bad) = values.iter().find(|v| !(0.0..=1.0).contains(*v)) {
         return Err(PyValueError::new_err(format!(
@@ -148,6 +169,13 @@ fn check_unit_range(values: &[f32], name: &str) -> PyResult<()> {
 pub fn shape_str(shape: &[usize]) -> String {
     match shape {
         [one] => format!("({one},)"),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     }
 }

@@ -15,7 +15,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::arrays::{plane, to_numpy, Plane};
+use crate::arrays::{Plane, plane, to_numpy};
 use crate::errors::to_py;
 
 /// Converts an official PyTorch checkpoint (``.pth``/``.pth.tar``) to ``.safetensors``.
@@ -24,7 +24,8 @@ use crate::errors::to_py;
 ///     >>> cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
 #[pyfunction]
 pub fn convert_checkpoint(py: Python<'_>, src: PathBuf, dst: PathBuf) -> PyResult<()> {
-    py.detach(|| cstr_core::convert::convert_checkpoint(&src, &dst)).map_err(to_py)?;
+    py.detach(|| cstr_core::convert::convert_checkpoint(&src, &dst))
+        .map_err(to_py)?;
     Ok(())
 }
 
@@ -34,8 +35,13 @@ pub fn convert_checkpoint(py: Python<'_>, src: PathBuf, dst: PathBuf) -> PyResul
 /// Example:
 ///     >>> gt = cstr_rs.read_kitti_disparity("disp_occ_0/000000_10.png")
 #[pyfunction]
-pub fn read_kitti_disparity<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    let d = py.detach(|| cstr_core::formats::kitti::read_disparity(&path)).map_err(to_py)?;
+pub fn read_kitti_disparity<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let d = py
+        .detach(|| cstr_core::formats::kitti::read_disparity(&path))
+        .map_err(to_py)?;
     to_numpy(py, d.data, d.height, d.width)
 }
 
@@ -44,9 +50,14 @@ pub fn read_kitti_disparity<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bou
 /// Example:
 ///     >>> cstr_rs.write_kitti_disparity("000000_10.png", pred.disparity)
 #[pyfunction]
-pub fn write_kitti_disparity(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyAny>) -> PyResult<()> {
+pub fn write_kitti_disparity(
+    py: Python<'_>,
+    path: PathBuf,
+    array: &Bound<'_, PyAny>,
+) -> PyResult<()> {
     let p = plane::<f32>(array, "array")?;
-    py.detach(|| cstr_core::formats::kitti::write_disparity(&path, p.width, p.height, &p.data)).map_err(to_py)
+    py.detach(|| cstr_core::formats::kitti::write_disparity(&path, p.width, p.height, &p.data))
+        .map_err(to_py)
 }
 
 /// Stereo metrics of a predicted disparity against ground truth.
@@ -82,7 +93,9 @@ pub fn metrics<'py>(
         &gt.data,
         valid.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
         occlusion.as_ref().map(|p: &Plane<f32>| p.data.as_slice()),
-        gt_occlusion.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
+        gt_occlusion
+            .as_ref()
+            .map(|p: &Plane<bool>| p.data.as_slice()),
     );
     let out = PyDict::new(py);
     out.set_item("epe", m.epe)?;
@@ -93,8 +106,13 @@ pub fn metrics<'py>(
     Ok(out)
 }
 
-fn optional<T: numpy::Element + Copy>(pred: &Plane<f32>, obj: Option<&Bound<'_, PyAny>>, name: &str) -> PyResult<Option<Plane<T>>> {
-    obj.map(|o| plane::<T>(o, name).and_then(|p| same_size(pred, p, name))).transpose()
+fn optional<T: numpy::Element + Copy>(
+    pred: &Plane<f32>,
+    obj: Option<&Bound<'_, PyAny>>,
+    name: &str,
+) -> PyResult<Option<Plane<T>>> {
+    obj.map(|o| plane::<T>(o, name).and_then(|p| same_size(pred, p, name)))
+        .transpose()
 }
 
 fn same_size<T>(pred: &Plane<f32>, other: Plane<T>, name: &str) -> PyResult<Plane<T>> {

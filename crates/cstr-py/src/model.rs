@@ -68,9 +68,16 @@ impl PyModel {
     /// Example:
     ///     >>> pred = model.predict(left, right)
     ///     >>> depth_m = focal_px * baseline_m / pred.disparity
-    fn predict(&self, py: Python<'_>, left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<PyPrediction> {
+    fn predict(
+        &self,
+        py: Python<'_>,
+        left: &Bound<'_, PyAny>,
+        right: &Bound<'_, PyAny>,
+    ) -> PyResult<PyPrediction> {
         let (left, right) = (image(left, "left")?, image(right, "right")?);
-        let prediction = py.detach(|| self.inner.predict_normalized(&left, &right)).map_err(to_py)?;
+        let prediction = py
+            .detach(|| self.inner.predict_normalized(&left, &right))
+            .map_err(to_py)?;
         PyPrediction::new(py, prediction)
     }
 
@@ -85,14 +92,25 @@ impl PyModel {
     /// Example:
     ///     >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
     ///     >>> [p.disparity.mean() for p in preds]
-    fn predict_batch(&self, py: Python<'_>, pairs: Vec<(Bound<'_, PyAny>, Bound<'_, PyAny>)>) -> PyResult<Vec<PyPrediction>> {
+    fn predict_batch(
+        &self,
+        py: Python<'_>,
+        pairs: Vec<(Bound<'_, PyAny>, Bound<'_, PyAny>)>,
+    ) -> PyResult<Vec<PyPrediction>> {
         let inputs = pairs
             .iter()
             .enumerate()
-            .map(|(i, (l, r))| batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}"))))
+            .map(|(i, (l, r))| {
+                batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}")))
+            })
             .collect::<PyResult<Vec<_>>>()?;
-        let predictions = py.detach(|| self.inner.predict_batch(&inputs)).map_err(to_py)?;
-        predictions.into_iter().map(|p| PyPrediction::new(py, p)).collect()
+        let predictions = py
+            .detach(|| self.inner.predict_batch(&inputs))
+            .map_err(to_py)?;
+        predictions
+            .into_iter()
+            .map(|p| PyPrediction::new(py, p))
+            .collect()
     }
 
     /// Number of transformer attention layers in the loaded weights.
@@ -118,7 +136,10 @@ impl PyModel {
 }
 
 /// One pair of a batch, normalised and size-checked (so the error can name the pair).
-fn batch_pair(left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<(NormalizedImage, NormalizedImage)> {
+fn batch_pair(
+    left: &Bound<'_, PyAny>,
+    right: &Bound<'_, PyAny>,
+) -> PyResult<(NormalizedImage, NormalizedImage)> {
     let (left, right) = (image(left, "left")?, image(right, "right")?);
     cstr_core::input::check_pair(&left, &right).map_err(to_py)?;
     Ok((left, right))
@@ -150,7 +171,13 @@ impl PyPrediction {
         Ok(Self {
             disparity: to_numpy(py, p.disparity, p.height, p.width)?.unbind(),
             occlusion: to_numpy(py, p.occlusion, p.height, p.width)?.unbind(),
-            disparity_low_res: to_numpy(py, p.disparity_low_res, p.low_res_height, p.low_res_width)?.unbind(),
+            disparity_low_res: to_numpy(
+                py,
+                p.disparity_low_res,
+                p.low_res_height,
+                p.low_res_width,
+            )?
+            .unbind(),
             width: p.width,
             height: p.height,
         })
@@ -192,6 +219,10 @@ impl PyPrediction {
     }
 
     fn __repr__(&self) -> String {
-        format!("Prediction(height={}, width={}, keys={:?})", self.height, self.width, KEYS).replace('"', "'")
+        format!(
+            "Prediction(height={}, width={}, keys={:?})",
+            self.height, self.width, KEYS
+        )
+        .replace('"', "'")
     }
 }

@@ -44,8 +44,9 @@ def test_reversed_strides(model, pair, baseline):
     assert_same(model.predict(left, right), baseline)
 
 
-def test_grayscale_is_replicated_to_rgb(model, pair):
-    gray = [image[:, :, 1] for image in pair]
+@pytest.mark.parametrize("scale", [None, 255], ids=["uint8", "float32"])
+def test_grayscale_is_replicated_to_rgb(model, pair, scale):
+    gray = [image[:, :, 1] if scale is None else image[:, :, 1].astype(np.float32) / scale for image in pair]
     as_rgb = model.predict(*(np.repeat(g[:, :, None], 3, axis=2) for g in gray))
     assert_same(model.predict(*gray), as_rgb)
     assert_same(model.predict(*(g[:, :, None] for g in gray)), as_rgb)
