@@ -5,20 +5,24 @@
 # Env:   CARGO_TARGET_DIR  shared cargo target (default: <repo>/target); the release build of
 #                          the workspace there is reused, so only the binding crate compiles.
 #        PYTHON            interpreter for the venv (default: python3)
-#        KEEP_VENV=1       keep the venv (its path is printed) instead of deleting it
+#        KEEP_VENV=1       keep the venv afterwards instead of deleting it
 set -euo pipefail
 
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 
-venv="$(mktemp -d "${TMPDIR:-/tmp}/cstr-py-venv.XXXXXX")"
+target="${CARGO_TARGET_DIR:-$repo/target}"
+# Recreated on every run, but always at one path: pyo3's build script keys its cache on the
+# interpreter path, so a new path each run would recompile pyo3 and the bindings.
+venv="$target/cstr-py-venv"
 cleanup() { if [[ "${KEEP_VENV:-0}" == 1 ]]; then echo "venv kept at $venv"; else rm -rf "$venv"; fi; }
 trap cleanup EXIT
 
-echo "== venv: $venv"
+echo "== fresh venv: $venv"
+rm -rf "$venv"
+mkdir -p "$target"
 "${PYTHON:-python3}" -m venv "$venv"
 py="$venv/bin/python"
-"$py" -m pip install --quiet --disable-pip-version-check --upgrade pip
 "$py" -m pip install --quiet --disable-pip-version-check "maturin>=1.9,<2" numpy pytest
 
 echo "== building the wheel (release)"
