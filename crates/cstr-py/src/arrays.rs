@@ -29,14 +29,7 @@ pub fn image(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<NormalizedImage> {
     let py = obj.py();
     let dtype = array.dtype();
     if dtype.is_equiv_to(&numpy::dtype::<u8>(py)) {
-        let rgb = to_rgb(values::<u8>(obj)?, channels);
-        let (w, h) = (u32::try_from(width), u32::try_from(height));
-        let img = match (w, h) {
-            (Ok(w), Ok(h)) => image::RgbImage::from_raw(w, h, rgb),
-            _ => None,
-        };
-        let img = img.ok_or_else(|| PyValueError::new_err(format!("{name} image is too large")))?;
-        Ok(NormalizedImage::from_rgb8(&img))
+        rgb8_image(to_rgb(values::<u8>(obj)?, channels), width, height, name)
     } else if dtype.is_equiv_to(&numpy::dtype::<f32>(py)) {
         let values = values::<f32>(obj)?;
         check_unit_range(&values, name)?;
@@ -46,6 +39,16 @@ pub fn image(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<NormalizedImage> {
             "{name} image has dtype {dtype}; expected uint8 (0-255) or float32 (0-1)"
         )))
     }
+}
+
+/// 8-bit input goes through `from_rgb8`, the very path the CLI takes for decoded files.
+fn rgb8_image(rgb: Vec<u8>, width: usize, height: usize, name: &str) -> PyResult<NormalizedImage> {
+    let img = match (u32::try_from(width), u32::try_from(height)) {
+        (Ok(w), Ok(h)) => image::RgbImage::from_raw(w, h, rgb),
+        _ => None,
+    };
+    let img = img.ok_or_else(|| PyValueError::new_err(format!("{name} image is too large")))?;
+    Ok(NormalizedImage::from_rgb8(&img))
 }
 
 /// A 2-D array of element type `T`, copied in row-major order.
@@ -166,7 +169,7 @@ fn check_unit_range(values: &[f32], name: &str) -> PyResult<()> {
 }
 
 /// Python's tuple notation: `(136, 212, 4)`, `(5,)`.
-pub fn shape_str(shape: &[usize]) -> String {
+fn shape_str(shape: &[usize]) -> String {
     match shape {
         [one] => format!("({one},)"),
         _ => format!(
