@@ -100,9 +100,17 @@ impl MultiheadAttentionRelative {
         self.out_proj.forward(tensor(heads, dims, &device))
     }
 
-    /// The masked logits summed over heads, `[B, L, L]` on the host: what the last layer hands
-    /// to the regression head.
-    pub fn raw_logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>, mask: Mask) -> Vec<f32> {
-        self.with_projections(query, kv, pos, |s, p| attention_kernel::summed_logits(s, p, mask))
+    /// The masked logits summed over heads, `[L, L]` per sequence, handed to `f(b, logits)` one
+    /// sequence at a time (never all `B·L·L` at once): what the last layer hands to the
+    /// regression head.
+    pub fn map_raw_logits<R: Send>(
+        &self,
+        query: Tensor<3>,
+        kv: Tensor<3>,
+        pos: Tensor<2>,
+        mask: Mask,
+        f: impl Fn(usize, &[f32]) -> R + Sync,
+    ) -> Vec<R> {
+        self.with_projections(query, kv, pos, |s, p| attention_kernel::map_summed_logits(s, p, mask, f))
     }
 }

@@ -152,20 +152,29 @@ pub fn attend(s: Shape, p: &Projections) -> Vec<f32> {
     out
 }
 
-/// The masked logits summed over heads, `[B, L, L]`.
-pub fn summed_logits(s: Shape, p: &Projections, mask: Mask) -> Vec<f32> {
+/// The masked logits of each sequence summed over heads (`[L, L]`), handed to `f` one sequence
+/// at a time and never all at once: `f(b, logits)` for every b, results in order.
+pub fn map_summed_logits<R: Send>(s: Shape, p: &Projections, mask: Mask, f: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
     let l = s.len;
-    let mut out = vec![0f32; s.batch * l * l];
-    out.par_chunks_mut(l * l).enumerate().for_each_init(
-        || Scratch::new(s),
-        |scratch, (b, out_b)| {
-            for e in 0..s.heads {
-                head_logits(s, p, b, e, mask, scratch);
-                out_b.iter_mut().zip(&scratch.logits).for_each(|(o, x)| *o += x);
-            }
-        },
-    );
-    out
+    (0..s.batch)
+        .into_par_iter()
+        .map_init(
+            || (Scratch::new(s), vec![0f32; l * l]),
+            |(scratch, summed), b| {
+                summed.fill(0.0);
+                for e in 0..s.heads {
+                    head_logits(s, p, b, e, mask, scratch);
+                    summed.iter_mut().zip(&scratch.logits).for_each(|(o, x)| *o += x);
+                }
+                f(b, summed)
+            },
+        )
+        .collect()
+}
+
+/// The masked logits summed over heads for all sequences, `[B, L, L]`.
+pub fn summed_logits(s: Shape, p: &Projections, mask: Mask) -> Vec<f32> {
+    map_summed_logits(s, p, mask, |_, logits| logits.to_vec()).concat()
 }
 
 /// Naive twin of [`attend`] / [`summed_logits`], straight from the official formula with f64

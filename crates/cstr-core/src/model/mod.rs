@@ -23,7 +23,7 @@ use self::backbone::SppBackbone;
 use self::blocks::{resize_nearest, tensor, to_vec};
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{context_encoding_width, relative_sine_encoding};
-use self::regression_head::{convex_upsample, regress, RegressionHead, SCALE};
+use self::regression_head::{assemble, convex_upsample, regress_logits_row, RegressionHead, SCALE};
 use self::tokenizer::Tokenizer;
 use self::transformer::{Encodings, Transformer};
 use crate::error::{Error, Result};
@@ -168,9 +168,13 @@ impl Cstr {
             [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
         }
         let left_tokens = tokens.main.clone().narrow(0, 0, 1);
-        let logits = self.transformer.forward(tokens.main, tokens.context, &enc);
-
-        let low = regress(&logits, h4, w4, self.regression_head.phi, trace.is_some());
+        // Rows are independent from the last cross-attention on: each row's logits go through
+        // OT and regression as soon as they exist, so no [h4, w4, w4] tensor is ever held.
+        let (phi, keep) = (self.regression_head.phi, trace.is_some());
+        let rows = self
+            .transformer
+            .forward(tokens.main, tokens.context, &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
+        let low = assemble(rows, w4);
         let mask = to_vec(self.regression_head.upsample_mask(left_tokens));
         let up = convex_upsample(&mask, &low.disparity, h4, w4);
         let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);
@@ -178,8 +182,8 @@ impl Cstr {
         let left_image: Tensor<4> = images.narrow(0, 0, 1);
         let (disparity, occlusion) = self.cal.forward(&disparity, &occlusion, left_image);
         if let Some(t) = trace {
-            t.attn_raw = logits;
-            t.attn_ot = low.plans.clone().unwrap_or_default();
+            t.attn_raw = low.logits.unwrap_or_default();
+            t.attn_ot = low.plans.unwrap_or_default();
             t.upsample_mask = mask;
         }
         RawOutput {

@@ -122,35 +122,63 @@ pub struct LowRes {
     pub disparity: Vec<f32>,
     /// `[h, w]`
     pub occlusion: Vec<f32>,
-    /// `[h, w+1, w+1]` transport plans, kept only when asked for.
+    /// `[h, w, w]` logits and `[h, w+1, w+1]` transport plans, kept only when asked for.
+    pub logits: Option<Vec<f32>>,
     pub plans: Option<Vec<f32>>,
 }
 
-/// OT and raw regression over all rows. `logits`: `[h, w, w]` row-major.
-pub fn regress(logits: &[f32], h: usize, w: usize, phi: f32, keep_plans: bool) -> LowRes {
-    let rows: Vec<(Vec<f32>, Vec<f32>, Option<Vec<f32>>)> = logits
-        .par_chunks(w * w)
-        .map(|row| {
-            let plan = optimal_transport(row, w, phi);
-            let (d, o) = regress_row(&plan, w);
-            (d, o, keep_plans.then_some(plan))
-        })
-        .collect();
+/// What one row gives: raw disparity (input pixels) and occlusion, and optionally the row's
+/// logits and transport plan for inspection.
+#[derive(Debug, Clone)]
+pub struct RowResult {
+    pub disparity: Vec<f32>,
+    pub occlusion: Vec<f32>,
+    pub logits: Option<Vec<f32>>,
+    pub plan: Option<Vec<f32>>,
+}
+
+/// OT and raw regression of one row of logits `[w, w]`.
+pub fn regress_logits_row(logits: &[f32], w: usize, phi: f32, keep: bool) -> RowResult {
+    let plan = optimal_transport(logits, w, phi);
+    let (disparity, occlusion) = regress_row(&plan, w);
+    RowResult {
+        disparity: disparity.into_iter().map(|v| v * SCALE as f32).collect(),
+        occlusion,
+        logits: keep.then(|| logits.to_vec()),
+        plan: keep.then_some(plan),
+    }
+}
+
+/// Assembles the rows (in order) into the 1/4-resolution maps.
+pub fn assemble(rows: Vec<RowResult>, w: usize) -> LowRes {
+    let h = rows.len();
+    let keep = rows.first().is_some_and(|r| r.plan.is_some());
     let mut low = LowRes {
         h,
         w,
         disparity: Vec::with_capacity(h * w),
         occlusion: Vec::with_capacity(h * w),
-        plans: keep_plans.then(|| Vec::with_capacity(h * (w + 1) * (w + 1))),
+        logits: keep.then(|| Vec::with_capacity(h * w * w)),
+        plans: keep.then(|| Vec::with_capacity(h * (w + 1) * (w + 1))),
     };
-    for (d, o, plan) in rows {
-        low.disparity.extend(d.into_iter().map(|v| v * SCALE as f32));
-        low.occlusion.extend(o);
-        if let (Some(all), Some(p)) = (low.plans.as_mut(), plan) {
+    for row in rows {
+        low.disparity.extend(row.disparity);
+        low.occlusion.extend(row.occlusion);
+        if let (Some(all), Some(l)) = (low.logits.as_mut(), row.logits) {
+            all.extend(l);
+        }
+        if let (Some(all), Some(p)) = (low.plans.as_mut(), row.plan) {
             all.extend(p);
         }
     }
     low
+}
+
+/// OT and raw regression over all rows of `logits` (`[h, w, w]` row-major), in parallel.
+pub fn regress(logits: &[f32], h: usize, w: usize, phi: f32, keep: bool) -> LowRes {
+    debug_assert_eq!(logits.len(), h * w * w);
+    let rows = logits.par_chunks(w * w).map(|row| regress_logits_row(row, w, phi, keep)).collect();
+    assemble(rows, w)
 }
 
 /// Convex ×4 upsampling: `mask` `[9·16, h, w]` logits, `disparity` `[h, w]` → `[4h, 4w]`.

@@ -153,10 +153,11 @@ impl TransformerCrossAttnLayer {
         self.fuse(join_pair(left, right), join_pair(ctx_left, ctx_right))
     }
 
-    /// The masked left-update logits of the last layer, summed over heads: `[h, w, w]`.
-    fn forward_last(&self, feat: Tensor<4>, enc: &Encodings) -> Vec<f32> {
+    /// The masked left-update logits of the last layer, summed over heads, `[w, w]` per image
+    /// row, handed to `per_row(row, logits)`.
+    fn forward_last<R: Send>(&self, feat: Tensor<4>, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
         let (_, left_n, right) = self.update_right(feat, enc);
-        self.cross_attn.raw_logits(left_n, self.norm1.forward(right), enc.x.clone(), Mask::FutureKeys)
+        self.cross_attn.map_raw_logits(left_n, self.norm1.forward(right), enc.x.clone(), Mask::FutureKeys, per_row)
     }
 
     /// `merge` over `[context resized to w, main]` on the `2h × w` plane. Both inputs and the
@@ -200,16 +201,17 @@ impl Transformer {
         self.self_attn_layers.len()
     }
 
-    /// `main`: `[2, C, h, w]`, `context`: `[2, C, h, wc]` (left, right). Returns the last
-    /// layer's masked cross-attention logits summed over heads, `[h, w, w]` (left × right).
-    pub fn forward(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings) -> Vec<f32> {
+    /// `main`: `[2, C, h, w]`, `context`: `[2, C, h, wc]` (left, right). The last layer's
+    /// masked cross-attention logits summed over heads (`[w, w]`, left × right, per image row)
+    /// go to `per_row(row, logits)` one row at a time; returns its results in row order.
+    pub fn forward<R: Send>(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
         let mut feat = main.permute([0, 2, 3, 1]);
         let mut ctx = context.permute([0, 2, 3, 1]);
         let last = self.num_layers() - 1;
         for (i, (self_layer, cross_layer)) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate() {
             feat = self_layer.forward_main(feat, enc);
             if i == last {
-                return cross_layer.forward_last(feat, enc);
+                return cross_layer.forward_last(feat, enc, per_row);
             }
             ctx = self_layer.forward_context(ctx, enc);
             feat = cross_layer.forward(feat, ctx.clone(), enc);
