@@ -12,14 +12,17 @@
 //! ```
 
 pub mod backend;
+pub mod convert;
 pub mod error;
 pub mod formats;
 pub mod input;
+pub mod metrics;
 pub mod model;
 pub mod predictor;
 pub mod weights;
 
 pub use backend::{set_num_threads, Backend};
+pub use convert::{convert_checkpoint, ConvertReport};
 pub use error::{Error, Result};
 pub use input::{load_image, NormalizedImage};
 pub use predictor::{Model, Prediction};

@@ -1,0 +1,80 @@
+//! `cstr-cli convert` (official PyTorch checkpoint → safetensors) and `cstr-cli info`.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use cstr_core::{convert_checkpoint, Backend, Model, StateDict};
+
+const CONVERT_EXAMPLES: &str = "\
+Examples:
+  cstr-cli convert cstr_sceneflow.pth.tar cstr.safetensors
+  cstr-cli convert model_state_dict.pth cstr.safetensors
+
+Reads a training checkpoint (weights under `state_dict`, optimizer state beside them) or a bare
+state dict, without Python and without running any code from the file. The weights are checked
+to build a complete CSTR model before the output is written.";
+
+const INFO_EXAMPLES: &str = "\
+Example:
+  cstr-cli info cstr.safetensors";
+
+#[derive(Args, Debug)]
+#[command(about = "Convert an official PyTorch checkpoint to safetensors", after_help = CONVERT_EXAMPLES)]
+pub struct ConvertArgs {
+    /// Checkpoint (.pth.tar / .pth / .pt)
+    #[arg(value_name = "IN.pth.tar")]
+    pub input: PathBuf,
+    /// Output weights
+    #[arg(value_name = "OUT.safetensors")]
+    pub output: PathBuf,
+}
+
+#[derive(Args, Debug)]
+#[command(about = "Show what a weights file holds", after_help = INFO_EXAMPLES)]
+pub struct InfoArgs {
+    #[arg(value_name = "WEIGHTS.safetensors")]
+    pub weights: PathBuf,
+}
+
+pub fn convert(args: ConvertArgs) -> Result<()> {
+    let report = convert_checkpoint(&args.input, &args.output)?;
+    println!("wrote {}", args.output.display());
+    println!("attention layers: {}", report.num_layers);
+    println!("parameters:       {}", report.num_parameters);
+    println!("tensors kept:     {}", report.kept_tensors);
+    println!("entries dropped:  {}", report.dropped.len());
+    for entry in &report.dropped {
+        println!("  - {entry}");
+    }
+    Ok(())
+}
+
+/// Element type names of a safetensors file, with how many tensors have each.
+fn dtype_counts(bytes: &[u8], path: &std::path::Path) -> Result<BTreeMap<String, usize>> {
+    let (_, metadata) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| cstr_core::Error::NotSafetensors { path: path.to_path_buf(), reason: e.to_string() })?;
+    let mut counts = BTreeMap::new();
+    for info in metadata.tensors().values() {
+        *counts.entry(format!("{:?}", info.dtype)).or_insert(0) += 1;
+    }
+    Ok(counts)
+}
+
+pub fn info(args: InfoArgs) -> Result<()> {
+    let path = &args.weights;
+    let bytes = std::fs::read(path).map_err(|e| cstr_core::Error::Io { path: path.clone(), source: e })?;
+    let dict = StateDict::from_safetensors_bytes(&bytes, path)?;
+    let dtypes = dtype_counts(&bytes, path)?;
+    let model = Model::from_state_dict(&dict, Backend::default()).with_context(|| format!("{}", path.display()))?;
+    let dtype_text: Vec<String> = dtypes.iter().map(|(dtype, n)| format!("{dtype} ({n} tensors)")).collect();
+    println!("file:             {}", path.display());
+    println!("file size:        {} bytes ({:.1} MiB)", bytes.len(), bytes.len() as f64 / (1024.0 * 1024.0));
+    println!("model:            CSTR");
+    println!("attention layers: {}", model.num_layers());
+    println!("parameters:       {}", dict.num_parameters());
+    println!("tensors:          {}", dict.len());
+    println!("dtype:            {}", dtype_text.join(", "));
+    Ok(())
+}

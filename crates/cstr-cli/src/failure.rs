@@ -1,0 +1,50 @@
+//! How failures reach the user: a single stderr line and an exit code that tells bad input (2)
+//! from a bug or an environment problem (1).
+
+use std::fmt;
+
+pub const EXIT_BAD_INPUT: u8 = 2;
+pub const EXIT_INTERNAL: u8 = 1;
+
+/// A problem with what the user asked for, found by the CLI itself (bad extension, missing
+/// option, unmatched pairs).
+#[derive(Debug)]
+pub struct BadInput(pub String);
+
+impl fmt::Display for BadInput {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for BadInput {}
+
+/// Returns early with a [`BadInput`].
+macro_rules! bad_input {
+    ($($arg:tt)*) => {
+        return Err(anyhow::Error::new($crate::failure::BadInput(format!($($arg)*))))
+    };
+}
+pub(crate) use bad_input;
+
+/// Everything `cstr-core` reports is about the files it was given (unreadable, undecodable,
+/// wrong weights, mismatched sizes): bad input. Anything else is internal.
+pub fn exit_code(err: &anyhow::Error) -> u8 {
+    let is_bad_input = err
+        .chain()
+        .any(|cause| cause.is::<BadInput>() || cause.is::<cstr_core::Error>() || cause.is::<std::io::Error>());
+    if is_bad_input { EXIT_BAD_INPUT } else { EXIT_INTERNAL }
+}
+
+/// The error and its causes on one line. A cause whose text its parent already shows (as
+/// `cstr_core::Error::Io` shows its `io::Error`) is not repeated.
+pub fn one_line(err: &anyhow::Error) -> String {
+    let mut parts: Vec<String> = Vec::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if !parts.last().is_some_and(|parent| parent.contains(&text)) {
+            parts.push(text);
+        }
+    }
+    parts.join(": ").replace('\n', " ")
+}

@@ -1,0 +1,200 @@
+//! What `predict` writes for one pair, in the format each output path's extension names, and
+//! writing it all-or-nothing.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use cstr_core::formats::{kitti, npy, pfm, png, write_atomic};
+use cstr_core::Prediction;
+
+use crate::colormap;
+use crate::failure::bad_input;
+use crate::pointcloud::{self, Camera};
+
+/// Occlusion probability above which a pixel counts as occluded.
+const OCCLUDED_ABOVE: f32 = 0.5;
+/// In output templates, replaced by the pair's name.
+pub const NAME_PLACEHOLDER: &str = "{name}";
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PlaneFormat {
+    Pfm,
+    Npy,
+    Png,
+}
+
+fn plane_format(path: &Path, what: &str, allowed: &[PlaneFormat]) -> Result<PlaneFormat> {
+    let extension = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let format = match extension.as_deref() {
+        Some("pfm") => Some(PlaneFormat::Pfm),
+        Some("npy") => Some(PlaneFormat::Npy),
+        Some("png") => Some(PlaneFormat::Png),
+        _ => None,
+    };
+    match format {
+        Some(f) if allowed.contains(&f) => Ok(f),
+        _ => {
+            let names: Vec<&str> = allowed
+                .iter()
+                .map(|f| match f {
+                    PlaneFormat::Pfm => ".pfm",
+                    PlaneFormat::Npy => ".npy",
+                    PlaneFormat::Png => ".png",
+                })
+                .collect();
+            bad_input!("{}: unsupported {what} format (use {})", path.display(), names.join(", "))
+        }
+    }
+}
+
+/// Encodes a float plane as PFM or NPY.
+fn encode_float(format: PlaneFormat, width: usize, height: usize, data: &[f32]) -> Result<Vec<u8>> {
+    Ok(match format {
+        PlaneFormat::Npy => npy::encode(width, height, data)?,
+        _ => pfm::encode(width, height, data),
+    })
+}
+
+/// The outputs asked for, as paths (or, for many pairs, templates with `{name}`).
+#[derive(Debug, Clone, Default)]
+pub struct OutputRequest {
+    pub disparity: Option<PathBuf>,
+    pub occlusion: Option<PathBuf>,
+    /// Occlusion PNG as probability×255 instead of 0/255.
+    pub occlusion_prob: bool,
+    pub color: Option<PathBuf>,
+    pub max_disparity: Option<f32>,
+    pub depth: Option<PathBuf>,
+    pub ply: Option<PathBuf>,
+    pub camera: Option<Camera>,
+}
+
+impl OutputRequest {
+    fn paths(&self) -> impl Iterator<Item = &PathBuf> {
+        [&self.disparity, &self.occlusion, &self.color, &self.depth, &self.ply].into_iter().flatten()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.paths().next().is_none()
+    }
+
+    pub fn needs_left_colors(&self) -> bool {
+        self.ply.is_some()
+    }
+
+    /// Checks every extension and option before any work is done.
+    pub fn validate(&self) -> Result<()> {
+        use PlaneFormat::*;
+        if let Some(p) = &self.disparity {
+            plane_format(p, "disparity", &[Pfm, Png, Npy])?;
+        }
+        if let Some(p) = &self.occlusion {
+            plane_format(p, "occlusion", &[Png, Pfm, Npy])?;
+        }
+        if let Some(p) = &self.color {
+            plane_format(p, "colour image", &[Png])?;
+        }
+        if let Some(p) = &self.depth {
+            plane_format(p, "depth", &[Pfm, Npy])?;
+        }
+        if let Some(p) = &self.ply
+            && !p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply"))
+        {
+            bad_input!("{}: a point cloud must be written as .ply", p.display());
+        }
+        if (self.depth.is_some() || self.ply.is_some()) && self.camera.is_none() {
+            bad_input!("--depth and --ply need the camera: --calib calib.txt, or --focal and --baseline");
+        }
+        if let Some(max) = self.max_disparity
+            && !(max > 0.0 && max.is_finite())
+        {
+            bad_input!("--max-disparity must be a positive number, got {max}");
+        }
+        Ok(())
+    }
+
+    /// The request for one of many pairs: `{name}` replaced, paths put under `dir`.
+    pub fn for_pair(&self, dir: &Path, name: &str) -> Self {
+        let resolve = |p: &Option<PathBuf>| {
+            p.as_ref().map(|t| dir.join(t.to_string_lossy().replace(NAME_PLACEHOLDER, name)))
+        };
+        Self {
+            disparity: resolve(&self.disparity),
+            occlusion: resolve(&self.occlusion),
+            color: resolve(&self.color),
+            depth: resolve(&self.depth),
+            ply: resolve(&self.ply),
+            ..self.clone()
+        }
+    }
+
+    /// For many pairs, every template must hold `{name}`, or the pairs overwrite each other.
+    pub fn check_templates(&self) -> Result<()> {
+        if let Some(p) = self.paths().find(|p| !p.to_string_lossy().contains(NAME_PLACEHOLDER)) {
+            bad_input!(
+                "{}: with several pairs every output must contain {NAME_PLACEHOLDER} (for example {NAME_PLACEHOLDER}.pfm)",
+                p.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// Encodes every requested output; `left_rgb` (interleaved) is needed for the point cloud.
+    pub fn render(&self, pred: &Prediction, left_rgb: Option<&[u8]>) -> Result<Vec<(PathBuf, Vec<u8>)>> {
+        use PlaneFormat::*;
+        let (w, h) = (pred.width, pred.height);
+        let occluded: Vec<bool> = pred.occlusion.iter().map(|&o| o > OCCLUDED_ABOVE).collect();
+        let mut files = Vec::new();
+        if let Some(path) = &self.disparity {
+            let bytes = match plane_format(path, "disparity", &[Pfm, Png, Npy])? {
+                Png => kitti::encode_disparity(w, h, &pred.disparity)?,
+                float => encode_float(float, w, h, &pred.disparity)?,
+            };
+            files.push((path.clone(), bytes));
+        }
+        if let Some(path) = &self.occlusion {
+            let bytes = match plane_format(path, "occlusion", &[Png, Pfm, Npy])? {
+                Png => {
+                    let levels = pred
+                        .occlusion
+                        .iter()
+                        .map(|&o| match self.occlusion_prob {
+                            true => (o.clamp(0.0, 1.0) * 255.0).round() as u8,
+                            false => if o > OCCLUDED_ABOVE { 255 } else { 0 },
+                        })
+                        .collect();
+                    png::encode_gray8(w, h, levels)?
+                }
+                float => encode_float(float, w, h, &pred.occlusion)?,
+            };
+            files.push((path.clone(), bytes));
+        }
+        if let Some(path) = &self.color {
+            let max = colormap::disparity_range(&pred.disparity, &occluded, self.max_disparity);
+            files.push((path.clone(), png::encode_rgb8(w, h, colormap::colorize(&pred.disparity, &occluded, max))?));
+        }
+        if let (Some(path), Some(camera)) = (&self.depth, &self.camera) {
+            let format = plane_format(path, "depth", &[Pfm, Npy])?;
+            files.push((path.clone(), encode_float(format, w, h, &camera.depth_map(&pred.disparity))?));
+        }
+        if let (Some(path), Some(camera)) = (&self.ply, &self.camera) {
+            let rgb = left_rgb.context("internal: point cloud without the left image's colours")?;
+            files.push((path.clone(), pointcloud::encode_ply(camera, w, &pred.disparity, &occluded, rgb)));
+        }
+        Ok(files)
+    }
+}
+
+/// Writes every file atomically; if one fails, the ones already written are removed again, so
+/// a failed run leaves no outputs behind.
+pub fn write_all(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
+    for (done, (path, bytes)) in files.iter().enumerate() {
+        if let Err(err) = write_atomic(path, bytes) {
+            for (written, _) in &files[..done] {
+                let _ = std::fs::remove_file(written);
+            }
+            return Err(err.into());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,149 @@
+//! `cstr-cli predict` on the committed fixture: outputs in every format match the float64
+//! reference, and bad input exits 2 with one line naming the problem and leaves no file.
+
+mod common;
+
+use common::*;
+use cstr_core::formats::{kitti, npy, pfm};
+
+fn predict(extra: &[&str]) -> std::process::Output {
+    let dir = fixture();
+    let (weights, left, right) = (dir.join("weights.safetensors"), dir.join("left.png"), dir.join("right.png"));
+    let mut args = vec!["predict", "--weights", path(&weights), path(&left), path(&right)];
+    args.extend_from_slice(extra);
+    cli(&args)
+}
+
+#[test]
+fn pfm_and_npy_outputs_match_the_reference() {
+    let out_dir = scratch("pfm");
+    let (disp, occ) = (out_dir.join("disp.pfm"), out_dir.join("occ.npy"));
+    let out = predict(&["--disparity", path(&disp), "--occlusion", path(&occ)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (want_disp, want_occ) = reference(&fixture());
+    let got = pfm::read(&disp).unwrap();
+    assert_eq!((got.width, got.height), (212, 136));
+    assert_disparity_close(&got.data, &want_disp);
+    let got_occ = npy::read(&occ).unwrap();
+    assert_eq!((got_occ.width, got_occ.height), (212, 136));
+    assert_occlusion_close(&got_occ.data, &want_occ);
+    assert_eq!(files_in(&out_dir), ["disp.pfm", "occ.npy"], "no temporary files are left");
+}
+
+#[test]
+fn ndarray_backend_with_threads_matches_the_reference() {
+    let out_dir = scratch("ndarray");
+    let disp = out_dir.join("disp.npy");
+    let out = predict(&["--backend", "ndarray", "--threads", "2", "--disparity", path(&disp)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_disparity_close(&npy::read(&disp).unwrap().data, &reference(&fixture()).0);
+}
+
+#[test]
+fn kitti_png_and_occlusion_png_encodings() {
+    let out_dir = scratch("png");
+    let (disp, occ, prob, color) =
+        (out_dir.join("d.png"), out_dir.join("o.png"), out_dir.join("p.png"), out_dir.join("c.png"));
+    let out = predict(&["--disparity", path(&disp), "--occlusion", path(&occ), "--color", path(&color)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (want_disp, want_occ) = reference(&fixture());
+    let gt = kitti::read_disparity(&disp).unwrap();
+    for (i, (got, want)) in gt.disparity.iter().zip(&want_disp).enumerate() {
+        let expected = kitti::encode_value(*want) as f32 / 256.0;
+        // the reference and our prediction may straddle a rounding boundary: one code step
+        assert!((got - expected).abs() <= 1.0 / 256.0 + 1e-6, "pixel {i}: {got} vs {expected}");
+    }
+    let mask = image::open(&occ).unwrap().to_luma8().into_raw();
+    let disagree = mask.iter().zip(&want_occ).filter(|(m, o)| (**m == 255) != (**o > 0.5)).count();
+    let near_half = want_occ.iter().filter(|o| (**o - 0.5).abs() < 1e-5).count();
+    assert!(disagree <= near_half, "{disagree} pixels thresholded differently");
+    assert!(mask.iter().all(|v| *v == 0 || *v == 255));
+
+    let out = predict(&["--occlusion", path(&prob), "--occlusion-prob"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let levels = image::open(&prob).unwrap().to_luma8().into_raw();
+    for (level, o) in levels.iter().zip(&want_occ) {
+        assert!((*level as f32 - o * 255.0).abs() <= 0.5 + 1e-3, "{level} vs {}", o * 255.0);
+    }
+    let rgb = image::open(&color).unwrap().to_rgb8();
+    assert_eq!(rgb.dimensions(), (212, 136));
+}
+
+#[test]
+fn depth_and_point_cloud_from_focal_and_baseline() {
+    let out_dir = scratch("depth");
+    let (disp, depth, ply) = (out_dir.join("d.pfm"), out_dir.join("z.pfm"), out_dir.join("cloud.ply"));
+    let out = predict(&[
+        "--disparity", path(&disp), "--depth", path(&depth), "--ply", path(&ply),
+        "--focal", "500", "--baseline", "0.1", "--doffs", "2",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (d, z) = (pfm::read(&disp).unwrap().data, pfm::read(&depth).unwrap().data);
+    for (d, z) in d.iter().zip(&z) {
+        if *d + 2.0 > 0.0 {
+            let want = 0.1 * 500.0 / (*d as f64 + 2.0);
+            assert!((*z as f64 - want).abs() <= 1e-6 * want.max(1.0), "{z} vs {want}");
+        }
+    }
+    let bytes = std::fs::read(&ply).unwrap();
+    let header_end = bytes.windows(11).position(|w| w == b"end_header\n").unwrap() + 11;
+    let header = String::from_utf8_lossy(&bytes[..header_end]);
+    let count: usize = header.lines().find_map(|l| l.strip_prefix("element vertex ")).unwrap().parse().unwrap();
+    assert!(count > 0 && count <= 212 * 136);
+    assert_eq!(bytes.len() - header_end, count * 15);
+}
+
+fn assert_bad_input(out: &std::process::Output, needle: &str) {
+    assert_eq!(out.status.code(), Some(2), "stderr: {}", stderr(out));
+    let err = stderr(out);
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    assert!(err.contains(needle), "`{needle}` not in: {err}");
+}
+
+#[test]
+fn bad_inputs_exit_2_and_leave_no_output() {
+    let out_dir = scratch("bad");
+    let disp = out_dir.join("disp.pfm");
+    let dir = fixture();
+    let (weights, left) = (dir.join("weights.safetensors"), dir.join("left.png"));
+
+    let missing = out_dir.join("missing.png");
+    let out = cli(&["predict", "--weights", path(&weights), path(&left), path(&missing), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "missing.png");
+
+    let garbage = out_dir.join("garbage.png");
+    std::fs::write(&garbage, b"\x89PNG not an image").unwrap();
+    let out = cli(&["predict", "--weights", path(&weights), path(&left), path(&garbage), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "garbage.png");
+
+    let small = out_dir.join("small.png");
+    image::open(&left).unwrap().crop_imm(0, 0, 200, 130).save(&small).unwrap();
+    let out = cli(&["predict", "--weights", path(&weights), path(&left), path(&small), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "200x130");
+
+    let out = cli(&["predict", "--weights", path(&left), path(&left), path(&left), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "left.png");
+
+    let out = predict(&["--disparity", path(&out_dir.join("disp.tiff"))]);
+    assert_bad_input(&out, "disp.tiff");
+
+    let out = predict(&["--disparity", path(&disp), "--depth", path(&out_dir.join("z.pfm"))]);
+    assert_bad_input(&out, "--calib");
+
+    let out = predict(&["--disparity", path(&disp), "--occlusion", path(&out_dir.join("no/such/dir/occ.png"))]);
+    assert_bad_input(&out, "occ.png");
+
+    std::fs::remove_file(&garbage).unwrap();
+    std::fs::remove_file(&small).unwrap();
+    assert!(files_in(&out_dir).is_empty(), "left behind: {:?}", files_in(&out_dir));
+}
+
+#[test]
+fn every_subcommand_has_help_with_an_example() {
+    for command in ["predict", "eval", "convert", "info"] {
+        let out = cli(&[command, "--help"]);
+        assert!(out.status.success());
+        let text = stdout(&out);
+        assert!(text.contains("Example") && text.contains(&format!("cstr-cli {command} ")), "{command}: {text}");
+    }
+}

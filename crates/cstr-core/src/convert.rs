@@ -1,0 +1,125 @@
+//! Converting an official PyTorch checkpoint to the safetensors file the engine loads.
+//!
+//! Takes a training checkpoint (`torch.save` of `{'state_dict', 'optimizer', 'epoch', …}`) or a
+//! bare state dict, zip or legacy format. The file is parsed by `pytorch-reader`, a pickle
+//! *reader*: it builds data from the opcodes and never imports or calls Python code, so a
+//! malicious `__reduce__` is read as an opaque object, not run. The weights are validated by
+//! building the model before anything is written.
+
+use std::path::{Path, PathBuf};
+
+use pytorch_reader::{DType, PickleValue, PytorchReader};
+
+use crate::backend::Backend;
+use crate::error::{Error, Result};
+use crate::formats::write_atomic;
+use crate::predictor::Model;
+use crate::weights::{HostTensor, StateDict};
+
+/// The top-level key under which training checkpoints keep the model weights.
+const STATE_DICT_KEY: &str = "state_dict";
+/// `nn.DataParallel` prefixes every name with this.
+const DATA_PARALLEL_PREFIX: &str = "module.";
+
+/// What a conversion kept and what it left behind.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConvertReport {
+    pub source: PathBuf,
+    pub num_layers: usize,
+    pub num_parameters: usize,
+    /// Tensors written to the safetensors file.
+    pub kept_tensors: usize,
+    /// Checkpoint entries not written: other top-level entries (optimizer state, epoch, …) and
+    /// state-dict tensors inference does not use (`num_batches_tracked`, `transformer.norm`).
+    pub dropped: Vec<String>,
+}
+
+fn bad_checkpoint(path: &Path, reason: impl ToString) -> Error {
+    Error::BadCheckpoint {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Top-level keys of the checkpoint, when its root is a dictionary.
+fn top_level_keys(path: &Path) -> Result<Vec<String>> {
+    let root = PytorchReader::read_pickle_data(path, None).map_err(|e| bad_checkpoint(path, e))?;
+    Ok(match root {
+        PickleValue::Dict(entries) => {
+            let mut keys: Vec<String> = entries.into_keys().collect();
+            keys.sort();
+            keys
+        }
+        _ => Vec::new(),
+    })
+}
+
+fn to_f32(dtype: DType, bytes: &[u8]) -> Option<Vec<f32>> {
+    // pytorch-reader hands bytes native-endian; every supported host is little-endian.
+    let data = match dtype {
+        DType::F32 => bytes.chunks_exact(4).map(|b| f32::from_ne_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        DType::F64 => bytes
+            .chunks_exact(8)
+            .map(|b| f64::from_ne_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32)
+            .collect(),
+        DType::F16 => bytes.chunks_exact(2).map(|b| half::f16::from_ne_bytes([b[0], b[1]]).to_f32()).collect(),
+        DType::BF16 => bytes.chunks_exact(2).map(|b| half::bf16::from_ne_bytes([b[0], b[1]]).to_f32()).collect(),
+        DType::I64 | DType::I32 | DType::I16 | DType::I8 | DType::U64 | DType::U32 | DType::U16 | DType::U8 | DType::Bool => {
+            return None;
+        }
+    };
+    Some(data)
+}
+
+/// Reads the weights of a checkpoint into a state dict, listing the entries it passed over.
+pub fn read_checkpoint(path: &Path) -> Result<(StateDict, Vec<String>)> {
+    let top = top_level_keys(path)?;
+    let is_training_checkpoint = top.iter().any(|k| k == STATE_DICT_KEY);
+    let reader = if is_training_checkpoint {
+        PytorchReader::with_top_level_key(path, STATE_DICT_KEY)
+    } else {
+        PytorchReader::new(path)
+    }
+    .map_err(|e| bad_checkpoint(path, e))?;
+    let mut dropped: Vec<String> = if is_training_checkpoint {
+        top.into_iter().filter(|k| k != STATE_DICT_KEY).collect()
+    } else {
+        Vec::new()
+    };
+    let strip_prefix = !reader.is_empty() && reader.keys().iter().all(|k| k.starts_with(DATA_PARALLEL_PREFIX));
+    let mut dict = StateDict::new();
+    for (name, tensor) in reader.tensors() {
+        let name = if strip_prefix { &name[DATA_PARALLEL_PREFIX.len()..] } else { name.as_str() };
+        let shape = tensor.shape().to_vec();
+        let bytes = tensor.read().map_err(|e| bad_checkpoint(path, e))?;
+        match to_f32(tensor.dtype(), &bytes) {
+            Some(data) if data.len() == shape.iter().product::<usize>() => dict.insert(name, HostTensor::new(shape, data)),
+            Some(_) => return Err(bad_checkpoint(path, format!("tensor `{name}`: data does not match shape {shape:?}"))),
+            None => dict.insert_non_float(name, format!("{:?}", tensor.dtype()), shape),
+        }
+    }
+    if dict.is_empty() {
+        return Err(bad_checkpoint(path, "no tensors found (neither a state dict nor a training checkpoint)"));
+    }
+    dropped.extend(dict.non_float().map(|(k, _)| k.clone()));
+    dropped.extend(dict.tensors().map(|(k, _)| k.clone()).filter(|k| k.starts_with("transformer.norm.")));
+    dropped.sort();
+    Ok((dict, dropped))
+}
+
+/// Converts `src` (checkpoint) to `dst` (safetensors, f32). Nothing is written unless the
+/// weights build a complete CSTR model.
+pub fn convert_checkpoint(src: &Path, dst: &Path) -> Result<ConvertReport> {
+    let (dict, dropped) = read_checkpoint(src)?;
+    let model = Model::from_state_dict(&dict, Backend::default())?;
+    let bytes = dict.to_safetensors_bytes()?;
+    let written = StateDict::from_safetensors_bytes(&bytes, dst)?;
+    write_atomic(dst, &bytes)?;
+    Ok(ConvertReport {
+        source: src.to_path_buf(),
+        num_layers: model.num_layers(),
+        num_parameters: written.num_parameters(),
+        kept_tensors: written.len(),
+        dropped,
+    })
+}
