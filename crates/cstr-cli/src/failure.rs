@@ -36,12 +36,22 @@ pub fn exit_code(err: &anyhow::Error) -> u8 {
     if is_bad_input { EXIT_BAD_INPUT } else { EXIT_INTERNAL }
 }
 
+/// How many missing tensor names one error line lists; a foreign checkpoint misses hundreds.
+const MISSING_KEYS_SHOWN: usize = 8;
+
 /// The error and its causes on one line. A cause whose text its parent already shows (as
 /// `cstr_core::Error::Io` shows its `io::Error`) is not repeated.
 pub fn one_line(err: &anyhow::Error) -> String {
     let mut parts: Vec<String> = Vec::new();
     for cause in err.chain() {
-        let text = cause.to_string();
+        let text = match cause.downcast_ref::<cstr_core::Error>() {
+            Some(cstr_core::Error::MissingTensors { keys }) if keys.len() > MISSING_KEYS_SHOWN => format!(
+                "weights: missing tensors ({} in all, not a CSTR checkpoint?): {}, …",
+                keys.len(),
+                keys[..MISSING_KEYS_SHOWN].join(", ")
+            ),
+            _ => cause.to_string(),
+        };
         if !parts.last().is_some_and(|parent| parent.contains(&text)) {
             parts.push(text);
         }

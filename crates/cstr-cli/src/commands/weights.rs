@@ -44,9 +44,15 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
     println!("attention layers: {}", report.num_layers);
     println!("parameters:       {}", report.num_parameters);
     println!("tensors kept:     {}", report.kept_tensors);
+    // BatchNorm step counters are many and say nothing: count them, list the rest.
+    let (counters, others): (Vec<&String>, Vec<&String>) =
+        report.dropped.iter().partition(|entry| entry.ends_with(".num_batches_tracked"));
     println!("entries dropped:  {}", report.dropped.len());
-    for entry in &report.dropped {
+    for entry in others {
         println!("  - {entry}");
+    }
+    if !counters.is_empty() {
+        println!("  - {} × num_batches_tracked (BatchNorm step counters)", counters.len());
     }
     Ok(())
 }

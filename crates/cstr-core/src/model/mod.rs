@@ -24,7 +24,7 @@ use self::position_encoding::{context_encoding_width, relative_sine_encoding};
 use self::regression_head::{convex_upsample, regress, RegressionHead, SCALE};
 use self::tokenizer::Tokenizer;
 use self::transformer::{Encodings, Transformer};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::weights::{StateDict, WeightTaker};
 
 /// Smallest height and width the official network accepts: below it the 1/8 map is smaller
@@ -96,13 +96,9 @@ pub struct Cstr {
 impl Cstr {
     /// Builds the model from an official state dict; strict about names and shapes.
     pub fn from_state_dict(dict: &StateDict, device: &Device) -> Result<Self> {
-        let layers = dict.num_attention_layers();
-        if layers == 0 {
-            return Err(Error::MissingTensor {
-                key: "transformer.self_attn_layers.0.self_attn1.in_proj_weight".into(),
-                expected: vec![384, 128],
-            });
-        }
+        // With no layer in the names (not a CSTR file at all), build one layer's worth anyway, so
+        // that the taker lists every missing tensor instead of only the first.
+        let layers = dict.num_attention_layers().max(1);
         let config = CstrConfig::with_layers(layers);
         let mut w = WeightTaker::new(dict);
         let model = Self {

@@ -1,0 +1,67 @@
+//! `cstr-cli convert` and `cstr-cli info`.
+
+mod common;
+
+use common::*;
+
+fn checkpoints() -> std::path::PathBuf {
+    fixture().join("../checkpoints")
+}
+
+#[test]
+fn info_reports_layers_parameters_dtype_and_size() {
+    let weights = fixture().join("weights.safetensors");
+    let out = cli(&["info", path(&weights)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let size = std::fs::metadata(&weights).unwrap().len();
+    assert!(text.contains("attention layers: 2"), "{text}");
+    assert!(text.contains("parameters:       3032435"), "{text}");
+    assert!(text.contains("F32 (374 tensors)"), "{text}");
+    assert!(text.contains(&format!("{size} bytes")), "{text}");
+}
+
+#[test]
+fn info_on_a_non_weights_file_exits_2() {
+    let out = cli(&["info", path(&fixture().join("left.png"))]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("left.png") && stderr(&out).contains("safetensors"), "{}", stderr(&out));
+}
+
+#[test]
+fn convert_refuses_a_non_cstr_checkpoint_and_writes_nothing() {
+    let dir = scratch("convert-bad");
+    let out_file = dir.join("out.safetensors");
+    let out = cli(&["convert", path(&checkpoints().join("not_cstr.pth")), path(&out_file)]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(err.contains("missing tensors") && err.contains("backbone.in_conv.0.weight"), "{err}");
+    assert!(files_in(&dir).is_empty());
+}
+
+#[test]
+fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
+    let Some(shared) = shared() else { return };
+    let set = shared.join("golden/syn-130x250-L1");
+    if !set.join("checkpoint.pth.tar").is_file() {
+        eprintln!("note: no golden checkpoint; skipping");
+        return;
+    }
+    let dir = scratch("convert-golden");
+    let weights = dir.join("cstr.safetensors");
+    let out = cli(&["convert", path(&set.join("checkpoint.pth.tar")), path(&weights)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(text.contains("attention layers: 1") && text.contains("- optimizer"), "{text}");
+
+    let disp = dir.join("disp.pfm");
+    let occ = dir.join("occ.pfm");
+    let out = cli(&[
+        "predict", "--weights", path(&weights), path(&set.join("left.png")), path(&set.join("right.png")),
+        "--disparity", path(&disp), "--occlusion", path(&occ),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (want_disp, want_occ) = reference(&set);
+    assert_disparity_close(&cstr_core::formats::pfm::read(&disp).unwrap().data, &want_disp);
+    assert_occlusion_close(&cstr_core::formats::pfm::read(&occ).unwrap().data, &want_occ);
+}
