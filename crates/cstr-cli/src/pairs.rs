@@ -131,6 +131,16 @@ pub fn from_list(list: &Path) -> Result<Vec<Pair>> {
     Ok(pairs)
 }
 
+/// Refuses a run whose inputs are not all there, before any time is spent on the others.
+pub fn check_files_exist(pairs: &[Pair]) -> Result<()> {
+    for path in pairs.iter().flat_map(|p| [&p.left, &p.right]) {
+        if !path.is_file() {
+            bad_input!("{}: no such image", path.display());
+        }
+    }
+    Ok(())
+}
+
 /// Refuses two pairs with one name: their outputs would overwrite each other.
 pub fn check_unique_names(pairs: &[Pair]) -> Result<()> {
     let mut seen = BTreeMap::new();

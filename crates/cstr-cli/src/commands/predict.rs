@@ -123,6 +123,7 @@ impl PredictArgs {
                 bad_input!("several pairs need --output-dir");
             };
             pairs::check_unique_names(&pairs)?;
+            pairs::check_files_exist(&pairs)?;
             Ok(Job::Many(pairs, dir.clone()))
         };
         if let Some(list) = &self.list {

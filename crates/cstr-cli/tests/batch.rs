@@ -1,0 +1,115 @@
+//! `cstr-cli predict` on many pairs: benchmark layouts, two folders, list files, `{name}`
+//! templates under `--output-dir`, and depth / point clouds from a Middlebury calib.txt.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use cstr_core::formats::{kitti, pfm};
+
+fn copy_pair(left: &Path, right: &Path) {
+    for (from, to) in [("left.png", left), ("right.png", right)] {
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(fixture().join(from), to).unwrap();
+    }
+}
+
+fn weights() -> String {
+    path(&fixture().join("weights.safetensors")).to_string()
+}
+
+#[test]
+fn kitti_layout_writes_templated_outputs_per_pair() {
+    let root = scratch("batch-kitti");
+    for name in ["000001_10.png", "000002_10.png"] {
+        copy_pair(&root.join("training/image_2").join(name), &root.join("training/image_3").join(name));
+    }
+    let out_dir = root.join("out");
+    let out = cli(&[
+        "predict", "--weights", &weights(), path(&root.join("training")), "--output-dir", path(&out_dir),
+        "--disparity", "{name}.png", "--occlusion", "{name}_occ.png", "--color", "{name}_color.png",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("2 pair(s) in"), "timing summary: {}", stderr(&out));
+    assert_eq!(
+        files_in(&out_dir),
+        ["000001_10.png", "000001_10_color.png", "000001_10_occ.png", "000002_10.png", "000002_10_color.png", "000002_10_occ.png"]
+    );
+    let (reference, _) = reference(&fixture());
+    let got = kitti::read_disparity(&out_dir.join("000002_10.png")).unwrap();
+    for (got, want) in got.disparity.iter().zip(&reference) {
+        assert!((got - kitti::encode_value(*want) as f32 / 256.0).abs() <= 1.0 / 256.0 + 1e-6);
+    }
+}
+
+#[test]
+fn two_folders_and_a_list_default_to_pfm() {
+    let root = scratch("batch-folders");
+    copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
+    copy_pair(&root.join("L/b.png"), &root.join("R/only_left_has_b.png"));
+    let out_dir = root.join("out");
+    let out = cli(&["predict", "--weights", &weights(), path(&root.join("L")), path(&root.join("R")), "--output-dir", path(&out_dir)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(files_in(&out_dir), ["a.pfm"], "only pairs present in both folders run");
+    assert_disparity_close(&pfm::read(&out_dir.join("a.pfm")).unwrap().data, &reference(&fixture()).0);
+
+    let list = root.join("pairs.txt");
+    std::fs::write(&list, "# left right\nL/a.png R/a.png\nL/b.png R/only_left_has_b.png\n").unwrap();
+    let list_out = root.join("list_out");
+    let out = cli(&["predict", "--weights", &weights(), "--list", path(&list), "--output-dir", path(&list_out), "--disparity", "{name}.npy"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(files_in(&list_out), ["a.npy", "b.npy"]);
+}
+
+#[test]
+fn middlebury_scene_with_calib_gives_depth_and_point_cloud() {
+    let root = scratch("batch-mb");
+    let scene = root.join("Synthetic");
+    copy_pair(&scene.join("im0.png"), &scene.join("im1.png"));
+    let calib = "cam0=[500 0 100; 0 500 60; 0 0 1]\ncam1=[500 0 110; 0 500 60; 0 0 1]\ndoffs=10\nbaseline=120\n\
+                 width=212\nheight=136\nndisp=64\n";
+    std::fs::write(scene.join("calib.txt"), calib).unwrap();
+    let out_dir = root.join("out");
+    let out = cli(&[
+        "predict", "--weights", &weights(), path(&scene), "--calib", path(&scene.join("calib.txt")),
+        "--output-dir", path(&out_dir), "--disparity", "{name}.pfm", "--depth", "{name}_depth.pfm", "--ply", "{name}.ply",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(files_in(&out_dir), ["Synthetic.pfm", "Synthetic.ply", "Synthetic_depth.pfm"]);
+    let d = pfm::read(&out_dir.join("Synthetic.pfm")).unwrap().data;
+    let z = pfm::read(&out_dir.join("Synthetic_depth.pfm")).unwrap().data;
+    for (d, z) in d.iter().zip(&z) {
+        if *d + 10.0 > 0.0 {
+            let want = 120.0 * 500.0 / (*d as f64 + 10.0);
+            assert!((*z as f64 - want).abs() <= 1e-5 * want, "{z} vs {want}");
+        } else {
+            assert_eq!(*z, f32::INFINITY);
+        }
+    }
+    let ply = std::fs::read(out_dir.join("Synthetic.ply")).unwrap();
+    assert!(ply.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+}
+
+#[test]
+fn batch_mistakes_exit_2_before_any_work() {
+    let root = scratch("batch-bad");
+    copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
+    copy_pair(&root.join("L/b.png"), &root.join("R/b.png"));
+    let (l, r, out_dir) = (root.join("L"), root.join("R"), root.join("out"));
+
+    let out = cli(&["predict", "--weights", &weights(), path(&l), path(&r), "--output-dir", path(&out_dir), "--disparity", "same.pfm"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("{name}"), "{}", stderr(&out));
+
+    let out = cli(&["predict", "--weights", &weights(), path(&l), path(&r)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--output-dir"), "{}", stderr(&out));
+
+    let list = root.join("list.txt");
+    std::fs::write(&list, "L/a.png R/a.png\nL/b.png R/gone.png\n").unwrap();
+    let out = cli(&["predict", "--weights", &weights(), "--list", path(&list), "--output-dir", path(&out_dir)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("gone.png"), "{}", stderr(&out));
+    assert!(!out_dir.exists(), "nothing was written");
+}
