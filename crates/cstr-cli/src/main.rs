@@ -43,11 +43,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn main() -> ExitCode {
     // clap prints usage errors itself and exits with 2
     let cli = Cli::parse();
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
+    // A panic is a bug: report it on one line and exit 1 rather than Rust's 101.
+    std::panic::set_hook(Box::new(|info| eprintln!("error: internal error: {}", info.to_string().replace('\n', " "))));
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(err)) => {
             eprintln!("error: {}", failure::one_line(&err));
             ExitCode::from(failure::exit_code(&err))
         }
+        Err(_) => ExitCode::from(failure::EXIT_INTERNAL),
     }
 }
