@@ -124,6 +124,9 @@ fn bad_inputs_exit_2_and_leave_no_output() {
     let out = cli(&["predict", "--weights", path(&left), path(&left), path(&left), "--disparity", path(&disp)]);
     assert_bad_input(&out, "left.png");
 
+    let out = predict(&["--threads", "0", "--disparity", path(&disp)]);
+    assert_bad_input(&out, "thread");
+
     let out = predict(&["--disparity", path(&out_dir.join("disp.tiff"))]);
     assert_bad_input(&out, "disp.tiff");
 
@@ -136,6 +139,26 @@ fn bad_inputs_exit_2_and_leave_no_output() {
     std::fs::remove_file(&garbage).unwrap();
     std::fs::remove_file(&small).unwrap();
     assert!(files_in(&out_dir).is_empty(), "left behind: {:?}", files_in(&out_dir));
+}
+
+#[test]
+fn colour_range_and_occluded_pixels_are_black() {
+    let out_dir = scratch("color");
+    let color = out_dir.join("c.png");
+    // A range far above every disparity puts each visible pixel at the cold end of the map.
+    let out = predict(&["--color", path(&color), "--max-disparity", "1e9"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let (_, want_occ) = reference(&fixture());
+    let rgb = image::open(&color).unwrap().to_rgb8();
+    let cold_end = [35u8, 23, 27]; // Turbo at 0
+    for (pixel, occ) in rgb.pixels().zip(&want_occ) {
+        if (occ - 0.5).abs() > 1e-5 {
+            let want = if *occ > 0.5 { [0, 0, 0] } else { cold_end };
+            assert_eq!(pixel.0, want, "occlusion {occ}");
+        }
+    }
+    let out = predict(&["--color", path(&color), "--max-disparity", "-1"]);
+    assert_eq!(out.status.code(), Some(2));
 }
 
 #[test]

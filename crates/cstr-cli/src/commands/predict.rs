@@ -87,7 +87,7 @@ enum Job {
 }
 
 impl PredictArgs {
-    fn camera(&self, width: Option<usize>, height: Option<usize>) -> Result<Option<Camera>> {
+    fn camera(&self) -> Result<Option<Camera>> {
         if let Some(calib) = &self.calib {
             return Ok(Some(Camera::from_calib(&middlebury::read_calib(calib)?)));
         }
@@ -96,9 +96,7 @@ impl PredictArgs {
                 if !(focal > 0.0 && baseline > 0.0) {
                     bad_input!("--focal and --baseline must be positive");
                 }
-                // Without a calibration the principal point is taken at the image centre.
-                let centre = |n: Option<usize>| n.map_or(0.0, |n| (n as f64 - 1.0) / 2.0);
-                Some(Camera { focal, baseline, doffs: self.doffs, cx: centre(width), cy: centre(height) })
+                Some(Camera { focal, baseline, doffs: self.doffs, principal_point: None })
             }
             _ => None,
         })
@@ -167,7 +165,7 @@ fn summary(count: usize, load: Duration, run: Duration) -> String {
 
 pub fn run(args: PredictArgs) -> Result<()> {
     let job = args.job()?;
-    let camera = args.camera(None, None)?;
+    let camera = args.camera()?;
     let mut request = args.request(camera);
     if let Job::Many(..) = job
         && request.disparity.is_none()
@@ -185,27 +183,15 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let started = Instant::now();
     let model = args.model.load()?;
     let load_time = started.elapsed();
-    let with_centre = |pair: &Pair, request: &OutputRequest| -> Result<OutputRequest> {
-        // a principal point from --focal/--baseline depends on the image size
-        if args.calib.is_some() || args.focal.is_none() || request.camera.is_none() {
-            return Ok(request.clone());
-        }
-        let size = image::image_dimensions(&pair.left).ok();
-        Ok(OutputRequest {
-            camera: args.camera(size.map(|s| s.0 as usize), size.map(|s| s.1 as usize))?,
-            ..request.clone()
-        })
-    };
     match job {
-        Job::Single(pair) => predict_pair(&model, &pair, &with_centre(&pair, &request)?),
+        Job::Single(pair) => predict_pair(&model, &pair, &request),
         Job::Many(pairs, dir) => {
             std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
             let bar = progress::bar(pairs.len(), "predict");
             let run_started = Instant::now();
             for pair in &pairs {
                 bar.set_message(pair.name.clone());
-                let request = with_centre(pair, &request.for_pair(&dir, &pair.name))?;
-                predict_pair(&model, pair, &request).with_context(|| format!("pair `{}`", pair.name))?;
+                predict_pair(&model, pair, &request.for_pair(&dir, &pair.name)).with_context(|| format!("pair `{}`", pair.name))?;
                 bar.inc(1);
             }
             bar.finish_and_clear();
