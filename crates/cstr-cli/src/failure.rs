@@ -39,8 +39,9 @@ pub fn exit_code(err: &anyhow::Error) -> u8 {
 /// How many missing tensor names one error line lists; a foreign checkpoint misses hundreds.
 const MISSING_KEYS_SHOWN: usize = 8;
 
-/// The error and its causes on one line. A cause whose text its parent already shows (as
-/// `cstr_core::Error::Io` shows its `io::Error`) is not repeated.
+/// The error and its causes on one line. Text shown twice is shown once: a cause its parent
+/// already quotes (as `cstr_core::Error::Io` quotes its `io::Error`), or a context that only
+/// names a file the cause names too.
 pub fn one_line(err: &anyhow::Error) -> String {
     let mut parts: Vec<String> = Vec::new();
     for cause in err.chain() {
@@ -52,8 +53,11 @@ pub fn one_line(err: &anyhow::Error) -> String {
             ),
             _ => cause.to_string(),
         };
-        if !parts.last().is_some_and(|parent| parent.contains(&text)) {
-            parts.push(text);
+        match parts.last_mut() {
+            Some(parent) if parent.contains(&text) => {}
+            // a context that only names the file, when the cause names it already
+            Some(parent) if text.contains(parent.as_str()) => *parent = text,
+            _ => parts.push(text),
         }
     }
     parts.join(": ").replace('\n', " ")

@@ -124,6 +124,14 @@ fn bad_inputs_exit_2_and_leave_no_output() {
     let out = cli(&["predict", "--weights", path(&left), path(&left), path(&left), "--disparity", path(&disp)]);
     assert_bad_input(&out, "left.png");
 
+    let mlp = out_dir.join("mlp.safetensors");
+    let mut dict = cstr_core::StateDict::new();
+    dict.insert("fc.weight", cstr_core::HostTensor::new(vec![2], vec![1.0, 2.0]));
+    std::fs::write(&mlp, dict.to_safetensors_bytes().unwrap()).unwrap();
+    let out = cli(&["predict", "--weights", path(&mlp), path(&left), path(&left), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "mlp.safetensors: weights: missing tensors");
+    std::fs::remove_file(&mlp).unwrap();
+
     let out = predict(&["--threads", "0", "--disparity", path(&disp)]);
     assert_bad_input(&out, "thread");
 

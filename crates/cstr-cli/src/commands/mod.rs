@@ -6,7 +6,7 @@ pub mod weights;
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use cstr_core::{Backend, Model};
 
@@ -34,6 +34,7 @@ impl ModelArgs {
         if let Some(threads) = self.threads {
             cstr_core::set_num_threads(threads)?;
         }
-        Ok(Model::load(&self.weights, self.backend)?)
+        // Weights errors from the model name tensors, not the file: add it.
+        Model::load(&self.weights, self.backend).with_context(|| self.weights.display().to_string())
     }
 }

@@ -168,7 +168,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let camera = args.camera()?;
     let mut request = args.request(camera);
     if let Job::Many(..) = job
-        && request.disparity.is_none()
+        && request.is_empty()
     {
         request.disparity = Some(PathBuf::from(format!("{NAME_PLACEHOLDER}.pfm")));
     }
