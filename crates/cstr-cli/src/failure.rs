@@ -62,3 +62,35 @@ pub fn one_line(err: &anyhow::Error) -> String {
     }
     parts.join(": ").replace('\n', " ")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use anyhow::Context;
+
+    #[test]
+    fn repeated_text_is_shown_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        let core = cstr_core::Error::Io { path: "a.png".into(), source: io };
+        assert_eq!(one_line(&anyhow::Error::new(core)), "a.png: No such file");
+        let named = Err::<(), _>(cstr_core::Error::BadWeights("bad".into())).context("w.safetensors").unwrap_err();
+        assert_eq!(one_line(&named), "w.safetensors: weights: bad");
+        let inner = cstr_core::Error::NotSafetensors { path: "w.safetensors".into(), reason: "short".into() };
+        let doubled = Err::<(), _>(inner).context("w.safetensors").unwrap_err();
+        assert_eq!(one_line(&doubled), "w.safetensors: not a safetensors file: short");
+    }
+
+    #[test]
+    fn bad_input_and_core_errors_exit_2_others_1() {
+        assert_eq!(exit_code(&anyhow::Error::new(BadInput("x".into()))), EXIT_BAD_INPUT);
+        assert_eq!(exit_code(&anyhow::Error::new(cstr_core::Error::InvalidInput("x".into()))), EXIT_BAD_INPUT);
+        assert_eq!(exit_code(&anyhow::anyhow!("internal: something broke")), EXIT_INTERNAL);
+    }
+
+    #[test]
+    fn long_missing_key_lists_are_cut() {
+        let keys = (0..20).map(|i| format!("k{i}")).collect();
+        let line = one_line(&anyhow::Error::new(cstr_core::Error::MissingTensors { keys }));
+        assert!(line.contains("20 in all") && line.contains("k7") && !line.contains("k8,"), "{line}");
+    }
+}

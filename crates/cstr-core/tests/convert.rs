@@ -105,3 +105,13 @@ fn missing_or_non_checkpoint_files_are_errors_naming_the_file() {
     }
     assert!(!dir.join("out.safetensors").exists());
 }
+
+#[test]
+fn half_bfloat16_and_double_tensors_become_f32() {
+    let (dict, dropped) = cstr_core::convert::read_checkpoint(&checkpoints().join("dtypes.pth")).unwrap();
+    assert!(dropped.is_empty(), "{dropped:?}");
+    assert_eq!(dict.get("half").unwrap().data, vec![1.5, -2.25]);
+    assert_eq!(dict.get("bfloat16").unwrap().data, vec![1.5, -2.25]);
+    assert_eq!(dict.get("double").unwrap().data, vec![0.1f64 as f32, 1e-3f64 as f32]);
+    assert_eq!(dict.get("double").unwrap().shape, vec![2]);
+}
