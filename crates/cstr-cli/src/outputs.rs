@@ -23,6 +23,11 @@ enum PlaneFormat {
     Png,
 }
 
+const DISPARITY_FORMATS: &[PlaneFormat] = &[PlaneFormat::Pfm, PlaneFormat::Png, PlaneFormat::Npy];
+const OCCLUSION_FORMATS: &[PlaneFormat] = &[PlaneFormat::Png, PlaneFormat::Pfm, PlaneFormat::Npy];
+const COLOR_FORMATS: &[PlaneFormat] = &[PlaneFormat::Png];
+const DEPTH_FORMATS: &[PlaneFormat] = &[PlaneFormat::Pfm, PlaneFormat::Npy];
+
 fn plane_format(path: &Path, what: &str, allowed: &[PlaneFormat]) -> Result<PlaneFormat> {
     let extension = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     let format = match extension.as_deref() {
@@ -84,18 +89,16 @@ impl OutputRequest {
 
     /// Checks every extension and option before any work is done.
     pub fn validate(&self) -> Result<()> {
-        use PlaneFormat::*;
-        if let Some(p) = &self.disparity {
-            plane_format(p, "disparity", &[Pfm, Png, Npy])?;
-        }
-        if let Some(p) = &self.occlusion {
-            plane_format(p, "occlusion", &[Png, Pfm, Npy])?;
-        }
-        if let Some(p) = &self.color {
-            plane_format(p, "colour image", &[Png])?;
-        }
-        if let Some(p) = &self.depth {
-            plane_format(p, "depth", &[Pfm, Npy])?;
+        let checks = [
+            (&self.disparity, "disparity", DISPARITY_FORMATS),
+            (&self.occlusion, "occlusion", OCCLUSION_FORMATS),
+            (&self.color, "colour image", COLOR_FORMATS),
+            (&self.depth, "depth", DEPTH_FORMATS),
+        ];
+        for (path, what, allowed) in checks {
+            if let Some(path) = path {
+                plane_format(path, what, allowed)?;
+            }
         }
         if let Some(p) = &self.ply
             && !p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply"))
@@ -146,14 +149,14 @@ impl OutputRequest {
         let occluded: Vec<bool> = pred.occlusion.iter().map(|&o| o > OCCLUDED_ABOVE).collect();
         let mut files = Vec::new();
         if let Some(path) = &self.disparity {
-            let bytes = match plane_format(path, "disparity", &[Pfm, Png, Npy])? {
+            let bytes = match plane_format(path, "disparity", DISPARITY_FORMATS)? {
                 Png => kitti::encode_disparity(w, h, &pred.disparity)?,
                 float => encode_float(float, w, h, &pred.disparity)?,
             };
             files.push((path.clone(), bytes));
         }
         if let Some(path) = &self.occlusion {
-            let bytes = match plane_format(path, "occlusion", &[Png, Pfm, Npy])? {
+            let bytes = match plane_format(path, "occlusion", OCCLUSION_FORMATS)? {
                 Png => {
                     let levels = pred
                         .occlusion
@@ -174,7 +177,7 @@ impl OutputRequest {
             files.push((path.clone(), png::encode_rgb8(w, h, colormap::colorize(&pred.disparity, &occluded, max))?));
         }
         if let (Some(path), Some(camera)) = (&self.depth, &self.camera) {
-            let format = plane_format(path, "depth", &[Pfm, Npy])?;
+            let format = plane_format(path, "depth", DEPTH_FORMATS)?;
             files.push((path.clone(), encode_float(format, w, h, &camera.depth_map(&pred.disparity))?));
         }
         if let (Some(path), Some(camera)) = (&self.ply, &self.camera) {

@@ -25,8 +25,9 @@ fn encode(img: DynamicImage) -> Result<Vec<u8>> {
 
 fn checked_size(width: usize, height: usize, len: usize, channels: usize) -> Result<(u32, u32)> {
     let (w, h) = (u32::try_from(width), u32::try_from(height));
+    let expected = width.checked_mul(height).and_then(|n| n.checked_mul(channels));
     match (w, h) {
-        (Ok(w), Ok(h)) if width * height * channels == len && width > 0 && height > 0 => Ok((w, h)),
+        (Ok(w), Ok(h)) if expected == Some(len) && width > 0 && height > 0 => Ok((w, h)),
         _ => Err(Error::InvalidInput(format!(
             "{width}x{height}x{channels} image cannot hold {len} values"
         ))),
