@@ -17,7 +17,8 @@ pub struct Pair {
     pub right: PathBuf,
 }
 
-const IMAGE_EXTENSIONS: [&str; 4] = ["png", "jpg", "jpeg", "ppm"];
+/// What the `image` crate is built to decode here (PNG and JPEG).
+const IMAGE_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
 
 fn is_image(path: &Path) -> bool {
     path.is_file()
