@@ -73,6 +73,8 @@ fn to_f32(dtype: DType, bytes: &[u8]) -> Option<Vec<f32>> {
 
 /// Reads the weights of a checkpoint into a state dict, listing the entries it passed over.
 pub fn read_checkpoint(path: &Path) -> Result<(StateDict, Vec<String>)> {
+    // A file that cannot be opened is an I/O error (not found, denied), not a bad checkpoint.
+    std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let top = top_level_keys(path)?;
     let is_training_checkpoint = top.iter().any(|k| k == STATE_DICT_KEY);
     let reader = if is_training_checkpoint {

@@ -1,12 +1,5 @@
-//! Bindings for KITTI disparity files, checkpoint conversion and metrics (feature `formats-ext`).
-//!
-//! Thin wrappers over Rust functions that the CLI branch adds to `cstr-core`, written against
-//! the agreed signatures:
-//! `cstr_core::convert::convert_checkpoint(&Path, &Path) -> Result<ConvertReport>`,
-//! `cstr_core::formats::kitti::{read_disparity, write_disparity}` (assumed to mirror
-//! `formats::pfm`: `read_disparity(&Path) -> Result<{width, height, data}>`,
-//! `write_disparity(&Path, width, height, &[f32]) -> Result<()>`), and
-//! `cstr_core::metrics::compute(pred, gt, valid, pred_occ, gt_occ) -> Metrics`.
+//! Bindings for KITTI disparity files, checkpoint conversion and metrics: thin wrappers over
+//! `cstr_core::{convert, formats::kitti, metrics}`.
 
 use std::path::PathBuf;
 
@@ -21,12 +14,19 @@ use crate::errors::to_py;
 /// Converts an official PyTorch checkpoint (``.pth``/``.pth.tar``) to ``.safetensors``.
 ///
 /// Example:
-///     >>> cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+///     >>> report = cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+///     >>> report["layers"], report["parameters"]
 #[pyfunction]
-pub fn convert_checkpoint(py: Python<'_>, src: PathBuf, dst: PathBuf) -> PyResult<()> {
-    py.detach(|| cstr_core::convert::convert_checkpoint(&src, &dst))
+pub fn convert_checkpoint<'py>(py: Python<'py>, src: PathBuf, dst: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let report = py
+        .detach(|| cstr_core::convert::convert_checkpoint(&src, &dst))
         .map_err(to_py)?;
-    Ok(())
+    let out = PyDict::new(py);
+    out.set_item("layers", report.num_layers)?;
+    out.set_item("parameters", report.num_parameters)?;
+    out.set_item("kept_tensors", report.kept_tensors)?;
+    out.set_item("dropped", report.dropped)?;
+    Ok(out)
 }
 
 /// Reads a KITTI 16-bit disparity PNG as an ``(H, W)`` float32 array in pixels; ``0`` marks
@@ -42,7 +42,7 @@ pub fn read_kitti_disparity<'py>(
     let d = py
         .detach(|| cstr_core::formats::kitti::read_disparity(&path))
         .map_err(to_py)?;
-    to_numpy(py, d.data, d.height, d.width)
+    to_numpy(py, d.disparity, d.height, d.width)
 }
 
 /// Writes an ``(H, W)`` float32 disparity array as a KITTI 16-bit PNG (``round(d * 256)``).

@@ -7,7 +7,6 @@ use pyo3::prelude::*;
 
 mod arrays;
 mod errors;
-#[cfg(feature = "formats-ext")]
 mod ext;
 mod formats;
 mod model;
@@ -21,12 +20,9 @@ fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<model::PyPrediction>()?;
     m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;
-    #[cfg(feature = "formats-ext")]
-    {
-        m.add_function(wrap_pyfunction!(ext::convert_checkpoint, m)?)?;
-        m.add_function(wrap_pyfunction!(ext::read_kitti_disparity, m)?)?;
-        m.add_function(wrap_pyfunction!(ext::write_kitti_disparity, m)?)?;
-        m.add_function(wrap_pyfunction!(ext::metrics, m)?)?;
-    }
+    m.add_function(wrap_pyfunction!(ext::convert_checkpoint, m)?)?;
+    m.add_function(wrap_pyfunction!(ext::read_kitti_disparity, m)?)?;
+    m.add_function(wrap_pyfunction!(ext::write_kitti_disparity, m)?)?;
+    m.add_function(wrap_pyfunction!(ext::metrics, m)?)?;
     Ok(())
 }

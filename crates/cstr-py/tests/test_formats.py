@@ -10,7 +10,11 @@ import pytest
 
 import cstr_rs
 
-has_ext = pytest.mark.skipif(not hasattr(cstr_rs, "metrics"), reason="wheel built without the formats-ext feature")
+import pathlib
+
+CORE_FIXTURES = pathlib.Path(__file__).resolve().parents[2] / "cstr-core" / "tests" / "fixtures"
+CHECKPOINTS = CORE_FIXTURES / "checkpoints"
+GOLDEN_CHECKPOINT = pathlib.Path(__file__).resolve().parents[4] / "shared" / "golden" / "syn-130x250-L1" / "checkpoint.pth.tar"
 
 
 def test_pfm_round_trip(tmp_path):
@@ -63,7 +67,6 @@ def test_docstrings_have_examples():
         assert ">>>" in obj.__doc__, obj
 
 
-@has_ext
 def test_kitti_disparity_round_trip(tmp_path):
     disp = np.array([[0.0, 1.5], [100.25, 255.0]], np.float32)
     cstr_rs.write_kitti_disparity(tmp_path / "d.png", disp)
@@ -72,7 +75,6 @@ def test_kitti_disparity_round_trip(tmp_path):
     np.testing.assert_allclose(back, disp, atol=1 / 256)
 
 
-@has_ext
 def test_metrics_epe_and_valid_mask():
     gt = np.full((4, 4), 10.0, np.float32)
     pred = gt.copy()
@@ -86,13 +88,37 @@ def test_metrics_epe_and_valid_mask():
     assert masked["n_valid"] == 12 and masked["epe"] == pytest.approx(0.0)
 
 
-@has_ext
 def test_metrics_size_mismatch_is_value_error():
     with pytest.raises(ValueError, match=r"pred is \(4, 4\) but gt is \(4, 5\)"):
         cstr_rs.metrics(np.zeros((4, 4), np.float32), np.zeros((4, 5), np.float32))
 
 
-@has_ext
 def test_convert_checkpoint_missing_source(tmp_path):
     with pytest.raises(FileNotFoundError):
         cstr_rs.convert_checkpoint(tmp_path / "missing.pth", tmp_path / "out.safetensors")
+
+
+def test_convert_checkpoint_refuses_a_non_cstr_checkpoint_and_writes_nothing(tmp_path):
+    src = CHECKPOINTS / "not_cstr.pth"
+    out = tmp_path / "out.safetensors"
+    with pytest.raises(cstr_rs.CstrError, match="missing"):
+        cstr_rs.convert_checkpoint(src, out)
+    assert not out.exists()
+
+
+def test_convert_checkpoint_reads_a_malicious_pickle_as_data(tmp_path):
+    # The pickle's __reduce__ would run a shell command that creates this file.
+    marker = pathlib.Path("/tmp/cstr-pickle-was-executed")
+    marker.unlink(missing_ok=True)
+    with pytest.raises(cstr_rs.CstrError):
+        cstr_rs.convert_checkpoint(CHECKPOINTS / "malicious.pth.tar", tmp_path / "out.safetensors")
+    assert not marker.exists()
+
+
+@pytest.mark.skipif(not GOLDEN_CHECKPOINT.exists(), reason="../shared/golden not present")
+def test_convert_checkpoint_reports_the_official_checkpoint(tmp_path):
+    out = tmp_path / "cstr.safetensors"
+    report = cstr_rs.convert_checkpoint(GOLDEN_CHECKPOINT, out)
+    assert report["layers"] == 1 and report["parameters"] > 1_000_000
+    assert any("optimizer" in d for d in report["dropped"])
+    assert cstr_rs.Model(out).num_layers == 1

@@ -1,7 +1,7 @@
 """Type stubs for cstr_rs, the Python bindings of the CSTR stereo-depth engine."""
 
 import os
-from typing import Iterator, List, Literal, Optional, Sequence, Tuple, TypedDict, Union
+from typing import Any, Dict, Iterator, List, Literal, Optional, Sequence, Tuple, TypedDict, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -116,11 +116,13 @@ class Metrics(TypedDict):
     occ_iou: Optional[float]
     n_valid: int
 
-def convert_checkpoint(src: _Path, dst: _Path) -> None:
-    """Converts an official PyTorch checkpoint to ``.safetensors``.
+def convert_checkpoint(src: _Path, dst: _Path) -> Dict[str, Any]:
+    """Converts an official PyTorch checkpoint to ``.safetensors``; returns a report with
+    ``layers``, ``parameters``, ``kept_tensors`` and ``dropped`` (entries left out).
 
     Example:
-        >>> cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+        >>> report = cstr_rs.convert_checkpoint("kitti_finetuned.pth.tar", "cstr.safetensors")
+        >>> report["layers"], report["parameters"]
     """
 
 def read_kitti_disparity(path: _Path) -> npt.NDArray[np.float32]:
