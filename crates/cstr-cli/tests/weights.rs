@@ -65,3 +65,41 @@ fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
     assert_disparity_close(&cstr_core::formats::pfm::read(&disp).unwrap().data, &want_disp);
     assert_occlusion_close(&cstr_core::formats::pfm::read(&occ).unwrap().data, &want_occ);
 }
+
+/// `predict` without `--weights`, run in `cwd` with the given environment.
+fn predict_without_weights(cwd: &std::path::Path, env: Option<&std::path::Path>, disp: &std::path::Path) -> std::process::Output {
+    let dir = fixture();
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"));
+    cmd.current_dir(cwd).env_remove("CSTR_WEIGHTS");
+    if let Some(weights) = env {
+        cmd.env("CSTR_WEIGHTS", weights);
+    }
+    cmd.args(["predict", path(&dir.join("left.png")), path(&dir.join("right.png")), "--disparity", path(disp)]);
+    cmd.output().expect("run cstr-cli")
+}
+
+#[test]
+fn weights_default_to_cstr_weights_then_shared_weights() {
+    let root = scratch("default-weights");
+    let work = root.join("work");
+    std::fs::create_dir_all(&work).unwrap();
+    let disp = root.join("d.pfm");
+
+    let none = predict_without_weights(&work, None, &disp);
+    assert_eq!(none.status.code(), Some(2));
+    assert!(stderr(&none).contains("no weights"), "{}", stderr(&none));
+    assert!(!disp.exists());
+
+    let from_env = predict_without_weights(&work, Some(&fixture().join("weights.safetensors")), &disp);
+    assert!(from_env.status.success(), "{}", stderr(&from_env));
+    assert_disparity_close(&cstr_core::formats::pfm::read(&disp).unwrap().data, &reference(&fixture()).0);
+    std::fs::remove_file(&disp).unwrap();
+
+    // Trained weights dropped into ../shared/weights become the default.
+    let shared = root.join("shared/weights");
+    std::fs::create_dir_all(&shared).unwrap();
+    std::fs::copy(fixture().join("weights.safetensors"), shared.join("cstr.safetensors")).unwrap();
+    let from_shared = predict_without_weights(&work, None, &disp);
+    assert!(from_shared.status.success(), "{}", stderr(&from_shared));
+    assert!(disp.exists());
+}

@@ -243,7 +243,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
             .collect();
         let report = json!({
             "dataset": format!("{:?}", args.dataset).to_lowercase(),
-            "weights": args.model.weights.display().to_string(),
+            "weights": args.model.weights_path()?.display().to_string(),
             "images": images,
             "total": metrics_json(&total),
         });
