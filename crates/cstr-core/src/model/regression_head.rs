@@ -30,7 +30,7 @@ fn log_sum_exp(max: f32, values: impl Iterator<Item = f32>) -> f32 {
     if max == f32::NEG_INFINITY {
         return f32::NEG_INFINITY;
     }
-    let sum: f64 = values.map(|v| ((v - max) as f64).exp()).sum();
+    let sum: f64 = values.map(|v| (v - max).exp() as f64).sum();
     max + sum.ln() as f32
 }
 
@@ -61,7 +61,7 @@ pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
         for i in 0..n {
             for j in 0..n {
                 if col_max[j] > f32::NEG_INFINITY {
-                    col_sum[j] += ((s[i * n + j] + u[i] - col_max[j]) as f64).exp();
+                    col_sum[j] += (s[i * n + j] + u[i] - col_max[j]).exp() as f64;
                 }
             }
         }
