@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use cstr_core::formats::{kitti, middlebury, pfm, png, GroundTruth};
+use cstr_core::formats::{kitti, middlebury, pfm, png, sintel, GroundTruth};
 use cstr_core::metrics::{self, Metrics};
 
 const WIDTH: usize = 212;
@@ -117,6 +117,27 @@ fn sceneflow_layout_with_occlusion_png() {
     assert_eq!(want.n_valid, (0..truth.len()).filter(|&i| !occluded[i] && truth[i] > 0.0).count());
     let report = run_eval("sceneflow", &root, &root.join("report.json"));
     assert_report(&report, "0006", &want);
+}
+
+#[test]
+fn sintel_layout_with_scene_folders() {
+    let root = scratch("eval-sintel");
+    let training = root.join("training");
+    copy_pair(&training.join("clean_left/alley_1/frame_0001.png"), &training.join("clean_right/alley_1/frame_0001.png"));
+    let (reference, reference_occ) = reference(&fixture());
+    let truth = offset_truth(&reference);
+    std::fs::create_dir_all(training.join("disparities/alley_1")).unwrap();
+    std::fs::create_dir_all(training.join("occlusions/alley_1")).unwrap();
+    sintel::write_disparity(&training.join("disparities/alley_1/frame_0001.png"), WIDTH, HEIGHT, &truth).unwrap();
+    // the truth as the 24-bit PNG stores it
+    let stored = sintel::read_disparity(&training.join("disparities/alley_1/frame_0001.png")).unwrap().data;
+    let occluded: Vec<bool> = (0..truth.len()).map(|i| (i % WIDTH) % 5 == 0).collect();
+    let occ_png = png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
+    std::fs::write(training.join("occlusions/alley_1/frame_0001.png"), occ_png).unwrap();
+    let want = metrics::compute(&reference, &stored, None, Some(&reference_occ), Some(&occluded));
+    assert!(want.n_valid > 0);
+    let report = run_eval("sintel", &root, &root.join("report.json"));
+    assert_report(&report, "alley_1/frame_0001", &want);
 }
 
 #[test]

@@ -178,3 +178,33 @@ fn every_subcommand_has_help_with_an_example() {
         assert!(text.contains("Example") && text.contains(&format!("cstr-cli {command} ")), "{command}: {text}");
     }
 }
+
+/// `predict` on every golden set's PNGs with its weights reproduces the float64 outputs, on
+/// both backends (the committed set always; the others when `../shared/golden` is present).
+#[test]
+fn every_golden_set_reproduces_the_float64_outputs_on_both_backends() {
+    let mut sets = vec![fixture()];
+    if let Some(shared) = shared() {
+        let mut extra: Vec<_> = std::fs::read_dir(shared.join("golden"))
+            .map(|entries| entries.flatten().map(|e| e.path()).filter(|p| p.join("io.safetensors").is_file()).collect())
+            .unwrap_or_default();
+        extra.sort();
+        sets.extend(extra);
+    }
+    for dir in sets {
+        let (want_disp, want_occ) = reference(&dir);
+        for backend in ["flex", "ndarray"] {
+            let out_dir = scratch(&format!("golden-{backend}"));
+            let (disp, occ) = (out_dir.join("d.pfm"), out_dir.join("o.pfm"));
+            let weights = dir.join("weights.safetensors");
+            let (left, right) = (dir.join("left.png"), dir.join("right.png"));
+            let out = cli(&[
+                "predict", "--weights", path(&weights), "--backend", backend, path(&left), path(&right),
+                "--disparity", path(&disp), "--occlusion", path(&occ),
+            ]);
+            assert!(out.status.success(), "{} [{backend}]: {}", dir.display(), stderr(&out));
+            assert_disparity_close(&pfm::read(&disp).unwrap().data, &want_disp);
+            assert_occlusion_close(&pfm::read(&occ).unwrap().data, &want_occ);
+        }
+    }
+}

@@ -120,6 +120,11 @@ pub(crate) fn crop(plane: &[f32], w: usize, out_h: usize, out_w: usize) -> Vec<f
 
 /// Loads an image file as a normalised image.
 pub fn load_image(path: &std::path::Path) -> Result<NormalizedImage> {
+    Ok(NormalizedImage::from_rgb8(&open_rgb8(path)?))
+}
+
+/// Decodes an image file and converts it to 8-bit RGB (see [`NormalizedImage::from_image`]).
+pub fn open_rgb8(path: &std::path::Path) -> Result<RgbImage> {
     let img = image::ImageReader::open(path)
         .map_err(|e| Error::io(path, e))?
         .with_guessed_format()
@@ -129,7 +134,7 @@ pub fn load_image(path: &std::path::Path) -> Result<NormalizedImage> {
             path: path.to_path_buf(),
             reason: e.to_string(),
         })?;
-    Ok(NormalizedImage::from_image(&img))
+    Ok(img.into_rgb8())
 }
 
 #[cfg(test)]

@@ -1,9 +1,9 @@
-//! File formats: PFM reading and writing.
+//! File formats: images, PFM reading and writing.
 
 use std::path::PathBuf;
 
 use cstr_core::formats::pfm;
-use numpy::PyArray2;
+use numpy::{PyArray2, PyArray3, PyArrayMethods};
 use pyo3::prelude::*;
 
 use crate::arrays::{plane, to_numpy};
@@ -32,4 +32,18 @@ pub fn write_pfm(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyAny>) -> PyR
     let p = plane::<f32>(array, "array")?;
     py.detach(|| pfm::write(&path, p.width, p.height, &p.data))
         .map_err(to_py)
+}
+
+/// Decodes an image file (PNG or JPEG; gray, RGBA and 16-bit are converted to 8-bit RGB as
+/// the model sees them) as an ``(H, W, 3)`` uint8 array.
+///
+/// Example:
+///     >>> left = cstr_rs.read_image("left.png")
+///     >>> left.shape, left.dtype
+///     ((375, 1242, 3), dtype('uint8'))
+#[pyfunction]
+pub fn read_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let img = py.detach(|| cstr_core::input::open_rgb8(&path)).map_err(to_py)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    numpy::PyArray1::from_vec(py, img.into_raw()).reshape([h, w, 3])
 }

@@ -18,6 +18,7 @@ fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CstrError", m.py().get_type::<errors::CstrError>())?;
     m.add_class::<model::PyModel>()?;
     m.add_class::<model::PyPrediction>()?;
+    m.add_function(wrap_pyfunction!(formats::read_image, m)?)?;
     m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(ext::convert_checkpoint, m)?)?;

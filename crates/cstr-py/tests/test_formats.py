@@ -122,3 +122,31 @@ def test_convert_checkpoint_reports_the_official_checkpoint(tmp_path):
     assert report["layers"] == 1 and report["parameters"] > 1_000_000
     assert any("optimizer" in d for d in report["dropped"])
     assert cstr_rs.Model(out).num_layers == 1
+
+
+def test_read_image_decodes_the_fixture_as_rgb8():
+    img = cstr_rs.read_image(CORE_FIXTURES / "syn-136x212-L2" / "left.png")
+    assert img.shape == (136, 212, 3) and img.dtype == np.uint8
+    with pytest.raises(FileNotFoundError):
+        cstr_rs.read_image(CORE_FIXTURES / "missing.png")
+
+
+def test_readme_example_runs_on_the_fixture():
+    fixture = CORE_FIXTURES / "syn-136x212-L2"
+    model = cstr_rs.Model(fixture / "weights.safetensors")
+    left, right = cstr_rs.read_image(fixture / "left.png"), cstr_rs.read_image(fixture / "right.png")
+    pred = model.predict(left, right)
+    assert pred.disparity.shape == (136, 212) and pred["occlusion"].shape == (136, 212)
+
+
+def test_the_readme_python_example_runs(tmp_path, monkeypatch):
+    repo = pathlib.Path(__file__).resolve().parents[3]
+    text = (repo / "README.md").read_text()
+    block = text.split("```python\n", 1)[1].split("```", 1)[0]
+    block = block.replace('"crates/', f'"{repo}/crates/')
+    monkeypatch.chdir(tmp_path)  # the example writes disp.pfm
+    scope: dict = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    assert scope["pred"].disparity.shape == (136, 212)
+    assert scope["scores"]["n_valid"] > 0
+    assert len(scope["preds"]) == 2

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use cstr_core::formats::{kitti, middlebury, pfm, png, write_atomic, GroundTruth};
+use cstr_core::formats::{kitti, middlebury, pfm, png, sintel, write_atomic, GroundTruth};
 use cstr_core::metrics::{self, Metrics};
 use cstr_core::load_image;
 use serde_json::json;
@@ -20,10 +20,12 @@ Examples:
   cstr-cli eval --weights cstr.safetensors --dataset kitti2015 KITTI_2015/training
   cstr-cli eval --weights cstr.safetensors --dataset middlebury MIDDLEBURY_2014/trainingQ --json mb.json
   cstr-cli eval --weights cstr.safetensors --dataset sceneflow SCENE_FLOW --limit 10
+  cstr-cli eval --weights cstr.safetensors --dataset sintel MPI-Sintel-stereo/training
 
 Layouts: kitti2015 = image_2/, image_3/, disp_occ_0/ (and disp_noc_0/ for occlusion, if present);
 middlebury = scene folders with im0.png, im1.png, disp0GT.pfm, mask0nocc.png;
-sceneflow = RGB_cleanpass/left|right/*.png, disparity/left/*.pfm, occlusion/left/*.png.
+sceneflow = RGB_cleanpass/left|right/*.png, disparity/left/*.pfm, occlusion/left/*.png;
+sintel = clean_left|clean_right (or final_*)/SCENE/*.png, disparities/SCENE/*.png, occlusions/SCENE/*.png.
 EPE and IoU are averaged over images; 3-px and D1 rates pool all evaluated pixels.";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -31,6 +33,7 @@ pub enum Dataset {
     Kitti2015,
     Middlebury,
     Sceneflow,
+    Sintel,
 }
 
 #[derive(Args, Debug)]
@@ -127,6 +130,35 @@ fn sceneflow_samples(dir: &Path) -> Result<Vec<Sample>> {
         .collect())
 }
 
+fn subfolders(dir: &Path) -> Vec<PathBuf> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|entries| entries.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect())
+        .unwrap_or_default();
+    found.sort();
+    found
+}
+
+/// MPI Sintel stereo: one folder per scene in each of the image, disparity and occlusion trees.
+fn sintel_samples(dir: &Path) -> Result<Vec<Sample>> {
+    let root = if dir.join("disparities").is_dir() { dir.to_path_buf() } else { dir.join("training") };
+    let Some(pass) = ["clean", "final"].into_iter().find(|p| root.join(format!("{p}_left")).is_dir()) else {
+        bad_input!("{}: not a Sintel stereo folder (no clean_left/ or final_left/)", dir.display());
+    };
+    let mut found = Vec::new();
+    for scene_dir in subfolders(&root.join(format!("{pass}_left"))) {
+        let scene = scene_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let right = root.join(format!("{pass}_right")).join(&scene);
+        for mut pair in pairs::match_folders(&scene_dir, &right)? {
+            let Some(file) = pair.left.file_name().map(|f| f.to_owned()) else { continue };
+            let Some(disparity) = existing(root.join("disparities").join(&scene).join(&file)) else { continue };
+            let occlusion = existing(root.join("occlusions").join(&scene).join(&file));
+            pair.name = format!("{scene}/{}", pair.name);
+            found.push(Sample { pair, disparity, occlusion });
+        }
+    }
+    Ok(found)
+}
+
 fn samples(dataset: Dataset, dir: &Path) -> Result<Vec<Sample>> {
     if !dir.is_dir() {
         bad_input!("{}: not a folder", dir.display());
@@ -135,6 +167,7 @@ fn samples(dataset: Dataset, dir: &Path) -> Result<Vec<Sample>> {
         Dataset::Kitti2015 => kitti_samples(dir)?,
         Dataset::Middlebury => middlebury_samples(dir)?,
         Dataset::Sceneflow => sceneflow_samples(dir)?,
+        Dataset::Sintel => sintel_samples(dir)?,
     };
     if found.is_empty() {
         bad_input!("{}: no images with ground truth found for {dataset:?}", dir.display());
@@ -154,8 +187,11 @@ fn read_truth(dataset: Dataset, sample: &Sample, size: (usize, usize)) -> Result
     let mut gt = match dataset {
         Dataset::Kitti2015 => kitti::read_disparity(&sample.disparity)?,
         Dataset::Middlebury => middlebury::read_ground_truth(&sample.disparity)?,
-        Dataset::Sceneflow => {
-            let map = pfm::read(&sample.disparity)?;
+        Dataset::Sceneflow | Dataset::Sintel => {
+            let map = match dataset {
+                Dataset::Sintel => sintel::read_disparity(&sample.disparity)?,
+                _ => pfm::read(&sample.disparity)?,
+            };
             let valid = map.data.iter().map(|d| d.is_finite() && *d > 0.0).collect();
             GroundTruth { width: map.width, height: map.height, disparity: map.data, valid }
         }
@@ -179,7 +215,8 @@ fn read_truth(dataset: Dataset, sample: &Sample, size: (usize, usize)) -> Result
             }
             mask.iter().map(|c| *c == middlebury::MaskClass::Occluded).collect()
         }
-        Dataset::Sceneflow => {
+        // white = occluded in both
+        Dataset::Sceneflow | Dataset::Sintel => {
             let mask = png::open(occ_path, "occlusion PNG")?.to_luma8();
             check_size(occ_path, (mask.width() as usize, mask.height() as usize), size)?;
             mask.into_raw().into_iter().map(|v| v > 0).collect()

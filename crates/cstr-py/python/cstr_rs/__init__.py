@@ -9,14 +9,30 @@ Example:
     >>> cstr_rs.write_pfm("disp.pfm", pred.disparity)
 """
 
-from . import _native
-from ._native import CstrError, Model, Prediction, __version__, read_pfm, write_pfm
+from ._native import (
+    CstrError,
+    Model,
+    Prediction,
+    __version__,
+    convert_checkpoint,
+    metrics,
+    read_image,
+    read_kitti_disparity,
+    read_pfm,
+    write_kitti_disparity,
+    write_pfm,
+)
 
-__all__ = ["CstrError", "Model", "Prediction", "__version__", "read_pfm", "write_pfm"]
-
-# Present only when the wheel is built with the `formats-ext` feature.
-for _name in ("convert_checkpoint", "read_kitti_disparity", "write_kitti_disparity", "metrics"):
-    if hasattr(_native, _name):
-        globals()[_name] = getattr(_native, _name)
-        __all__.append(_name)
-del _name
+__all__ = [
+    "CstrError",
+    "Model",
+    "Prediction",
+    "__version__",
+    "convert_checkpoint",
+    "metrics",
+    "read_image",
+    "read_kitti_disparity",
+    "read_pfm",
+    "write_kitti_disparity",
+    "write_pfm",
+]

@@ -125,6 +125,13 @@ def convert_checkpoint(src: _Path, dst: _Path) -> Dict[str, Any]:
         >>> report["layers"], report["parameters"]
     """
 
+def read_image(path: _Path) -> npt.NDArray[np.uint8]:
+    """Decodes a PNG/JPEG as an ``(H, W, 3)`` uint8 array (gray, RGBA, 16-bit → 8-bit RGB).
+
+    Example:
+        >>> left = cstr_rs.read_image("left.png")
+    """
+
 def read_kitti_disparity(path: _Path) -> npt.NDArray[np.float32]:
     """Reads a KITTI 16-bit disparity PNG in pixels; ``0`` marks pixels without ground truth.
 
