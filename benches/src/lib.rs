@@ -2,7 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
-use cstr_core::{HostTensor, NormalizedImage, StateDict};
+pub use cstr_core::testing::noise;
+use cstr_core::{NormalizedImage, StateDict};
 
 /// The committed two-layer fixture's weights.
 pub fn fixture_weights() -> PathBuf {
@@ -50,22 +51,4 @@ pub fn synthetic_pair(h: usize, w: usize, shift: usize) -> (NormalizedImage, Nor
         NormalizedImage::from_normalized(data, w, h).expect("valid size")
     };
     (image(shift), image(0))
-}
-
-/// Deterministic pseudo-random values in [−1, 1).
-pub fn noise(n: usize, seed: u64) -> Vec<f32> {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-        })
-        .collect()
-}
-
-pub fn host(shape: Vec<usize>, seed: u64) -> HostTensor {
-    let n = shape.iter().product();
-    HostTensor::new(shape, noise(n, seed))
 }

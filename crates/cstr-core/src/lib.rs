@@ -19,6 +19,8 @@ pub mod input;
 pub mod metrics;
 pub mod model;
 pub mod predictor;
+#[doc(hidden)]
+pub mod testing;
 pub mod weights;
 
 pub use backend::{set_num_threads, Backend};

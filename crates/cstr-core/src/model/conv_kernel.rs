@@ -154,18 +154,7 @@ pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn noise(n: usize, seed: u64) -> Vec<f32> {
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        (0..n)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-            })
-            .collect()
-    }
+    use crate::testing::noise;
 
     #[test]
     fn tiled_conv_matches_naive_reference_on_random_shapes() {
