@@ -208,3 +208,19 @@ fn every_golden_set_reproduces_the_float64_outputs_on_both_backends() {
         }
     }
 }
+
+/// A pair over `--max-memory` is refused up front with the estimate; nothing is written.
+#[test]
+fn inputs_over_the_memory_limit_are_refused_with_the_estimate() {
+    let out_dir = scratch("max-memory");
+    let disp = out_dir.join("d.pfm");
+    let out = predict(&["--max-memory", "100M", "--disparity", path(&disp)]);
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    let msg = stderr(&out);
+    assert!(msg.contains("212x136") && msg.contains("MB") && msg.contains("memory limit of 100 MB"), "{msg}");
+    assert!(!disp.exists());
+    let ok = predict(&["--max-memory", "2G", "--disparity", path(&disp)]);
+    assert!(ok.status.success(), "{}", stderr(&ok));
+    let bad = predict(&["--max-memory", "lots", "--disparity", path(&disp)]);
+    assert_eq!(bad.status.code(), Some(2));
+}

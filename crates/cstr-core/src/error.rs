@@ -48,8 +48,13 @@ pub enum Error {
         format: &'static str,
         reason: String,
     },
-    #[error("input needs about {needed_mb} MB, over the memory limit of {limit_mb} MB")]
-    OverMemoryLimit { needed_mb: u64, limit_mb: u64 },
+    #[error("a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)")]
+    OverMemoryLimit {
+        width: usize,
+        height: usize,
+        needed_mb: u64,
+        limit_mb: u64,
+    },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

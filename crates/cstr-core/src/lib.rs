@@ -27,5 +27,5 @@ pub use backend::{set_num_threads, Backend};
 pub use convert::{convert_checkpoint, ConvertReport};
 pub use error::{Error, Result};
 pub use input::{load_image, NormalizedImage};
-pub use predictor::{Model, Prediction};
+pub use predictor::{estimate_peak_bytes, Model, Prediction};
 pub use weights::{HostTensor, StateDict};

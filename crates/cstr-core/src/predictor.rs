@@ -6,7 +6,7 @@ use image::DynamicImage;
 use rayon::prelude::*;
 
 use crate::backend::Backend;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::input::{check_pair, crop, padded_size, NormalizedImage};
 use crate::model::{Cstr, RawOutput, Trace};
 use crate::weights::StateDict;
@@ -31,6 +31,20 @@ pub struct Prediction {
 pub struct Model {
     net: Cstr,
     backend: Backend,
+    max_memory: Option<u64>,
+}
+
+/// Fixed part of the peak memory: weights, code, per-thread scratch.
+const BASE_BYTES: u64 = 96 << 20;
+/// Peak bytes per pixel of the (padded) input: the full-resolution context-adjustment planes
+/// dominate. Fitted to the peak RSS of `cstr-cli predict` measured at 188×621 (170 MB) and
+/// 375×1242 (398 MB) with 6 layers on flex; it slightly overestimates smaller inputs.
+const BYTES_PER_PIXEL: u64 = 660;
+
+/// Estimated peak memory of one forward pass on an `h × w` pair.
+pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
+    let (ph, pw) = padded_size(h, w);
+    BASE_BYTES + BYTES_PER_PIXEL * (ph as u64) * (pw as u64)
 }
 
 impl Model {
@@ -44,7 +58,32 @@ impl Model {
         Ok(Self {
             net: Cstr::from_state_dict(dict, &backend.device())?,
             backend,
+            max_memory: None,
         })
+    }
+
+    /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,
+    /// before any work starts. `None` removes the limit.
+    pub fn with_max_memory(mut self, bytes: Option<u64>) -> Self {
+        self.max_memory = bytes;
+        self
+    }
+
+    pub fn max_memory(&self) -> Option<u64> {
+        self.max_memory
+    }
+
+    fn check_memory(&self, h: usize, w: usize) -> Result<()> {
+        let needed = estimate_peak_bytes(h, w);
+        match self.max_memory {
+            Some(limit) if needed > limit => Err(Error::OverMemoryLimit {
+                width: w,
+                height: h,
+                needed_mb: needed.div_ceil(1 << 20),
+                limit_mb: limit >> 20,
+            }),
+            _ => Ok(()),
+        }
     }
 
     pub fn backend(&self) -> Backend {
@@ -77,6 +116,7 @@ impl Model {
     pub fn predict_batch(&self, pairs: &[(NormalizedImage, NormalizedImage)]) -> Result<Vec<Prediction>> {
         for (l, r) in pairs {
             check_pair(l, r)?;
+            self.check_memory(l.height, l.width)?;
         }
         // Pairs run one after another: each forward pass already uses every thread.
         pairs.iter().map(|(l, r)| self.run(l, r, None)).collect()
@@ -90,6 +130,7 @@ impl Model {
     fn run(&self, left: &NormalizedImage, right: &NormalizedImage, trace: Option<&mut Trace>) -> Result<Prediction> {
         check_pair(left, right)?;
         let (h, w) = (left.height, left.width);
+        self.check_memory(h, w)?;
         let (ph, pw) = padded_size(h, w);
         let (left_p, right_p) = (left.pad_to(ph, pw), right.pad_to(ph, pw));
         let out = self.net.forward(&left_p.data, &right_p.data, ph, pw, trace);

@@ -108,3 +108,47 @@ fn non_finite_float_input_is_refused() {
     data[7] = f32::NAN;
     assert!(matches!(NormalizedImage::from_unit_rgb(&data, 4, 4), Err(Error::InvalidInput(_))));
 }
+
+#[test]
+fn the_memory_limit_refuses_large_inputs_before_any_work() {
+    let limited = model().clone().with_max_memory(Some(200 << 20));
+    // 121×121 (padded) fits in 200 MB by the estimate; 1000×1000 does not.
+    assert!(cstr_core::estimate_peak_bytes(40, 30) < 200 << 20);
+    assert!(limited.predict(&textured(40, 30, 1), &textured(40, 30, 0)).is_ok());
+    let err = limited.predict(&textured(1000, 1000, 1), &textured(1000, 1000, 0)).unwrap_err();
+    match &err {
+        Error::OverMemoryLimit { width: 1000, height: 1000, needed_mb, limit_mb: 200 } => {
+            assert_eq!(*needed_mb, cstr_core::estimate_peak_bytes(1000, 1000).div_ceil(1 << 20));
+        }
+        other => panic!("unexpected {other}"),
+    }
+    assert!(err.to_string().contains("1000x1000"));
+}
+
+#[test]
+fn results_agree_across_thread_counts() {
+    // The global pool is sized by the process; a local pool of 1 thread runs the same model.
+    let (l, r) = pair();
+    let many = model().predict_normalized(&l, &r).unwrap();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let one = pool.install(|| model().predict_normalized(&l, &r).unwrap());
+    let scale = many.disparity.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let worst = many.disparity.iter().zip(&one.disparity).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst <= 1e-5 * scale, "disparity differs by {worst} between 1 and N threads");
+    let worst_occ = many.occlusion.iter().zip(&one.occlusion).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(worst_occ <= 1e-5, "occlusion differs by {worst_occ}");
+}
+
+#[test]
+fn jpeg_inputs_give_a_result() {
+    let dir = std::env::temp_dir().join(format!("cstr-jpeg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (lp, rp) = (dir.join("l.jpg"), dir.join("r.jpg"));
+    textured(130, 125, 2).save(&lp).unwrap();
+    textured(130, 125, 0).save(&rp).unwrap();
+    let (l, r) = (cstr_core::load_image(&lp).unwrap(), cstr_core::load_image(&rp).unwrap());
+    let out = model().predict_normalized(&l, &r).unwrap();
+    assert_eq!((out.width, out.height), (130, 125));
+    assert!(out.disparity.iter().all(|v| v.is_finite()));
+    std::fs::remove_dir_all(&dir).ok();
+}

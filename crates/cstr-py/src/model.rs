@@ -25,6 +25,8 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///     backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
 ///     threads: size of the process-wide compute thread pool; ``None`` keeps the default
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
+///         above this, before any work starts; ``None`` (default) sets no limit.
 ///
 /// Example:
 ///     >>> import numpy as np, cstr_rs
@@ -42,13 +44,13 @@ pub struct PyModel {
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (path, backend = "flex", threads = None))]
-    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>) -> PyResult<Self> {
+    #[pyo3(signature = (path, backend = "flex", threads = None, max_memory = None))]
+    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, max_memory: Option<u64>) -> PyResult<Self> {
         let backend: Backend = backend.parse().map_err(to_py)?;
         if let Some(threads) = threads {
             cstr_core::set_num_threads(threads).map_err(to_py)?;
         }
-        let inner = py.detach(|| Model::load(&path, backend)).map_err(to_py)?;
+        let inner = py.detach(|| Model::load(&path, backend)).map_err(to_py)?.with_max_memory(max_memory);
         Ok(Self { inner, path })
     }
 

@@ -143,3 +143,10 @@ def test_write_pfm_errors(tmp_path):
         cstr_rs.write_pfm(tmp_path / "a.pfm", np.zeros((2, 3)))
     with pytest.raises(FileNotFoundError):
         cstr_rs.write_pfm(tmp_path / "no" / "such" / "dir.pfm", np.zeros((2, 3), np.float32))
+
+
+def test_inputs_over_max_memory_are_value_errors_with_the_estimate():
+    model = cstr_rs.Model(WEIGHTS, max_memory=50 << 20)
+    img = np.zeros((200, 300, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"300x200 pair needs about \d+ MB, over the memory limit of 50 MB"):
+        model.predict(img, img)

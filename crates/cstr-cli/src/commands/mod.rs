@@ -25,6 +25,43 @@ pub struct ModelArgs {
     /// Worker threads (default: one per core)
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
+    /// Refuse inputs whose estimated peak memory is above SIZE (e.g. 4G, 512M, or `none`).
+    /// Default: 80% of the machine's memory
+    #[arg(long, value_name = "SIZE", value_parser = parse_size)]
+    pub max_memory: Option<MemoryLimit>,
+}
+
+/// A `--max-memory` value: bytes, or no limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryLimit(pub Option<u64>);
+
+/// `123`, `512K`, `512M`, `4G`, `1.5G` (powers of 1024) or `none`.
+pub fn parse_size(text: &str) -> Result<MemoryLimit, String> {
+    let t = text.trim();
+    if t.eq_ignore_ascii_case("none") {
+        return Ok(MemoryLimit(None));
+    }
+    let (number, unit) = t.split_at(t.find(|c: char| c.is_ascii_alphabetic()).unwrap_or(t.len()));
+    let scale: u64 = match unit.to_ascii_uppercase().trim_end_matches(['B', 'I']) {
+        "" => 1,
+        "K" => 1 << 10,
+        "M" => 1 << 20,
+        "G" => 1 << 30,
+        "T" => 1 << 40,
+        _ => return Err(format!("`{text}`: expected a size such as 512M, 4G or none")),
+    };
+    let value: f64 = number.trim().parse().map_err(|_| format!("`{text}`: expected a size such as 512M, 4G or none"))?;
+    if !value.is_finite() || value <= 0.0 {
+        return Err(format!("`{text}`: the size must be positive"));
+    }
+    Ok(MemoryLimit(Some((value * scale as f64) as u64)))
+}
+
+/// 80 % of `MemTotal` from /proc/meminfo, where the system tells it.
+fn default_memory_limit() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = info.lines().find_map(|l| l.strip_prefix("MemTotal:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb * 1024 / 10 * 8)
 }
 
 fn parse_backend(text: &str) -> Result<Backend, String> {
@@ -38,8 +75,10 @@ impl ModelArgs {
             cstr_core::set_num_threads(threads)?;
         }
         let weights = self.weights_path()?;
+        let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
         // Weights errors from the model name tensors, not the file: add it.
-        Model::load(&weights, self.backend).with_context(|| weights.display().to_string())
+        let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
+        Ok(model.with_max_memory(limit))
     }
 
     /// `--weights`, else `$CSTR_WEIGHTS`, else trained weights dropped into `shared/weights`.
@@ -71,4 +110,21 @@ fn first_safetensors(dir: &Path) -> Option<PathBuf> {
         .collect();
     found.sort();
     found.into_iter().next()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_parse_in_powers_of_1024() {
+        assert_eq!(parse_size("512M"), Ok(MemoryLimit(Some(512 << 20))));
+        assert_eq!(parse_size("4G"), Ok(MemoryLimit(Some(4 << 30))));
+        assert_eq!(parse_size("1.5GiB"), Ok(MemoryLimit(Some(3 << 29))));
+        assert_eq!(parse_size("2048"), Ok(MemoryLimit(Some(2048))));
+        assert_eq!(parse_size("none"), Ok(MemoryLimit(None)));
+        assert!(parse_size("lots").is_err());
+        assert!(parse_size("-1G").is_err());
+        assert!(parse_size("3X").is_err());
+    }
 }

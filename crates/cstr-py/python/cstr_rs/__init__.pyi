@@ -68,7 +68,13 @@ class Model:
         (375, 1242)
     """
 
-    def __init__(self, path: _Path, backend: Literal["flex", "ndarray"] = "flex", threads: Optional[int] = None) -> None: ...
+    def __init__(
+        self,
+        path: _Path,
+        backend: Literal["flex", "ndarray"] = "flex",
+        threads: Optional[int] = None,
+        max_memory: Optional[int] = None,
+    ) -> None: ...
     @property
     def num_layers(self) -> int:
         """Number of transformer attention layers in the weights."""
