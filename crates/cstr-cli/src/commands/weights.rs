@@ -39,7 +39,8 @@ pub struct InfoArgs {
 }
 
 pub fn convert(args: ConvertArgs) -> Result<()> {
-    let report = convert_checkpoint(&args.input, &args.output)?;
+    // Weights errors name tensors, not the file: add it (one_line drops it when already named).
+    let report = convert_checkpoint(&args.input, &args.output).with_context(|| args.input.display().to_string())?;
     println!("wrote {}", args.output.display());
     println!("attention layers: {}", report.num_layers);
     println!("parameters:       {}", report.num_parameters);
