@@ -224,3 +224,38 @@ fn inputs_over_the_memory_limit_are_refused_with_the_estimate() {
     let bad = predict(&["--max-memory", "lots", "--disparity", path(&disp)]);
     assert_eq!(bad.status.code(), Some(2));
 }
+
+/// An existing output is replaced only by a complete new file: a failed run leaves it as it
+/// was, a successful one replaces it whole, and no temporary file is left either way.
+#[test]
+fn existing_outputs_are_replaced_atomically() {
+    let out_dir = scratch("replace");
+    let disp = out_dir.join("disp.pfm");
+    std::fs::write(&disp, b"old contents").unwrap();
+    let dir = fixture();
+    let (weights, left) = (dir.join("weights.safetensors"), dir.join("left.png"));
+    let truncated = out_dir.join("truncated.png");
+    let bytes = std::fs::read(dir.join("right.png")).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let out = cli(&["predict", "--weights", path(&weights), path(&left), path(&truncated), "--disparity", path(&disp)]);
+    assert_bad_input(&out, "truncated.png");
+    assert_eq!(std::fs::read(&disp).unwrap(), b"old contents");
+
+    let out = predict(&["--disparity", path(&disp)]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_disparity_close(&pfm::read(&disp).unwrap().data, &reference(&fixture()).0);
+    assert_eq!(files_in(&out_dir), ["disp.pfm", "truncated.png"]);
+}
+
+/// An output whose folder cannot be written (here: its "folder" is a file) is an error naming
+/// the path, and nothing is written.
+#[test]
+fn unwritable_output_folders_are_errors_naming_the_path() {
+    let out_dir = scratch("unwritable");
+    let blocker = out_dir.join("not-a-folder");
+    std::fs::write(&blocker, b"x").unwrap();
+    let disp = blocker.join("disp.pfm");
+    let out = predict(&["--disparity", path(&disp)]);
+    assert_bad_input(&out, "not-a-folder");
+    assert_eq!(files_in(&out_dir), ["not-a-folder"]);
+}
