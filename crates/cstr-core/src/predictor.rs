@@ -3,7 +3,6 @@
 use std::path::Path;
 
 use image::DynamicImage;
-use rayon::prelude::*;
 
 use crate::backend::Backend;
 use crate::error::{Error, Result};
@@ -120,11 +119,6 @@ impl Model {
         }
         // Pairs run one after another: each forward pass already uses every thread.
         pairs.iter().map(|(l, r)| self.run(l, r, None)).collect()
-    }
-
-    /// Like [`Model::predict_batch`], but runs pairs concurrently (useful for many small images).
-    pub fn predict_batch_parallel(&self, pairs: &[(NormalizedImage, NormalizedImage)]) -> Result<Vec<Prediction>> {
-        pairs.par_iter().map(|(l, r)| self.run(l, r, None)).collect()
     }
 
     fn run(&self, left: &NormalizedImage, right: &NormalizedImage, trace: Option<&mut Trace>) -> Result<Prediction> {
