@@ -67,13 +67,17 @@ impl Affine {
 /// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
-    weight: Tensor<4>,
-    bias: Option<Tensor<1>>,
-    /// Host copies for the tiled kernel.
-    weight_host: Vec<f32>,
-    bias_host: Option<Vec<f32>>,
-    stride: usize,
-    padding: usize,
+    spec: ConvSpec,
+    weights: ConvWeights,
+}
+
+/// Where a convolution's weights live: stride-1 "same" convolutions run on the tiled host
+/// kernel (bounded memory at any size), the strided ones on burn's conv2d. Decided at load, so
+/// each convolution keeps one copy of its weights.
+#[derive(Debug, Clone)]
+enum ConvWeights {
+    Host { weight: Vec<f32>, bias: Option<Vec<f32>> },
+    Burn { weight: Tensor<4>, bias: Option<Tensor<1>> },
 }
 
 /// Shape of one convolution as the state dict stores it.
@@ -109,14 +113,16 @@ impl ConvSpec {
 
 impl Conv2d {
     fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Self {
-        Self {
-            weight: tensor(weight.clone(), spec.weight_shape(), device),
-            bias: bias.clone().map(|b| tensor(b, [spec.out_channels], device)),
-            weight_host: weight,
-            bias_host: bias,
-            stride: spec.stride,
-            padding: spec.padding,
-        }
+        let same = spec.stride == 1 && spec.kernel % 2 == 1 && spec.padding == spec.kernel / 2;
+        let weights = if same {
+            ConvWeights::Host { weight, bias }
+        } else {
+            ConvWeights::Burn {
+                weight: tensor(weight, spec.weight_shape(), device),
+                bias: bias.map(|b| tensor(b, [spec.out_channels], device)),
+            }
+        };
+        Self { spec, weights }
     }
 
     /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
@@ -166,18 +172,20 @@ impl Conv2d {
     }
 
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [cout, cin, kernel, _] = self.weight.dims();
-        if self.stride == 1 && self.padding == kernel / 2 && kernel % 2 == 1 {
-            // Stride-1 "same" convs go to the tiled host kernel (bounded memory at any size).
-            let [batch, _, h, w] = x.dims();
-            let shape = ConvShape { batch, cin, cout, h, w, kernel };
-            let device = x.device();
-            let bias = self.bias_host.as_deref();
-            let y = conv2d_same(&to_vec(x), &self.weight_host, bias, shape);
-            return tensor(y, [batch, cout, h, w], &device);
+        let s = self.spec;
+        match &self.weights {
+            ConvWeights::Host { weight, bias } => {
+                let [batch, _, h, w] = x.dims();
+                let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
+                let device = x.device();
+                let y = conv2d_same(&to_vec(x), weight, bias.as_deref(), shape);
+                tensor(y, [batch, s.out_channels, h, w], &device)
+            }
+            ConvWeights::Burn { weight, bias } => {
+                let options = ConvOptions::new([s.stride; 2], [s.padding; 2], [1, 1], 1);
+                conv2d(x, weight.clone(), bias.clone(), options)
+            }
         }
-        let options = ConvOptions::new([self.stride; 2], [self.padding; 2], [1, 1], 1);
-        conv2d(x, self.weight.clone(), self.bias.clone(), options)
     }
 
     pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
