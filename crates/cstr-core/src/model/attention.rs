@@ -1,4 +1,5 @@
-//! Multi-head attention with relative positions.
+//! Multi-head attention with relative positions, over the rows or columns of channels-last
+//! feature buffers.
 //!
 //! Follows `module/attention.py` (`MultiheadAttentionRelative`, weights of a PyTorch
 //! `nn.MultiheadAttention`). For query i and key j the logit is
@@ -6,14 +7,19 @@
 //! (with bias, `q_r` scaled like `q`) of the encoding row `(L−1−i)+j`.
 //!
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
-//! the `2L−1` distinct rows are projected once per call, and the logits, softmax and value
-//! product run in the fused host kernel of `attention_kernel.rs`, one sequence and head at a
-//! time: the same products, summed in a different order, and never all rows' `L×L` at once.
+//! the `2L−1` distinct rows are projected once per call. Sequences are processed in groups of
+//! about [`TOKENS_PER_TASK`] tokens, in parallel: each group gathers its tokens, projects
+//! q|k|v in one GEMM, runs the fused kernel of `attention_kernel.rs` per sequence and head,
+//! applies `out_proj` and scatters the result back. Memory per thread is bounded by the group
+//! size, whatever the image size.
 
-use burn::tensor::{Device, Tensor};
+use std::ops::Range;
 
-use super::attention_kernel::{self, Projections, Shape};
-use super::blocks::{tensor, to_vec, Linear};
+use rayon::prelude::*;
+
+use super::attention_kernel::{self, Projections, Scratch, Shape};
+use super::blocks::Linear;
+use super::matmul::{Accumulate, SharedMut};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -25,92 +31,251 @@ pub enum Mask {
     FutureKeys,
 }
 
+/// The direction in which a feature buffer is read as sequences.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    Rows,
+    Columns,
+}
+
+/// The sequences of a channels-last `[images, h, w, C]` buffer along one axis: one per image
+/// row (length w) or per image column (length h).
+#[derive(Debug, Clone, Copy)]
+pub struct Sequences {
+    pub images: usize,
+    pub h: usize,
+    pub w: usize,
+    pub axis: Axis,
+}
+
+impl Sequences {
+    pub fn count(&self) -> usize {
+        self.images * if self.axis == Axis::Rows { self.h } else { self.w }
+    }
+
+    pub fn len(&self) -> usize {
+        if self.axis == Axis::Rows { self.w } else { self.h }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.count() == 0 || self.len() == 0
+    }
+
+    fn tokens(&self) -> usize {
+        self.images * self.h * self.w
+    }
+
+    /// Index of the token (row of the `[images·h·w, C]` buffer) at position `t` of sequence `b`.
+    fn token(&self, b: usize, t: usize) -> usize {
+        match self.axis {
+            Axis::Rows => b * self.w + t,
+            Axis::Columns => (b / self.w) * self.h * self.w + t * self.w + b % self.w,
+        }
+    }
+}
+
+/// Tokens per task: bounds the per-thread buffers (gathered rows, q|k|v, head outputs).
+const TOKENS_PER_TASK: usize = 2048;
+
+/// Per-thread buffers of one attention call.
+#[derive(Debug, Default)]
+struct Buffers {
+    /// gathered query rows `[n, C]`, then the `out_proj` result
+    query: Vec<f32>,
+    /// gathered key/value rows `[n, C]` (cross-attention)
+    kv: Vec<f32>,
+    /// `[n, 3C]`: q (scaled) | k | v of each token
+    qkv: Vec<f32>,
+    /// `[n, C]`: attention outputs before `out_proj`
+    heads: Vec<f32>,
+    /// `[L, L]`: summed logits of one sequence
+    summed: Vec<f32>,
+    scratch: Scratch,
+}
+
 #[derive(Debug, Clone)]
 pub struct MultiheadAttentionRelative {
-    /// The three row blocks of `in_proj_weight` / `in_proj_bias`.
-    in_proj_q: Linear,
-    in_proj_k: Linear,
-    in_proj_v: Linear,
+    /// `in_proj_weight` / `in_proj_bias`: outputs 0..C are q (pre-multiplied by the
+    /// `head_dim^-½` scaling the official code applies after projecting), C..2C k, 2C..3C v.
+    in_proj: Linear,
     out_proj: Linear,
     num_heads: usize,
 }
 
 impl MultiheadAttentionRelative {
-    pub fn load(w: &mut WeightTaker, p: &str, dim: usize, num_heads: usize, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, p: &str, dim: usize, num_heads: usize) -> Result<Self> {
         let weight = w.take(&format!("{p}.in_proj_weight"), &[3 * dim, dim])?;
         let bias = w.take(&format!("{p}.in_proj_bias"), &[3 * dim])?;
         let out_w = w.take(&format!("{p}.out_proj.weight"), &[dim, dim])?;
         let out_b = w.take(&format!("{p}.out_proj.bias"), &[dim])?;
-        Ok(Self::from_parts(&weight, &bias, out_w, out_b, dim, num_heads, device))
+        Ok(Self::from_parts(weight, bias, out_w, out_b, dim, num_heads))
     }
 
     /// From the raw PyTorch tensors: `in_proj_weight` `[3C, C]`, `in_proj_bias` `[3C]`,
     /// `out_proj.weight` `[C, C]`, `out_proj.bias` `[C]`.
-    pub fn from_parts(
-        in_proj_weight: &[f32],
-        in_proj_bias: &[f32],
-        out_weight: Vec<f32>,
-        out_bias: Vec<f32>,
-        dim: usize,
-        num_heads: usize,
-        device: &Device,
-    ) -> Self {
-        let block = |i: usize| {
-            let rows = in_proj_weight[i * dim * dim..(i + 1) * dim * dim].to_vec();
-            Linear::from_parts(rows, in_proj_bias[i * dim..(i + 1) * dim].to_vec(), dim, dim, device)
-        };
+    pub fn from_parts(in_weight: Vec<f32>, in_bias: Vec<f32>, out_weight: Vec<f32>, out_bias: Vec<f32>, dim: usize, num_heads: usize) -> Self {
+        let mut in_proj = Linear::from_parts(in_weight, in_bias, 3 * dim, dim);
+        in_proj.scale_outputs(0..dim, ((dim / num_heads) as f64).powf(-0.5));
         Self {
-            in_proj_q: block(0),
-            in_proj_k: block(1),
-            in_proj_v: block(2),
-            out_proj: Linear::from_parts(out_weight, out_bias, dim, dim, device),
+            in_proj,
+            out_proj: Linear::from_parts(out_weight, out_bias, dim, dim),
             num_heads,
         }
     }
 
-    fn scaling(&self, dim: usize) -> f64 {
-        ((dim / self.num_heads) as f64).powf(-0.5)
+    fn dim(&self) -> usize {
+        self.out_proj.out_dim()
     }
 
-    /// Projects the first `2L−1` rows of `pos`: returns (q_r, k_r), `[2L−1, C]` each on the host.
-    fn project_positions(&self, pos: Tensor<2>, len: usize) -> (Vec<f32>, Vec<f32>) {
-        let [_, c] = pos.dims();
-        let pos = pos.narrow(0, 0, 2 * len - 1);
-        let q_r = self.in_proj_q.forward(pos.clone()) * self.scaling(c);
-        (to_vec(q_r), to_vec(self.in_proj_k.forward(pos)))
+    fn shape(&self, len: usize) -> Shape {
+        Shape { len, dim: self.dim(), heads: self.num_heads }
     }
 
-    /// Runs `f` on the projections of `query` (scaled) and `kv`.
-    fn with_projections<T>(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>, f: impl FnOnce(Shape, &Projections) -> T) -> T {
-        let [batch, len, dim] = query.dims();
-        let (q_r, k_r) = self.project_positions(pos, len);
-        let q = to_vec(self.in_proj_q.forward(query) * self.scaling(dim));
-        let k = to_vec(self.in_proj_k.forward(kv.clone()));
-        let v = to_vec(self.in_proj_v.forward(kv));
-        let shape = Shape { batch, len, dim, heads: self.num_heads };
-        f(shape, &Projections { q: &q, k: &k, v: &v, q_r: &q_r, k_r: &k_r })
+    /// The first `2L−1` rows of `pos` through the q and k blocks: `[2L−1, 2C]`, q_r then k_r.
+    fn project_positions(&self, pos: &[f32], len: usize) -> Vec<f32> {
+        let (c, rows) = (self.dim(), 2 * len - 1);
+        assert!(pos.len() >= rows * c, "{rows} encoding rows needed");
+        let mut out = vec![0f32; rows * 2 * c];
+        self.in_proj.forward_block(0..2 * c, pos, c, rows, &mut out, 2 * c, Accumulate::Overwrite);
+        out
     }
 
-    /// Attention output `[B, L, C]` for queries `query` over keys/values `kv` (both `[B, L, C]`),
-    /// with relative encodings `pos` (`[≥2L−1, C]`, row `(L−1−i)+j` for query i, key j).
-    pub fn forward(&self, query: Tensor<3>, kv: Tensor<3>, pos: Tensor<2>) -> Tensor<3> {
-        let dims = query.dims();
-        let device = query.device();
-        let heads = self.with_projections(query, kv, pos, |s, p| attention_kernel::attend(s, p));
-        self.out_proj.forward(tensor(heads, dims, &device))
+    /// Groups of consecutive sequences, about [`TOKENS_PER_TASK`] tokens each, and enough of
+    /// them to keep every thread busy.
+    fn groups(seqs: Sequences) -> Vec<Range<usize>> {
+        let count = seqs.count();
+        let balanced = count.div_ceil(4 * rayon::current_num_threads());
+        let per = (TOKENS_PER_TASK / seqs.len()).min(balanced).max(1);
+        (0..count).step_by(per).map(|b| b..(b + per).min(count)).collect()
+    }
+
+    /// Projects the tokens of sequences `group` into `bufs.qkv` (`[n, 3C]`): q from `query`, k
+    /// and v from `kv` (or from `query` for self-attention); v only when `values`.
+    fn project_group(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, group: &Range<usize>, values: bool, bufs: &mut Buffers) {
+        let (c, n) = (self.dim(), group.len() * seqs.len());
+        let kv_end = if values { 3 * c } else { 2 * c };
+        gather(seqs, query, c, group, &mut bufs.query);
+        bufs.qkv.resize(n * 3 * c, 0.0);
+        match kv {
+            None => self.in_proj.forward_block(0..kv_end, &bufs.query, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite),
+            Some(kv) => {
+                gather(seqs, kv, c, group, &mut bufs.kv);
+                self.in_proj.forward_block(0..c, &bufs.query, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite);
+                self.in_proj.forward_block(c..kv_end, &bufs.kv, c, n, &mut bufs.qkv[c..], 3 * c, Accumulate::Overwrite);
+            }
+        }
+    }
+
+    /// Attention over every sequence of `seqs`: queries from `query`, keys and values from the
+    /// same positions of `kv` (or of `query` when `None`), relative encodings `pos`
+    /// (`[≥2L−1, C]`). The result is written to or added into `out` at the query positions.
+    /// All buffers are `[images·h·w, C]`.
+    pub fn forward(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32], acc: Accumulate) {
+        let (c, len) = (self.dim(), seqs.len());
+        check_buffers(seqs, c, query, kv, out.len());
+        if seqs.is_empty() {
+            return;
+        }
+        let pos = self.project_positions(pos, len);
+        let shape = self.shape(len);
+        let out_ptr = SharedMut(out.as_mut_ptr());
+        Self::groups(seqs).par_iter().for_each_init(Buffers::default, |bufs, group| {
+            self.project_group(seqs, query, kv, group, true, bufs);
+            let n = group.len() * len;
+            bufs.heads.resize(n * c, 0.0);
+            for i in 0..group.len() {
+                let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
+                attention_kernel::attend(shape, &p, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
+            }
+            self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
+            // SAFETY: out holds images·h·w rows of C (checked); the tokens of distinct
+            // sequences are distinct, and each group owns its sequences.
+            unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+        });
     }
 
     /// The masked logits summed over heads, `[L, L]` per sequence, handed to `f(b, logits)` one
-    /// sequence at a time (never all `B·L·L` at once): what the last layer hands to the
-    /// regression head.
+    /// sequence at a time (never all sequences' at once): what the last layer hands to the
+    /// regression head. Returns the results in sequence order.
     pub fn map_raw_logits<R: Send>(
         &self,
-        query: Tensor<3>,
-        kv: Tensor<3>,
-        pos: Tensor<2>,
+        seqs: Sequences,
+        query: &[f32],
+        kv: Option<&[f32]>,
+        pos: &[f32],
         mask: Mask,
         f: impl Fn(usize, &[f32]) -> R + Sync,
     ) -> Vec<R> {
-        self.with_projections(query, kv, pos, |s, p| attention_kernel::map_summed_logits(s, p, mask, f))
+        let (c, len) = (self.dim(), seqs.len());
+        check_buffers(seqs, c, query, kv, query.len());
+        if seqs.is_empty() {
+            return Vec::new();
+        }
+        let pos = self.project_positions(pos, len);
+        let shape = self.shape(len);
+        let per_group: Vec<Vec<R>> = Self::groups(seqs)
+            .par_iter()
+            .map_init(Buffers::default, |bufs, group| {
+                self.project_group(seqs, query, kv, group, false, bufs);
+                bufs.summed.resize(len * len, 0.0);
+                let mut results = Vec::with_capacity(group.len());
+                for (i, b) in group.clone().enumerate() {
+                    let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
+                    attention_kernel::summed_logits(shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
+                    results.push(f(b, &bufs.summed));
+                }
+                results
+            })
+            .collect();
+        per_group.into_iter().flatten().collect()
+    }
+}
+
+fn check_buffers(seqs: Sequences, c: usize, query: &[f32], kv: Option<&[f32]>, out_len: usize) {
+    let n = seqs.tokens() * c;
+    assert!(query.len() == n && kv.is_none_or(|kv| kv.len() == n) && out_len == n, "attention buffers must hold {n} values");
+}
+
+/// The kernel's view of sequence `i` of a group: rows of `qkv` (`[n, 3C]`) and of the projected
+/// encodings (`[2L−1, 2C]`).
+fn sequence_projections<'a>(qkv: &'a [f32], i: usize, len: usize, c: usize, pos: &'a [f32]) -> Projections<'a> {
+    let base = i * len * 3 * c;
+    Projections {
+        q: &qkv[base..],
+        k: &qkv[base + c..],
+        v: &qkv[base + 2 * c..],
+        stride: 3 * c,
+        q_r: pos,
+        k_r: &pos[c..],
+        pos_stride: 2 * c,
+    }
+}
+
+/// Copies the tokens of sequences `group` of `src`, in sequence order, into `dst` (`[n, C]`).
+fn gather(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, dst: &mut Vec<f32>) {
+    dst.clear();
+    for b in group.clone() {
+        for t in 0..seqs.len() {
+            let token = seqs.token(b, t);
+            dst.extend_from_slice(&src[token * c..(token + 1) * c]);
+        }
+    }
+}
+
+/// Writes or adds the rows of `src` (`[n, C]`, sequence order) at the tokens of `group` in `dst`.
+///
+/// # Safety
+/// `dst` must hold every token of `seqs` (C values each), and no other thread may touch the
+/// tokens of `group` meanwhile.
+unsafe fn scatter(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, dst: SharedMut, acc: Accumulate) {
+    for (i, b) in group.clone().enumerate() {
+        for t in 0..seqs.len() {
+            let row = &src[(i * seqs.len() + t) * c..][..c];
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.0.add(seqs.token(b, t) * c), c) };
+            match acc {
+                Accumulate::Overwrite => out.copy_from_slice(row),
+                Accumulate::Add => out.iter_mut().zip(row).for_each(|(o, v)| *o += v),
+            }
+        }
     }
 }

@@ -9,7 +9,12 @@ use burn::tensor::module::conv2d;
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::conv_kernel::{conv2d_same, ConvShape};
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, ConvShape};
+use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -188,65 +193,123 @@ impl Conv2d {
         }
     }
 
+    /// The same convolution over channels-last images `[batch, h, w, cin]` on the host, giving
+    /// `[batch, h, w, cout]`. Only stride-1 "same" convolutions have host weights.
+    pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize) -> Vec<f32> {
+        let s = self.spec;
+        let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
+        let (weight, bias) = self.host_weights().expect("channels-last convolutions are stride-1 and same-padded");
+        conv2d_same_nhwc(x, weight, bias, shape)
+    }
+
+    /// The PyTorch-layout weight and bias of a host (stride-1, same-padded) convolution.
+    pub fn host_weights(&self) -> Option<(&[f32], Option<&[f32]>)> {
+        match &self.weights {
+            ConvWeights::Host { weight, bias } => Some((weight, bias.as_deref())),
+            ConvWeights::Burn { .. } => None,
+        }
+    }
+
     pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
         relu(self.forward(x))
     }
 }
 
-/// LayerNorm over the last axis (`weight`, `bias`).
+/// LayerNorm over the channels of host token rows (`weight`, `bias`), in f32 like PyTorch.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
-    weight: Tensor<1>,
-    bias: Tensor<1>,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
 }
 
 impl LayerNorm {
-    pub fn load(w: &mut WeightTaker, prefix: &str, dim: usize, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, prefix: &str, dim: usize) -> Result<Self> {
         Ok(Self {
-            weight: tensor(w.take(&format!("{prefix}.weight"), &[dim])?, [dim], device),
-            bias: tensor(w.take(&format!("{prefix}.bias"), &[dim])?, [dim], device),
+            weight: w.take(&format!("{prefix}.weight"), &[dim])?,
+            bias: w.take(&format!("{prefix}.bias"), &[dim])?,
         })
     }
 
-    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let (var, mean) = x.clone().var_mean_bias(D - 1);
-        let normed = (x - mean) / (var + NORM_EPS).sqrt();
-        let shape = broadcast_last::<D>(self.weight.dims()[0]);
-        normed * self.weight.clone().reshape(shape) + self.bias.clone().reshape(shape)
+    /// Normalises each row of `dim` channels of `x` into `out` (same length), rows in parallel.
+    pub fn forward_into(&self, x: &[f32], out: &mut [f32]) {
+        let dim = self.weight.len();
+        assert_eq!(x.len(), out.len(), "layer norm buffers");
+        const ROWS_PER_TASK: usize = 256;
+        out.par_chunks_mut(dim * ROWS_PER_TASK)
+            .zip(x.par_chunks(dim * ROWS_PER_TASK))
+            .for_each(|(out, x)| {
+                for (o, row) in out.chunks_mut(dim).zip(x.chunks(dim)) {
+                    self.normalize_row(row, o);
+                }
+            });
     }
-}
 
-/// `[1, …, 1, n]`: the shape that broadcasts a vector over the last axis of a rank-D tensor.
-fn broadcast_last<const D: usize>(n: usize) -> [usize; D] {
-    let mut shape = [1; D];
-    shape[D - 1] = n;
-    shape
-}
-
-/// `y = x·Wᵀ + b` on the last axis; `weight` in PyTorch layout `[out, in]`, kept transposed.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    weight_t: Tensor<2>,
-    bias: Tensor<1>,
-}
-
-impl Linear {
-    pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize, device: &Device) -> Self {
-        Self {
-            weight_t: tensor(weight, [out_dim, in_dim], device).transpose(),
-            bias: tensor(bias, [out_dim], device),
+    fn normalize_row(&self, row: &[f32], out: &mut [f32]) {
+        let n = row.len() as f32;
+        let mean = row.iter().sum::<f32>() / n;
+        let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let inv = 1.0 / (var + NORM_EPS as f32).sqrt();
+        for (((o, &v), &g), &b) in out.iter_mut().zip(row).zip(&self.weight).zip(&self.bias) {
+            *o = (v - mean) * inv * g + b;
         }
     }
 
-    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let dims = x.dims();
-        let in_dim = dims[D - 1];
-        let rows = x.shape().num_elements() / in_dim;
-        let [_, out_dim] = self.weight_t.dims();
-        let y = x.reshape([rows, in_dim]).matmul(self.weight_t.clone()) + self.bias.clone().unsqueeze::<2>();
-        let mut out_shape = dims;
-        out_shape[D - 1] = out_dim;
-        y.reshape(out_shape)
+    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let mut out = vec![0f32; x.len()];
+        self.forward_into(x, &mut out);
+        out
+    }
+}
+
+/// `y = x·Wᵀ + b` on host token rows; `weight` kept in PyTorch layout `[out, in]` and read
+/// transposed through strides. Any block of consecutive outputs can be computed on its own
+/// (the q, k, v blocks of an attention in-projection).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    in_dim: usize,
+}
+
+impl Linear {
+    pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
+        assert_eq!(bias.len(), out_dim, "linear bias size");
+        Self { weight, bias, in_dim }
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
+    /// the official code applies after the projection).
+    pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {
+        let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
+        self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
+        self.bias[outputs].iter_mut().for_each(scale);
+    }
+
+    /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` into
+    /// `y` (row stride `y_stride`, `outputs.len()` columns used). Single-threaded.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_block(&self, outputs: Range<usize>, x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate) {
+        let (k, n) = (self.in_dim, outputs.len());
+        if rows == 0 {
+            return;
+        }
+        assert!(outputs.end <= self.out_dim() && x_stride >= k && y_stride >= n);
+        assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear buffers");
+        let bias = &self.bias[outputs.clone()];
+        for row in y.chunks_mut(y_stride).take(rows) {
+            match acc {
+                Accumulate::Overwrite => row[..n].copy_from_slice(bias),
+                Accumulate::Add => row[..n].iter_mut().zip(bias).for_each(|(o, b)| *o += b),
+            }
+        }
+        let w = Operand::transposed(&self.weight[outputs.start * k..], k);
+        // SAFETY: x and y bounds are asserted above; w reads rows outputs of the [out, in] weight.
+        unsafe { matmul(rows, n, k, y.as_mut_ptr(), y_stride, Operand::rows(x, x_stride), w, Accumulate::Add) };
     }
 }
 

@@ -11,6 +11,8 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::matmul::{matmul, Accumulate, Operand, SharedMut};
+
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
 const TILE_COLUMNS: usize = 1024;
 
@@ -121,6 +123,67 @@ pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape
     out
 }
 
+/// Output pixels per tile of the channels-last convolution (whole padded rows).
+const NHWC_TILE_PIXELS: usize = 1024;
+
+/// Channels-last twin of [`conv2d_same`]: `x` `[N, h, w, cin]` → `[N, h, w, cout]`, weight in
+/// PyTorch layout `[cout, cin, k, k]`.
+///
+/// Each tile of output rows copies its input rows, with a `k/2`-row halo, into a zero-bordered
+/// buffer `w + 2·(k/2)` pixels wide. In that buffer, tap (ky, kx) of every output pixel lies
+/// `ky·width + kx` pixels further on, so each tap is a single GEMM over the whole tile
+/// (`[pixels, cin] · [cin, cout]`); the outputs that land on the border columns are discarded.
+pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    let (k, pad, cin, cout) = (s.kernel, s.kernel / 2, s.cin, s.cout);
+    assert_eq!(x.len(), s.batch * s.h * s.w * cin, "conv input size");
+    assert_eq!(weight.len(), cout * cin * k * k, "conv weight size");
+    let padded_w = s.w + 2 * pad;
+    // [k·k taps][cin][cout]: one right-hand matrix per tap
+    let mut taps = vec![0f32; k * k * cin * cout];
+    for (i, &v) in weight.iter().enumerate() {
+        let (co, ci, tap) = (i / (cin * k * k), (i / (k * k)) % cin, i % (k * k));
+        taps[(tap * cin + ci) * cout + co] = v;
+    }
+    let rows_per_tile = (NHWC_TILE_PIXELS / padded_w).clamp(1, s.h);
+    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let mut out = vec![0f32; s.batch * s.h * s.w * cout];
+    let out_ptr = SharedMut(out.as_mut_ptr());
+    // The extra 2·pad pixels let the last tap of the last junk column stay inside the buffer.
+    let padded_len = ((rows_per_tile + 2 * pad) * padded_w + 2 * pad) * cin;
+    tiles.par_iter().for_each_init(
+        || (vec![0f32; padded_len], vec![0f32; rows_per_tile * padded_w * cout]),
+        |(padded, tile_out), &(n, y0)| {
+            let out_ptr = out_ptr;
+            let rows = rows_per_tile.min(s.h - y0);
+            padded.fill(0.0);
+            for r in 0..rows + 2 * pad {
+                let Some(sy) = (y0 + r).checked_sub(pad).filter(|&sy| sy < s.h) else { continue };
+                let src = &x[((n * s.h + sy) * s.w) * cin..][..s.w * cin];
+                padded[(r * padded_w + pad) * cin..][..s.w * cin].copy_from_slice(src);
+            }
+            let pixels = rows * padded_w;
+            for tap in 0..k * k {
+                let (ky, kx) = (tap / k, tap % k);
+                let lhs = Operand::rows(&padded[(ky * padded_w + kx) * cin..], cin);
+                let rhs = Operand::rows(&taps[tap * cin * cout..], cout);
+                let acc = if tap == 0 { Accumulate::Overwrite } else { Accumulate::Add };
+                // SAFETY: lhs reads pixels up to (2pad·padded_w + 2pad) + pixels − 1, inside
+                // `padded` by its length; rhs is one [cin, cout] tap; tile_out holds pixels·cout.
+                unsafe { matmul(pixels, cout, cin, tile_out.as_mut_ptr(), cout, lhs, rhs, acc) };
+            }
+            for r in 0..rows {
+                // SAFETY: row y0+r of image n belongs to this tile only.
+                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add((n * s.h + y0 + r) * s.w * cout), s.w * cout) };
+                dst.copy_from_slice(&tile_out[r * padded_w * cout..][..s.w * cout]);
+                if let Some(b) = bias {
+                    dst.chunks_mut(cout).for_each(|px| px.iter_mut().zip(b).for_each(|(o, b)| *o += b));
+                }
+            }
+        },
+    );
+    out
+}
+
 /// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.
 pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     let (h, w, k) = (s.h as isize, s.w as isize, s.kernel as isize);
@@ -155,6 +218,29 @@ pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) 
 mod tests {
     use super::*;
     use crate::testing::noise;
+
+    /// `[N, C, h, w]` ↔ `[N, h, w, C]`.
+    fn to_channels_last(x: &[f32], n: usize, c: usize, hw: usize) -> Vec<f32> {
+        (0..n * hw * c).map(|i| x[((i / (hw * c)) * c + i % c) * hw + (i / c) % hw]).collect()
+    }
+
+    #[test]
+    fn channels_last_conv_matches_naive_reference_on_random_shapes() {
+        // Includes rows wider than a tile, single rows and columns, both kernels, batch > 1.
+        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (2, 16, 8, 40, 50, 3)];
+        for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
+            let s = ConvShape { batch, cin, cout, h, w, kernel };
+            let x = noise(batch * cin * h * w, seed as u64);
+            let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
+            let bias = noise(cout, 200 + seed as u64);
+            for b in [None, Some(bias.as_slice())] {
+                let got = conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s);
+                let want = to_channels_last(&reference(&x, &weight, b, s), batch, cout, h * w);
+                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+                assert!(worst < 1e-5, "{s:?} bias={}: max |Δ| {worst}", b.is_some());
+            }
+        }
+    }
 
     #[test]
     fn tiled_conv_matches_naive_reference_on_random_shapes() {

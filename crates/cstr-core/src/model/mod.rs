@@ -12,6 +12,7 @@ pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
 pub mod conv_kernel;
+pub mod matmul;
 pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;
@@ -25,7 +26,7 @@ use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{context_encoding_width, relative_sine_encoding};
 use self::regression_head::{assemble, convex_upsample, regress_logits_row, RegressionHead, SCALE};
 use self::tokenizer::Tokenizer;
-use self::transformer::{Encodings, Transformer};
+use self::transformer::{Encodings, PairFeatures, Transformer};
 use crate::error::Result;
 use crate::weights::{StateDict, WeightTaker};
 
@@ -95,6 +96,12 @@ pub struct Cstr {
     device: Device,
 }
 
+/// `[2, C, h, w]` tokens as host features `[2, h, w, C]`.
+fn channels_last(tokens: Tensor<4>) -> PairFeatures {
+    let [_, c, h, w] = tokens.dims();
+    PairFeatures::new(to_vec(tokens.permute([0, 2, 3, 1])), h, w, c)
+}
+
 impl Cstr {
     /// Builds the model from an official state dict; strict about names and shapes.
     pub fn from_state_dict(dict: &StateDict, device: &Device) -> Result<Self> {
@@ -126,18 +133,16 @@ impl Cstr {
 
     fn encodings(&self, h4: usize, w4: usize) -> (Encodings, [Vec<f32>; 3]) {
         let c = self.config.channel_dim;
-        let wc = context_encoding_width(w4);
         let x = relative_sine_encoding(w4, c);
         let y = relative_sine_encoding(h4, c);
-        let xc = relative_sine_encoding(wc, c);
-        let d = &self.device;
-        let t = |v: &Vec<f32>, n: usize| tensor(v.clone(), [2 * n - 1, c], d);
+        let xc = relative_sine_encoding(context_encoding_width(w4), c);
+        let flipped = |table: &[f32]| table.chunks(c).rev().flatten().copied().collect::<Vec<f32>>();
         let enc = Encodings {
-            x: t(&x, w4),
-            x_flipped: t(&x, w4).flip([0]),
-            y: t(&y, h4),
-            x_context: t(&xc, wc),
-            x_context_flipped: t(&xc, wc).flip([0]),
+            x_flipped: flipped(&x),
+            x: x.clone(),
+            y: y.clone(),
+            x_context_flipped: flipped(&xc),
+            x_context: xc.clone(),
         };
         (enc, [x, y, xc])
     }
@@ -169,7 +174,7 @@ impl Cstr {
         let (phi, keep) = (self.regression_head.phi, trace.is_some());
         let rows = self
             .transformer
-            .forward(tokens.main, tokens.context, &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
+            .forward(channels_last(tokens.main), channels_last(tokens.context), &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
         let low = assemble(rows, w4);
         let mask = to_vec(self.regression_head.upsample_mask(left_tokens));
         let up = convex_upsample(&mask, &low.disparity, h4, w4);

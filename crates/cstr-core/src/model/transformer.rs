@@ -1,8 +1,8 @@
 //! The dual-path transformer: axial self-attention layers, cross-attention layers and the
 //! path-fusion convolutions.
 //!
-//! Follows `module/transformer.py` of the official CSTR code. Features are held channels-last,
-//! `[2, h, w, C]` with the left image at index 0 and the right at 1. Per layer:
+//! Follows `module/transformer.py` of the official CSTR code. Features are host buffers,
+//! channels-last `[2, h, w, C]` with the left image first ([`PairFeatures`]). Per layer:
 //! - self: one LayerNorm, column attention (sequence = height, all columns of both images
 //!   batched), then row attention on its output, then one residual add — for the main path
 //!   (`norm1`, `self_attn2`, `self_attn1`) and the context path (`norm2`, `self_attn4`,
@@ -18,34 +18,60 @@
 //!   regression head uses (the official code also computes a fusion, a context cross-attention
 //!   and an attention output there, and drops them).
 
-use burn::tensor::{Device, Tensor};
-
-use super::attention::{Mask, MultiheadAttentionRelative};
-use super::blocks::{linear_interpolation_matrix, tensor, Conv2d, ConvSpec, LayerNorm};
+use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
+use super::blocks::{linear_taps, Conv2d, ConvSpec, LayerNorm};
+use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
+use rayon::prelude::*;
 
 /// The position encodings of one forward pass, `[rows, C]` each; `*_flipped` reversed along rows
 /// for the right-image update.
 #[derive(Debug, Clone)]
 pub struct Encodings {
-    pub x: Tensor<2>,
-    pub x_flipped: Tensor<2>,
-    pub y: Tensor<2>,
-    pub x_context: Tensor<2>,
-    pub x_context_flipped: Tensor<2>,
+    pub x: Vec<f32>,
+    pub x_flipped: Vec<f32>,
+    pub y: Vec<f32>,
+    pub x_context: Vec<f32>,
+    pub x_context_flipped: Vec<f32>,
 }
 
-/// Left (`[h, w, C]`) and right halves of a `[2, h, w, C]` feature tensor.
-fn split_pair(feat: Tensor<4>) -> (Tensor<3>, Tensor<3>) {
-    let [_, h, w, c] = feat.dims();
-    let left = feat.clone().narrow(0, 0, 1).reshape([h, w, c]);
-    let right = feat.narrow(0, 1, 1).reshape([h, w, c]);
-    (left, right)
+/// Channels-last features of a stereo pair: `data` is `[2, h, w, c]`, left image first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairFeatures {
+    pub data: Vec<f32>,
+    pub h: usize,
+    pub w: usize,
+    pub c: usize,
 }
 
-fn join_pair(left: Tensor<3>, right: Tensor<3>) -> Tensor<4> {
-    Tensor::stack(vec![left, right], 0)
+impl PairFeatures {
+    pub fn new(data: Vec<f32>, h: usize, w: usize, c: usize) -> Self {
+        assert_eq!(data.len(), 2 * h * w * c, "pair features size");
+        Self { data, h, w, c }
+    }
+
+    fn image_len(&self) -> usize {
+        self.h * self.w * self.c
+    }
+
+    /// The sequences of one image (`images = 1`) or of both, along `axis`.
+    fn sequences(&self, images: usize, axis: Axis) -> Sequences {
+        Sequences { images, h: self.h, w: self.w, axis }
+    }
+}
+
+/// Reusable full-size scratch buffers of the transformer (one feature map each).
+#[derive(Debug, Default)]
+struct Workspace {
+    normed: Vec<f32>,
+    tmp: Vec<f32>,
+}
+
+/// Resizes `buf` to `len` values, keeping its allocation.
+fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    buf.resize(len, 0.0);
+    &mut buf[..len]
 }
 
 #[derive(Debug, Clone)]
@@ -58,51 +84,45 @@ pub struct TransformerSelfAttnLayer {
     norm2: LayerNorm,
 }
 
-/// Column attention, then row attention on its output. `x`: `[n, h, w, C]`.
+/// `feat += row(column(norm(feat)))`: column attention (sequence = height, all columns of both
+/// images), then row attention on its output, then the residual add.
 fn axial_attention(
-    x: Tensor<4>,
+    feat: &mut PairFeatures,
+    norm: &LayerNorm,
     column: &MultiheadAttentionRelative,
     row: &MultiheadAttentionRelative,
-    pos_x: Tensor<2>,
-    pos_y: Tensor<2>,
-) -> Tensor<4> {
-    let [n, h, w, c] = x.dims();
-    // [n, h, w, C] → [n·w, h, C]: one sequence per column
-    let cols = x.swap_dims(1, 2).reshape([n * w, h, c]);
-    let cols = column.forward(cols.clone(), cols, pos_y);
-    // back to [n, h, w, C], then [n·h, w, C]: one sequence per row
-    let rows = cols.reshape([n, w, h, c]).swap_dims(1, 2).reshape([n * h, w, c]);
-    row.forward(rows.clone(), rows, pos_x).reshape([n, h, w, c])
+    pos_x: &[f32],
+    pos_y: &[f32],
+    ws: &mut Workspace,
+) {
+    let n = feat.data.len();
+    let normed = sized(&mut ws.normed, n);
+    norm.forward_into(&feat.data, normed);
+    let tmp = sized(&mut ws.tmp, n);
+    column.forward(feat.sequences(2, Axis::Columns), normed, None, pos_y, tmp, Accumulate::Overwrite);
+    row.forward(feat.sequences(2, Axis::Rows), tmp, None, pos_x, &mut feat.data, Accumulate::Add);
 }
 
 impl TransformerSelfAttnLayer {
-    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize, device: &Device) -> Result<Self> {
-        let mut attn = |i: usize| MultiheadAttentionRelative::load(w, &format!("{p}.self_attn{i}"), dim, heads, device);
+    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize) -> Result<Self> {
+        let mut attn = |i: usize| MultiheadAttentionRelative::load(w, &format!("{p}.self_attn{i}"), dim, heads);
         let (self_attn1, self_attn2, self_attn3, self_attn4) = (attn(1)?, attn(2)?, attn(3)?, attn(4)?);
         Ok(Self {
             self_attn1,
             self_attn2,
             self_attn3,
             self_attn4,
-            norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim, device)?,
-            norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim, device)?,
+            norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim)?,
+            norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim)?,
         })
     }
 
-    fn forward_main(&self, feat: Tensor<4>, enc: &Encodings) -> Tensor<4> {
-        let update = axial_attention(self.norm1.forward(feat.clone()), &self.self_attn2, &self.self_attn1, enc.x.clone(), enc.y.clone());
-        feat + update
+    fn forward_main(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+        axial_attention(feat, &self.norm1, &self.self_attn2, &self.self_attn1, &enc.x, &enc.y, ws);
     }
 
-    fn forward_context(&self, ctx: Tensor<4>, enc: &Encodings) -> Tensor<4> {
-        let update = axial_attention(
-            self.norm2.forward(ctx.clone()),
-            &self.self_attn4,
-            &self.self_attn3,
-            enc.x_context.clone(),
-            enc.y.clone(),
-        );
-        ctx + update
+    fn forward_context(&self, ctx: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+        axial_attention(ctx, &self.norm2, &self.self_attn4, &self.self_attn3, &enc.x_context, &enc.y, ws);
     }
 }
 
@@ -116,13 +136,18 @@ pub struct TransformerCrossAttnLayer {
     merge: [Conv2d; 2],
 }
 
+/// `target += attn(query, kv)` along the rows `rows` of one image.
+fn cross_update(attn: &MultiheadAttentionRelative, rows: Sequences, query: &[f32], kv: &[f32], pos: &[f32], target: &mut [f32]) {
+    attn.forward(rows, query, Some(kv), pos, target, Accumulate::Add);
+}
+
 impl TransformerCrossAttnLayer {
-    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize, device: &Device) -> Result<Self> {
+    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize, device: &burn::tensor::Device) -> Result<Self> {
         Ok(Self {
-            cross_attn: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn"), dim, heads, device)?,
-            cross_attn1: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn1"), dim, heads, device)?,
-            norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim, device)?,
-            norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim, device)?,
+            cross_attn: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn"), dim, heads)?,
+            cross_attn1: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn1"), dim, heads)?,
+            norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim)?,
+            norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim)?,
             merge: [
                 Conv2d::load(w, &format!("{p}.merge.0"), ConvSpec::new(2 * dim, dim, 1), true, device)?,
                 Conv2d::load(w, &format!("{p}.merge.1"), ConvSpec::new(dim, dim, 3), true, device)?,
@@ -130,50 +155,81 @@ impl TransformerCrossAttnLayer {
         })
     }
 
-    /// The right update of the main path: returns (normalised left, updated right).
-    fn update_right(&self, feat: Tensor<4>, enc: &Encodings) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
-        let (left, right) = split_pair(feat);
-        let left_n = self.norm1.forward(left.clone());
-        let right_n = self.norm1.forward(right.clone());
-        let right = right + self.cross_attn.forward(right_n, left_n.clone(), enc.x_flipped.clone());
-        (left, left_n, right)
+    /// The main path up to the left update: right ← right + attn(norm(right), norm(left)); then
+    /// `ws.normed` holds [norm(left), norm(new right)].
+    fn update_right(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+        let half = feat.image_len();
+        let normed = sized(&mut ws.normed, 2 * half);
+        self.norm1.forward_into(&feat.data, normed);
+        let (left_n, right_n) = normed.split_at_mut(half);
+        let rows = feat.sequences(1, Axis::Rows);
+        let right = &mut feat.data[half..];
+        cross_update(&self.cross_attn, rows, right_n, left_n, &enc.x_flipped, right);
+        self.norm1.forward_into(right, right_n);
     }
 
-    fn forward(&self, feat: Tensor<4>, ctx: Tensor<4>, enc: &Encodings) -> Tensor<4> {
-        let (left, left_n, right) = self.update_right(feat, enc);
-        let left = left + self.cross_attn.forward(left_n, self.norm1.forward(right.clone()), enc.x.clone());
+    /// The full layer on the main features; `ctx` (the context path after its self-attention)
+    /// is only read: its cross-attended copy feeds the fusion, the path itself carries on.
+    fn forward(&self, feat: &mut PairFeatures, ctx: &PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+        let half = feat.image_len();
+        self.update_right(feat, enc, ws);
+        let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
+        let rows = feat.sequences(1, Axis::Rows);
+        cross_update(&self.cross_attn, rows, left_n, right_n, &enc.x, &mut feat.data[..half]);
 
-        let (ctx_left, ctx_right) = split_pair(ctx);
-        let ctx_left_n = self.norm2.forward(ctx_left.clone());
-        let ctx_right_n = self.norm2.forward(ctx_right.clone());
-        let ctx_right = ctx_right + self.cross_attn1.forward(ctx_right_n.clone(), ctx_left_n.clone(), enc.x_context_flipped.clone());
+        let ctx_half = ctx.image_len();
+        let ctx_n = sized(&mut ws.normed, 2 * ctx_half);
+        self.norm2.forward_into(&ctx.data, ctx_n);
+        let (ctx_left_n, ctx_right_n) = ctx_n.split_at(ctx_half);
+        let updated = sized(&mut ws.tmp, 2 * ctx_half);
+        updated.copy_from_slice(&ctx.data);
+        let (ctx_left, ctx_right) = updated.split_at_mut(ctx_half);
+        let ctx_rows = ctx.sequences(1, Axis::Rows);
+        cross_update(&self.cross_attn1, ctx_rows, ctx_right_n, ctx_left_n, &enc.x_context_flipped, ctx_right);
         // Quirk: the context left update attends to the right features before their update.
-        let ctx_left = ctx_left + self.cross_attn1.forward(ctx_left_n, ctx_right_n, enc.x_context.clone());
+        cross_update(&self.cross_attn1, ctx_rows, ctx_left_n, ctx_right_n, &enc.x_context, ctx_left);
 
-        self.fuse(join_pair(left, right), join_pair(ctx_left, ctx_right))
+        let merged = self.merge_inputs(feat, &ws.tmp[..2 * ctx_half], ctx.w);
+        feat.data = self.merge[1].forward_channels_last(&merged, 1, 2 * feat.h, feat.w);
+    }
+
+    /// `merge.0` on `[context resized to w, main]` per pixel of the `2h × w` plane. As the
+    /// resize is linear with weights summing to one, the context block of the 1×1 conv is
+    /// applied at the context width first and resized after (half the work).
+    fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize) -> Vec<f32> {
+        let (w, c) = (main.w, main.c);
+        let (weight, bias) = self.merge[0].host_weights().expect("a 1x1 conv has host weights");
+        let bias = bias.expect("merge.0 has a bias");
+        let taps = linear_taps(ctx_w, w);
+        let mut out = vec![0f32; main.data.len()];
+        out.par_chunks_mut(w * c)
+            .zip(main.data.par_chunks(w * c))
+            .zip(ctx.par_chunks(ctx_w * c))
+            .for_each_init(Vec::new, |projected: &mut Vec<f32>, ((out_row, main_row), ctx_row)| {
+                projected.resize(ctx_w * c, 0.0);
+                // SAFETY: ctx_row is [ctx_w, C]; weight is [C, 2C] read transposed (inputs 0..C
+                // are the context channels); projected is [ctx_w, C].
+                unsafe { matmul(ctx_w, c, c, projected.as_mut_ptr(), c, Operand::rows(ctx_row, c), Operand::transposed(weight, 2 * c), Accumulate::Overwrite) };
+                for (px, &(i0, i1, lambda)) in out_row.chunks_mut(c).zip(&taps) {
+                    let (a, b) = (&projected[i0 * c..][..c], &projected[i1 * c..][..c]);
+                    let lambda = lambda as f32;
+                    for (((o, &a), &b), &bias) in px.iter_mut().zip(a).zip(b).zip(bias) {
+                        *o = (1.0 - lambda) * a + lambda * b + bias;
+                    }
+                }
+                // SAFETY: main_row is [w, C]; inputs C..2C of the weight are the main channels.
+                unsafe { matmul(w, c, c, out_row.as_mut_ptr(), c, Operand::rows(main_row, c), Operand::transposed(&weight[c..], 2 * c), Accumulate::Add) };
+            });
+        out
     }
 
     /// The masked left-update logits of the last layer, summed over heads, `[w, w]` per image
     /// row, handed to `per_row(row, logits)`.
-    fn forward_last<R: Send>(&self, feat: Tensor<4>, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
-        let (_, left_n, right) = self.update_right(feat, enc);
-        self.cross_attn.map_raw_logits(left_n, self.norm1.forward(right), enc.x.clone(), Mask::FutureKeys, per_row)
-    }
-
-    /// `merge` over `[context resized to w, main]` on the `2h × w` plane. Both inputs and the
-    /// output are `[2, h, ·, C]`.
-    fn fuse(&self, main: Tensor<4>, ctx: Tensor<4>) -> Tensor<4> {
-        let [n, h, w, c] = main.dims();
-        let wc = ctx.dims()[2];
-        let device = main.device();
-        // [2, h, w, C] → [C, 2, h, w] → [1, C, 2h, w]
-        let main_img = main.permute([3, 0, 1, 2]).reshape([1, c, n * h, w]);
-        // [2, h, wc, C] → [C·2h, wc] · [wc, w] → [1, C, 2h, w]
-        let resize = tensor(linear_interpolation_matrix(wc, w), [wc, w], &device);
-        let ctx_img = ctx.permute([3, 0, 1, 2]).reshape([c * n * h, wc]).matmul(resize).reshape([1, c, n * h, w]);
-        let fused = self.merge[1].forward(self.merge[0].forward(Tensor::cat(vec![ctx_img, main_img], 1)));
-        // [1, C, 2h, w] → [C, 2, h, w] → [2, h, w, C]
-        fused.reshape([c, n, h, w]).permute([1, 2, 3, 0])
+    fn forward_last<R: Send>(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
+        let half = feat.image_len();
+        self.update_right(feat, enc, ws);
+        let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
+        self.cross_attn.map_raw_logits(feat.sequences(1, Axis::Rows), left_n, Some(right_n), &enc.x, Mask::FutureKeys, per_row)
     }
 }
 
@@ -184,9 +240,9 @@ pub struct Transformer {
 }
 
 impl Transformer {
-    pub fn load(w: &mut WeightTaker, layers: usize, dim: usize, heads: usize, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, layers: usize, dim: usize, heads: usize, device: &burn::tensor::Device) -> Result<Self> {
         let self_attn_layers = (0..layers)
-            .map(|i| TransformerSelfAttnLayer::load(w, &format!("transformer.self_attn_layers.{i}"), dim, heads, device))
+            .map(|i| TransformerSelfAttnLayer::load(w, &format!("transformer.self_attn_layers.{i}"), dim, heads))
             .collect::<Result<_>>()?;
         let cross_attn_layers = (0..layers)
             .map(|i| TransformerCrossAttnLayer::load(w, &format!("transformer.cross_attn_layers.{i}"), dim, heads, device))
@@ -201,20 +257,19 @@ impl Transformer {
         self.self_attn_layers.len()
     }
 
-    /// `main`: `[2, C, h, w]`, `context`: `[2, C, h, wc]` (left, right). The last layer's
-    /// masked cross-attention logits summed over heads (`[w, w]`, left × right, per image row)
-    /// go to `per_row(row, logits)` one row at a time; returns its results in row order.
-    pub fn forward<R: Send>(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
-        let mut feat = main.permute([0, 2, 3, 1]);
-        let mut ctx = context.permute([0, 2, 3, 1]);
+    /// `main`, `context`: the tokenizer's features of both images. The last layer's masked
+    /// cross-attention logits summed over heads (`[w, w]`, left × right, per image row) go to
+    /// `per_row(row, logits)` one row at a time; returns its results in row order.
+    pub fn forward<R: Send>(&self, mut feat: PairFeatures, mut ctx: PairFeatures, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
+        let mut ws = Workspace::default();
         let last = self.num_layers() - 1;
         for (i, (self_layer, cross_layer)) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate() {
-            feat = self_layer.forward_main(feat, enc);
+            self_layer.forward_main(&mut feat, enc, &mut ws);
             if i == last {
-                return cross_layer.forward_last(feat, enc, per_row);
+                return cross_layer.forward_last(&mut feat, enc, &mut ws, per_row);
             }
-            ctx = self_layer.forward_context(ctx, enc);
-            feat = cross_layer.forward(feat, ctx.clone(), enc);
+            self_layer.forward_context(&mut ctx, enc, &mut ws);
+            cross_layer.forward(&mut feat, &ctx, enc, &mut ws);
         }
         unreachable!("a transformer has at least one layer")
     }
