@@ -9,10 +9,9 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use cstr_benches::noise;
-use cstr_core::model::attention::MultiheadAttentionRelative;
-use cstr_core::model::blocks::tensor;
+use cstr_core::model::attention::{Axis, MultiheadAttentionRelative, Sequences};
+use cstr_core::model::matmul::Accumulate;
 use cstr_core::model::position_encoding::relative_sine_encoding;
-use cstr_core::Backend;
 
 const DIM: usize = 128;
 const HEADS: usize = 4;
@@ -28,17 +27,19 @@ fn attention_flops(batch: usize, len: usize) -> u64 {
 }
 
 fn bench_attention(c: &mut Criterion) {
-    let device = Backend::Flex.device();
     let weights = (noise(3 * DIM * DIM, 1), noise(3 * DIM, 2), noise(DIM * DIM, 3), noise(DIM, 4));
     let scale = |v: Vec<f32>| v.into_iter().map(|x| x * 0.1).collect::<Vec<_>>();
-    let attn = MultiheadAttentionRelative::from_parts(&scale(weights.0), &weights.1, scale(weights.2), weights.3, DIM, HEADS, &device);
+    let attn = MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
     let mut group = c.benchmark_group("attention");
     group.sample_size(10);
     for (name, batch, len) in [("kitti_main_311x188", 188, 311), ("kitti_context_155x188", 188, 155)] {
-        let x = tensor(noise(batch * len * DIM, 5), [batch, len, DIM], &device);
-        let pos = tensor(relative_sine_encoding(len, DIM), [2 * len - 1, DIM], &device);
+        // one image of `batch` rows of `len` tokens, attended along its rows
+        let rows = Sequences { images: 1, h: batch, w: len, axis: Axis::Rows };
+        let x = noise(batch * len * DIM, 5);
+        let pos = relative_sine_encoding(len, DIM);
+        let mut out = vec![0f32; x.len()];
         group.throughput(Throughput::Elements(attention_flops(batch, len)));
-        group.bench_function(name, |b| b.iter(|| black_box(attn.forward(x.clone(), x.clone(), pos.clone()))));
+        group.bench_function(name, |b| b.iter(|| attn.forward(rows, black_box(&x), None, &pos, black_box(&mut out), Accumulate::Overwrite)));
     }
     group.finish();
 }

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use super::attention_kernel::{self, Projections, Scratch, Shape};
 use super::blocks::Linear;
-use super::matmul::{Accumulate, SharedMut};
+use super::matmul::{matmul, Accumulate, Operand, SharedMut};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -131,12 +131,18 @@ impl MultiheadAttentionRelative {
         Shape { len, dim: self.dim(), heads: self.num_heads }
     }
 
-    /// The first `2L−1` rows of `pos` through the q and k blocks: `[2L−1, 2C]`, q_r then k_r.
+    /// The first `2L−1` rows of `pos` through the q and k blocks, channel-major: `[2C, 2L−1]`,
+    /// the C rows of q_r then the C rows of k_r.
     fn project_positions(&self, pos: &[f32], len: usize) -> Vec<f32> {
-        let (c, rows) = (self.dim(), 2 * len - 1);
-        assert!(pos.len() >= rows * c, "{rows} encoding rows needed");
-        let mut out = vec![0f32; rows * 2 * c];
-        self.in_proj.forward_block(0..2 * c, pos, c, rows, &mut out, 2 * c, Accumulate::Overwrite);
+        let (c, np) = (self.dim(), 2 * len - 1);
+        assert!(pos.len() >= np * c, "{np} encoding rows needed");
+        let (weight, bias) = self.in_proj.parts();
+        let mut out = vec![0f32; 2 * c * np];
+        for (row, &b) in out.chunks_mut(np).zip(bias) {
+            row.fill(b);
+        }
+        // SAFETY: weight rows 0..2C are [2C, C]; pos is read transposed as [C, np]; out is [2C, np].
+        unsafe { matmul(2 * c, np, c, out.as_mut_ptr(), np, Operand::rows(weight, c), Operand::transposed(pos, c), Accumulate::Add) };
         out
     }
 
@@ -236,8 +242,8 @@ fn check_buffers(seqs: Sequences, c: usize, query: &[f32], kv: Option<&[f32]>, o
     assert!(query.len() == n && kv.is_none_or(|kv| kv.len() == n) && out_len == n, "attention buffers must hold {n} values");
 }
 
-/// The kernel's view of sequence `i` of a group: rows of `qkv` (`[n, 3C]`) and of the projected
-/// encodings (`[2L−1, 2C]`).
+/// The kernel's view of sequence `i` of a group: rows of `qkv` (`[n, 3C]`) and the projected
+/// encodings (`[2C, 2L−1]`).
 fn sequence_projections<'a>(qkv: &'a [f32], i: usize, len: usize, c: usize, pos: &'a [f32]) -> Projections<'a> {
     let base = i * len * 3 * c;
     Projections {
@@ -246,8 +252,7 @@ fn sequence_projections<'a>(qkv: &'a [f32], i: usize, len: usize, c: usize, pos:
         v: &qkv[base + 2 * c..],
         stride: 3 * c,
         q_r: pos,
-        k_r: &pos[c..],
-        pos_stride: 2 * c,
+        k_r: &pos[pos.len() / 2..],
     }
 }
 

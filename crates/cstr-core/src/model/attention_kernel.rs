@@ -3,12 +3,15 @@
 //! values, all in scratch buffers that stay in cache. Callers run sequences in parallel.
 //!
 //! Inputs are the projections of `MultiheadAttentionRelative` (see `attention.rs`): `q`, `k`,
-//! `v` as `[L, C]` rows with a common row stride (q already scaled), and the projected encoding
-//! rows `q_r`, `k_r` as `[2L−1, C]` rows with their own stride (q_r scaled), row `(L−1−i)+j`
-//! belonging to query i and key j. The GEMMs read the operands through strides instead of
-//! transposes. `reference` is the naive twin the tests compare against.
+//! `v` as `[L, C]` rows with a common row stride (q already scaled), and the projected
+//! encodings `q_r`, `k_r` channel-major, `[C, 2L−1]` (q_r scaled), position `(L−1−i)+j`
+//! belonging to query i and key j. Every right-hand GEMM operand is laid out with its columns
+//! contiguous (the keys are transposed per head into scratch), which the `gemm` crate packs
+//! with vector copies rather than scalar gathers. `reference` is the naive twin the tests
+//! compare against.
 
 use super::attention::Mask;
+use super::fast_math::{multiversion, softmax_numerators};
 use super::matmul::{matmul, Accumulate, Operand};
 
 /// One sequence of `len` tokens of `dim = heads · head_dim` channels.
@@ -30,7 +33,8 @@ impl Shape {
 }
 
 /// The projected inputs of one sequence: token rows of `q`, `k`, `v` at `stride` elements
-/// apart, encoding rows of `q_r`, `k_r` at `pos_stride` (channels contiguous in each row).
+/// apart (channels contiguous), and the encodings `q_r`, `k_r` channel-major: channel ch of
+/// position t at `ch·(2L−1) + t`.
 #[derive(Debug, Clone, Copy)]
 pub struct Projections<'a> {
     pub q: &'a [f32],
@@ -39,15 +43,14 @@ pub struct Projections<'a> {
     pub stride: usize,
     pub q_r: &'a [f32],
     pub k_r: &'a [f32],
-    pub pos_stride: usize,
 }
 
 impl Projections<'_> {
     /// Panics unless every row the kernel reads lies inside the slices.
     fn check(&self, s: Shape) {
         let tokens = (s.len - 1) * self.stride + s.dim;
-        let positions = (s.positions() - 1) * self.pos_stride + s.dim;
-        assert!(self.stride >= s.dim && self.pos_stride >= s.dim, "attention strides");
+        let positions = s.dim * s.positions();
+        assert!(self.stride >= s.dim, "attention stride");
         assert!(self.q.len() >= tokens && self.k.len() >= tokens && self.v.len() >= tokens, "attention token rows");
         assert!(self.q_r.len() >= positions && self.k_r.len() >= positions, "attention encoding rows");
     }
@@ -62,12 +65,17 @@ const BLOCK: usize = 32;
 pub struct Scratch {
     /// `[BLOCK, L+BLOCK−1]`: a block of q_i · k_r[t] or k_j · q_r[t]
     positional: Vec<f32>,
-    /// `[L, L]`: logits, then probabilities
+    /// `[L, L]`: logits, then softmax numerators
     logits: Vec<f32>,
+    /// `[D, L]`: the keys of one head, transposed
+    keys_t: Vec<f32>,
+    /// `[L]`: 1 / softmax denominator of each row
+    inv_sums: Vec<f32>,
 }
 
 impl Scratch {
-    fn fit(&mut self, len: usize) {
+    fn fit(&mut self, s: Shape) {
+        let len = s.len;
         let grow = |v: &mut Vec<f32>, n: usize| {
             if v.len() < n {
                 v.resize(n, 0.0);
@@ -75,27 +83,37 @@ impl Scratch {
         };
         grow(&mut self.positional, BLOCK * (len + BLOCK - 1));
         grow(&mut self.logits, len * len);
+        grow(&mut self.inv_sums, len);
+        grow(&mut self.keys_t, s.head_dim() * len);
     }
 }
 
+multiversion! {
 /// Masked logits of head `e` into `scratch.logits[..L·L]` (checked inputs, fitted scratch).
 fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Scratch) {
-    let (l, d, rs, prs) = (s.len, s.head_dim(), p.stride, p.pos_stride);
+    let (l, d, rs, np) = (s.len, s.head_dim(), p.stride, s.positions());
     let (q, k) = (&p.q[e * d..], &p.k[e * d..]);
-    let (q_r, k_r) = (&p.q_r[e * d..], &p.k_r[e * d..]);
+    let (q_r, k_r) = (&p.q_r[e * d * np..], &p.k_r[e * d * np..]);
+    let keys_t = &mut scratch.keys_t[..d * l];
+    for (j, key) in k.chunks(rs).take(l).enumerate() {
+        for (ch, &x) in key[..d].iter().enumerate() {
+            keys_t[ch * l + j] = x;
+        }
+    }
     let logits = &mut scratch.logits[..l * l];
-    // SAFETY (all matmuls below): operands are read at (row·stride + ch) for rows inside the
-    // sequence or the encodings and ch < d, inside the slices by `Projections::check`; the
-    // destinations are the scratch buffers, fitted to L·L and BLOCK·(L+BLOCK−1).
-    // Content: [L, D] · [D, L], keys read transposed.
-    unsafe { matmul(l, l, d, logits.as_mut_ptr(), l, Operand::rows(q, rs), Operand::transposed(k, rs), Accumulate::Overwrite) };
+    // SAFETY (all matmuls below): token operands are read at (row·stride + ch) for rows inside
+    // the sequence and ch < d, encodings at (ch·np + t) for t < np, inside the slices by
+    // `Projections::check`; keys_t is [d, L]; the destinations are the scratch buffers, fitted
+    // to L·L and BLOCK·(L+BLOCK−1).
+    // Content: [L, D] · [D, L].
+    unsafe { matmul(l, l, d, logits.as_mut_ptr(), l, Operand::rows(q, rs), Operand::rows(keys_t, l), Accumulate::Overwrite) };
     for start in (0..l).step_by(BLOCK) {
         let rows = BLOCK.min(l - start);
         let width = l + rows - 1;
         let out = scratch.positional.as_mut_ptr();
         // Queries start..start+rows against encodings from t0 = L − (start+rows).
         let t0 = l - start - rows;
-        let (lhs, rhs) = (Operand::rows(&q[start * rs..], rs), Operand::transposed(&k_r[t0 * prs..], prs));
+        let (lhs, rhs) = (Operand::rows(&q[start * rs..], rs), Operand::rows(&k_r[t0..], np));
         unsafe { matmul(rows, width, d, out, width, lhs, rhs, Accumulate::Overwrite) };
         for r in 0..rows {
             let i = start + r;
@@ -103,7 +121,7 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
             logits[i * l..(i + 1) * l].iter_mut().zip(pos).for_each(|(x, v)| *x += v);
         }
         // Keys start..start+rows against encodings from t0 = start: key j, query i reads t = L−1−i+j.
-        let (lhs, rhs) = (Operand::rows(&k[start * rs..], rs), Operand::transposed(&q_r[start * prs..], prs));
+        let (lhs, rhs) = (Operand::rows(&k[start * rs..], rs), Operand::rows(&q_r[start..], np));
         unsafe { matmul(rows, width, d, out, width, lhs, rhs, Accumulate::Overwrite) };
         for i in 0..l {
             let row = &mut logits[i * l + start..i * l + start + rows];
@@ -118,18 +136,6 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
         }
     }
 }
-
-fn softmax_rows(logits: &mut [f32], len: usize) {
-    for row in logits.chunks_mut(len) {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for x in row.iter_mut() {
-            *x = (*x - max).exp();
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
-        row.iter_mut().for_each(|x| *x *= inv);
-    }
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
@@ -138,15 +144,19 @@ pub fn attend(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32])
     let (l, c, d) = (s.len, s.dim, s.head_dim());
     p.check(s);
     assert!(out.len() >= l * c, "attention output rows");
-    scratch.fit(l);
+    scratch.fit(s);
     for e in 0..s.heads {
         head_logits(s, p, e, Mask::None, scratch);
-        softmax_rows(&mut scratch.logits[..l * l], l);
-        // SAFETY: probabilities are [L, L]; v rows of head e are inside p.v (checked); out is
+        softmax_numerators(&mut scratch.logits[..l * l], l, &mut scratch.inv_sums);
+        // SAFETY: numerators are [L, L]; v rows of head e are inside p.v (checked); out is
         // [L, C] and head e writes its columns e·d..(e+1)·d.
         unsafe {
             let (lhs, rhs) = (Operand::rows(&scratch.logits, l), Operand::rows(&p.v[e * d..], p.stride));
             matmul(l, d, l, out[e * d..].as_mut_ptr(), c, lhs, rhs, Accumulate::Overwrite);
+        }
+        // The softmax denominators, applied to the [L, D] output rather than the [L, L] weights.
+        for (row, &inv) in out.chunks_mut(c).take(l).zip(&scratch.inv_sums) {
+            row[e * d..(e + 1) * d].iter_mut().for_each(|x| *x *= inv);
         }
     }
 }
@@ -155,7 +165,7 @@ pub fn attend(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32])
 pub fn summed_logits(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
     let l = s.len;
     p.check(s);
-    scratch.fit(l);
+    scratch.fit(s);
     let summed = &mut summed[..l * l];
     for e in 0..s.heads {
         head_logits(s, p, e, mask, scratch);
@@ -176,7 +186,7 @@ pub fn reference(s: Shape, p: &Projections, mask: Mask) -> (Vec<f32>, Vec<f32>) 
     let mut summed = vec![0f32; l * l];
     for e in 0..s.heads {
         let tok = |m: &[f32], row: usize, ch: usize| m[row * p.stride + e * d + ch] as f64;
-        let enc = |m: &[f32], row: usize, ch: usize| m[row * p.pos_stride + e * d + ch] as f64;
+        let enc = |m: &[f32], t: usize, ch: usize| m[(e * d + ch) * s.positions() + t] as f64;
         let mut logits = vec![0f64; l * l];
         for i in 0..l {
             for j in 0..l {
@@ -213,11 +223,11 @@ mod tests {
         let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256)];
         for (seed, (len, heads, head_dim, extra)) in shapes.into_iter().enumerate() {
             let s = Shape { len, dim: heads * head_dim, heads };
-            let (stride, pos_stride) = (s.dim + extra, s.dim + extra / 2);
+            let stride = s.dim + extra;
             let data: Vec<Vec<f32>> = (0..5)
-                .map(|i| noise(if i < 3 { len * stride } else { s.positions() * pos_stride }, (seed * 10 + i) as u64))
+                .map(|i| noise(if i < 3 { len * stride } else { s.positions() * s.dim }, (seed * 10 + i) as u64))
                 .collect();
-            let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4], pos_stride };
+            let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4] };
             let mut scratch = Scratch::default();
             for mask in [Mask::None, Mask::FutureKeys] {
                 let (want_out, want_logits) = reference(s, &p, mask);

@@ -282,6 +282,11 @@ impl Linear {
         self.bias.len()
     }
 
+    /// The weight `[out, in]` and bias `[out]`.
+    pub fn parts(&self) -> (&[f32], &[f32]) {
+        (&self.weight, &self.bias)
+    }
+
     /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
     /// the official code applies after the projection).
     pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {

@@ -12,6 +12,7 @@ pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
 pub mod conv_kernel;
+pub mod fast_math;
 pub mod matmul;
 pub mod position_encoding;
 pub mod regression_head;

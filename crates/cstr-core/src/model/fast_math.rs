@@ -1,0 +1,153 @@
+//! Vectorisable elementwise maths for the hot loops: an `exp` that the compiler can inline and
+//! vectorise (libm's `expf` is a scalar call), and a dispatch macro that compiles a loop nest a
+//! second time with AVX-512 enabled and picks that copy at run time where the CPU has it.
+
+/// `e^x` for f32, within 2 ulp of the exact value for x ≥ −87.3; smaller arguments (and
+/// `−inf`) give 0, arguments above 88.37 saturate at e^88.37 (the callers' arguments are logits
+/// minus their maximum, so ≤ 0). Cody–Waite range reduction `x = n·ln2 + r`, `|r| ≤ ln2/2`, and
+/// the degree-7 minimax polynomial of the Cephes `expf`.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to an integer
+    const LO: f32 = -87.336_55;
+    const HI: f32 = 88.376_26;
+    let clamped = x.clamp(LO, HI);
+    let shifted = clamped * LOG2E + ROUND;
+    let n = shifted - ROUND;
+    // n as an integer, read from the mantissa (an `as` cast would not vectorise: it saturates)
+    let n_int = shifted.to_bits() as i32 - ROUND.to_bits() as i32;
+    let r = clamped - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_2e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let p = p * r * r + r + 1.0;
+    let scale = f32::from_bits(((n_int + 127) << 23) as u32);
+    if x < LO { 0.0 } else { p * scale }
+}
+
+/// Defines `pub fn $name(args) -> ret` that runs `$body` compiled with AVX-512 where the CPU
+/// supports it, and the baseline build elsewhere. Helpers the body calls should be
+/// `#[inline(always)]` so that they are compiled into each copy.
+macro_rules! multiversion {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $(-> $ret)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+                fn avx512($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                {
+                    // SAFETY: the features `avx512` is compiled with were detected just above.
+                    return unsafe { avx512($($arg),*) };
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+pub(crate) use multiversion;
+
+multiversion! {
+    /// Softmax numerators of each `len`-long row of `rows`, in place (`e^(x − row max)`), and
+    /// the reciprocal of each row's sum into `inv_sums`.
+    pub fn softmax_numerators(rows: &mut [f32], len: usize, inv_sums: &mut [f32]) {
+        for (row, inv) in rows.chunks_exact_mut(len).zip(inv_sums.iter_mut()) {
+            *inv = 1.0 / exp_shifted(row);
+        }
+    }
+}
+
+/// `row[j] = e^(row[j] − max row)` in place; returns the sum.
+#[inline(always)]
+fn exp_shifted(row: &mut [f32]) -> f32 {
+    let max = max_of(row);
+    let mut lanes = [0f32; 16];
+    let mut chunks = row.chunks_exact_mut(16);
+    for chunk in &mut chunks {
+        for (x, lane) in chunk.iter_mut().zip(lanes.iter_mut()) {
+            *x = exp(*x - max);
+            *lane += *x;
+        }
+    }
+    let rest: f32 = chunks
+        .into_remainder()
+        .iter_mut()
+        .map(|x| {
+            *x = exp(*x - max);
+            *x
+        })
+        .sum();
+    rest + lanes.iter().sum::<f32>()
+}
+
+/// The maximum of a slice (`−inf` when empty), in 16 independent lanes so that it vectorises.
+#[inline(always)]
+pub fn max_of(values: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 16];
+    let mut chunks = values.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (lane, &x) in lanes.iter_mut().zip(chunk) {
+            *lane = if x > *lane { x } else { *lane };
+        }
+    }
+    let rest = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    lanes.iter().copied().fold(rest, f32::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ulps(got: f32, want: f64) -> f64 {
+        let want32 = want as f32;
+        let ulp = (f32::from_bits(want32.to_bits() + 1) - want32) as f64;
+        (got as f64 - want).abs() / ulp
+    }
+
+    #[test]
+    fn exp_is_within_two_ulp_over_the_range() {
+        let mut worst = 0f64;
+        let mut x = -87.3f32;
+        while x < 88.3 {
+            worst = worst.max(ulps(exp(x), (x as f64).exp()));
+            x += 0.000_731;
+        }
+        assert!(worst <= 2.0, "worst error {worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp(-200.0), 0.0);
+    }
+
+    #[test]
+    fn softmax_numerators_match_f64_on_every_length() {
+        for len in [1, 5, 16, 17, 100] {
+            let rows: Vec<f32> = (0..3 * len).map(|i| ((i * 37 % 11) as f32 - 5.0) * 1.7).collect();
+            let mut got = rows.clone();
+            let mut inv = vec![0f32; 3];
+            softmax_numerators(&mut got, len, &mut inv);
+            for (r, row) in rows.chunks(len).enumerate() {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let want: Vec<f64> = row.iter().map(|&x| ((x - max) as f64).exp()).collect();
+                for (g, w) in got[r * len..(r + 1) * len].iter().zip(&want) {
+                    assert!(ulps(*g, *w) <= 2.0, "len {len}: {g} vs {w}");
+                }
+                let sum: f64 = want.iter().sum();
+                assert!((inv[r] as f64 * sum - 1.0).abs() < 1e-6, "len {len}: 1/sum {} vs {}", inv[r], 1.0 / sum);
+            }
+        }
+    }
+}
