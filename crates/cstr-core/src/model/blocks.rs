@@ -202,6 +202,18 @@ impl Conv2d {
         conv2d_same_nhwc(x, weight, bias, shape)
     }
 
+    /// The same convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.
+    pub fn forward_host(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let s = self.spec;
+        let shape = ConvShape { batch: 1, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
+        let (weight, bias) = self.host_weights().expect("host convolutions are stride-1 and same-padded");
+        conv2d_same(x, weight, bias, shape)
+    }
+
+    pub fn spec(&self) -> ConvSpec {
+        self.spec
+    }
+
     /// The PyTorch-layout weight and bias of a host (stride-1, same-padded) convolution.
     pub fn host_weights(&self) -> Option<(&[f32], Option<&[f32]>)> {
         match &self.weights {

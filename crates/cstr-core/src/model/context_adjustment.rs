@@ -6,11 +6,17 @@
 //! image. Disparity head: `in_conv`, residual blocks `x + conv(relu(conv([disp, x])))`,
 //! `out_conv`, residual to the normalised disparity, de-normalised. Occlusion head: four
 //! weight-normed convs with ReLUs after the 2nd and 4th, a plain conv and a sigmoid.
+//!
+//! Everything runs on host planes (NCHW, one image). Each residual block is fused and tiled by
+//! rows: a tile computes its 64-channel inner activation (with a one-row halo) in a per-thread
+//! buffer, so the `[64, h, w]` plane — 1.5 GB at 2000×3000 — never exists.
 
-use burn::tensor::activation::{relu, sigmoid};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
+use rayon::prelude::*;
 
-use super::blocks::{tensor, to_vec, Conv2d, ConvSpec};
+use super::blocks::{Conv2d, ConvSpec};
+use super::conv_kernel::{conv_rows, ConvShape, Planes};
+use super::matmul::SharedMut;
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -40,10 +46,50 @@ struct ResBlock {
     module: [Conv2d; 2],
 }
 
+/// Output pixels per residual-block tile (whole rows, at least [`MIN_TILE_ROWS`]).
+const TILE_PIXELS: usize = 16384;
+/// Fewer rows would spend most of the inner conv on the two halo rows.
+const MIN_TILE_ROWS: usize = 8;
+
 impl ResBlock {
-    fn forward(&self, x: Tensor<4>, disp: Tensor<4>) -> Tensor<4> {
-        let inner = self.module[0].forward_relu(Tensor::cat(vec![disp, x.clone()], 1));
-        x + self.module[1].forward(inner)
+    /// `x + conv(relu(conv([disp, x])))` for `x` `[f, h, w]`, `disp` `[h, w]`.
+    fn forward(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let [inner, outer] = &self.module;
+        let (w1, b1) = inner.host_weights().expect("3x3 convs have host weights");
+        let (w2, b2) = outer.host_weights().expect("3x3 convs have host weights");
+        let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
+        let hw = h * w;
+        let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
+        let mut out = x.to_vec();
+        let out_ptr = SharedMut(out.as_mut_ptr());
+        let tiles: Vec<usize> = (0..h).step_by(rows_per_tile).collect();
+        tiles.par_iter().for_each_init(
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(patch, inner_act, update): &mut (Vec<f32>, Vec<f32>, Vec<f32>), &y0| {
+                let out_ptr = out_ptr;
+                let rows = rows_per_tile.min(h - y0);
+                // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
+                let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
+                let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
+                let s1 = ConvShape { batch: 1, cin, cout: mid, h, w, kernel: 3 };
+                inner_act.resize(mid * (b - a) * w, 0.0);
+                // SAFETY: inner_act holds `mid` planes of (b−a)·w values.
+                unsafe { conv_rows(Planes::Split(&planes), w1, b1, s1, a, b - a, patch, inner_act.as_mut_ptr(), (b - a) * w) };
+                inner_act.iter_mut().for_each(|v| *v = v.max(0.0));
+                // The inner rows form an image of b−a rows whose edges are zero-padded exactly
+                // where the real image ends (elsewhere the halo rows are real).
+                let s2 = ConvShape { batch: 1, cin: mid, cout, h: b - a, w, kernel: 3 };
+                update.resize(cout * rows * w, 0.0);
+                // SAFETY: update holds `cout` planes of rows·w values.
+                unsafe { conv_rows(Planes::Image(inner_act), w2, b2, s2, y0 - a, rows, patch, update.as_mut_ptr(), rows * w) };
+                for (c, delta) in update.chunks(rows * w).enumerate() {
+                    // SAFETY: rows y0..y0+rows of each plane of `out` belong to this tile only.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(c * hw + y0 * w), rows * w) };
+                    dst.iter_mut().zip(delta).for_each(|(o, d)| *o += d);
+                }
+            },
+        );
+        out
     }
 }
 
@@ -97,27 +143,31 @@ impl ContextAdjustmentLayer {
     }
 
     /// `disparity`, `occlusion`: full-resolution `[h, w]` planes; `image`: the normalised left
-    /// image `[1, 3, h, w]`. Returns the refined (disparity, occlusion probability).
-    pub fn forward(&self, disparity: &[f32], occlusion: &[f32], image: Tensor<4>) -> (Vec<f32>, Vec<f32>) {
-        let [_, _, h, w] = image.dims();
-        let device = image.device();
+    /// image `[3, h, w]`. Returns the refined (disparity, occlusion probability).
+    pub fn forward(&self, disparity: &[f32], occlusion: &[f32], image: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f32>) {
         let (mean, std) = mean_std(disparity);
         let std = std + STD_EPS;
-        let plane = |v: Vec<f32>| tensor(v, [1, 1, h, w], &device);
-        let disp_n = plane(disparity.iter().map(|&d| ((d as f64 - mean) / std) as f32).collect());
-        let occ_n = plane(occlusion.iter().map(|&o| (o - 0.5) / 0.5).collect());
+        let disp_n: Vec<f32> = disparity.iter().map(|&d| ((d as f64 - mean) / std) as f32).collect();
+        let occ_n: Vec<f32> = occlusion.iter().map(|&o| (o - 0.5) / 0.5).collect();
 
-        let mut feat = self.in_conv.forward(Tensor::cat(vec![disp_n.clone(), image.clone()], 1));
+        let mut feat = self.in_conv.forward_host(&[&disp_n, image].concat(), h, w);
         for layer in &self.layers {
-            feat = layer.forward(feat, disp_n.clone());
+            feat = layer.forward(&feat, &disp_n, h, w);
         }
-        let refined = to_vec(disp_n + self.out_conv.forward(feat));
-        let disparity = refined.into_iter().map(|d| (d as f64 * std + mean) as f32).collect();
+        let residual = self.out_conv.forward_host(&feat, h, w);
+        drop(feat);
+        let disparity = disp_n.iter().zip(&residual).map(|(&d, &r)| ((d + r) as f64 * std + mean) as f32).collect();
 
         let [c0, c1, c3, c4, c6] = &self.occ_head;
-        let x = c1.forward(c0.forward(Tensor::cat(vec![occ_n, image], 1)));
-        let x = c4.forward(c3.forward(relu(x)));
-        let occlusion = to_vec(sigmoid(c6.forward(relu(x))));
+        let x = c1.forward_host(&c0.forward_host(&[&occ_n, image].concat(), h, w), h, w);
+        let x = c4.forward_host(&c3.forward_host(&relu(x), h, w), h, w);
+        let logits = c6.forward_host(&relu(x), h, w);
+        let occlusion = logits.into_iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
         (disparity, occlusion)
     }
+}
+
+fn relu(mut x: Vec<f32>) -> Vec<f32> {
+    x.iter_mut().for_each(|v| *v = v.max(0.0));
+    x
 }

@@ -8,7 +8,6 @@
 //! with the `gemm` crate straight into the output planes. Tiles run in parallel.
 //! `reference` is the naive twin the tests compare against.
 
-use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::matmul::{matmul, Accumulate, Operand, SharedMut};
@@ -27,20 +26,37 @@ pub struct ConvShape {
     pub kernel: usize,
 }
 
-/// Output pointer shared by the tiles, which write disjoint column ranges of each plane.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: each tile writes only its own rows of each output plane (see `conv2d_same`).
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
+/// The input channels of one image: a contiguous `[cin, h, w]` buffer, or separate `[h, w]`
+/// planes (a concatenation that is never built).
+#[derive(Debug, Clone, Copy)]
+pub enum Planes<'a> {
+    Image(&'a [f32]),
+    Split(&'a [&'a [f32]]),
+}
 
-/// Fills `patch` (`[cin·k², rows·w]`) for output rows `y0..y0+rows` of one image `x` (`[cin, h, w]`).
-fn im2col(x: &[f32], s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
+impl Planes<'_> {
+    fn count(&self, hw: usize) -> usize {
+        match self {
+            Planes::Image(x) => x.len() / hw,
+            Planes::Split(p) => p.len(),
+        }
+    }
+
+    fn plane(&self, ci: usize, hw: usize) -> &[f32] {
+        match self {
+            Planes::Image(x) => &x[ci * hw..(ci + 1) * hw],
+            Planes::Split(p) => p[ci],
+        }
+    }
+}
+
+/// Fills `patch` (`[cin·k², rows·w]`) for output rows `y0..y0+rows` of one image.
+fn im2col(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
     let (h, w, k) = (s.h, s.w, s.kernel);
     let pad = k / 2;
     let cols = rows * w;
     for ci in 0..s.cin {
-        let plane = &x[ci * h * w..(ci + 1) * h * w];
+        let plane = planes.plane(ci, h * w);
         for ky in 0..k {
             for kx in 0..k {
                 let dst = &mut patch[((ci * k + ky) * k + kx) * cols..][..cols];
@@ -76,50 +92,57 @@ fn im2col(x: &[f32], s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
     }
 }
 
+/// Output rows `y0..y0+rows` of every output channel of one image:
+/// `dst[co·dst_plane + r·w + x] = conv + bias`. `patch` is scratch.
+///
+/// # Safety
+/// `dst` must be valid for writes of `cout` planes of `rows·w` values at `dst_plane` apart,
+/// not touched by anyone else meanwhile.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+    let (w, hw, kk) = (s.w, s.h * s.w, s.cin * s.kernel * s.kernel);
+    assert!(planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h, "conv tile inputs");
+    assert_eq!(weight.len(), s.cout * kk, "conv weight size");
+    for co in 0..s.cout {
+        // SAFETY: plane co of the destination, valid by the caller's contract.
+        let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
+        plane.fill(bias.map_or(0.0, |b| b[co]));
+    }
+    // Chunks of about TILE_COLUMNS pixels keep each im2col patch in cache.
+    let chunk = (TILE_COLUMNS / w).max(1);
+    for r0 in (0..rows).step_by(chunk) {
+        let n = chunk.min(rows - r0);
+        let cols = n * w;
+        let rhs = if let (1, Planes::Image(x)) = (s.kernel, planes) {
+            // A 1×1 conv of a contiguous image reads the input rows in place: plane stride hw.
+            Operand { ptr: x[(y0 + r0) * w..].as_ptr(), row_stride: hw, col_stride: 1 }
+        } else {
+            patch.resize(kk * cols, 0.0);
+            im2col(planes, s, y0 + r0, n, patch);
+            Operand::rows(patch, cols)
+        };
+        // SAFETY: lhs is the [cout, kk] weight; rhs is the [kk, cols] patch (or input rows,
+        // inside the image); dst columns r0·w.. of each plane, valid as above.
+        unsafe { matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add) };
+    }
+}
+
 /// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
 /// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
 pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
-    let (hw, kk) = (s.h * s.w, s.cin * s.kernel * s.kernel);
+    let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
-    assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     let mut out = vec![0f32; s.batch * s.cout * hw];
-    if let Some(b) = bias {
-        for plane in 0..s.batch * s.cout {
-            out[plane * hw..(plane + 1) * hw].fill(b[plane % s.cout]);
-        }
-    }
     let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
-    let out_ptr = OutPtr(out.as_mut_ptr());
-    tiles.par_iter().for_each_init(
-        || vec![0f32; kk * rows_per_tile * s.w],
-        |patch, &(n, y0)| {
-            let out_ptr = out_ptr;
-            let rows = rows_per_tile.min(s.h - y0);
-            let cols = rows * s.w;
-            let image = &x[n * s.cin * hw..(n + 1) * s.cin * hw];
-            let rhs = if s.kernel == 1 {
-                // A 1×1 conv reads the input rows directly: plane stride hw.
-                (image[y0 * s.w..].as_ptr(), hw)
-            } else {
-                im2col(image, s, y0, rows, patch);
-                (patch.as_ptr(), cols)
-            };
-            // SAFETY: dst rows are planes of `out` (stride hw) at columns y0·w..y0·w+cols of
-            // image n, written by this tile only; lhs is the [cout, kk] weight; rhs is the
-            // [kk, cols] patch (or input rows), all inside their buffers.
-            unsafe {
-                let dst = out_ptr.0.add(n * s.cout * hw + y0 * s.w);
-                gemm::gemm(
-                    s.cout, cols, kk,
-                    dst, 1, hw as isize, true,
-                    weight.as_ptr(), 1, kk as isize,
-                    rhs.0, 1, rhs.1 as isize,
-                    1.0, 1.0, false, false, false, Parallelism::None,
-                );
-            }
-        },
-    );
+    let out_ptr = SharedMut(out.as_mut_ptr());
+    tiles.par_iter().for_each_init(Vec::new, |patch, &(n, y0)| {
+        let out_ptr = out_ptr;
+        let rows = rows_per_tile.min(s.h - y0);
+        let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
+        // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
+        unsafe { conv_rows(image, weight, bias, s, y0, rows, patch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
+    });
     out
 }
 

@@ -181,8 +181,7 @@ impl Cstr {
         let up = convex_upsample(&mask, &low.disparity, h4, w4);
         let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);
         let occlusion = resize_nearest(&low.occlusion, h4, w4, h, w);
-        let left_image: Tensor<4> = images.narrow(0, 0, 1);
-        let (disparity, occlusion) = self.cal.forward(&disparity, &occlusion, left_image);
+        let (disparity, occlusion) = self.cal.forward(&disparity, &occlusion, left, h, w);
         if let Some(t) = trace {
             t.attn_raw = low.logits.unwrap_or_default();
             t.attn_ot = low.plans.unwrap_or_default();
