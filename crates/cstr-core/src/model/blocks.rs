@@ -13,7 +13,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, ConvShape};
+use super::conv_kernel::{conv2d_same, conv2d_same_nhwc_into, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -196,10 +196,17 @@ impl Conv2d {
     /// The same convolution over channels-last images `[batch, h, w, cin]` on the host, giving
     /// `[batch, h, w, cout]`. Only stride-1 "same" convolutions have host weights.
     pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize) -> Vec<f32> {
+        let mut out = vec![0f32; batch * h * w * self.spec.out_channels];
+        self.forward_channels_last_into(x, batch, h, w, &mut out);
+        out
+    }
+
+    /// [`Self::forward_channels_last`] into a caller's buffer.
+    pub fn forward_channels_last_into(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
         let (weight, bias) = self.host_weights().expect("channels-last convolutions are stride-1 and same-padded");
-        conv2d_same_nhwc(x, weight, bias, shape)
+        conv2d_same_nhwc_into(x, weight, bias, shape, out);
     }
 
     /// The same convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.

@@ -157,8 +157,16 @@ const NHWC_TILE_PIXELS: usize = 1024;
 /// `ky·width + kx` pixels further on, so each tap is a single GEMM over the whole tile
 /// (`[pixels, cin] · [cin, cout]`); the outputs that land on the border columns are discarded.
 pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    let mut out = vec![0f32; s.batch * s.h * s.w * s.cout];
+    conv2d_same_nhwc_into(x, weight, bias, s, &mut out);
+    out
+}
+
+/// [`conv2d_same_nhwc`] into a caller's buffer (`[N, h, w, cout]`), to reuse its memory.
+pub fn conv2d_same_nhwc_into(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, out: &mut [f32]) {
     let (k, pad, cin, cout) = (s.kernel, s.kernel / 2, s.cin, s.cout);
     assert_eq!(x.len(), s.batch * s.h * s.w * cin, "conv input size");
+    assert_eq!(out.len(), s.batch * s.h * s.w * cout, "conv output size");
     assert_eq!(weight.len(), cout * cin * k * k, "conv weight size");
     let padded_w = s.w + 2 * pad;
     // [k·k taps][cin][cout]: one right-hand matrix per tap
@@ -169,7 +177,6 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
     }
     let rows_per_tile = (NHWC_TILE_PIXELS / padded_w).clamp(1, s.h);
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
-    let mut out = vec![0f32; s.batch * s.h * s.w * cout];
     let out_ptr = SharedMut(out.as_mut_ptr());
     // The extra 2·pad pixels let the last tap of the last junk column stay inside the buffer.
     let padded_len = ((rows_per_tile + 2 * pad) * padded_w + 2 * pad) * cin;
@@ -204,7 +211,6 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
             }
         },
     );
-    out
 }
 
 /// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.

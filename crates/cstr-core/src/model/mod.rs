@@ -157,9 +157,9 @@ impl Cstr {
         stereo.extend_from_slice(right);
         let images = tensor(stereo, [2, 3, h, w], d);
 
-        let features = self.backbone.forward(images.clone());
+        let features = self.backbone.forward(images);
         let tokens = self.tokenizer.forward(&features);
-        let [_, _, h4, w4] = tokens.main.dims();
+        let [_, c, h4, w4] = tokens.main.dims();
         let (enc, pos) = self.encodings(h4, w4);
         if let Some(t) = trace.as_deref_mut() {
             t.backbone = [&features.quarter, &features.eighth, &features.sixteenth]
@@ -169,7 +169,10 @@ impl Cstr {
             t.tokens_ctx = to_vec(tokens.context.clone());
             [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
         }
-        let left_tokens = tokens.main.clone().narrow(0, 0, 1);
+        drop(features);
+        // A compact copy: the tokens may be a view into a larger buffer, which should not stay
+        // alive through the transformer.
+        let left_tokens: Tensor<4> = tensor(to_vec(tokens.main.clone().narrow(0, 0, 1)), [1, c, h4, w4], d);
         // Rows are independent from the last cross-attention on: each row's logits go through
         // OT and regression as soon as they exist, so no [h4, w4, w4] tensor is ever held.
         let (phi, keep) = (self.regression_head.phi, trace.is_some());

@@ -16,6 +16,7 @@ use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
 use super::blocks::{Conv2d, ConvSpec};
+use super::fast_math::{exp, multiversion};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -26,16 +27,19 @@ pub const SCALE: usize = 4;
 const MIN_WINDOW_MASS: f32 = 0.1;
 
 /// Log-sum-exp of an iterator with a known maximum; `−inf` for an all-`−inf` input.
+#[inline(always)]
 fn log_sum_exp(max: f32, values: impl Iterator<Item = f32>) -> f32 {
     if max == f32::NEG_INFINITY {
         return f32::NEG_INFINITY;
     }
-    let sum: f64 = values.map(|v| (v - max).exp() as f64).sum();
+    let sum: f64 = values.map(|v| exp(v - max) as f64).sum();
     max + sum.ln() as f32
 }
 
+multiversion! {
 /// Log-domain Sinkhorn with dustbins for one row. `logits`: `[w, w]` (left × right).
-/// Returns the transport plan `[w+1, w+1]` as probabilities scaled by `2w`.
+/// Returns the transport plan `[w+1, w+1]` as probabilities scaled by `2w`. Exponentials in
+/// f32 (the vectorisable [`exp`]), sums in f64.
 pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
     let n = w + 1;
     let mut s = vec![phi; n * n];
@@ -61,7 +65,7 @@ pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
         for i in 0..n {
             for j in 0..n {
                 if col_max[j] > f32::NEG_INFINITY {
-                    col_sum[j] += (s[i * n + j] + u[i] - col_max[j]).exp() as f64;
+                    col_sum[j] += exp(s[i * n + j] + u[i] - col_max[j]) as f64;
                 }
             }
         }
@@ -80,10 +84,11 @@ pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
     let mut plan = s;
     for i in 0..n {
         for j in 0..n {
-            plan[i * n + j] = (plan[i * n + j] + u[i] + v[j] + log_scale).exp();
+            plan[i * n + j] = exp(plan[i * n + j] + u[i] + v[j] + log_scale);
         }
     }
     plan
+}
 }
 
 /// Raw disparity and occlusion of one row from its transport plan `[w+1, w+1]` (dustbins are

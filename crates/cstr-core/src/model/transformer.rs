@@ -189,19 +189,21 @@ impl TransformerCrossAttnLayer {
         // Quirk: the context left update attends to the right features before their update.
         cross_update(&self.cross_attn1, ctx_rows, ctx_left_n, ctx_right_n, &enc.x_context, ctx_left);
 
-        let merged = self.merge_inputs(feat, &ws.tmp[..2 * ctx_half], ctx.w);
-        feat.data = self.merge[1].forward_channels_last(&merged, 1, 2 * feat.h, feat.w);
+        // Buffers reused: merge.0 into `normed`, then merge.1 over the main features, which
+        // are dead once merge.0 has read them.
+        let merged = sized(&mut ws.normed, feat.data.len());
+        self.merge_inputs(feat, &ws.tmp[..2 * ctx_half], ctx.w, merged);
+        self.merge[1].forward_channels_last_into(merged, 1, 2 * feat.h, feat.w, &mut feat.data);
     }
 
     /// `merge.0` on `[context resized to w, main]` per pixel of the `2h × w` plane. As the
     /// resize is linear with weights summing to one, the context block of the 1×1 conv is
     /// applied at the context width first and resized after (half the work).
-    fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize) -> Vec<f32> {
+    fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize, out: &mut [f32]) {
         let (w, c) = (main.w, main.c);
         let (weight, bias) = self.merge[0].host_weights().expect("a 1x1 conv has host weights");
         let bias = bias.expect("merge.0 has a bias");
         let taps = linear_taps(ctx_w, w);
-        let mut out = vec![0f32; main.data.len()];
         out.par_chunks_mut(w * c)
             .zip(main.data.par_chunks(w * c))
             .zip(ctx.par_chunks(ctx_w * c))
@@ -220,7 +222,6 @@ impl TransformerCrossAttnLayer {
                 // SAFETY: main_row is [w, C]; inputs C..2C of the weight are the main channels.
                 unsafe { matmul(w, c, c, out_row.as_mut_ptr(), c, Operand::rows(main_row, c), Operand::transposed(&weight[c..], 2 * c), Accumulate::Add) };
             });
-        out
     }
 
     /// The masked left-update logits of the last layer, summed over heads, `[w, w]` per image
