@@ -34,11 +34,13 @@ pub struct Model {
 }
 
 /// Fixed part of the peak memory: weights, code, per-thread scratch.
-const BASE_BYTES: u64 = 96 << 20;
-/// Peak bytes per pixel of the (padded) input: the full-resolution context-adjustment planes
-/// dominate. Fitted to the peak RSS of `cstr-cli predict` measured at 188×621 (170 MB) and
-/// 375×1242 (398 MB) with 6 layers on flex; it slightly overestimates smaller inputs.
-const BYTES_PER_PIXEL: u64 = 660;
+const BASE_BYTES: u64 = 224 << 20;
+/// Peak bytes per pixel of the (padded) input: the 1/4-resolution transformer features (four
+/// `[2, h/4, w/4, 128]` buffers at the fusion step) and the 16-channel full-resolution
+/// context-adjustment planes. Fitted to peak RSS with 6 layers on flex, 2 threads: 348 MiB at
+/// 375×1242 (`cstr-cli predict`) and 1858 MiB at 1988×2964 (`examples/time_forward`), rounded
+/// up; it overestimates small inputs.
+const BYTES_PER_PIXEL: u64 = 300;
 
 /// Estimated peak memory of one forward pass on an `h × w` pair.
 pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
