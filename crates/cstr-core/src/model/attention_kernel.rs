@@ -11,6 +11,8 @@
 //! compare against.
 
 use super::attention::Mask;
+#[cfg(target_arch = "x86_64")]
+use super::attention_avx512 as avx512;
 use super::fast_math::{multiversion, softmax_numerators};
 use super::matmul::{matmul, Accumulate, Operand};
 
@@ -71,6 +73,8 @@ pub struct Scratch {
     keys_t: Vec<f32>,
     /// `[L]`: 1 / softmax denominator of each row
     inv_sums: Vec<f32>,
+    #[cfg(target_arch = "x86_64")]
+    avx512: avx512::Buffers,
 }
 
 impl Scratch {
@@ -131,16 +135,57 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
         }
     }
     if mask == Mask::FutureKeys {
-        for i in 0..l {
-            logits[i * l + i + 1..(i + 1) * l].fill(f32::NEG_INFINITY);
-        }
+        mask_future_keys(logits, l);
     }
 }
+}
+
+/// Which implementation runs: the AVX-512 kernel where the CPU has it and heads have its
+/// size, the portable GEMM-based one elsewhere.
+fn use_avx512(s: Shape) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        s.head_dim() == avx512::HEAD_DIM && avx512::available()
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = s;
+        false
+    }
+}
+
+/// Head `e` of one sequence as the AVX-512 kernel takes it.
+#[cfg(target_arch = "x86_64")]
+fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
+    let (d, np) = (s.head_dim(), s.positions());
+    avx512::Head {
+        len: s.len,
+        q: &p.q[e * d..],
+        k: &p.k[e * d..],
+        v: &p.v[e * d..],
+        stride: p.stride,
+        q_r: &p.q_r[e * d * np..],
+        k_r: &p.k_r[e * d * np..],
+    }
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
 /// side by side on channels.
 pub fn attend(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if use_avx512(s) {
+        p.check(s);
+        let d = s.head_dim();
+        for e in 0..s.heads {
+            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim);
+        }
+        return;
+    }
+    attend_portable(s, p, scratch, out);
+}
+
+/// [`attend`] on the portable GEMM path (any CPU, any head size).
+pub fn attend_portable(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32]) {
     let (l, c, d) = (s.len, s.dim, s.head_dim());
     p.check(s);
     assert!(out.len() >= l * c, "attention output rows");
@@ -163,6 +208,31 @@ pub fn attend(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32])
 
 /// The masked logits of one sequence summed over heads, `[L, L]`, into `summed`.
 pub fn summed_logits(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if use_avx512(s) {
+        let l = s.len;
+        p.check(s);
+        let summed = &mut summed[..l * l];
+        summed.fill(0.0);
+        for e in 0..s.heads {
+            avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed);
+        }
+        if mask == Mask::FutureKeys {
+            mask_future_keys(summed, l);
+        }
+        return;
+    }
+    summed_logits_portable(s, p, mask, scratch, summed);
+}
+
+fn mask_future_keys(logits: &mut [f32], l: usize) {
+    for i in 0..l {
+        logits[i * l + i + 1..(i + 1) * l].fill(f32::NEG_INFINITY);
+    }
+}
+
+/// [`summed_logits`] on the portable GEMM path.
+pub fn summed_logits_portable(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
     let l = s.len;
     p.check(s);
     scratch.fit(s);
@@ -220,7 +290,9 @@ mod tests {
     fn fused_kernel_matches_naive_reference_on_random_shapes() {
         // (len, heads, head_dim, extra row stride): strided rows as in a fused q|k|v buffer,
         // lengths below, at and across the positional block size.
-        let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256)];
+        // Heads of 32 also run the AVX-512 kernel (on CPUs that have it), including lengths
+        // that are not multiples of its 8-query and 16-key blocks.
+        let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256), (1, 1, 32, 0), (23, 2, 32, 3), (64, 4, 32, 0)];
         for (seed, (len, heads, head_dim, extra)) in shapes.into_iter().enumerate() {
             let s = Shape { len, dim: heads * head_dim, heads };
             let stride = s.dim + extra;
@@ -229,18 +301,23 @@ mod tests {
                 .collect();
             let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4] };
             let mut scratch = Scratch::default();
-            for mask in [Mask::None, Mask::FutureKeys] {
-                let (want_out, want_logits) = reference(s, &p, mask);
-                let mut got_logits = vec![0f32; len * len];
-                summed_logits(s, &p, mask, &mut scratch, &mut got_logits);
-                for (g, w) in got_logits.iter().zip(&want_logits) {
-                    assert!(g == w || (g - w).abs() < 1e-4, "{s:?} {mask:?}: logit {g} vs {w}");
-                }
-                if mask == Mask::None {
-                    let mut got_out = vec![0f32; len * s.dim];
-                    attend(s, &p, &mut scratch, &mut got_out);
-                    for (g, w) in got_out.iter().zip(&want_out) {
-                        assert!((g - w).abs() < 1e-5, "{s:?}: output {g} vs {w}");
+            type Logits = fn(Shape, &Projections, Mask, &mut Scratch, &mut [f32]);
+            type Attend = fn(Shape, &Projections, &mut Scratch, &mut [f32]);
+            let paths: [(&str, Logits, Attend); 2] = [("dispatch", summed_logits, attend), ("portable", summed_logits_portable, attend_portable)];
+            for (path, logits_fn, attend_fn) in paths {
+                for mask in [Mask::None, Mask::FutureKeys] {
+                    let (want_out, want_logits) = reference(s, &p, mask);
+                    let mut got_logits = vec![0f32; len * len];
+                    logits_fn(s, &p, mask, &mut scratch, &mut got_logits);
+                    for (g, w) in got_logits.iter().zip(&want_logits) {
+                        assert!(g == w || (g - w).abs() < 1e-4, "{path} {s:?} {mask:?}: logit {g} vs {w}");
+                    }
+                    if mask == Mask::None {
+                        let mut got_out = vec![0f32; len * s.dim];
+                        attend_fn(s, &p, &mut scratch, &mut got_out);
+                        for (g, w) in got_out.iter().zip(&want_out) {
+                            assert!((g - w).abs() < 1e-5, "{path} {s:?}: output {g} vs {w}");
+                        }
                     }
                 }
             }

@@ -71,9 +71,10 @@ multiversion! {
     }
 }
 
-/// `row[j] = e^(row[j] − max row)` in place; returns the sum.
+/// `row[j] = e^(row[j] − max row)` in place; returns the sum. Inlined into its callers so that
+/// it is vectorised with their target features.
 #[inline(always)]
-fn exp_shifted(row: &mut [f32]) -> f32 {
+pub fn exp_shifted(row: &mut [f32]) -> f32 {
     let max = max_of(row);
     let mut lanes = [0f32; 16];
     let mut chunks = row.chunks_exact_mut(16);

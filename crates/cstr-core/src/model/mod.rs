@@ -8,6 +8,8 @@
 
 pub mod attention;
 pub mod attention_kernel;
+#[cfg(target_arch = "x86_64")]
+pub mod attention_avx512;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;

@@ -1,0 +1,287 @@
+//! AVX-512 register-blocked twin of the fused attention kernel (`attention_kernel.rs`) for
+//! heads of 32 channels (CSTR's 128 channels over 4 heads), one sequence and head at a time.
+//!
+//! Blocks of [`QUERIES`] queries × 16 keys keep their logits in registers: for each channel,
+//! `q_i·(k_j + k_r[t]) + k_j·q_r[t]` with `t = L−1−i+j` reads 16 consecutive keys (transposed
+//! keys) and 16 consecutive encodings (channel-major encodings), so the skew costs nothing and
+//! no `[L, 2L−1]` product is formed. The block's softmax runs on its `[QUERIES, L]` rows in L1,
+//! then the value product accumulates `QUERIES × 32` outputs in registers. Nothing of size
+//! `L × L` is ever written. Only compiled for x86-64; callers check [`available`] first.
+//!
+//! Inputs (slices start at the head's first channel): `q`, `k`, `v` rows at `stride` apart
+//! (q scaled); `q_r`, `k_r` channel-major with rows of `2L−1` positions.
+
+use std::arch::x86_64::*;
+
+use super::fast_math::exp_shifted;
+
+/// Channels per head this kernel is written for.
+pub const HEAD_DIM: usize = 32;
+/// Queries per register block (8 logit accumulators, 16 value accumulators).
+const QUERIES: usize = 8;
+const LANES: usize = 16;
+
+/// Whether the CPU runs this kernel.
+pub fn available() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f")
+}
+
+/// Per-thread buffers: the transposed keys of one head and the rows of one query block.
+#[derive(Debug, Default)]
+pub struct Buffers {
+    /// `[32, L]`
+    keys_t: Vec<f32>,
+    /// `[QUERIES, L]`
+    rows: Vec<f32>,
+}
+
+/// One head of one sequence, as slices starting at the head's first channel.
+#[derive(Debug, Clone, Copy)]
+pub struct Head<'a> {
+    pub len: usize,
+    pub q: &'a [f32],
+    pub k: &'a [f32],
+    pub v: &'a [f32],
+    pub stride: usize,
+    pub q_r: &'a [f32],
+    pub k_r: &'a [f32],
+}
+
+impl Head<'_> {
+    fn check(&self) {
+        let (l, np) = (self.len, 2 * self.len - 1);
+        let tokens = (l - 1) * self.stride + HEAD_DIM;
+        assert!(l > 0 && self.stride >= HEAD_DIM, "attention head shape");
+        assert!(self.q.len() >= tokens && self.k.len() >= tokens && self.v.len() >= tokens, "attention head rows");
+        // channel-major encodings: the head's 32 rows of np positions
+        assert!(self.q_r.len() >= HEAD_DIM * np && self.k_r.len() >= HEAD_DIM * np, "attention head encodings");
+    }
+}
+
+impl Buffers {
+    fn prepare(&mut self, h: &Head) {
+        let l = h.len;
+        self.keys_t.resize(HEAD_DIM * l, 0.0);
+        self.rows.resize(QUERIES * l, 0.0);
+        for (j, key) in h.k.chunks(h.stride).take(l).enumerate() {
+            for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
+                self.keys_t[ch * l + j] = x;
+            }
+        }
+    }
+}
+
+/// Attention output of one head: `out[i·out_stride + ch]` for query i and ch < 32 (`out`
+/// starts at the head's first output channel).
+pub fn attend_head(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+    assert!(available(), "AVX-512 kernel on a CPU without AVX-512");
+    h.check();
+    assert!(out_stride >= HEAD_DIM && out.len() >= (h.len - 1) * out_stride + HEAD_DIM, "attention output rows");
+    bufs.prepare(h);
+    // SAFETY: AVX-512F was checked above; every pointer offset is bounded by the checks on
+    // `h` and `out` (see the block functions).
+    unsafe { attend_head_avx512(h, bufs, out, out_stride) }
+}
+
+/// Adds the logits of one head into `summed` (`[L, L]`).
+pub fn add_head_logits(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
+    assert!(available(), "AVX-512 kernel on a CPU without AVX-512");
+    h.check();
+    assert!(summed.len() >= h.len * h.len, "summed logits size");
+    bufs.prepare(h);
+    // SAFETY: as in `attend_head`.
+    unsafe { add_logits_avx512(h, bufs, summed) }
+}
+
+#[target_feature(enable = "avx512f")]
+fn attend_head_avx512(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+    let l = h.len;
+    for i0 in (0..l).step_by(QUERIES) {
+        let valid = QUERIES.min(l - i0);
+        // SAFETY: see `logits_block`.
+        unsafe { logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
+        let mut inv = [0f32; QUERIES];
+        for (r, inv) in inv.iter_mut().enumerate().take(valid) {
+            *inv = 1.0 / exp_shifted(&mut bufs.rows[r * l..(r + 1) * l]);
+        }
+        // SAFETY: see `value_block`.
+        unsafe { value_block(h, &bufs.rows, &inv, i0, valid, out, out_stride) };
+    }
+}
+
+#[target_feature(enable = "avx512f")]
+fn add_logits_avx512(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
+    let l = h.len;
+    for i0 in (0..l).step_by(QUERIES) {
+        // SAFETY: see `logits_block`.
+        unsafe { logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
+        for r in 0..QUERIES.min(l - i0) {
+            let dst = &mut summed[(i0 + r) * l..(i0 + r + 1) * l];
+            dst.iter_mut().zip(&bufs.rows[r * l..(r + 1) * l]).for_each(|(o, x)| *o += x);
+        }
+    }
+}
+
+/// Mask of the lanes of the key block starting at `j0` that are keys (< l).
+#[inline(always)]
+fn key_mask(l: usize, j0: usize) -> __mmask16 {
+    let n = (l - j0).min(LANES);
+    if n == LANES { 0xFFFF } else { ((1u32 << n) - 1) as __mmask16 }
+}
+
+/// Logits of queries `i0..i0+QUERIES` against every key, into `rows` (`[QUERIES, L]`). Rows
+/// past the sequence (in the last block) repeat its last query and are ignored by the callers.
+///
+/// # Safety
+/// AVX-512F; `h` checked, `keys_t` `[32, L]`, `rows` `[QUERIES, L]`.
+#[target_feature(enable = "avx512f")]
+unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
+    if i0 + QUERIES <= h.len {
+        unsafe { logits_full_block(h, keys_t, i0, rows) }
+    } else {
+        unsafe { logits_tail_block(h, keys_t, i0, rows) }
+    }
+}
+
+/// [`logits_block`] for `i0 + QUERIES ≤ L`, by diagonals: row r's 16 lanes are the keys
+/// `j0+r .. j0+r+16`, so that every row reads the same 16 encodings `t = L−1−i0+j0+lane`
+/// (one load of k_r and one of q_r per channel, shared by all rows) and its own key window.
+/// Blocks inside the sequence run unmasked; the few at its ends mask their lanes.
+///
+/// # Safety
+/// As [`logits_block`]. Every load and store of a lane outside the sequence (key < 0 or
+/// ≥ L, position outside 0..2L−1) is masked off.
+#[target_feature(enable = "avx512f")]
+unsafe fn logits_full_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
+    let l = h.len as isize;
+    let mut queries = [0f32; HEAD_DIM * QUERIES];
+    for r in 0..QUERIES {
+        for ch in 0..HEAD_DIM {
+            queries[ch * QUERIES + r] = h.q[(i0 + r) * h.stride + ch];
+        }
+    }
+    let lanes = LANES as isize;
+    let last_row = QUERIES as isize - 1;
+    let mut j0 = -last_row;
+    while j0 < l {
+        if j0 >= 0 && j0 + last_row + lanes <= l {
+            unsafe { diagonal_block::<false>(h, keys_t, &queries, i0, j0, rows) };
+        } else {
+            unsafe { diagonal_block::<true>(h, keys_t, &queries, i0, j0, rows) };
+        }
+        j0 += lanes;
+    }
+}
+
+/// Lanes `lane` with `0 ≤ start + lane < end`.
+#[inline(always)]
+fn range_mask(start: isize, end: isize) -> __mmask16 {
+    let lo = (-start).clamp(0, LANES as isize);
+    let hi = (end - start).clamp(0, LANES as isize);
+    if hi <= lo { 0 } else { ((((1u32 << hi) - 1) >> lo) << lo) as __mmask16 }
+}
+
+/// One diagonal block of [`logits_full_block`]: row r, lane λ is query i0+r and key
+/// j0+r+λ. `MASKED` when some lane lies outside the sequence.
+///
+/// # Safety
+/// As [`logits_full_block`]; unmasked only when `0 ≤ j0` and `j0+QUERIES−1+16 ≤ L`.
+#[target_feature(enable = "avx512f")]
+unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, j0: isize, rows: &mut [f32]) {
+    let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
+    let t0 = l - 1 - i0 as isize + j0;
+    let pos_mask = range_mask(t0, np);
+    let key_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| range_mask(j0 + r as isize, l));
+    let mut acc = [_mm512_setzero_ps(); QUERIES];
+    for ch in 0..HEAD_DIM {
+        unsafe {
+            // Pointers may start before their row (masked lanes only): wrapping arithmetic.
+            let k_r = h.k_r.as_ptr().wrapping_offset(ch as isize * np + t0);
+            let q_r = h.q_r.as_ptr().wrapping_offset(ch as isize * np + t0);
+            let (kr, qr) = if MASKED {
+                (_mm512_maskz_loadu_ps(pos_mask, k_r), _mm512_maskz_loadu_ps(pos_mask, q_r))
+            } else {
+                (_mm512_loadu_ps(k_r), _mm512_loadu_ps(q_r))
+            };
+            let keys = keys_t.as_ptr().wrapping_offset(ch as isize * l + j0);
+            let q = queries.as_ptr().add(ch * QUERIES);
+            for r in 0..QUERIES {
+                let key = if MASKED { _mm512_maskz_loadu_ps(key_masks[r], keys.wrapping_add(r)) } else { _mm512_loadu_ps(keys.add(r)) };
+                let qi = _mm512_set1_ps(*q.add(r));
+                acc[r] = _mm512_fmadd_ps(qi, _mm512_add_ps(key, kr), acc[r]);
+                acc[r] = _mm512_fmadd_ps(key, qr, acc[r]);
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        let dst = rows.as_mut_ptr().wrapping_offset(r as isize * l + j0 + r as isize);
+        unsafe {
+            if MASKED {
+                _mm512_mask_storeu_ps(dst, key_masks[r], *acc);
+            } else {
+                _mm512_storeu_ps(dst, *acc);
+            }
+        }
+    }
+}
+
+/// [`logits_block`] for the last, partial block of queries.
+///
+/// # Safety
+/// As [`logits_full_block`].
+#[target_feature(enable = "avx512f")]
+unsafe fn logits_tail_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
+    let (l, np) = (h.len, 2 * h.len - 1);
+    let query: [usize; QUERIES] = std::array::from_fn(|r| (i0 + r).min(l - 1));
+    for j0 in (0..l).step_by(LANES) {
+        let m = key_mask(l, j0);
+        let mut acc = [_mm512_setzero_ps(); QUERIES];
+        for ch in 0..HEAD_DIM {
+            unsafe {
+                let key = _mm512_maskz_loadu_ps(m, keys_t.as_ptr().add(ch * l + j0));
+                let k_r = h.k_r.as_ptr().add(ch * np);
+                let q_r = h.q_r.as_ptr().add(ch * np);
+                for r in 0..QUERIES {
+                    let t0 = l - 1 - query[r] + j0;
+                    let kr = _mm512_maskz_loadu_ps(m, k_r.add(t0));
+                    let qr = _mm512_maskz_loadu_ps(m, q_r.add(t0));
+                    let qi = _mm512_set1_ps(*h.q.get_unchecked(query[r] * h.stride + ch));
+                    acc[r] = _mm512_fmadd_ps(qi, _mm512_add_ps(key, kr), acc[r]);
+                    acc[r] = _mm512_fmadd_ps(key, qr, acc[r]);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            unsafe { _mm512_mask_storeu_ps(rows.as_mut_ptr().add(r * l + j0), m, *acc) };
+        }
+    }
+}
+
+/// `out[i] = inv[r] · Σ_j rows[r, j] · v[j]` for the `valid` queries i = i0 + r, 32 channels.
+///
+/// # Safety
+/// AVX-512F; `h` checked, `rows` `[QUERIES, L]`, `out` checked for L rows at `out_stride`.
+#[target_feature(enable = "avx512f")]
+unsafe fn value_block(h: &Head, rows: &[f32], inv: &[f32; QUERIES], i0: usize, valid: usize, out: &mut [f32], out_stride: usize) {
+    let l = h.len;
+    let mut acc = [[_mm512_setzero_ps(); 2]; QUERIES];
+    for j in 0..l {
+        unsafe {
+            let v = h.v.as_ptr().add(j * h.stride);
+            let (v0, v1) = (_mm512_loadu_ps(v), _mm512_loadu_ps(v.add(LANES)));
+            for r in 0..QUERIES {
+                let p = _mm512_set1_ps(*rows.get_unchecked(r * l + j));
+                acc[r][0] = _mm512_fmadd_ps(p, v0, acc[r][0]);
+                acc[r][1] = _mm512_fmadd_ps(p, v1, acc[r][1]);
+            }
+        }
+    }
+    for r in 0..valid {
+        let scale = _mm512_set1_ps(inv[r]);
+        unsafe {
+            let dst = out.as_mut_ptr().add((i0 + r) * out_stride);
+            _mm512_storeu_ps(dst, _mm512_mul_ps(acc[r][0], scale));
+            _mm512_storeu_ps(dst.add(LANES), _mm512_mul_ps(acc[r][1], scale));
+        }
+    }
+}
