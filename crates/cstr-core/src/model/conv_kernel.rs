@@ -50,43 +50,29 @@ impl Planes<'_> {
     }
 }
 
-/// Fills `patch` (`[cin·k², rows·w]`) for output rows `y0..y0+rows` of one image.
-fn im2col(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
+/// Fills `patch` with the k row-shifted copies of each input channel for output rows
+/// `y0..y0+rows`, zero-padded to `w + 2·(k/2)` columns: row `(ci·k + ky)` of the patch
+/// (`rows · padded_w` values) is input rows `y0+ky−pad ..` of channel ci. Tap (ky, kx) of
+/// output pixel (r, x) is then element `r·padded_w + x + kx` of patch row (ci·k + ky), so the
+/// kx shifts need no copies of their own: a third of a full im2col.
+fn row_patch(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [f32]) {
     let (h, w, k) = (s.h, s.w, s.kernel);
     let pad = k / 2;
-    let cols = rows * w;
+    let padded_w = w + 2 * pad;
+    let len = rows * padded_w;
     for ci in 0..s.cin {
         let plane = planes.plane(ci, h * w);
         for ky in 0..k {
-            for kx in 0..k {
-                let dst = &mut patch[((ci * k + ky) * k + kx) * cols..][..cols];
-                for r in 0..rows {
-                    let out_row = &mut dst[r * w..(r + 1) * w];
-                    let sy = (y0 + r + ky) as isize - pad as isize;
-                    if sy < 0 || sy >= h as isize {
-                        out_row.fill(0.0);
-                        continue;
-                    }
-                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
-                    // out_row[x] = src[x + kx − pad], zero outside
-                    match kx as isize - pad as isize {
-                        0 => out_row.copy_from_slice(src),
-                        shift if shift < 0 => {
-                            let n = (-shift) as usize;
-                            out_row[..n.min(w)].fill(0.0);
-                            if n < w {
-                                out_row[n..].copy_from_slice(&src[..w - n]);
-                            }
-                        }
-                        shift => {
-                            let n = shift as usize;
-                            if n < w {
-                                out_row[..w - n].copy_from_slice(&src[n..]);
-                            }
-                            out_row[w.saturating_sub(n)..].fill(0.0);
-                        }
-                    }
+            let dst = &mut patch[(ci * k + ky) * len..][..len];
+            for (r, out_row) in dst.chunks_mut(padded_w).enumerate() {
+                let sy = (y0 + r + ky) as isize - pad as isize;
+                if sy < 0 || sy >= h as isize {
+                    out_row.fill(0.0);
+                    continue;
                 }
+                out_row[..pad].fill(0.0);
+                out_row[pad + w..].fill(0.0);
+                out_row[pad..pad + w].copy_from_slice(&plane[sy as usize * w..(sy as usize + 1) * w]);
             }
         }
     }
@@ -108,22 +94,62 @@ pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s:
         let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
         plane.fill(bias.map_or(0.0, |b| b[co]));
     }
-    // Chunks of about TILE_COLUMNS pixels keep each im2col patch in cache.
+    // Chunks of about TILE_COLUMNS pixels keep each patch in cache.
     let chunk = (TILE_COLUMNS / w).max(1);
     for r0 in (0..rows).step_by(chunk) {
         let n = chunk.min(rows - r0);
-        let cols = n * w;
-        let rhs = if let (1, Planes::Image(x)) = (s.kernel, planes) {
-            // A 1×1 conv of a contiguous image reads the input rows in place: plane stride hw.
-            Operand { ptr: x[(y0 + r0) * w..].as_ptr(), row_stride: hw, col_stride: 1 }
+        if s.kernel == 1 {
+            let cols = n * w;
+            let rhs = match planes {
+                // A 1×1 conv of a contiguous image reads the input rows in place: plane stride hw.
+                Planes::Image(x) => Operand { ptr: x[(y0 + r0) * w..].as_ptr(), row_stride: hw, col_stride: 1 },
+                Planes::Split(_) => {
+                    patch.resize(s.cin * cols, 0.0);
+                    row_patch(planes, s, y0 + r0, n, patch);
+                    Operand::rows(patch, cols)
+                }
+            };
+            // SAFETY: lhs is the [cout, cin] weight; rhs is the [cin, cols] patch or input rows
+            // (inside the image); dst columns r0·w.. of each plane, valid as above.
+            unsafe { matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add) };
         } else {
-            patch.resize(kk * cols, 0.0);
-            im2col(planes, s, y0 + r0, n, patch);
-            Operand::rows(patch, cols)
-        };
-        // SAFETY: lhs is the [cout, kk] weight; rhs is the [kk, cols] patch (or input rows,
-        // inside the image); dst columns r0·w.. of each plane, valid as above.
-        unsafe { matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add) };
+            unsafe { conv_rows_shifted(planes, weight, s, y0 + r0, n, patch, dst.add(r0 * w), dst_plane) };
+        }
+    }
+}
+
+/// The k×k (k > 1) part of [`conv_rows`]: k GEMMs, one per kx, over a row patch, into a
+/// padded-width tile, then added to the destination's valid columns.
+///
+/// # Safety
+/// As [`conv_rows`] for `rows` rows.
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_rows_shifted(planes: Planes, weight: &[f32], s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+    let (w, k, pad) = (s.w, s.kernel, s.kernel / 2);
+    let padded_w = w + 2 * pad;
+    let len = rows * padded_w;
+    // The last 2·pad (junk) columns of the last row are not computed, so that tap kx of every
+    // computed column stays inside its patch row.
+    let cols = len - 2 * pad;
+    let patch_len = s.cin * k * len;
+    patch.resize(patch_len + s.cout * len, 0.0);
+    let (rows_buf, tile) = patch.split_at_mut(patch_len);
+    row_patch(planes, s, y0, rows, rows_buf);
+    for kx in 0..k {
+        // weight[co, ci, ky, kx] as a [cout, cin·k] matrix: row stride cin·k², column stride k
+        let lhs = Operand { ptr: weight[kx..].as_ptr(), row_stride: s.cin * k * k, col_stride: k };
+        let rhs = Operand::rows(&rows_buf[kx..], len);
+        let acc = if kx == 0 { Accumulate::Overwrite } else { Accumulate::Add };
+        // SAFETY: lhs reads weight[co·cin·k² + m·k + kx] < cout·cin·k²; rhs reads row m of the
+        // patch at columns kx..kx+cols ≤ len; the tile is [cout, len].
+        unsafe { matmul(s.cout, cols, s.cin * k, tile.as_mut_ptr(), len, lhs, rhs, acc) };
+    }
+    for co in 0..s.cout {
+        // SAFETY: plane co of the destination, rows·w values, valid by the caller's contract.
+        let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
+        for (o, t) in out.chunks_mut(w).zip(tile[co * len..].chunks(padded_w)) {
+            o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
+        }
     }
 }
 
