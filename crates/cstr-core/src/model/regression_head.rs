@@ -16,7 +16,7 @@ use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
 use super::blocks::{Conv2d, ConvSpec};
-use super::fast_math::{exp, multiversion};
+use super::fast_math::{exp, max_of, multiversion};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -26,20 +26,34 @@ pub const SCALE: usize = 4;
 /// Mass of the 3-px window under which a pixel is taken as occluded (no renormalisation).
 const MIN_WINDOW_MASS: f32 = 0.1;
 
-/// Log-sum-exp of an iterator with a known maximum; `−inf` for an all-`−inf` input.
+/// Σ e^(x − shift) over `values`, exponentials in f32, sums in f64 (16 lanes, so that it
+/// vectorises).
 #[inline(always)]
-fn log_sum_exp(max: f32, values: impl Iterator<Item = f32>) -> f32 {
+fn sum_exp(values: &[f32], shift: f32) -> f64 {
+    let mut lanes = [0f64; 16];
+    let mut chunks = values.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (lane, &x) in lanes.iter_mut().zip(chunk) {
+            *lane += exp(x - shift) as f64;
+        }
+    }
+    chunks.remainder().iter().map(|&x| exp(x - shift) as f64).sum::<f64>() + lanes.iter().sum::<f64>()
+}
+
+/// Log-sum-exp of a slice; `−inf` for an all-`−inf` input.
+#[inline(always)]
+fn log_sum_exp(values: &[f32]) -> f32 {
+    let max = max_of(values);
     if max == f32::NEG_INFINITY {
         return f32::NEG_INFINITY;
     }
-    let sum: f64 = values.map(|v| exp(v - max) as f64).sum();
-    max + sum.ln() as f32
+    max + sum_exp(values, max).ln() as f32
 }
 
 multiversion! {
 /// Log-domain Sinkhorn with dustbins for one row. `logits`: `[w, w]` (left × right).
 /// Returns the transport plan `[w+1, w+1]` as probabilities scaled by `2w`. Exponentials in
-/// f32 (the vectorisable [`exp`]), sums in f64.
+/// f32 (the vectorisable [`exp`]), sums in f64; every loop is branch-free so that it vectorises.
 pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
     let n = w + 1;
     let mut s = vec![phi; n * n];
@@ -53,20 +67,22 @@ pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
     let mut v = vec![0f32; n];
     let mut col_max = vec![0f32; n];
     let mut col_sum = vec![0f64; n];
+    let mut shifted = vec![0f32; n];
     for _ in 0..SINKHORN_ITERATIONS {
         // v_j = log ν_j − LSE_i(S_ij + u_i): column reductions, done row by row for locality.
         col_max.fill(f32::NEG_INFINITY);
-        for i in 0..n {
-            for (m, &x) in col_max.iter_mut().zip(&s[i * n..(i + 1) * n]) {
-                *m = m.max(x + u[i]);
+        for (row, &ui) in s.chunks_exact(n).zip(&u) {
+            for (m, &x) in col_max.iter_mut().zip(row) {
+                let y = x + ui;
+                *m = if y > *m { y } else { *m };
             }
         }
         col_sum.fill(0.0);
-        for i in 0..n {
-            for j in 0..n {
-                if col_max[j] > f32::NEG_INFINITY {
-                    col_sum[j] += exp(s[i * n + j] + u[i] - col_max[j]) as f64;
-                }
+        for (row, &ui) in s.chunks_exact(n).zip(&u) {
+            for ((sum, &x), &m) in col_sum.iter_mut().zip(row).zip(&col_max) {
+                // an all-−inf column has −inf − (−inf) = NaN here: it contributes nothing
+                let e = exp(x + ui - m) as f64;
+                *sum += if m > f32::NEG_INFINITY { e } else { 0.0 };
             }
         }
         for j in 0..n {
@@ -74,17 +90,16 @@ pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
             v[j] = log_marginal(j) - lse;
         }
         // u_i = log μ_i − LSE_j(S_ij + v_j)
-        for i in 0..n {
-            let row = &s[i * n..(i + 1) * n];
-            let max = row.iter().zip(&v).map(|(&x, &vj)| x + vj).fold(f32::NEG_INFINITY, f32::max);
-            u[i] = log_marginal(i) - log_sum_exp(max, row.iter().zip(&v).map(|(&x, &vj)| x + vj));
+        for (i, row) in s.chunks_exact(n).enumerate() {
+            shifted.iter_mut().zip(row).zip(&v).for_each(|((t, &x), &vj)| *t = x + vj);
+            u[i] = log_marginal(i) - log_sum_exp(&shifted);
         }
     }
     let log_scale = (2.0 * w as f64).ln() as f32;
     let mut plan = s;
-    for i in 0..n {
-        for j in 0..n {
-            plan[i * n + j] = exp(plan[i * n + j] + u[i] + v[j] + log_scale);
+    for (row, &ui) in plan.chunks_exact_mut(n).zip(&u) {
+        for (x, &vj) in row.iter_mut().zip(&v) {
+            *x = exp(*x + ui + vj + log_scale);
         }
     }
     plan
