@@ -2,8 +2,8 @@
 //! KITTI 375×1242 shapes: the main path's row attention (188 sequences of 311: 94 rows of each
 //! image) and the context path's (188 sequences of 155).
 //!
-//! Throughput is reported as elements/s where one element is one FLOP of the computation as
-//! this engine performs it (see `attention_flops`), so "Gelem/s" reads as GFLOP/s.
+//! Throughput is reported as elements/s where one element is one FLOP of the attention
+//! formula (see `attention_flops`), so "Gelem/s" reads as GFLOP/s.
 
 use std::hint::black_box;
 
@@ -17,12 +17,14 @@ const DIM: usize = 128;
 const HEADS: usize = 4;
 
 /// FLOPs of one call on `batch` sequences of `len`: q/k/v and output projections, the two
-/// positional projections of the 2L−1 encodings, and per head the content logits, the two
-/// `[L, 2L−1]` positional products and the value product.
+/// positional projections of the 2L−1 encodings, and per head the four `L×L×D` products the
+/// formula needs (content logits, the two positional terms, the value product). This is the
+/// official module's arithmetic without its redundant `L×L×C` positional projections, so
+/// FLOP/s compare across implementations.
 fn attention_flops(batch: usize, len: usize) -> u64 {
     let (b, l, c) = (batch as u64, len as u64, DIM as u64);
     let projections = 4 * 2 * b * l * c * c + 2 * 2 * (2 * l - 1) * c * c;
-    let per_sequence = 2 * l * l * c + 2 * 2 * l * (2 * l - 1) * c + 2 * l * l * c;
+    let per_sequence = 4 * 2 * l * l * c;
     projections + b * per_sequence
 }
 

@@ -65,6 +65,11 @@ impl Sequences {
         self.images * self.h * self.w
     }
 
+    /// The tokens of sequences `group` when they are one contiguous run (rows), else `None`.
+    fn contiguous(&self, group: &Range<usize>) -> Option<Range<usize>> {
+        (self.axis == Axis::Rows).then(|| group.start * self.w..group.end * self.w)
+    }
+
     /// Index of the token (row of the `[images·h·w, C]` buffer) at position `t` of sequence `b`.
     fn token(&self, b: usize, t: usize) -> usize {
         match self.axis {
@@ -80,7 +85,7 @@ const TOKENS_PER_TASK: usize = 2048;
 /// Per-thread buffers of one attention call.
 #[derive(Debug, Default)]
 struct Buffers {
-    /// gathered query rows `[n, C]`, then the `out_proj` result
+    /// gathered query rows `[n, C]` (columns), then the `out_proj` result before scattering
     query: Vec<f32>,
     /// gathered key/value rows `[n, C]` (cross-attention)
     kv: Vec<f32>,
@@ -160,14 +165,14 @@ impl MultiheadAttentionRelative {
     fn project_group(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, group: &Range<usize>, values: bool, bufs: &mut Buffers) {
         let (c, n) = (self.dim(), group.len() * seqs.len());
         let kv_end = if values { 3 * c } else { 2 * c };
-        gather(seqs, query, c, group, &mut bufs.query);
         bufs.qkv.resize(n * 3 * c, 0.0);
+        let q_rows = group_rows(seqs, query, c, group, &mut bufs.query);
         match kv {
-            None => self.in_proj.forward_block(0..kv_end, &bufs.query, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite),
+            None => self.in_proj.forward_block(0..kv_end, q_rows, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite),
             Some(kv) => {
-                gather(seqs, kv, c, group, &mut bufs.kv);
-                self.in_proj.forward_block(0..c, &bufs.query, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite);
-                self.in_proj.forward_block(c..kv_end, &bufs.kv, c, n, &mut bufs.qkv[c..], 3 * c, Accumulate::Overwrite);
+                self.in_proj.forward_block(0..c, q_rows, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite);
+                let kv_rows = group_rows(seqs, kv, c, group, &mut bufs.kv);
+                self.in_proj.forward_block(c..kv_end, kv_rows, c, n, &mut bufs.qkv[c..], 3 * c, Accumulate::Overwrite);
             }
         }
     }
@@ -193,10 +198,19 @@ impl MultiheadAttentionRelative {
                 let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
                 attention_kernel::attend(shape, &p, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
             }
-            self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
-            // SAFETY: out holds images·h·w rows of C (checked); the tokens of distinct
-            // sequences are distinct, and each group owns its sequences.
-            unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+            // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
+            // distinct sequences are distinct, and each group owns its sequences.
+            match seqs.contiguous(group) {
+                Some(tokens) => {
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(tokens.start * c), tokens.len() * c) };
+                    self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
+                }
+                None => {
+                    bufs.query.resize(n * c, 0.0);
+                    self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
+                    unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+                }
+            }
         });
     }
 
@@ -253,6 +267,18 @@ fn sequence_projections<'a>(qkv: &'a [f32], i: usize, len: usize, c: usize, pos:
         stride: 3 * c,
         q_r: pos,
         k_r: &pos[pos.len() / 2..],
+    }
+}
+
+/// The rows (`[n, C]`, sequence order) of the tokens of sequences `group` of `src`: a slice of
+/// `src` when they are contiguous, else gathered into `buf`.
+fn group_rows<'a>(seqs: Sequences, src: &'a [f32], c: usize, group: &Range<usize>, buf: &'a mut Vec<f32>) -> &'a [f32] {
+    match seqs.contiguous(group) {
+        Some(tokens) => &src[tokens.start * c..tokens.end * c],
+        None => {
+            gather(seqs, src, c, group, buf);
+            buf
+        }
     }
 }
 

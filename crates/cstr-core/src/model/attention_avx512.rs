@@ -13,7 +13,6 @@
 
 use std::arch::x86_64::*;
 
-use super::fast_math::exp_shifted;
 
 /// Channels per head this kernel is written for.
 pub const HEAD_DIM: usize = 32;
@@ -102,7 +101,8 @@ fn attend_head_avx512(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride:
         unsafe { logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
         let mut inv = [0f32; QUERIES];
         for (r, inv) in inv.iter_mut().enumerate().take(valid) {
-            *inv = 1.0 / exp_shifted(&mut bufs.rows[r * l..(r + 1) * l]);
+            // SAFETY: AVX-512F is enabled in this function.
+            *inv = 1.0 / unsafe { softmax_numerators(&mut bufs.rows[r * l..(r + 1) * l]) };
         }
         // SAFETY: see `value_block`.
         unsafe { value_block(h, &bufs.rows, &inv, i0, valid, out, out_stride) };
@@ -120,6 +120,51 @@ fn add_logits_avx512(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
             dst.iter_mut().zip(&bufs.rows[r * l..(r + 1) * l]).for_each(|(o, x)| *o += x);
         }
     }
+}
+
+/// `e^x` on 16 lanes for x ≤ 0 (below −104 the result underflows to 0, as in f32): Cody–Waite
+/// reduction `x = n·ln2 + r`, the degree-7 polynomial of [`super::fast_math::exp`], and
+/// `vscalefps` for the `2^n` (which also handles the underflow).
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn exp16(x: __m512) -> __m512 {
+    let x = _mm512_max_ps(x, _mm512_set1_ps(-104.0));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+    let mut p = _mm512_set1_ps(1.987_569_2e-4);
+    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    let p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+    _mm512_scalef_ps(p, n)
+}
+
+/// Softmax numerators of one row in place (`e^(x − max)`); returns their sum.
+///
+/// # Safety
+/// AVX-512F.
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
+    let n = row.len();
+    let ptr = row.as_mut_ptr();
+    let mut max = _mm512_set1_ps(f32::NEG_INFINITY);
+    for j0 in (0..n).step_by(LANES) {
+        let m = key_mask(n, j0);
+        // SAFETY: lanes masked to j < n.
+        max = _mm512_mask_max_ps(max, m, max, unsafe { _mm512_maskz_loadu_ps(m, ptr.add(j0)) });
+    }
+    let max = _mm512_set1_ps(_mm512_reduce_max_ps(max));
+    let mut sum = _mm512_setzero_ps();
+    for j0 in (0..n).step_by(LANES) {
+        let m = key_mask(n, j0);
+        unsafe {
+            let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j0)), max));
+            _mm512_mask_storeu_ps(ptr.add(j0), m, e);
+            sum = _mm512_mask_add_ps(sum, m, sum, e);
+        }
+    }
+    _mm512_reduce_add_ps(sum)
 }
 
 /// Mask of the lanes of the key block starting at `j0` that are keys (< l).

@@ -71,10 +71,9 @@ multiversion! {
     }
 }
 
-/// `row[j] = e^(row[j] − max row)` in place; returns the sum. Inlined into its callers so that
-/// it is vectorised with their target features.
+/// `row[j] = e^(row[j] − max row)` in place; returns the sum.
 #[inline(always)]
-pub fn exp_shifted(row: &mut [f32]) -> f32 {
+fn exp_shifted(row: &mut [f32]) -> f32 {
     let max = max_of(row);
     let mut lanes = [0f32; 16];
     let mut chunks = row.chunks_exact_mut(16);
