@@ -5,12 +5,12 @@
 //! four average-pooling branches on the 1/8 map resized to ⌈H/16⌉×⌈W/16⌉. BatchNorms use running
 //! statistics and are folded into the convolution before them at load time.
 
-use burn::tensor::activation::relu;
-use burn::tensor::module::avg_pool2d;
-use burn::tensor::ops::AvgPoolOptions;
-use burn::tensor::{Device, Tensor};
+//!
+//! Runs on host planes, one image at a time.
 
-use super::blocks::{resize_bilinear, Conv2d, ConvSpec};
+use rayon::prelude::*;
+
+use super::blocks::{linear_taps, Conv2d, ConvSpec, FeatureMap};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -23,39 +23,44 @@ pub struct BasicBlock {
 }
 
 impl BasicBlock {
-    fn load(w: &mut WeightTaker, p: &str, inp: usize, out: usize, stride: usize, device: &Device) -> Result<Self> {
+    fn load(w: &mut WeightTaker, p: &str, inp: usize, out: usize, stride: usize) -> Result<Self> {
         let conv1 = Conv2d::load_with_batch_norm(
             w,
             &format!("{p}.conv1"),
             &format!("{p}.bn1"),
             ConvSpec::new(inp, out, 3).stride(stride),
-            device,
         )?;
-        let conv2 = Conv2d::load_with_batch_norm(w, &format!("{p}.conv2"), &format!("{p}.bn2"), ConvSpec::new(out, out, 3), device)?;
+        let conv2 = Conv2d::load_with_batch_norm(w, &format!("{p}.conv2"), &format!("{p}.bn2"), ConvSpec::new(out, out, 3))?;
         let downsample = if stride != 1 || inp != out {
             let spec = ConvSpec::new(inp, out, 1).stride(stride);
-            Some(Conv2d::load_with_batch_norm(w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), spec, device)?)
+            Some(Conv2d::load_with_batch_norm(w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), spec)?)
         } else {
             None
         };
         Ok(Self { conv1, conv2, downsample })
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    /// `relu(conv2(relu(conv1(x))) + identity)`, identity downsampled when the shape changes.
+    fn forward(&self, x: FeatureMap) -> FeatureMap {
+        let mut y = self.conv2.forward_map(&self.conv1.forward_map_relu(&x));
         let identity = match &self.downsample {
-            Some(ds) => ds.forward(x.clone()),
-            None => x.clone(),
+            Some(ds) => ds.forward_map(&x),
+            None => x,
         };
-        relu(self.conv2.forward(self.conv1.forward_relu(x)) + identity)
+        const CHUNK: usize = 1 << 14;
+        y.data.par_chunks_mut(CHUNK).zip(identity.data.par_chunks(CHUNK)).for_each(|(o, i)| {
+            o.iter_mut().zip(i).for_each(|(o, &i)| *o = (*o + i).max(0.0));
+        });
+        y
     }
 }
 
 /// Three BasicBlocks, the first strided by 2.
-fn load_stage(w: &mut WeightTaker, p: &str, inp: usize, out: usize, device: &Device) -> Result<Vec<BasicBlock>> {
+fn load_stage(w: &mut WeightTaker, p: &str, inp: usize, out: usize) -> Result<Vec<BasicBlock>> {
     (0..3)
         .map(|i| {
             let (block_in, stride) = if i == 0 { (inp, 2) } else { (out, 1) };
-            BasicBlock::load(w, &format!("{p}.{i}"), block_in, out, stride, device)
+            BasicBlock::load(w, &format!("{p}.{i}"), block_in, out, stride)
         })
         .collect()
 }
@@ -63,15 +68,50 @@ fn load_stage(w: &mut WeightTaker, p: &str, inp: usize, out: usize, device: &Dev
 /// Pooling kernels of `branch1` … `branch4`.
 const SPP_KERNELS: [usize; 4] = [16, 8, 4, 2];
 
-/// The backbone's three outputs for a batch of images.
+/// The backbone's three outputs for both images (left first).
 #[derive(Debug, Clone)]
 pub struct BackboneFeatures {
-    /// `[N, 64, ⌈H/4⌉, ⌈W/4⌉]`
-    pub quarter: Tensor<4>,
-    /// `[N, 128, ⌈H/8⌉, ⌈W/8⌉]`
-    pub eighth: Tensor<4>,
-    /// `[N, 128, ⌈H/16⌉, ⌈W/16⌉]`: the four SPP branches, 32 channels each.
-    pub sixteenth: Tensor<4>,
+    /// `[64, ⌈H/4⌉, ⌈W/4⌉]` each
+    pub quarter: [FeatureMap; 2],
+    /// `[128, ⌈H/8⌉, ⌈W/8⌉]` each
+    pub eighth: [FeatureMap; 2],
+    /// `[128, ⌈H/16⌉, ⌈W/16⌉]` each: the four SPP branches, 32 channels each.
+    pub sixteenth: [FeatureMap; 2],
+}
+
+/// k×k average pooling with stride k, no padding (the remainder rows/columns dropped).
+fn avg_pool(x: &FeatureMap, k: usize) -> FeatureMap {
+    let (oh, ow) = (x.h / k, x.w / k);
+    let inv = 1.0 / (k * k) as f32;
+    let mut data = vec![0f32; x.channels() * oh * ow];
+    data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())).for_each(|(out, plane)| {
+        for (oy, out_row) in out.chunks_mut(ow).enumerate() {
+            for (ox, o) in out_row.iter_mut().enumerate() {
+                let sum: f32 = (0..k).map(|dy| plane[(oy * k + dy) * x.w + ox * k..][..k].iter().sum::<f32>()).sum();
+                *o = sum * inv;
+            }
+        }
+    });
+    FeatureMap { data, h: oh, w: ow }
+}
+
+/// Bilinear resize (`align_corners=False`): along the width, then along the height.
+fn resize_bilinear(x: &FeatureMap, oh: usize, ow: usize) -> FeatureMap {
+    let (tw, th) = (linear_taps(x.w, ow), linear_taps(x.h, oh));
+    let mut data = vec![0f32; x.channels() * oh * ow];
+    data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())).for_each(|(out, plane)| {
+        let along_w: Vec<f32> = plane
+            .chunks(x.w)
+            .flat_map(|row| tw.iter().map(move |&(a, b, l)| ((1.0 - l) * row[a] as f64 + l * row[b] as f64) as f32))
+            .collect();
+        for (out_row, &(a, b, l)) in out.chunks_mut(ow).zip(&th) {
+            let (ra, rb) = (&along_w[a * ow..][..ow], &along_w[b * ow..][..ow]);
+            for ((o, &va), &vb) in out_row.iter_mut().zip(ra).zip(rb) {
+                *o = ((1.0 - l) * va as f64 + l * vb as f64) as f32;
+            }
+        }
+    });
+    FeatureMap { data, h: oh, w: ow }
 }
 
 #[derive(Debug, Clone)]
@@ -85,22 +125,22 @@ pub struct SppBackbone {
 }
 
 impl SppBackbone {
-    pub fn load(w: &mut WeightTaker, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker) -> Result<Self> {
         let in_specs = [ConvSpec::new(3, 16, 3).stride(2), ConvSpec::new(16, 16, 3), ConvSpec::new(16, 32, 3)];
         let in_conv = in_specs
             .iter()
             .enumerate()
             .map(|(i, spec)| {
                 let (conv, bn) = (format!("backbone.in_conv.{}", 3 * i), format!("backbone.in_conv.{}", 3 * i + 1));
-                Conv2d::load_with_batch_norm(w, &conv, &bn, *spec, device)
+                Conv2d::load_with_batch_norm(w, &conv, &bn, *spec)
             })
             .collect::<Result<_>>()?;
-        let resblock_1 = load_stage(w, "backbone.resblock_1", 32, 64, device)?;
-        let resblock_2 = load_stage(w, "backbone.resblock_2", 64, 128, device)?;
+        let resblock_1 = load_stage(w, "backbone.resblock_1", 32, 64)?;
+        let resblock_2 = load_stage(w, "backbone.resblock_2", 64, 128)?;
         let branches = (1..=4)
             .map(|b| {
                 let (conv, bn) = (format!("backbone.branch{b}.1"), format!("backbone.branch{b}.2"));
-                Conv2d::load_with_batch_norm(w, &conv, &bn, ConvSpec::new(128, 32, 1), device)
+                Conv2d::load_with_batch_norm(w, &conv, &bn, ConvSpec::new(128, 32, 1))
             })
             .collect::<Result<_>>()?;
         Ok(Self {
@@ -112,24 +152,26 @@ impl SppBackbone {
     }
 
     /// `x`: `[N, 3, H, W]` normalised images. H and W must be at least [`super::MIN_INPUT_SIZE`].
-    pub fn forward(&self, x: Tensor<4>) -> BackboneFeatures {
-        let [_, _, h, w] = x.dims();
-        let half = self.in_conv.iter().fold(x, |x, conv| conv.forward_relu(x));
+    /// Both images, `[3, H, W]` each (normalised).
+    pub fn forward(&self, images: [FeatureMap; 2]) -> BackboneFeatures {
+        let [left, right] = images.map(|x| self.forward_image(x));
+        BackboneFeatures {
+            quarter: [left.0, right.0],
+            eighth: [left.1, right.1],
+            sixteenth: [left.2, right.2],
+        }
+    }
+
+    fn forward_image(&self, x: FeatureMap) -> (FeatureMap, FeatureMap, FeatureMap) {
+        let (h16, w16) = (x.h.div_ceil(16), x.w.div_ceil(16));
+        let half = self.in_conv.iter().fold(x, |x, conv| conv.forward_map_relu(&x));
         let quarter = self.resblock_1.iter().fold(half, |x, b| b.forward(x));
         let eighth = self.resblock_2.iter().fold(quarter.clone(), |x, b| b.forward(x));
-        let (h16, w16) = (h.div_ceil(16), w.div_ceil(16));
-        let pyramid = SPP_KERNELS
-            .iter()
-            .zip(&self.branches)
-            .map(|(&k, conv)| {
-                let pooled = avg_pool2d(eighth.clone(), AvgPoolOptions::new([k, k]));
-                resize_bilinear(conv.forward_relu(pooled), h16, w16)
-            })
-            .collect();
-        BackboneFeatures {
-            quarter,
-            eighth,
-            sixteenth: Tensor::cat(pyramid, 1),
+        let mut pyramid = Vec::with_capacity(SPP_KERNELS.len() * 32 * h16 * w16);
+        for (&k, conv) in SPP_KERNELS.iter().zip(&self.branches) {
+            let branch = conv.forward_map_relu(&avg_pool(&eighth, k));
+            pyramid.extend_from_slice(&resize_bilinear(&branch, h16, w16).data);
         }
+        (quarter, eighth, FeatureMap { data: pyramid, h: h16, w: w16 })
     }
 }

@@ -4,19 +4,21 @@
 //!
 //! Nothing here imports from the model parts above it.
 
-use burn::tensor::activation::relu;
-use burn::tensor::module::conv2d;
-use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::conv_kernel::{conv2d_same, conv2d_same_nhwc_into, ConvShape};
+use super::conv_kernel::{conv2d_same, conv2d_same_nhwc_into, conv2d_strided, conv_output_size, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
+
+/// `x = max(x, 0)` elementwise, in parallel chunks.
+pub fn relu_in_place(x: &mut [f32]) {
+    x.par_chunks_mut(1 << 16).for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
+}
 
 /// BatchNorm and LayerNorm epsilon of every norm in the official model.
 pub const NORM_EPS: f64 = 1e-5;
@@ -33,11 +35,44 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
         .expect("a float tensor converts to f32")
 }
 
-/// `y = x·scale + shift` per channel of an NCHW tensor: BatchNorm with running statistics.
+/// The feature planes `[C, h, w]` of one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureMap {
+    pub data: Vec<f32>,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl FeatureMap {
+    pub fn hw(&self) -> usize {
+        self.h * self.w
+    }
+
+    pub fn channels(&self) -> usize {
+        self.data.len() / self.hw()
+    }
+
+    /// The last `n` channels.
+    pub fn last_channels(mut self, n: usize) -> Self {
+        let start = (self.channels() - n) * self.hw();
+        self.data.drain(..start);
+        self
+    }
+
+    /// Both images of a `[2, C, h, w]` tensor.
+    pub fn pair(t: Tensor<4>) -> [FeatureMap; 2] {
+        let [_, _, h, w] = t.dims();
+        let mut data = to_vec(t);
+        let right = data.split_off(data.len() / 2);
+        [FeatureMap { data, h, w }, FeatureMap { data: right, h, w }]
+    }
+}
+
+/// `y = x·scale + shift` per channel of host planes: BatchNorm with running statistics.
 #[derive(Debug, Clone)]
 pub struct Affine {
-    scale: Tensor<4>,
-    shift: Tensor<4>,
+    scale: Vec<f32>,
+    shift: Vec<f32>,
 }
 
 /// BatchNorm folded to a per-channel (scale, shift), computed in f64.
@@ -55,34 +90,34 @@ fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) ->
 }
 
 impl Affine {
-    pub fn load_batch_norm(w: &mut WeightTaker, prefix: &str, channels: usize, device: &Device) -> Result<Self> {
+    pub fn load_batch_norm(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<Self> {
         let (scale, shift) = batch_norm_scale_shift(w, prefix, channels)?;
-        let to = |v: Vec<f64>| tensor(v.into_iter().map(|x| x as f32).collect(), [1, channels, 1, 1], device);
+        let to = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
         Ok(Self {
             scale: to(scale),
             shift: to(shift),
         })
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        x * self.scale.clone() + self.shift.clone()
+    /// `relu(x·scale + shift)` of one image `[C, hw]`, planes in parallel.
+    pub fn forward_relu(&self, x: &[f32], hw: usize) -> Vec<f32> {
+        assert_eq!(x.len(), self.scale.len() * hw, "affine input size");
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)).for_each(|((o, x), (&a, &b))| {
+            o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
+        });
+        out
     }
 }
 
-/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride.
+/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride, run
+/// by the host kernels of `conv_kernel.rs`: stride-1 "same" convolutions tiled from row
+/// patches (bounded memory at any size), the strided ones from im2col tiles.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
     spec: ConvSpec,
-    weights: ConvWeights,
-}
-
-/// Where a convolution's weights live: stride-1 "same" convolutions run on the tiled host
-/// kernel (bounded memory at any size), the strided ones on burn's conv2d. Decided at load, so
-/// each convolution keeps one copy of its weights.
-#[derive(Debug, Clone)]
-enum ConvWeights {
-    Host { weight: Vec<f32>, bias: Option<Vec<f32>> },
-    Burn { weight: Tensor<4>, bias: Option<Tensor<1>> },
+    weight: Vec<f32>,
+    bias: Option<Vec<f32>>,
 }
 
 /// Shape of one convolution as the state dict stores it.
@@ -117,27 +152,23 @@ impl ConvSpec {
 }
 
 impl Conv2d {
-    fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Self {
-        let same = spec.stride == 1 && spec.kernel % 2 == 1 && spec.padding == spec.kernel / 2;
-        let weights = if same {
-            ConvWeights::Host { weight, bias }
-        } else {
-            ConvWeights::Burn {
-                weight: tensor(weight, spec.weight_shape(), device),
-                bias: bias.map(|b| tensor(b, [spec.out_channels], device)),
-            }
-        };
-        Self { spec, weights }
+    fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
+        Self { spec, weight, bias }
+    }
+
+    fn is_same(&self) -> bool {
+        let s = self.spec;
+        s.stride == 1 && s.kernel % 2 == 1 && s.padding == s.kernel / 2
     }
 
     /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
-    pub fn load(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool) -> Result<Self> {
         let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
         let bias = match bias {
             true => Some(w.take(&format!("{prefix}.bias"), &[spec.out_channels])?),
             false => None,
         };
-        Ok(Self::from_parts(spec, weight, bias, device))
+        Ok(Self::from_parts(spec, weight, bias))
     }
 
     /// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one conv.
@@ -146,7 +177,6 @@ impl Conv2d {
         prefix: &str,
         bn_prefix: &str,
         spec: ConvSpec,
-        device: &Device,
     ) -> Result<Self> {
         let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
         let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
@@ -157,12 +187,12 @@ impl Conv2d {
             .map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32)
             .collect();
         let bias = shift.into_iter().map(|b| b as f32).collect();
-        Ok(Self::from_parts(spec, folded, Some(bias), device))
+        Ok(Self::from_parts(spec, folded, Some(bias)))
     }
 
     /// A weight-normalised convolution (`weight_g`, `weight_v`, `bias`): `w = g·v/‖v‖`, the norm
     /// taken per output channel over the other three axes, computed in f64.
-    pub fn load_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, device: &Device) -> Result<Self> {
+    pub fn load_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec) -> Result<Self> {
         let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
         let v = w.take(&format!("{prefix}.weight_v"), &spec.weight_shape())?;
         let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
@@ -173,24 +203,32 @@ impl Conv2d {
             let factor = g[o] as f64 / norm;
             weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
         }
-        Ok(Self::from_parts(spec, weight, Some(bias), device))
+        Ok(Self::from_parts(spec, weight, Some(bias)))
     }
 
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    /// `[batch, cin, h, w]` on the host; returns `[batch, cout, oh, ow]` and (oh, ow).
+    pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
         let s = self.spec;
-        match &self.weights {
-            ConvWeights::Host { weight, bias } => {
-                let [batch, _, h, w] = x.dims();
-                let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
-                let device = x.device();
-                let y = conv2d_same(&to_vec(x), weight, bias.as_deref(), shape);
-                tensor(y, [batch, s.out_channels, h, w], &device)
-            }
-            ConvWeights::Burn { weight, bias } => {
-                let options = ConvOptions::new([s.stride; 2], [s.padding; 2], [1, 1], 1);
-                conv2d(x, weight.clone(), bias.clone(), options)
-            }
+        let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
+        if self.is_same() {
+            (conv2d_same(x, &self.weight, self.bias.as_deref(), shape), h, w)
+        } else {
+            let (oh, ow) = (conv_output_size(h, s.kernel, s.stride, s.padding), conv_output_size(w, s.kernel, s.stride, s.padding));
+            (conv2d_strided(x, &self.weight, self.bias.as_deref(), shape, s.stride, s.padding), oh, ow)
         }
+    }
+
+    /// One image `[cin, h, w]` → `[cout, oh, ow]`.
+    pub fn forward_map(&self, x: &FeatureMap) -> FeatureMap {
+        let (data, h, w) = self.forward_batch(&x.data, 1, x.h, x.w);
+        FeatureMap { data, h, w }
+    }
+
+    /// [`Self::forward_map`] followed by a ReLU.
+    pub fn forward_map_relu(&self, x: &FeatureMap) -> FeatureMap {
+        let mut y = self.forward_map(x);
+        relu_in_place(&mut y.data);
+        y
     }
 
     /// The same convolution over channels-last images `[batch, h, w, cin]` on the host, giving
@@ -205,32 +243,23 @@ impl Conv2d {
     pub fn forward_channels_last_into(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
-        let (weight, bias) = self.host_weights().expect("channels-last convolutions are stride-1 and same-padded");
-        conv2d_same_nhwc_into(x, weight, bias, shape, out);
+        assert!(self.is_same(), "channels-last convolutions are stride-1 and same-padded");
+        conv2d_same_nhwc_into(x, &self.weight, self.bias.as_deref(), shape, out);
     }
 
-    /// The same convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.
+    /// A stride-1 "same" convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.
     pub fn forward_host(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let s = self.spec;
-        let shape = ConvShape { batch: 1, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
-        let (weight, bias) = self.host_weights().expect("host convolutions are stride-1 and same-padded");
-        conv2d_same(x, weight, bias, shape)
+        assert!(self.is_same(), "forward_host keeps the size: stride-1, same-padded convolutions only");
+        self.forward_batch(x, 1, h, w).0
     }
 
     pub fn spec(&self) -> ConvSpec {
         self.spec
     }
 
-    /// The PyTorch-layout weight and bias of a host (stride-1, same-padded) convolution.
-    pub fn host_weights(&self) -> Option<(&[f32], Option<&[f32]>)> {
-        match &self.weights {
-            ConvWeights::Host { weight, bias } => Some((weight, bias.as_deref())),
-            ConvWeights::Burn { .. } => None,
-        }
-    }
-
-    pub fn forward_relu(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.forward(x))
+    /// The PyTorch-layout weight and bias.
+    pub fn weights(&self) -> (&[f32], Option<&[f32]>) {
+        (&self.weight, self.bias.as_deref())
     }
 }
 
@@ -351,29 +380,6 @@ pub fn linear_taps(input: usize, output: usize) -> Vec<(usize, usize, f64)> {
         .collect()
 }
 
-/// The `[input, output]` matrix `M` with `x·M` = linear interpolation of the rows of `x`.
-pub fn linear_interpolation_matrix(input: usize, output: usize) -> Vec<f32> {
-    let mut m = vec![0f64; input * output];
-    for (o, (i0, i1, lambda)) in linear_taps(input, output).into_iter().enumerate() {
-        m[i0 * output + o] += 1.0 - lambda;
-        m[i1 * output + o] += lambda;
-    }
-    m.into_iter().map(|v| v as f32).collect()
-}
-
-/// Bilinear resize (`align_corners=False`) of an NCHW tensor as two interpolation matmuls.
-pub fn resize_bilinear(x: Tensor<4>, out_h: usize, out_w: usize) -> Tensor<4> {
-    let [n, c, h, w] = x.dims();
-    let device = x.device();
-    let along_w = tensor(linear_interpolation_matrix(w, out_w), [w, out_w], &device);
-    let along_h = tensor(linear_interpolation_matrix(h, out_h), [h, out_h], &device);
-    // [n·c·h, w] · [w, out_w] → [n, c, h, out_w]
-    let x = x.reshape([n * c * h, w]).matmul(along_w).reshape([n, c, h, out_w]);
-    // [n·c, out_w, h] · [h, out_h] → [n, c, out_w, out_h] → swap back to [n, c, out_h, out_w]
-    let x = x.swap_dims(2, 3).reshape([n * c * out_w, h]).matmul(along_h);
-    x.reshape([n, c, out_w, out_h]).swap_dims(2, 3)
-}
-
 /// PyTorch's `nearest` source index for each of `output` samples from `input` ones:
 /// `min(⌊dst · (in/out)⌋, in−1)`, with the scale computed in f32 as PyTorch does.
 pub fn nearest_indices(input: usize, output: usize) -> Vec<usize> {
@@ -406,17 +412,6 @@ mod tests {
         let value = |(i0, i1, l): (usize, usize, f64)| [10.0, 20.0][i0] * (1.0 - l) + [10.0, 20.0][i1] * l;
         let got: Vec<f64> = taps.into_iter().map(value).collect();
         assert_eq!(got, vec![10.0, 12.5, 17.5, 20.0]);
-    }
-
-    #[test]
-    fn interpolation_matrix_columns_sum_to_one() {
-        for (i, o) in [(1, 5), (7, 3), (26, 53), (53, 53)] {
-            let m = linear_interpolation_matrix(i, o);
-            for col in 0..o {
-                let s: f32 = (0..i).map(|r| m[r * o + col]).sum();
-                assert!((s - 1.0).abs() < 1e-6, "{i}->{o} column {col} sums to {s}");
-            }
-        }
     }
 
     #[test]

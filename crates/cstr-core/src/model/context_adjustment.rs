@@ -11,10 +11,9 @@
 //! rows: a tile computes its 64-channel inner activation (with a one-row halo) in a per-thread
 //! buffer, so the `[64, h, w]` plane — 1.5 GB at 2000×3000 — never exists.
 
-use burn::tensor::Device;
 use rayon::prelude::*;
 
-use super::blocks::{Conv2d, ConvSpec};
+use super::blocks::{relu_in_place, Conv2d, ConvSpec};
 use super::conv_kernel::{conv_rows, ConvShape, Planes};
 use super::matmul::SharedMut;
 use crate::error::Result;
@@ -55,8 +54,8 @@ impl ResBlock {
     /// `x + conv(relu(conv([disp, x])))` for `x` `[f, h, w]`, `disp` `[h, w]`.
     fn forward(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         let [inner, outer] = &self.module;
-        let (w1, b1) = inner.host_weights().expect("3x3 convs have host weights");
-        let (w2, b2) = outer.host_weights().expect("3x3 convs have host weights");
+        let (w1, b1) = inner.weights();
+        let (w2, b2) = outer.weights();
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
         let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
@@ -111,11 +110,11 @@ fn mean_std(values: &[f32]) -> (f64, f64) {
 }
 
 impl ContextAdjustmentLayer {
-    pub fn load(w: &mut WeightTaker, cfg: CalConfig, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, cfg: CalConfig) -> Result<Self> {
         let p = "regression_head.cal";
         let f = cfg.feature_dim;
-        let wn = |w: &mut WeightTaker, name: String, spec| Conv2d::load_weight_norm(w, &format!("{p}.{name}"), spec, device);
-        let in_conv = Conv2d::load(w, &format!("{p}.in_conv"), ConvSpec::new(4, f, 3), true, device)?;
+        let wn = |w: &mut WeightTaker, name: String, spec| Conv2d::load_weight_norm(w, &format!("{p}.{name}"), spec);
+        let in_conv = Conv2d::load(w, &format!("{p}.in_conv"), ConvSpec::new(4, f, 3), true)?;
         let layers = (0..cfg.num_blocks)
             .map(|i| {
                 Ok(ResBlock {
@@ -126,13 +125,13 @@ impl ContextAdjustmentLayer {
                 })
             })
             .collect::<Result<_>>()?;
-        let out_conv = Conv2d::load(w, &format!("{p}.out_conv"), ConvSpec::new(f, 1, 3), true, device)?;
+        let out_conv = Conv2d::load(w, &format!("{p}.out_conv"), ConvSpec::new(f, 1, 3), true)?;
         let occ_head = [
             wn(w, "occ_head.0".into(), ConvSpec::new(4, f, 3))?,
             wn(w, "occ_head.1".into(), ConvSpec::new(f, f, 3))?,
             wn(w, "occ_head.3".into(), ConvSpec::new(f, f, 3))?,
             wn(w, "occ_head.4".into(), ConvSpec::new(f, f, 3))?,
-            Conv2d::load(w, &format!("{p}.occ_head.6"), ConvSpec::new(f, 1, 3), true, device)?,
+            Conv2d::load(w, &format!("{p}.occ_head.6"), ConvSpec::new(f, 1, 3), true)?,
         ];
         Ok(Self {
             in_conv,
@@ -159,15 +158,12 @@ impl ContextAdjustmentLayer {
         let disparity = disp_n.iter().zip(&residual).map(|(&d, &r)| ((d + r) as f64 * std + mean) as f32).collect();
 
         let [c0, c1, c3, c4, c6] = &self.occ_head;
-        let x = c1.forward_host(&c0.forward_host(&[&occ_n, image].concat(), h, w), h, w);
-        let x = c4.forward_host(&c3.forward_host(&relu(x), h, w), h, w);
-        let logits = c6.forward_host(&relu(x), h, w);
+        let mut x = c1.forward_host(&c0.forward_host(&[&occ_n, image].concat(), h, w), h, w);
+        relu_in_place(&mut x);
+        let mut x = c4.forward_host(&c3.forward_host(&x, h, w), h, w);
+        relu_in_place(&mut x);
+        let logits = c6.forward_host(&x, h, w);
         let occlusion = logits.into_iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
         (disparity, occlusion)
     }
-}
-
-fn relu(mut x: Vec<f32>) -> Vec<f32> {
-    x.iter_mut().for_each(|v| *v = v.max(0.0));
-    x
 }

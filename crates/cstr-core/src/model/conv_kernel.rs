@@ -239,20 +239,85 @@ pub fn conv2d_same_nhwc_into(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s:
     );
 }
 
+/// Output size of a convolution over `input` samples.
+pub fn conv_output_size(input: usize, kernel: usize, stride: usize, padding: usize) -> usize {
+    (input + 2 * padding - kernel) / stride + 1
+}
+
+/// Fills `patch` (`[cin·k², rows·ow]`) for output rows `oy0..oy0+rows` of a strided conv.
+fn strided_patch(x: &[f32], s: ConvShape, stride: usize, pad: usize, oy0: usize, rows: usize, ow: usize, patch: &mut [f32]) {
+    let (h, w, k) = (s.h as isize, s.w as isize, s.kernel);
+    let cols = rows * ow;
+    for ci in 0..s.cin {
+        let plane = &x[ci * s.h * s.w..(ci + 1) * s.h * s.w];
+        for tap in 0..k * k {
+            let (ky, kx) = ((tap / k) as isize, (tap % k) as isize);
+            let dst = &mut patch[(ci * k * k + tap) * cols..][..cols];
+            for (r, out_row) in dst.chunks_mut(ow).enumerate() {
+                let sy = ((oy0 + r) * stride) as isize + ky - pad as isize;
+                if sy < 0 || sy >= h {
+                    out_row.fill(0.0);
+                    continue;
+                }
+                let src = &plane[sy as usize * s.w..][..s.w];
+                for (ox, o) in out_row.iter_mut().enumerate() {
+                    let sx = (ox * stride) as isize + kx - pad as isize;
+                    *o = if sx >= 0 && sx < w { src[sx as usize] } else { 0.0 };
+                }
+            }
+        }
+    }
+}
+
+/// A strided convolution (the backbone's downsampling ones): `x` `[N, cin, h, w]`, weight
+/// `[cout, cin, k, k]`; returns `[N, cout, oh, ow]` with `oh`, `ow` from
+/// [`conv_output_size`]. Tiles of output rows build their own im2col patch and run in parallel.
+pub fn conv2d_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, stride: usize, pad: usize) -> Vec<f32> {
+    let (oh, ow) = (conv_output_size(s.h, s.kernel, stride, pad), conv_output_size(s.w, s.kernel, stride, pad));
+    let (hw, ohw, kk) = (s.h * s.w, oh * ow, s.cin * s.kernel * s.kernel);
+    assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
+    assert_eq!(weight.len(), s.cout * kk, "conv weight size");
+    let mut out = vec![0f32; s.batch * s.cout * ohw];
+    let rows_per_tile = (TILE_COLUMNS / ow).clamp(1, oh);
+    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let out_ptr = SharedMut(out.as_mut_ptr());
+    tiles.par_iter().for_each_init(Vec::new, |patch: &mut Vec<f32>, &(n, oy0)| {
+        let out_ptr = out_ptr;
+        let rows = rows_per_tile.min(oh - oy0);
+        let cols = rows * ow;
+        patch.resize(kk * cols, 0.0);
+        strided_patch(&x[n * s.cin * hw..(n + 1) * s.cin * hw], s, stride, pad, oy0, rows, ow, patch);
+        let dst = unsafe { out_ptr.0.add(n * s.cout * ohw + oy0 * ow) };
+        for co in 0..s.cout {
+            // SAFETY: rows oy0..oy0+rows of plane co of image n belong to this tile only.
+            let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * ohw), cols) };
+            plane.fill(bias.map_or(0.0, |b| b[co]));
+        }
+        // SAFETY: lhs is the [cout, kk] weight, rhs the [kk, cols] patch, dst as above.
+        unsafe { matmul(s.cout, cols, kk, dst, ohw, Operand::rows(weight, kk), Operand::rows(patch, cols), Accumulate::Add) };
+    });
+    out
+}
+
 /// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.
 pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    reference_strided(x, weight, bias, s, 1, s.kernel / 2)
+}
+
+/// Naive direct convolution with any stride and zero padding: the twin of [`conv2d_strided`].
+pub fn reference_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, stride: usize, pad: usize) -> Vec<f32> {
     let (h, w, k) = (s.h as isize, s.w as isize, s.kernel as isize);
-    let pad = k / 2;
-    let mut out = Vec::with_capacity(s.batch * s.cout * s.h * s.w);
+    let (oh, ow) = (conv_output_size(s.h, s.kernel, stride, pad), conv_output_size(s.w, s.kernel, stride, pad));
+    let mut out = Vec::with_capacity(s.batch * s.cout * oh * ow);
     for n in 0..s.batch {
         for co in 0..s.cout {
-            for y in 0..h {
-                for xx in 0..w {
+            for y in 0..oh as isize {
+                for xx in 0..ow as isize {
                     let mut acc = bias.map_or(0.0, |b| b[co] as f64);
                     for ci in 0..s.cin {
                         for ky in 0..k {
                             for kx in 0..k {
-                                let (sy, sx) = (y + ky - pad, xx + kx - pad);
+                                let (sy, sx) = (y * stride as isize + ky - pad as isize, xx * stride as isize + kx - pad as isize);
                                 if sy >= 0 && sy < h && sx >= 0 && sx < w {
                                     let xi = ((n * s.cin + ci) as isize * h + sy) * w + sx;
                                     let wi = ((co * s.cin + ci) as isize * k + ky) * k + kx;
@@ -273,6 +338,24 @@ pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) 
 mod tests {
     use super::*;
     use crate::testing::noise;
+
+    #[test]
+    fn strided_conv_matches_naive_reference_on_random_shapes() {
+        // (batch, cin, cout, h, w, kernel, stride, padding): the backbone's 3×3/2 and 1×1/2,
+        // odd sizes, and rows wider than a tile.
+        let shapes = [(2, 3, 4, 9, 11, 3, 2, 1), (1, 5, 6, 8, 1100, 3, 2, 1), (2, 7, 3, 13, 10, 1, 2, 0), (1, 2, 3, 6, 7, 3, 1, 1)];
+        for (seed, &(batch, cin, cout, h, w, kernel, stride, pad)) in shapes.iter().enumerate() {
+            let s = ConvShape { batch, cin, cout, h, w, kernel };
+            let x = noise(batch * cin * h * w, seed as u64);
+            let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
+            let bias = noise(cout, 200 + seed as u64);
+            let got = conv2d_strided(&x, &weight, Some(&bias), s, stride, pad);
+            let want = reference_strided(&x, &weight, Some(&bias), s, stride, pad);
+            assert_eq!(got.len(), want.len());
+            let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+            assert!(worst < 1e-5, "{s:?} stride {stride}: max |Δ| {worst}");
+        }
+    }
 
     /// `[N, C, h, w]` ↔ `[N, h, w, C]`.
     fn to_channels_last(x: &[f32], n: usize, c: usize, hw: usize) -> Vec<f32> {

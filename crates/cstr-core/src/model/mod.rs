@@ -21,10 +21,10 @@ pub mod regression_head;
 pub mod tokenizer;
 pub mod transformer;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 
 use self::backbone::SppBackbone;
-use self::blocks::{resize_nearest, tensor, to_vec};
+use self::blocks::{resize_nearest, FeatureMap};
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{context_encoding_width, relative_sine_encoding};
 use self::regression_head::{assemble, convex_upsample, regress_logits_row, RegressionHead, SCALE};
@@ -99,10 +99,17 @@ pub struct Cstr {
     device: Device,
 }
 
-/// `[2, C, h, w]` tokens as host features `[2, h, w, C]`.
-fn channels_last(tokens: Tensor<4>) -> PairFeatures {
-    let [_, c, h, w] = tokens.dims();
-    PairFeatures::new(to_vec(tokens.permute([0, 2, 3, 1])), h, w, c)
+/// The tokens of both images (`[C, h, w]` each) as host features `[2, h, w, C]`.
+fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
+    let (c, h, w) = (tokens[0].channels(), tokens[0].h, tokens[0].w);
+    let hw = h * w;
+    let mut data = vec![0f32; 2 * hw * c];
+    for (image, planes) in data.chunks_mut(hw * c).zip(tokens) {
+        for (p, pixel) in image.chunks_mut(c).enumerate() {
+            pixel.iter_mut().enumerate().for_each(|(ch, v)| *v = planes.data[ch * hw + p]);
+        }
+    }
+    PairFeatures::new(data, h, w, c)
 }
 
 impl Cstr {
@@ -114,11 +121,11 @@ impl Cstr {
         let config = CstrConfig::with_layers(layers);
         let mut w = WeightTaker::new(dict);
         let model = Self {
-            backbone: SppBackbone::load(&mut w, device)?,
+            backbone: SppBackbone::load(&mut w)?,
             tokenizer: Tokenizer::load(&mut w, config.channel_dim, device)?,
-            transformer: Transformer::load(&mut w, layers, config.channel_dim, config.num_heads, device)?,
-            regression_head: RegressionHead::load(&mut w, config.channel_dim, device)?,
-            cal: ContextAdjustmentLayer::load(&mut w, config.cal, device)?,
+            transformer: Transformer::load(&mut w, layers, config.channel_dim, config.num_heads)?,
+            regression_head: RegressionHead::load(&mut w, config.channel_dim)?,
+            cal: ContextAdjustmentLayer::load(&mut w, config.cal)?,
             config,
             device: device.clone(),
         };
@@ -153,36 +160,28 @@ impl Cstr {
     /// One pair of normalised images, `[3, h, w]` each (h, w ≥ [`MIN_INPUT_SIZE`]).
     pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize, mut trace: Option<&mut Trace>) -> RawOutput {
         debug_assert!(h >= MIN_INPUT_SIZE && w >= MIN_INPUT_SIZE);
-        let d = &self.device;
-        let mut stereo = Vec::with_capacity(left.len() * 2);
-        stereo.extend_from_slice(left);
-        stereo.extend_from_slice(right);
-        let images = tensor(stereo, [2, 3, h, w], d);
-
-        let features = self.backbone.forward(images);
+        let image = |data: &[f32]| FeatureMap { data: data.to_vec(), h, w };
+        let features = self.backbone.forward([image(left), image(right)]);
         let tokens = self.tokenizer.forward(&features);
-        let [_, c, h4, w4] = tokens.main.dims();
+        let (h4, w4) = (tokens.main[0].h, tokens.main[0].w);
         let (enc, pos) = self.encodings(h4, w4);
         if let Some(t) = trace.as_deref_mut() {
             t.backbone = [&features.quarter, &features.eighth, &features.sixteenth]
-                .map(|f| to_vec(f.clone()))
+                .map(|[l, r]| [l.data.as_slice(), &r.data].concat())
                 .to_vec();
-            t.tokens = to_vec(tokens.main.clone());
-            t.tokens_ctx = to_vec(tokens.context.clone());
+            t.tokens = [tokens.main[0].data.as_slice(), &tokens.main[1].data].concat();
+            t.tokens_ctx = [tokens.context[0].data.as_slice(), &tokens.context[1].data].concat();
             [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
         }
         drop(features);
-        // A compact copy: the tokens may be a view into a larger buffer, which should not stay
-        // alive through the transformer.
-        let left_tokens: Tensor<4> = tensor(to_vec(tokens.main.clone().narrow(0, 0, 1)), [1, c, h4, w4], d);
+        let mask = self.regression_head.upsample_mask(&tokens.main[0]);
+        let (main, context) = (channels_last(&tokens.main), channels_last(&tokens.context));
+        drop(tokens);
         // Rows are independent from the last cross-attention on: each row's logits go through
         // OT and regression as soon as they exist, so no [h4, w4, w4] tensor is ever held.
         let (phi, keep) = (self.regression_head.phi, trace.is_some());
-        let rows = self
-            .transformer
-            .forward(channels_last(tokens.main), channels_last(tokens.context), &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
+        let rows = self.transformer.forward(main, context, &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
         let low = assemble(rows, w4);
-        let mask = to_vec(self.regression_head.upsample_mask(left_tokens));
         let up = convex_upsample(&mask, &low.disparity, h4, w4);
         let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);
         let occlusion = resize_nearest(&low.occlusion, h4, w4, h, w);

@@ -12,10 +12,9 @@
 //!   pixel and each of its 4×4 sub-pixels, softmax weights over the 3×3 neighbourhood of the
 //!   ×4 disparity; the 4h×4w result is resized (nearest) to the input size.
 
-use burn::tensor::{Device, Tensor};
 use rayon::prelude::*;
 
-use super::blocks::{Conv2d, ConvSpec};
+use super::blocks::{Conv2d, ConvSpec, FeatureMap};
 use super::fast_math::{exp, max_of, multiversion};
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -240,18 +239,22 @@ pub struct RegressionHead {
 }
 
 impl RegressionHead {
-    pub fn load(w: &mut WeightTaker, dim: usize, device: &Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, dim: usize) -> Result<Self> {
         let phi = w.take("regression_head.phi", &[])?[0];
         let masknet = [
-            Conv2d::load(w, "regression_head.masknet.0", ConvSpec::new(dim, 2 * dim, 3), true, device)?,
-            Conv2d::load(w, "regression_head.masknet.2", ConvSpec::new(2 * dim, 9 * SCALE * SCALE, 1), true, device)?,
+            Conv2d::load(w, "regression_head.masknet.0", ConvSpec::new(dim, 2 * dim, 3), true)?,
+            Conv2d::load(w, "regression_head.masknet.2", ConvSpec::new(2 * dim, 9 * SCALE * SCALE, 1), true)?,
         ];
         Ok(Self { phi, masknet })
     }
 
     /// Upsampling mask logits `[1, 144, h, w]` from the tokenizer's left features `[1, C, h, w]`.
-    pub fn upsample_mask(&self, left_tokens: Tensor<4>) -> Tensor<4> {
-        self.masknet[1].forward(self.masknet[0].forward_relu(left_tokens))
+    /// The convex-upsampling logits `[144, h, w]` from the left image's tokens `[C, h, w]`.
+    pub fn upsample_mask(&self, left_tokens: &FeatureMap) -> Vec<f32> {
+        let (h, w) = (left_tokens.h, left_tokens.w);
+        let mut hidden = self.masknet[0].forward_host(&left_tokens.data, h, w);
+        hidden.iter_mut().for_each(|v| *v = v.max(0.0));
+        self.masknet[1].forward_host(&hidden, h, w)
     }
 }
 

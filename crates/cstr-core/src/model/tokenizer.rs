@@ -6,13 +6,16 @@
 //! its last 128, which include 64 channels of the 1/4 backbone skip. The context path's input is
 //! that output average-pooled 1×2 along the width.
 
-use burn::tensor::activation::relu;
-use burn::tensor::module::{avg_pool2d, conv_transpose2d};
-use burn::tensor::ops::{AvgPoolOptions, ConvTransposeOptions};
+//!
+//! Runs on host planes, one image at a time (the dense blocks append channels in place);
+//! only the strided transposed convolutions go through burn.
+
+use burn::tensor::module::conv_transpose2d;
+use burn::tensor::ops::ConvTransposeOptions;
 use burn::tensor::{Device, Tensor};
 
 use super::backbone::BackboneFeatures;
-use super::blocks::{tensor, Affine, Conv2d, ConvSpec};
+use super::blocks::{tensor, Affine, Conv2d, ConvSpec, FeatureMap};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -31,49 +34,48 @@ struct DenseLayer {
 }
 
 impl DenseLayer {
-    fn load(w: &mut WeightTaker, p: &str, inp: usize, device: &Device) -> Result<Self> {
+    fn load(w: &mut WeightTaker, p: &str, inp: usize) -> Result<Self> {
         Ok(Self {
-            norm1: Affine::load_batch_norm(w, &format!("{p}.norm1"), inp, device)?,
-            conv1: Conv2d::load_with_batch_norm(w, &format!("{p}.conv1"), &format!("{p}.norm2"), ConvSpec::new(inp, BOTTLENECK, 1), device)?,
-            conv2: Conv2d::load(w, &format!("{p}.conv2"), ConvSpec::new(BOTTLENECK, GROWTH, 3), false, device)?,
+            norm1: Affine::load_batch_norm(w, &format!("{p}.norm1"), inp)?,
+            conv1: Conv2d::load_with_batch_norm(w, &format!("{p}.conv1"), &format!("{p}.norm2"), ConvSpec::new(inp, BOTTLENECK, 1))?,
+            conv2: Conv2d::load(w, &format!("{p}.conv2"), ConvSpec::new(BOTTLENECK, GROWTH, 3), false)?,
         })
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.conv2.forward(self.conv1.forward_relu(relu(self.norm1.forward(x))))
+    /// The layer's GROWTH new channels.
+    fn forward(&self, x: &FeatureMap) -> Vec<f32> {
+        let (h, w) = (x.h, x.w);
+        let normed = self.norm1.forward_relu(&x.data, x.hw());
+        let mut bottleneck = self.conv1.forward_host(&normed, h, w);
+        bottleneck.iter_mut().for_each(|v| *v = v.max(0.0));
+        self.conv2.forward_host(&bottleneck, h, w)
     }
 }
 
-/// torchvision `_DenseBlock`: each layer sees the concatenation of the input and all new maps.
 #[derive(Debug, Clone)]
 struct DenseBlock {
     layers: Vec<DenseLayer>,
 }
 
 impl DenseBlock {
-    fn load(w: &mut WeightTaker, p: &str, inp: usize, device: &Device) -> Result<Self> {
+    fn load(w: &mut WeightTaker, p: &str, inp: usize) -> Result<Self> {
         let layers = (0..LAYERS_PER_BLOCK)
-            .map(|i| DenseLayer::load(w, &format!("{p}.denselayer{}", i + 1), inp + i * GROWTH, device))
+            .map(|i| DenseLayer::load(w, &format!("{p}.denselayer{}", i + 1), inp + i * GROWTH))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
 
-    /// Returns `[input, new1, …, new4]` concatenated on channels.
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.layers.iter().fold(x, |features, layer| {
-            let new = layer.forward(features.clone());
-            Tensor::cat(vec![features, new], 1)
-        })
+    /// The input with every layer's new channels appended (in place: channels are outermost).
+    fn forward(&self, mut x: FeatureMap) -> FeatureMap {
+        x.data.reserve(self.layers.len() * GROWTH * x.hw());
+        for layer in &self.layers {
+            let new = layer.forward(&x);
+            x.data.extend_from_slice(&new);
+        }
+        x
     }
 }
 
-/// Keeps the last `n` channels of an NCHW tensor.
-fn last_channels(x: Tensor<4>, n: usize) -> Tensor<4> {
-    let c = x.dims()[1];
-    x.narrow(1, c - n, n)
-}
-
-/// `TransitionUp`: transposed conv ×2, centre crop to the skip, then `[upsampled, skip]`.
 #[derive(Debug, Clone)]
 struct TransitionUp {
     weight: Tensor<4>,
@@ -90,23 +92,39 @@ impl TransitionUp {
         })
     }
 
-    fn forward(&self, x: Tensor<4>, skip: Tensor<4>) -> Tensor<4> {
+    /// Upsamples both images, centre-crops each to its skip's size, puts it before the skip.
+    fn forward(&self, x: [FeatureMap; 2], skip: [FeatureMap; 2]) -> [FeatureMap; 2] {
+        let [left, right] = x;
+        let (h, w, c) = (left.h, left.w, left.channels());
+        let device = self.weight.device();
+        let input = tensor([left.data, right.data].concat(), [2, c, h, w], &device);
         let options = ConvTransposeOptions::new([2, 2], [0, 0], [0, 0], [1, 1], 1);
-        let up = conv_transpose2d(x, self.weight.clone(), Some(self.bias.clone()), options);
+        let up = conv_transpose2d(input, self.weight.clone(), Some(self.bias.clone()), options);
         let [_, _, uh, uw] = up.dims();
-        let [_, _, sh, sw] = skip.dims();
-        let cropped = up.narrow(2, (uh - sh) / 2, sh).narrow(3, (uw - sw) / 2, sw);
-        Tensor::cat(vec![cropped, skip], 1)
+        let (sh, sw) = (skip[0].h, skip[0].w);
+        let cropped = FeatureMap::pair(up.narrow(2, (uh - sh) / 2, sh).narrow(3, (uw - sw) / 2, sw));
+        let [a, b] = cropped;
+        let [sa, sb] = skip;
+        [FeatureMap { data: [a.data, sa.data].concat(), h: sh, w: sw }, FeatureMap { data: [b.data, sb.data].concat(), h: sh, w: sw }]
     }
 }
 
-/// Tokenizer outputs for a batch of images.
+/// The tokens of both images, host NCHW: `main` `[C, h, w]` and `context` `[C, h, ⌊w/2⌋]` each.
 #[derive(Debug, Clone)]
 pub struct Tokens {
-    /// `[N, C, ⌈H/4⌉, ⌈W/4⌉]`: main matching path input.
-    pub main: Tensor<4>,
-    /// `[N, C, ⌈H/4⌉, ⌊⌈W/4⌉/2⌋]`: context path input.
-    pub context: Tensor<4>,
+    pub main: [FeatureMap; 2],
+    pub context: [FeatureMap; 2],
+}
+
+/// 1×2 average pooling along the width (stride 2, the odd last column dropped).
+fn pool_width(x: &FeatureMap) -> FeatureMap {
+    let (h, w) = (x.h, x.w);
+    let wc = w / 2;
+    let mut data = Vec::with_capacity(x.channels() * h * wc);
+    for row in x.data.chunks(w) {
+        data.extend((0..wc).map(|i| (row[2 * i] + row[2 * i + 1]) / 2.0));
+    }
+    FeatureMap { data, h, w: wc }
 }
 
 #[derive(Debug, Clone)]
@@ -119,7 +137,7 @@ pub struct Tokenizer {
 
 impl Tokenizer {
     pub fn load(w: &mut WeightTaker, hidden_dim: usize, device: &Device) -> Result<Self> {
-        let bottle_neck = DenseBlock::load(w, "tokenizer.bottle_neck", 128, device)?;
+        let bottle_neck = DenseBlock::load(w, "tokenizer.bottle_neck", 128)?;
         let up = (0..2)
             .map(|i| TransitionUp::load(w, &format!("tokenizer.up.{i}"), NEW_CHANNELS, device))
             .collect::<Result<_>>()?;
@@ -127,7 +145,7 @@ impl Tokenizer {
         let dense_block = [NEW_CHANNELS + 128, NEW_CHANNELS + 64]
             .iter()
             .enumerate()
-            .map(|(i, &inp)| DenseBlock::load(w, &format!("tokenizer.dense_block.{i}"), inp, device))
+            .map(|(i, &inp)| DenseBlock::load(w, &format!("tokenizer.dense_block.{i}"), inp))
             .collect::<Result<_>>()?;
         Ok(Self {
             bottle_neck,
@@ -138,12 +156,13 @@ impl Tokenizer {
     }
 
     pub fn forward(&self, features: &BackboneFeatures) -> Tokens {
-        let x = last_channels(self.bottle_neck.forward(features.sixteenth.clone()), NEW_CHANNELS);
-        let x = self.dense_block[0].forward(self.up[0].forward(x, features.eighth.clone()));
-        let x = last_channels(x, NEW_CHANNELS);
-        let x = self.dense_block[1].forward(self.up[1].forward(x, features.quarter.clone()));
-        let main = last_channels(x, self.hidden_dim);
-        let context = avg_pool2d(main.clone(), AvgPoolOptions::new([1, 2]));
+        let per_image = |f: [FeatureMap; 2], block: &DenseBlock, keep: usize| f.map(|x| block.forward(x).last_channels(keep));
+        let x = per_image(features.sixteenth.clone(), &self.bottle_neck, NEW_CHANNELS);
+        let x = self.up[0].forward(x, features.eighth.clone());
+        let x = per_image(x, &self.dense_block[0], NEW_CHANNELS);
+        let x = self.up[1].forward(x, features.quarter.clone());
+        let main = per_image(x, &self.dense_block[1], self.hidden_dim);
+        let context = [pool_width(&main[0]), pool_width(&main[1])];
         Tokens { main, context }
     }
 }

@@ -142,15 +142,15 @@ fn cross_update(attn: &MultiheadAttentionRelative, rows: Sequences, query: &[f32
 }
 
 impl TransformerCrossAttnLayer {
-    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize, device: &burn::tensor::Device) -> Result<Self> {
+    fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize) -> Result<Self> {
         Ok(Self {
             cross_attn: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn"), dim, heads)?,
             cross_attn1: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn1"), dim, heads)?,
             norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim)?,
             norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim)?,
             merge: [
-                Conv2d::load(w, &format!("{p}.merge.0"), ConvSpec::new(2 * dim, dim, 1), true, device)?,
-                Conv2d::load(w, &format!("{p}.merge.1"), ConvSpec::new(dim, dim, 3), true, device)?,
+                Conv2d::load(w, &format!("{p}.merge.0"), ConvSpec::new(2 * dim, dim, 1), true)?,
+                Conv2d::load(w, &format!("{p}.merge.1"), ConvSpec::new(dim, dim, 3), true)?,
             ],
         })
     }
@@ -201,7 +201,7 @@ impl TransformerCrossAttnLayer {
     /// applied at the context width first and resized after (half the work).
     fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize, out: &mut [f32]) {
         let (w, c) = (main.w, main.c);
-        let (weight, bias) = self.merge[0].host_weights().expect("a 1x1 conv has host weights");
+        let (weight, bias) = self.merge[0].weights();
         let bias = bias.expect("merge.0 has a bias");
         let taps = linear_taps(ctx_w, w);
         out.par_chunks_mut(w * c)
@@ -241,12 +241,12 @@ pub struct Transformer {
 }
 
 impl Transformer {
-    pub fn load(w: &mut WeightTaker, layers: usize, dim: usize, heads: usize, device: &burn::tensor::Device) -> Result<Self> {
+    pub fn load(w: &mut WeightTaker, layers: usize, dim: usize, heads: usize) -> Result<Self> {
         let self_attn_layers = (0..layers)
             .map(|i| TransformerSelfAttnLayer::load(w, &format!("transformer.self_attn_layers.{i}"), dim, heads))
             .collect::<Result<_>>()?;
         let cross_attn_layers = (0..layers)
-            .map(|i| TransformerCrossAttnLayer::load(w, &format!("transformer.cross_attn_layers.{i}"), dim, heads, device))
+            .map(|i| TransformerCrossAttnLayer::load(w, &format!("transformer.cross_attn_layers.{i}"), dim, heads))
             .collect::<Result<_>>()?;
         Ok(Self {
             self_attn_layers,
