@@ -23,13 +23,7 @@ use super::matmul::{matmul, Accumulate, Operand, SharedMut};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
-/// Whether key positions after the query position are masked out (`−inf`), as the official last
-/// cross-attention layer does (right index > left index cannot be a match).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mask {
-    None,
-    FutureKeys,
-}
+pub use super::attention_kernel::Mask;
 
 /// The direction in which a feature buffer is read as sequences.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -10,11 +10,18 @@
 //! with vector copies rather than scalar gathers. `reference` is the naive twin the tests
 //! compare against.
 
-use super::attention::Mask;
 #[cfg(target_arch = "x86_64")]
 use super::attention_avx512 as avx512;
 use super::fast_math::{multiversion, softmax_numerators};
 use super::matmul::{matmul, Accumulate, Operand};
+
+/// Whether key positions after the query position are masked out (`−inf`), as the official last
+/// cross-attention layer does (right index > left index cannot be a match).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mask {
+    None,
+    FutureKeys,
+}
 
 /// One sequence of `len` tokens of `dim = heads · head_dim` channels.
 #[derive(Debug, Clone, Copy)]

@@ -2,7 +2,8 @@
 //!
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
-//! → context adjustment. One module per official submodule, layered bottom-up:
+//! → context adjustment. One module per official submodule, layered bottom-up: the host
+//! kernels (`matmul`, `fast_math`, `conv_kernel`, `attention_kernel`, `attention_avx512`) ←
 //! `blocks` ← `backbone`, `tokenizer`, `position_encoding`, `attention` ← `transformer` ←
 //! `regression_head`, `context_adjustment` ← this file.
 
