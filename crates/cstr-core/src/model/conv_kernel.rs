@@ -363,8 +363,9 @@ mod tests {
     }
 
     #[test]
-    fn channels_last_conv_matches_naive_reference_on_random_shapes() {
-        // Includes rows wider than a tile, single rows and columns, both kernels, batch > 1.
+    fn same_convs_match_naive_reference_on_random_shapes() {
+        // Both layouts (NCHW tiled, channels-last); widths above TILE_COLUMNS (one row per
+        // tile), 1-pixel images, both kernels, batch > 1.
         let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (2, 16, 8, 40, 50, 3)];
         for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
             let s = ConvShape { batch, cin, cout, h, w, kernel };
@@ -372,28 +373,14 @@ mod tests {
             let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
             let bias = noise(cout, 200 + seed as u64);
             for b in [None, Some(bias.as_slice())] {
-                let got = conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s);
-                let want = to_channels_last(&reference(&x, &weight, b, s), batch, cout, h * w);
-                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
-                assert!(worst < 1e-5, "{s:?} bias={}: max |Δ| {worst}", b.is_some());
-            }
-        }
-    }
-
-    #[test]
-    fn tiled_conv_matches_naive_reference_on_random_shapes() {
-        // Includes widths above TILE_COLUMNS (one row per tile), 1-pixel images, both kernels.
-        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (1, 2, 3, 40, 50, 3)];
-        for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
-            let s = ConvShape { batch, cin, cout, h, w, kernel };
-            let x = noise(batch * cin * h * w, seed as u64);
-            let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
-            let bias = noise(cout, 200 + seed as u64);
-            for b in [None, Some(bias.as_slice())] {
-                let got = conv2d_same(&x, &weight, b, s);
                 let want = reference(&x, &weight, b, s);
-                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
-                assert!(worst < 1e-5, "{s:?} bias={}: max |Δ| {worst}", b.is_some());
+                let nchw = conv2d_same(&x, &weight, b, s);
+                let nhwc = conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s);
+                let want_nhwc = to_channels_last(&want, batch, cout, h * w);
+                for (layout, got, want) in [("nchw", &nchw, &want), ("nhwc", &nhwc, &want_nhwc)] {
+                    let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+                    assert!(worst < 1e-5, "{layout} {s:?} bias={}: max |Δ| {worst}", b.is_some());
+                }
             }
         }
     }
