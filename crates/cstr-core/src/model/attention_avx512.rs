@@ -13,6 +13,8 @@
 
 use std::arch::x86_64::*;
 
+use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+
 
 /// Channels per head this kernel is written for.
 pub const HEAD_DIM: usize = 32;
@@ -130,10 +132,10 @@ fn add_logits_avx512(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
 fn exp16(x: __m512) -> __m512 {
     let x = _mm512_max_ps(x, _mm512_set1_ps(-104.0));
     let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
-    let mut p = _mm512_set1_ps(1.987_569_2e-4);
-    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1] {
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_HI), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_LO), r);
+    let mut p = _mm512_set1_ps(EXP_POLY[0]);
+    for &c in &EXP_POLY[1..] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
     let p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0)));
@@ -150,14 +152,14 @@ unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
     let ptr = row.as_mut_ptr();
     let mut max = _mm512_set1_ps(f32::NEG_INFINITY);
     for j0 in (0..n).step_by(LANES) {
-        let m = key_mask(n, j0);
+        let m = range_mask(j0 as isize, n as isize);
         // SAFETY: lanes masked to j < n.
         max = _mm512_mask_max_ps(max, m, max, unsafe { _mm512_maskz_loadu_ps(m, ptr.add(j0)) });
     }
     let max = _mm512_set1_ps(_mm512_reduce_max_ps(max));
     let mut sum = _mm512_setzero_ps();
     for j0 in (0..n).step_by(LANES) {
-        let m = key_mask(n, j0);
+        let m = range_mask(j0 as isize, n as isize);
         unsafe {
             let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j0)), max));
             _mm512_mask_storeu_ps(ptr.add(j0), m, e);
@@ -167,40 +169,21 @@ unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
     _mm512_reduce_add_ps(sum)
 }
 
-/// Mask of the lanes of the key block starting at `j0` that are keys (< l).
-#[inline(always)]
-fn key_mask(l: usize, j0: usize) -> __mmask16 {
-    let n = (l - j0).min(LANES);
-    if n == LANES { 0xFFFF } else { ((1u32 << n) - 1) as __mmask16 }
-}
-
-/// Logits of queries `i0..i0+QUERIES` against every key, into `rows` (`[QUERIES, L]`). Rows
-/// past the sequence (in the last block) repeat its last query and are ignored by the callers.
+/// Logits of queries `i0..i0+QUERIES` against every key, into `rows` (`[QUERIES, L]`), by
+/// diagonals: row r's 16 lanes are the keys `j0+r .. j0+r+16`, so that every row reads the
+/// same 16 encodings `t = L−1−i0+j0+lane` (one load of k_r and one of q_r per channel, shared
+/// by all rows) and its own key window. Blocks inside the sequence run unmasked; those at its
+/// ends, and the last block of queries, mask their lanes. Rows past the sequence are left
+/// as they were; the callers ignore them.
 ///
 /// # Safety
 /// AVX-512F; `h` checked, `keys_t` `[32, L]`, `rows` `[QUERIES, L]`.
 #[target_feature(enable = "avx512f")]
 unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
-    if i0 + QUERIES <= h.len {
-        unsafe { logits_full_block(h, keys_t, i0, rows) }
-    } else {
-        unsafe { logits_tail_block(h, keys_t, i0, rows) }
-    }
-}
-
-/// [`logits_block`] for `i0 + QUERIES ≤ L`, by diagonals: row r's 16 lanes are the keys
-/// `j0+r .. j0+r+16`, so that every row reads the same 16 encodings `t = L−1−i0+j0+lane`
-/// (one load of k_r and one of q_r per channel, shared by all rows) and its own key window.
-/// Blocks inside the sequence run unmasked; the few at its ends mask their lanes.
-///
-/// # Safety
-/// As [`logits_block`]. Every load and store of a lane outside the sequence (key < 0 or
-/// ≥ L, position outside 0..2L−1) is masked off.
-#[target_feature(enable = "avx512f")]
-unsafe fn logits_full_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
     let l = h.len as isize;
+    let valid = QUERIES.min(h.len - i0);
     let mut queries = [0f32; HEAD_DIM * QUERIES];
-    for r in 0..QUERIES {
+    for r in 0..valid {
         for ch in 0..HEAD_DIM {
             queries[ch * QUERIES + r] = h.q[(i0 + r) * h.stride + ch];
         }
@@ -209,10 +192,10 @@ unsafe fn logits_full_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32
     let last_row = QUERIES as isize - 1;
     let mut j0 = -last_row;
     while j0 < l {
-        if j0 >= 0 && j0 + last_row + lanes <= l {
-            unsafe { diagonal_block::<false>(h, keys_t, &queries, i0, j0, rows) };
+        if valid == QUERIES && j0 >= 0 && j0 + last_row + lanes <= l {
+            unsafe { diagonal_block::<false>(h, keys_t, &queries, i0, valid, j0, rows) };
         } else {
-            unsafe { diagonal_block::<true>(h, keys_t, &queries, i0, j0, rows) };
+            unsafe { diagonal_block::<true>(h, keys_t, &queries, i0, valid, j0, rows) };
         }
         j0 += lanes;
     }
@@ -226,17 +209,20 @@ fn range_mask(start: isize, end: isize) -> __mmask16 {
     if hi <= lo { 0 } else { ((((1u32 << hi) - 1) >> lo) << lo) as __mmask16 }
 }
 
-/// One diagonal block of [`logits_full_block`]: row r, lane λ is query i0+r and key
-/// j0+r+λ. `MASKED` when some lane lies outside the sequence.
+/// One diagonal block of [`logits_block`]: row r, lane λ is query i0+r and key j0+r+λ, for
+/// the `valid` rows that are queries. `MASKED` when some lane or row lies outside the sequence.
 ///
 /// # Safety
-/// As [`logits_full_block`]; unmasked only when `0 ≤ j0` and `j0+QUERIES−1+16 ≤ L`.
+/// As [`logits_block`]. Every load and store of a lane outside the sequence (key < 0 or ≥ L,
+/// position outside 0..2L−1, row ≥ valid) is masked off; unmasked only when all rows are valid,
+/// `0 ≤ j0` and `j0+QUERIES−1+16 ≤ L`.
 #[target_feature(enable = "avx512f")]
-unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, j0: isize, rows: &mut [f32]) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, valid: usize, j0: isize, rows: &mut [f32]) {
     let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
     let t0 = l - 1 - i0 as isize + j0;
     let pos_mask = range_mask(t0, np);
-    let key_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| range_mask(j0 + r as isize, l));
+    let key_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| if r < valid { range_mask(j0 + r as isize, l) } else { 0 });
     let mut acc = [_mm512_setzero_ps(); QUERIES];
     for ch in 0..HEAD_DIM {
         unsafe {
@@ -266,38 +252,6 @@ unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: 
             } else {
                 _mm512_storeu_ps(dst, *acc);
             }
-        }
-    }
-}
-
-/// [`logits_block`] for the last, partial block of queries.
-///
-/// # Safety
-/// As [`logits_full_block`].
-#[target_feature(enable = "avx512f")]
-unsafe fn logits_tail_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
-    let (l, np) = (h.len, 2 * h.len - 1);
-    let query: [usize; QUERIES] = std::array::from_fn(|r| (i0 + r).min(l - 1));
-    for j0 in (0..l).step_by(LANES) {
-        let m = key_mask(l, j0);
-        let mut acc = [_mm512_setzero_ps(); QUERIES];
-        for ch in 0..HEAD_DIM {
-            unsafe {
-                let key = _mm512_maskz_loadu_ps(m, keys_t.as_ptr().add(ch * l + j0));
-                let k_r = h.k_r.as_ptr().add(ch * np);
-                let q_r = h.q_r.as_ptr().add(ch * np);
-                for r in 0..QUERIES {
-                    let t0 = l - 1 - query[r] + j0;
-                    let kr = _mm512_maskz_loadu_ps(m, k_r.add(t0));
-                    let qr = _mm512_maskz_loadu_ps(m, q_r.add(t0));
-                    let qi = _mm512_set1_ps(*h.q.get_unchecked(query[r] * h.stride + ch));
-                    acc[r] = _mm512_fmadd_ps(qi, _mm512_add_ps(key, kr), acc[r]);
-                    acc[r] = _mm512_fmadd_ps(key, qr, acc[r]);
-                }
-            }
-        }
-        for (r, acc) in acc.iter().enumerate() {
-            unsafe { _mm512_mask_storeu_ps(rows.as_mut_ptr().add(r * l + j0), m, *acc) };
         }
     }
 }

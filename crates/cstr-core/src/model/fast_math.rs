@@ -2,15 +2,20 @@
 //! vectorise (libm's `expf` is a scalar call), and a dispatch macro that compiles a loop nest a
 //! second time with AVX-512 enabled and picks that copy at run time where the CPU has it.
 
+/// `ln 2` split for the Cody–Waite reduction `r = x − n·ln2` (the high part is exact in f32).
+pub const EXP_LN2_HI: f32 = 0.693_359_4;
+pub const EXP_LN2_LO: f32 = -2.121_944_4e-4;
+/// The Cephes `expf` minimax polynomial, highest degree first:
+/// `e^r ≈ 1 + r + r²·P(r)` for `|r| ≤ ln2/2`.
+pub const EXP_POLY: [f32; 6] = [1.987_569_2e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+
 /// `e^x` for f32, within 2 ulp of the exact value for x ≥ −87.3; smaller arguments (and
 /// `−inf`) give 0, arguments above 88.37 saturate at e^88.37 (the callers' arguments are logits
 /// minus their maximum, so ≤ 0). Cody–Waite range reduction `x = n·ln2 + r`, `|r| ≤ ln2/2`, and
-/// the degree-7 minimax polynomial of the Cephes `expf`.
+/// [`EXP_POLY`].
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5·2^23: adding and subtracting it rounds to an integer
     const LO: f32 = -87.336_55;
     const HI: f32 = 88.376_26;
@@ -19,13 +24,8 @@ pub fn exp(x: f32) -> f32 {
     let n = shifted - ROUND;
     // n as an integer, read from the mantissa (an `as` cast would not vectorise: it saturates)
     let n_int = shifted.to_bits() as i32 - ROUND.to_bits() as i32;
-    let r = clamped - n * LN2_HI - n * LN2_LO;
-    let p = 1.987_569_2e-4_f32;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let r = clamped - n * EXP_LN2_HI - n * EXP_LN2_LO;
+    let p = EXP_POLY[1..].iter().fold(EXP_POLY[0], |p, &c| p * r + c);
     let p = p * r * r + r + 1.0;
     let scale = f32::from_bits(((n_int + 127) << 23) as u32);
     if x < LO { 0.0 } else { p * scale }
