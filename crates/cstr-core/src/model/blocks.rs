@@ -10,7 +10,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::conv_kernel::{conv2d_same, conv2d_same_nhwc_into, conv2d_strided, conv_output_size, ConvShape};
+use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, conv2d_strided, conv_output_size, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -231,20 +231,13 @@ impl Conv2d {
         y
     }
 
-    /// The same convolution over channels-last images `[batch, h, w, cin]` on the host, giving
-    /// `[batch, h, w, cout]`. Only stride-1 "same" convolutions have host weights.
-    pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize) -> Vec<f32> {
-        let mut out = vec![0f32; batch * h * w * self.spec.out_channels];
-        self.forward_channels_last_into(x, batch, h, w, &mut out);
-        out
-    }
-
-    /// [`Self::forward_channels_last`] into a caller's buffer.
-    pub fn forward_channels_last_into(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
+    /// The convolution over channels-last images `[batch, h, w, cin]` into `out`
+    /// (`[batch, h, w, cout]`); stride-1, same-padded convolutions only.
+    pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
         assert!(self.is_same(), "channels-last convolutions are stride-1 and same-padded");
-        conv2d_same_nhwc_into(x, &self.weight, self.bias.as_deref(), shape, out);
+        conv2d_same_nhwc(x, &self.weight, self.bias.as_deref(), shape, out);
     }
 
     /// A stride-1 "same" convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.
@@ -300,12 +293,6 @@ impl LayerNorm {
         for (((o, &v), &g), &b) in out.iter_mut().zip(row).zip(&self.weight).zip(&self.bias) {
             *o = (v - mean) * inv * g + b;
         }
-    }
-
-    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let mut out = vec![0f32; x.len()];
-        self.forward_into(x, &mut out);
-        out
     }
 }
 

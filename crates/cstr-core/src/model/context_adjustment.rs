@@ -62,6 +62,8 @@ impl ResBlock {
         let mut out = x.to_vec();
         let out_ptr = SharedMut(out.as_mut_ptr());
         let tiles: Vec<usize> = (0..h).step_by(rows_per_tile).collect();
+        // The inner conv's input, [disp, x], as planes: never concatenated.
+        let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
         tiles.par_iter().for_each_init(
             || (Vec::new(), Vec::new(), Vec::new()),
             |(patch, inner_act, update): &mut (Vec<f32>, Vec<f32>, Vec<f32>), &y0| {
@@ -69,7 +71,6 @@ impl ResBlock {
                 let rows = rows_per_tile.min(h - y0);
                 // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
                 let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
-                let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
                 let s1 = ConvShape { batch: 1, cin, cout: mid, h, w, kernel: 3 };
                 inner_act.resize(mid * (b - a) * w, 0.0);
                 // SAFETY: inner_act holds `mid` planes of (b−a)·w values.

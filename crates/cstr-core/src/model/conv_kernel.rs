@@ -175,21 +175,14 @@ pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape
 /// Output pixels per tile of the channels-last convolution (whole padded rows).
 const NHWC_TILE_PIXELS: usize = 1024;
 
-/// Channels-last twin of [`conv2d_same`]: `x` `[N, h, w, cin]` → `[N, h, w, cout]`, weight in
-/// PyTorch layout `[cout, cin, k, k]`.
+/// Channels-last twin of [`conv2d_same`]: `x` `[N, h, w, cin]` → `out` `[N, h, w, cout]` (a
+/// caller's buffer, so that it can be reused), weight in PyTorch layout `[cout, cin, k, k]`.
 ///
 /// Each tile of output rows copies its input rows, with a `k/2`-row halo, into a zero-bordered
 /// buffer `w + 2·(k/2)` pixels wide. In that buffer, tap (ky, kx) of every output pixel lies
 /// `ky·width + kx` pixels further on, so each tap is a single GEMM over the whole tile
 /// (`[pixels, cin] · [cin, cout]`); the outputs that land on the border columns are discarded.
-pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
-    let mut out = vec![0f32; s.batch * s.h * s.w * s.cout];
-    conv2d_same_nhwc_into(x, weight, bias, s, &mut out);
-    out
-}
-
-/// [`conv2d_same_nhwc`] into a caller's buffer (`[N, h, w, cout]`), to reuse its memory.
-pub fn conv2d_same_nhwc_into(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, out: &mut [f32]) {
+pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, out: &mut [f32]) {
     let (k, pad, cin, cout) = (s.kernel, s.kernel / 2, s.cin, s.cout);
     assert_eq!(x.len(), s.batch * s.h * s.w * cin, "conv input size");
     assert_eq!(out.len(), s.batch * s.h * s.w * cout, "conv output size");
@@ -375,7 +368,8 @@ mod tests {
             for b in [None, Some(bias.as_slice())] {
                 let want = reference(&x, &weight, b, s);
                 let nchw = conv2d_same(&x, &weight, b, s);
-                let nhwc = conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s);
+                let mut nhwc = vec![0f32; want.len()];
+                conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s, &mut nhwc);
                 let want_nhwc = to_channels_last(&want, batch, cout, h * w);
                 for (layout, got, want) in [("nchw", &nchw, &want), ("nhwc", &nhwc, &want_nhwc)] {
                     let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);

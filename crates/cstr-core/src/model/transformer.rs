@@ -193,7 +193,7 @@ impl TransformerCrossAttnLayer {
         // are dead once merge.0 has read them.
         let merged = sized(&mut ws.normed, feat.data.len());
         self.merge_inputs(feat, &ws.tmp[..2 * ctx_half], ctx.w, merged);
-        self.merge[1].forward_channels_last_into(merged, 1, 2 * feat.h, feat.w, &mut feat.data);
+        self.merge[1].forward_channels_last(merged, 1, 2 * feat.h, feat.w, &mut feat.data);
     }
 
     /// `merge.0` on `[context resized to w, main]` per pixel of the `2h × w` plane. As the
