@@ -34,12 +34,13 @@ pub struct Model {
 }
 
 /// Fixed part of the peak memory: weights, code, per-thread scratch.
-const BASE_BYTES: u64 = 96 << 20;
+const BASE_BYTES: u64 = 128 << 20;
 /// Peak bytes per pixel of the (padded) input: the 1/4-resolution transformer features (four
 /// `[2, h/4, w/4, 128]` buffers at the fusion step) and the 16-channel full-resolution
 /// context-adjustment planes. Fitted, rounded up, to the peak RSS with 6 layers on flex and 2
-/// threads: 63 MiB at 136×212 and 230 MiB at 375×1242 (`cstr-cli predict`), 97 MiB at 188×621
-/// and 1847 MiB at 1988×2964 (`examples/time_forward`).
+/// threads: 63 MiB at 136×212 and up to 260 MiB at 375×1242 (`cstr-cli predict`; it varies by
+/// ~10 % between sessions), 97 MiB at 188×621 and 1847 MiB at 1988×2964
+/// (`examples/time_forward`).
 const BYTES_PER_PIXEL: u64 = 320;
 
 /// Estimated peak memory of one forward pass on an `h × w` pair.
