@@ -10,6 +10,8 @@
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use super::conv_avx512;
 use super::matmul::{matmul, Accumulate, Operand, SharedMut};
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
@@ -86,6 +88,47 @@ fn row_patch(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [
 /// not touched by anyone else meanwhile.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+    // SAFETY: forwarded contract.
+    unsafe { conv_rows_using(Method::best(s.kernel), planes, weight, bias, s, y0, rows, patch, dst, dst_plane) }
+}
+
+/// Which code computes the k×k (k > 1) tiles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Method {
+    /// k GEMMs over a row patch (any CPU, any k).
+    Gemm,
+    /// The AVX-512 direct 3×3 kernel (`conv_avx512.rs`).
+    #[cfg(target_arch = "x86_64")]
+    Direct,
+}
+
+impl Method {
+    fn best(kernel: usize) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if kernel == 3 && conv_avx512::available() {
+            return Method::Direct;
+        }
+        let _ = kernel;
+        Method::Gemm
+    }
+
+    /// Every method this CPU can run for a k×k kernel (for the tests).
+    #[cfg(test)]
+    fn all(kernel: usize) -> Vec<Self> {
+        let mut methods = vec![Method::Gemm];
+        if Method::best(kernel) != Method::Gemm {
+            methods.push(Method::best(kernel));
+        }
+        methods
+    }
+}
+
+/// [`conv_rows`] with the tile method chosen by the caller.
+///
+/// # Safety
+/// As [`conv_rows`].
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
     let (w, hw, kk) = (s.w, s.h * s.w, s.cin * s.kernel * s.kernel);
     assert!(planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h, "conv tile inputs");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
@@ -93,6 +136,11 @@ pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s:
         // SAFETY: plane co of the destination, valid by the caller's contract.
         let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
         plane.fill(bias.map_or(0.0, |b| b[co]));
+    }
+    #[cfg(target_arch = "x86_64")]
+    if method == Method::Direct && s.kernel == 3 {
+        // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
+        return unsafe { conv_rows_direct(planes, weight, s, y0, rows, patch, dst, dst_plane) };
     }
     // Chunks of about TILE_COLUMNS pixels keep each patch in cache.
     let chunk = (TILE_COLUMNS / w).max(1);
@@ -153,9 +201,78 @@ unsafe fn conv_rows_shifted(planes: Planes, weight: &[f32], s: ConvShape, y0: us
     }
 }
 
+/// Output pixels per chunk of the direct 3×3 path (whole rows, at least one).
+#[cfg(target_arch = "x86_64")]
+const DIRECT_TILE_PIXELS: usize = 2048;
+
+/// The 3×3 part of [`conv_rows`] through the AVX-512 direct kernel, by chunks of about
+/// [`DIRECT_TILE_PIXELS`] with the weights packed once.
+///
+/// # Safety
+/// As [`conv_rows`]; the CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+    let packed_len = conv_avx512::blocks(s.cout) * s.cin * 9 * conv_avx512::CO_BLOCK;
+    scratch.resize(packed_len, 0.0);
+    let mut packed = std::mem::take(scratch);
+    conv_avx512::pack_weights(weight, s.cin, s.cout, &mut packed);
+    let chunk = (DIRECT_TILE_PIXELS / s.w).max(1);
+    for r0 in (0..rows).step_by(chunk) {
+        // SAFETY: rows y0+r0.. of the tile, valid by the caller's contract.
+        unsafe { direct_chunk(planes, &packed, s, y0 + r0, chunk.min(rows - r0), scratch, dst.add(r0 * s.w), dst_plane) };
+    }
+    *scratch = packed;
+}
+
+/// One chunk of [`conv_rows_direct`]: the chunk's input rows (with a one-row halo) are copied
+/// into zero-bordered planes `w + 2` wide, convolved on that padded grid, and the valid
+/// columns added to the destination.
+///
+/// # Safety
+/// As [`conv_rows`] for `rows` rows; the CPU must support AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn direct_chunk(planes: Planes, packed: &[f32], s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+    use conv_avx512::{Tile, CO_BLOCK, PX_BLOCK};
+    let (w, hw, cin) = (s.w, s.h * s.w, s.cin);
+    let width = w + 2;
+    let plane_len = (rows + 2) * width + 2;
+    // Outputs on the padded grid: row r, column x < w is output pixel (y0 + r, x).
+    let pixels = rows * width;
+    let out_stride = pixels.next_multiple_of(PX_BLOCK);
+    let input_len = Tile::required_len(cin, plane_len, width, pixels);
+    scratch.resize(input_len + conv_avx512::blocks(s.cout) * CO_BLOCK * out_stride, 0.0);
+    let (input, tile_out) = scratch.split_at_mut(input_len);
+    input.fill(0.0);
+    for ci in 0..cin {
+        let plane = planes.plane(ci, hw);
+        // Padded row r holds input row y0 + r − 1 at columns 1..=w.
+        for r in 0..rows + 2 {
+            let Some(sy) = (y0 + r).checked_sub(1).filter(|&sy| sy < s.h) else { continue };
+            input[ci * plane_len + r * width + 1..][..w].copy_from_slice(&plane[sy * w..][..w]);
+        }
+    }
+    let tile = Tile { input, cin, plane_len, width };
+    // SAFETY: AVX-512F by the caller; `input` holds required_len values and `tile_out` holds
+    // blocks·8 rows of out_stride values.
+    unsafe { conv_avx512::conv3x3(tile, packed, pixels, tile_out.as_mut_ptr(), out_stride) };
+    for co in 0..s.cout {
+        // SAFETY: plane co of the destination, rows·w values, valid by the caller's contract.
+        let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
+        for (o, t) in out.chunks_mut(w).zip(tile_out[co * out_stride..].chunks(width)) {
+            o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
+        }
+    }
+}
+
 /// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
 /// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
 pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    conv2d_same_using(Method::best(s.kernel), x, weight, bias, s)
+}
+
+fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     let mut out = vec![0f32; s.batch * s.cout * hw];
@@ -167,7 +284,7 @@ pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
-        unsafe { conv_rows(image, weight, bias, s, y0, rows, patch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
+        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, patch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
     });
     out
 }
@@ -359,7 +476,7 @@ mod tests {
     fn same_convs_match_naive_reference_on_random_shapes() {
         // Both layouts (NCHW tiled, channels-last); widths above TILE_COLUMNS (one row per
         // tile), 1-pixel images, both kernels, batch > 1.
-        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (2, 16, 8, 40, 50, 3)];
+        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (2, 16, 8, 40, 50, 3), (1, 17, 64, 9, 61, 3), (1, 64, 16, 5, 47, 3)];
         for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
             let s = ConvShape { batch, cin, cout, h, w, kernel };
             let x = noise(batch * cin * h * w, seed as u64);
@@ -367,13 +484,17 @@ mod tests {
             let bias = noise(cout, 200 + seed as u64);
             for b in [None, Some(bias.as_slice())] {
                 let want = reference(&x, &weight, b, s);
-                let nchw = conv2d_same(&x, &weight, b, s);
                 let mut nhwc = vec![0f32; want.len()];
                 conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s, &mut nhwc);
                 let want_nhwc = to_channels_last(&want, batch, cout, h * w);
-                for (layout, got, want) in [("nchw", &nchw, &want), ("nhwc", &nhwc, &want_nhwc)] {
-                    let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
-                    assert!(worst < 1e-5, "{layout} {s:?} bias={}: max |Δ| {worst}", b.is_some());
+                let mut results = vec![("nhwc".to_string(), nhwc, want_nhwc)];
+                for method in Method::all(kernel) {
+                    results.push((format!("nchw {method:?}"), conv2d_same_using(method, &x, &weight, b, s), want.clone()));
+                }
+                for (layout, got, want) in &results {
+                    // Relative to the output's size: fp32 sums over cin·k² up to 576 terms.
+                    let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
+                    assert!(worst < 1e-5, "{layout} {s:?} bias={}: max |Δ|/(1+|want|) {worst}", b.is_some());
                 }
             }
         }

@@ -3,9 +3,9 @@
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`matmul`, `fast_math`, `conv_kernel`, `attention_kernel`, `attention_avx512`) ←
-//! `blocks` ← `backbone`, `tokenizer`, `position_encoding`, `attention` ← `transformer` ←
-//! `regression_head`, `context_adjustment` ← this file.
+//! kernels (`matmul`, `fast_math`, `conv_kernel`, `conv_avx512`, `attention_kernel`,
+//! `attention_avx512`) ← `blocks` ← `backbone`, `tokenizer`, `position_encoding`, `attention`
+//! ← `transformer` ← `regression_head`, `context_adjustment` ← this file.
 
 pub mod attention;
 pub mod attention_kernel;
@@ -14,6 +14,8 @@ pub mod attention_avx512;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
+#[cfg(target_arch = "x86_64")]
+pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
 pub mod matmul;
