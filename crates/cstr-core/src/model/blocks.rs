@@ -4,8 +4,6 @@
 //!
 //! Nothing here imports from the model parts above it.
 
-use burn::tensor::{Device, Tensor, TensorData};
-
 use std::ops::Range;
 
 use rayon::prelude::*;
@@ -22,18 +20,6 @@ pub fn relu_in_place(x: &mut [f32]) {
 
 /// BatchNorm and LayerNorm epsilon of every norm in the official model.
 pub const NORM_EPS: f64 = 1e-5;
-
-pub fn tensor<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
-    Tensor::from_data(TensorData::new(data, shape), device)
-}
-
-/// Copies a tensor to the host as a row-major `Vec<f32>`.
-pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("a float tensor converts to f32")
-}
 
 /// The feature planes `[C, h, w]` of one image.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,14 +43,6 @@ impl FeatureMap {
         let start = (self.channels() - n) * self.hw();
         self.data.drain(..start);
         self
-    }
-
-    /// Both images of a `[2, C, h, w]` tensor.
-    pub fn pair(t: Tensor<4>) -> [FeatureMap; 2] {
-        let [_, _, h, w] = t.dims();
-        let mut data = to_vec(t);
-        let right = data.split_off(data.len() / 2);
-        [FeatureMap { data, h, w }, FeatureMap { data: right, h, w }]
     }
 }
 

@@ -125,7 +125,7 @@ impl Cstr {
         let mut w = WeightTaker::new(dict);
         let model = Self {
             backbone: SppBackbone::load(&mut w)?,
-            tokenizer: Tokenizer::load(&mut w, config.channel_dim, device)?,
+            tokenizer: Tokenizer::load(&mut w, config.channel_dim)?,
             transformer: Transformer::load(&mut w, layers, config.channel_dim, config.num_heads)?,
             regression_head: RegressionHead::load(&mut w, config.channel_dim)?,
             cal: ContextAdjustmentLayer::load(&mut w, config.cal)?,
