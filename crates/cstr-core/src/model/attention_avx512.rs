@@ -4,9 +4,11 @@
 //! Blocks of [`QUERIES`] queries × 16 keys keep their logits in registers: for each channel,
 //! `q_i·(k_j + k_r[t]) + k_j·q_r[t]` with `t = L−1−i+j` reads 16 consecutive keys (transposed
 //! keys) and 16 consecutive encodings (channel-major encodings), so the skew costs nothing and
-//! no `[L, 2L−1]` product is formed. The block's softmax runs on its `[QUERIES, L]` rows in L1,
-//! then the value product accumulates `QUERIES × 32` outputs in registers. Nothing of size
-//! `L × L` is ever written. Only compiled for x86-64; callers check [`available`] first.
+//! no `[L, 2L−1]` product is formed. Rows r and r + [`SHIFTS`] of a block read the same keys,
+//! which halves the key loads (unaligned, so mostly cache-line splits: the loads, not the
+//! FMAs, bound this loop). The block's softmax runs on its `[QUERIES, L]` rows in L1, then the
+//! value product accumulates `8 × 32` outputs at a time in registers. Nothing of size `L × L`
+//! is ever written. Only compiled for x86-64; callers check [`available`] first.
 //!
 //! Inputs (slices start at the head's first channel): `q`, `k`, `v` rows at `stride` apart
 //! (q scaled); `q_r`, `k_r` channel-major with rows of `2L−1` positions.
@@ -18,8 +20,14 @@ use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
 
 /// Channels per head this kernel is written for.
 pub const HEAD_DIM: usize = 32;
-/// Queries per register block (8 logit accumulators, 16 value accumulators).
-const QUERIES: usize = 8;
+/// Queries per block of logits (16 accumulators): two groups of [`SHIFTS`] rows that share
+/// their key loads.
+const QUERIES: usize = 16;
+/// Distinct key shifts of a block: rows r and r + SHIFTS read the same keys.
+const SHIFTS: usize = 8;
+const GROUPS: usize = QUERIES / SHIFTS;
+/// Queries per value block (16 accumulators).
+const VALUE_ROWS: usize = 8;
 const LANES: usize = 16;
 
 /// Whether the CPU runs this kernel.
@@ -106,8 +114,12 @@ fn attend_head_avx512(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride:
             // SAFETY: AVX-512F is enabled in this function.
             *inv = 1.0 / unsafe { softmax_numerators(&mut bufs.rows[r * l..(r + 1) * l]) };
         }
-        // SAFETY: see `value_block`.
-        unsafe { value_block(h, &bufs.rows, &inv, i0, valid, out, out_stride) };
+        for r0 in (0..valid).step_by(VALUE_ROWS) {
+            let rows = &bufs.rows[r0 * l..(r0 + VALUE_ROWS) * l];
+            let inv: &[f32; VALUE_ROWS] = inv[r0..r0 + VALUE_ROWS].try_into().expect("value block rows");
+            // SAFETY: see `value_block`.
+            unsafe { value_block(h, rows, inv, i0 + r0, VALUE_ROWS.min(valid - r0), out, out_stride) };
+        }
     }
 }
 
@@ -170,9 +182,9 @@ unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
 }
 
 /// Logits of queries `i0..i0+QUERIES` against every key, into `rows` (`[QUERIES, L]`), by
-/// diagonals: row r's 16 lanes are the keys `j0+r .. j0+r+16`, so that every row reads the
-/// same 16 encodings `t = L−1−i0+j0+lane` (one load of k_r and one of q_r per channel, shared
-/// by all rows) and its own key window. Blocks inside the sequence run unmasked; those at its
+/// diagonals: row r = g·SHIFTS + s takes the keys `j0+s .. j0+s+16`, so that the rows of group g
+/// all read the encodings `t = L−1−i0−g·SHIFTS+j0+lane` (one load of k_r and one of q_r per
+/// channel and group) and both groups share each key window. Blocks inside the sequence run unmasked; those at its
 /// ends, and the last block of queries, mask their lanes. Rows past the sequence are left
 /// as they were; the callers ignore them.
 ///
@@ -189,10 +201,10 @@ unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
         }
     }
     let lanes = LANES as isize;
-    let last_row = QUERIES as isize - 1;
-    let mut j0 = -last_row;
+    let last_shift = SHIFTS as isize - 1;
+    let mut j0 = -last_shift;
     while j0 < l {
-        if valid == QUERIES && j0 >= 0 && j0 + last_row + lanes <= l {
+        if valid == QUERIES && j0 >= 0 && j0 + last_shift + lanes <= l {
             unsafe { diagonal_block::<false>(h, keys_t, &queries, i0, valid, j0, rows) };
         } else {
             unsafe { diagonal_block::<true>(h, keys_t, &queries, i0, valid, j0, rows) };
@@ -209,46 +221,54 @@ fn range_mask(start: isize, end: isize) -> __mmask16 {
     if hi <= lo { 0 } else { ((((1u32 << hi) - 1) >> lo) << lo) as __mmask16 }
 }
 
-/// One diagonal block of [`logits_block`]: row r, lane λ is query i0+r and key j0+r+λ, for
-/// the `valid` rows that are queries. `MASKED` when some lane or row lies outside the sequence.
+/// One diagonal block of [`logits_block`]: row r, lane λ is query i0+r and key
+/// j0 + (r mod SHIFTS) + λ, for the `valid` rows that are queries. `MASKED` when some lane or
+/// row lies outside the sequence.
 ///
 /// # Safety
 /// As [`logits_block`]. Every load and store of a lane outside the sequence (key < 0 or ≥ L,
 /// position outside 0..2L−1, row ≥ valid) is masked off; unmasked only when all rows are valid,
-/// `0 ≤ j0` and `j0+QUERIES−1+16 ≤ L`.
+/// `0 ≤ j0` and `j0+SHIFTS−1+16 ≤ L`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, valid: usize, j0: isize, rows: &mut [f32]) {
     let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
-    let t0 = l - 1 - i0 as isize + j0;
-    let pos_mask = range_mask(t0, np);
-    let key_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| if r < valid { range_mask(j0 + r as isize, l) } else { 0 });
+    // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
+    let t0: [isize; GROUPS] = std::array::from_fn(|g| l - 1 - i0 as isize + j0 - (g * SHIFTS) as isize);
+    let pos_masks: [__mmask16; GROUPS] = std::array::from_fn(|g| range_mask(t0[g], np));
+    let window_masks: [__mmask16; SHIFTS] = std::array::from_fn(|s| range_mask(j0 + s as isize, l));
+    let store_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| if r < valid { window_masks[r % SHIFTS] } else { 0 });
     let mut acc = [_mm512_setzero_ps(); QUERIES];
     for ch in 0..HEAD_DIM {
         unsafe {
             // Pointers may start before their row (masked lanes only): wrapping arithmetic.
-            let k_r = h.k_r.as_ptr().wrapping_offset(ch as isize * np + t0);
-            let q_r = h.q_r.as_ptr().wrapping_offset(ch as isize * np + t0);
-            let (kr, qr) = if MASKED {
-                (_mm512_maskz_loadu_ps(pos_mask, k_r), _mm512_maskz_loadu_ps(pos_mask, q_r))
-            } else {
-                (_mm512_loadu_ps(k_r), _mm512_loadu_ps(q_r))
-            };
+            let pos: [(__m512, __m512); GROUPS] = std::array::from_fn(|g| {
+                let k_r = h.k_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
+                let q_r = h.q_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
+                if MASKED {
+                    (_mm512_maskz_loadu_ps(pos_masks[g], k_r), _mm512_maskz_loadu_ps(pos_masks[g], q_r))
+                } else {
+                    (_mm512_loadu_ps(k_r), _mm512_loadu_ps(q_r))
+                }
+            });
             let keys = keys_t.as_ptr().wrapping_offset(ch as isize * l + j0);
             let q = queries.as_ptr().add(ch * QUERIES);
-            for r in 0..QUERIES {
-                let key = if MASKED { _mm512_maskz_loadu_ps(key_masks[r], keys.wrapping_add(r)) } else { _mm512_loadu_ps(keys.add(r)) };
-                let qi = _mm512_set1_ps(*q.add(r));
-                acc[r] = _mm512_fmadd_ps(qi, _mm512_add_ps(key, kr), acc[r]);
-                acc[r] = _mm512_fmadd_ps(key, qr, acc[r]);
+            for s in 0..SHIFTS {
+                let key = if MASKED { _mm512_maskz_loadu_ps(window_masks[s], keys.wrapping_add(s)) } else { _mm512_loadu_ps(keys.add(s)) };
+                for (g, &(kr, qr)) in pos.iter().enumerate() {
+                    let r = g * SHIFTS + s;
+                    let qi = _mm512_set1_ps(*q.add(r));
+                    acc[r] = _mm512_fmadd_ps(qi, _mm512_add_ps(key, kr), acc[r]);
+                    acc[r] = _mm512_fmadd_ps(key, qr, acc[r]);
+                }
             }
         }
     }
     for (r, acc) in acc.iter().enumerate() {
-        let dst = rows.as_mut_ptr().wrapping_offset(r as isize * l + j0 + r as isize);
+        let dst = rows.as_mut_ptr().wrapping_offset(r as isize * l + j0 + (r % SHIFTS) as isize);
         unsafe {
             if MASKED {
-                _mm512_mask_storeu_ps(dst, key_masks[r], *acc);
+                _mm512_mask_storeu_ps(dst, store_masks[r], *acc);
             } else {
                 _mm512_storeu_ps(dst, *acc);
             }
@@ -261,14 +281,14 @@ unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: 
 /// # Safety
 /// AVX-512F; `h` checked, `rows` `[QUERIES, L]`, `out` checked for L rows at `out_stride`.
 #[target_feature(enable = "avx512f")]
-unsafe fn value_block(h: &Head, rows: &[f32], inv: &[f32; QUERIES], i0: usize, valid: usize, out: &mut [f32], out_stride: usize) {
+unsafe fn value_block(h: &Head, rows: &[f32], inv: &[f32; VALUE_ROWS], i0: usize, valid: usize, out: &mut [f32], out_stride: usize) {
     let l = h.len;
-    let mut acc = [[_mm512_setzero_ps(); 2]; QUERIES];
+    let mut acc = [[_mm512_setzero_ps(); 2]; VALUE_ROWS];
     for j in 0..l {
         unsafe {
             let v = h.v.as_ptr().add(j * h.stride);
             let (v0, v1) = (_mm512_loadu_ps(v), _mm512_loadu_ps(v.add(LANES)));
-            for r in 0..QUERIES {
+            for r in 0..VALUE_ROWS {
                 let p = _mm512_set1_ps(*rows.get_unchecked(r * l + j));
                 acc[r][0] = _mm512_fmadd_ps(p, v0, acc[r][0]);
                 acc[r][1] = _mm512_fmadd_ps(p, v1, acc[r][1]);

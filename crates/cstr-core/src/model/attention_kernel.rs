@@ -299,7 +299,7 @@ mod tests {
         // lengths below, at and across the positional block size.
         // Heads of 32 also run the AVX-512 kernel (on CPUs that have it), including lengths
         // that are not multiples of its 8-query and 16-key blocks.
-        let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256), (1, 1, 32, 0), (23, 2, 32, 3), (64, 4, 32, 0)];
+        let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256), (1, 1, 32, 0), (23, 2, 32, 3), (64, 4, 32, 0), (16, 1, 32, 0), (47, 2, 32, 1), (100, 1, 32, 0)];
         for (seed, (len, heads, head_dim, extra)) in shapes.into_iter().enumerate() {
             let s = Shape { len, dim: heads * head_dim, heads };
             let stride = s.dim + extra;
