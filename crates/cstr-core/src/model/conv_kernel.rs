@@ -132,15 +132,15 @@ unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: 
     let (w, hw, kk) = (s.w, s.h * s.w, s.cin * s.kernel * s.kernel);
     assert!(planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h, "conv tile inputs");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
+    #[cfg(target_arch = "x86_64")]
+    if method == Method::Direct && s.kernel == 3 {
+        // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
+        return unsafe { conv_rows_direct(planes, weight, bias, s, y0, rows, patch, dst, dst_plane) };
+    }
     for co in 0..s.cout {
         // SAFETY: plane co of the destination, valid by the caller's contract.
         let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
         plane.fill(bias.map_or(0.0, |b| b[co]));
-    }
-    #[cfg(target_arch = "x86_64")]
-    if method == Method::Direct && s.kernel == 3 {
-        // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
-        return unsafe { conv_rows_direct(planes, weight, s, y0, rows, patch, dst, dst_plane) };
     }
     // Chunks of about TILE_COLUMNS pixels keep each patch in cache.
     let chunk = (TILE_COLUMNS / w).max(1);
@@ -212,7 +212,7 @@ const DIRECT_TILE_PIXELS: usize = 2048;
 /// As [`conv_rows`]; the CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
     let packed_len = conv_avx512::blocks(s.cout) * s.cin * 9 * conv_avx512::CO_BLOCK;
     scratch.resize(packed_len, 0.0);
     let mut packed = std::mem::take(scratch);
@@ -220,20 +220,20 @@ unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], s: ConvShape, y0: usi
     let chunk = (DIRECT_TILE_PIXELS / s.w).max(1);
     for r0 in (0..rows).step_by(chunk) {
         // SAFETY: rows y0+r0.. of the tile, valid by the caller's contract.
-        unsafe { direct_chunk(planes, &packed, s, y0 + r0, chunk.min(rows - r0), scratch, dst.add(r0 * s.w), dst_plane) };
+        unsafe { direct_chunk(planes, &packed, bias, s, y0 + r0, chunk.min(rows - r0), scratch, dst.add(r0 * s.w), dst_plane) };
     }
     *scratch = packed;
 }
 
 /// One chunk of [`conv_rows_direct`]: the chunk's input rows (with a one-row halo) are copied
 /// into zero-bordered planes `w + 2` wide, convolved on that padded grid, and the valid
-/// columns added to the destination.
+/// columns plus the bias written to the destination.
 ///
 /// # Safety
 /// As [`conv_rows`] for `rows` rows; the CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn direct_chunk(planes: Planes, packed: &[f32], s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+unsafe fn direct_chunk(planes: Planes, packed: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
     use conv_avx512::{Tile, CO_BLOCK, PX_BLOCK};
     let (w, hw, cin) = (s.w, s.h * s.w, s.cin);
     let width = w + 2;
@@ -260,8 +260,9 @@ unsafe fn direct_chunk(planes: Planes, packed: &[f32], s: ConvShape, y0: usize, 
     for co in 0..s.cout {
         // SAFETY: plane co of the destination, rows·w values, valid by the caller's contract.
         let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
+        let b = bias.map_or(0.0, |b| b[co]);
         for (o, t) in out.chunks_mut(w).zip(tile_out[co * out_stride..].chunks(width)) {
-            o.iter_mut().zip(t).for_each(|(o, t)| *o += t);
+            o.iter_mut().zip(t).for_each(|(o, t)| *o = t + b);
         }
     }
 }
