@@ -59,7 +59,8 @@ impl ResBlock {
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
         let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
-        let mut out = x.to_vec();
+        // Every tile writes x + update for its own rows.
+        let mut out = vec![0f32; x.len()];
         let out_ptr = SharedMut(out.as_mut_ptr());
         let tiles: Vec<usize> = (0..h).step_by(rows_per_tile).collect();
         // The inner conv's input, [disp, x], as planes: never concatenated.
@@ -85,7 +86,8 @@ impl ResBlock {
                 for (c, delta) in update.chunks(rows * w).enumerate() {
                     // SAFETY: rows y0..y0+rows of each plane of `out` belong to this tile only.
                     let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(c * hw + y0 * w), rows * w) };
-                    dst.iter_mut().zip(delta).for_each(|(o, d)| *o += d);
+                    let skip = &x[c * hw + y0 * w..][..rows * w];
+                    dst.iter_mut().zip(skip).zip(delta).for_each(|((o, x), d)| *o = x + d);
                 }
             },
         );
