@@ -130,7 +130,7 @@ impl ConvSpec {
 }
 
 impl Conv2d {
-    fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
+    pub(crate) fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
         Self { spec, weight, bias }
     }
 

@@ -9,12 +9,15 @@
 //!
 //! Everything runs on host planes (NCHW, one image). Each residual block is fused and tiled by
 //! rows: a tile computes its 64-channel inner activation (with a one-row halo) in a per-thread
-//! buffer, so the `[64, h, w]` plane — 1.5 GB at 2000×3000 — never exists.
+//! buffer, so the `[64, h, w]` plane — 1.5 GB at 2000×3000 — never exists. With the AVX-512
+//! direct 3×3 kernel that buffer is already the zero-bordered layout the outer conv reads.
 
 use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
-use super::conv_kernel::{conv_rows, ConvShape, Planes};
+#[cfg(target_arch = "x86_64")]
+use super::conv_kernel::{conv3x3_padded, direct_3x3_available, pack_3x3, PaddedShape};
+use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
 use super::matmul::SharedMut;
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -53,21 +56,94 @@ const MIN_TILE_ROWS: usize = 8;
 impl ResBlock {
     /// `x + conv(relu(conv([disp, x])))` for `x` `[f, h, w]`, `disp` `[h, w]`.
     fn forward(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if direct_3x3_available() {
+            return self.forward_direct(x, disp, h, w);
+        }
+        self.forward_tiled(x, disp, h, w)
+    }
+
+    /// Rows per tile and the tiles' first rows.
+    fn tiles(h: usize, w: usize) -> (usize, Vec<usize>) {
+        let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
+        (rows_per_tile, (0..h).step_by(rows_per_tile).collect())
+    }
+
+    /// [`ResBlock::forward`] through the AVX-512 direct 3×3 kernel: per tile, the inner conv
+    /// writes `relu(conv + bias)` straight into the zero-bordered planes the outer conv reads,
+    /// and the outer conv's rows go straight into the output, so the 64-channel activation is
+    /// never copied.
+    #[cfg(target_arch = "x86_64")]
+    fn forward_direct(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let [inner, outer] = &self.module;
+        let ((w1, b1), (w2, b2)) = (inner.weights(), outer.weights());
+        let (b1, b2) = (b1.expect("residual convs have a bias"), b2.expect("residual convs have a bias"));
+        let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
+        let hw = h * w;
+        let (rows_per_tile, tiles) = Self::tiles(h, w);
+        let (mut packed1, mut packed2) = (Vec::new(), Vec::new());
+        pack_3x3(w1, cin, mid, &mut packed1);
+        pack_3x3(w2, mid, cout, &mut packed2);
+        // Every tile writes x + update for its own rows.
+        let mut out = vec![0f32; x.len()];
+        let out_ptr = SharedMut(out.as_mut_ptr());
+        let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
+        tiles.par_iter().for_each_init(
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(input, act, tile): &mut (Vec<f32>, Vec<f32>, Vec<f32>), &y0| {
+                let out_ptr = out_ptr;
+                let rows = rows_per_tile.min(h - y0);
+                // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
+                let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
+                // The inner conv's input: image rows a−1 ..= b (zero outside the image).
+                let input_shape = PaddedShape { channels: cin, rows: b - a + 2, w };
+                input.clear();
+                input.resize(input_shape.buffer_len(), 0.0);
+                for (ci, plane) in planes.iter().enumerate() {
+                    for r in 0..b - a + 2 {
+                        let Some(sy) = (a + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
+                        let at = input_shape.index(ci, r, 0);
+                        input[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
+                    }
+                }
+                // Inner rows a..b; their zero border is the outer conv's padding exactly where
+                // the image ends (elsewhere the halo rows are real).
+                let act_shape = PaddedShape { channels: mid, rows: b - a, w };
+                act.clear();
+                act.resize(act_shape.buffer_len(), 0.0);
+                conv3x3_padded(input, input_shape, &packed1, mid, 1, b - a, tile, |co, r, values| {
+                    let at = act_shape.index(co, r - 1, 0);
+                    act[at..at + w].iter_mut().zip(values).for_each(|(o, v)| *o = (v + b1[co]).max(0.0));
+                });
+                conv3x3_padded(act, act_shape, &packed2, cout, y0 - a, rows, tile, |co, r, values| {
+                    let at = co * hw + (a + r) * w;
+                    // SAFETY: row a + r ∈ y0..y0+rows of plane co belongs to this tile only.
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), w) };
+                    for ((o, &skip), &v) in dst.iter_mut().zip(&x[at..at + w]).zip(values) {
+                        *o = skip + (v + b2[co]);
+                    }
+                });
+            },
+        );
+        out
+    }
+
+    /// [`ResBlock::forward`] through [`conv_rows`] on any CPU.
+    fn forward_tiled(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         let [inner, outer] = &self.module;
         let (w1, b1) = inner.weights();
         let (w2, b2) = outer.weights();
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
-        let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
+        let (rows_per_tile, tiles) = Self::tiles(h, w);
         // Every tile writes x + update for its own rows.
         let mut out = vec![0f32; x.len()];
         let out_ptr = SharedMut(out.as_mut_ptr());
-        let tiles: Vec<usize> = (0..h).step_by(rows_per_tile).collect();
         // The inner conv's input, [disp, x], as planes: never concatenated.
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
         tiles.par_iter().for_each_init(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(patch, inner_act, update): &mut (Vec<f32>, Vec<f32>, Vec<f32>), &y0| {
+            || (ConvScratch::default(), Vec::new(), Vec::new()),
+            |(patch, inner_act, update): &mut (ConvScratch, Vec<f32>, Vec<f32>), &y0| {
                 let out_ptr = out_ptr;
                 let rows = rows_per_tile.min(h - y0);
                 // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
@@ -168,5 +244,29 @@ impl ContextAdjustmentLayer {
         let logits = c6.forward_host(&x, h, w);
         let occlusion = logits.into_iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
         (disparity, occlusion)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn direct_residual_block_matches_the_tiled_one() {
+        if !direct_3x3_available() {
+            return;
+        }
+        let (f, mid) = (3, 8);
+        let conv = |cin, cout, seed| Conv2d::from_parts(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)));
+        let block = ResBlock { module: [conv(f + 1, mid, 1), conv(mid, f, 3)] };
+        // One tile, several tiles (rows below and above MIN_TILE_ROWS), one-pixel-wide rows.
+        for (seed, (h, w)) in [(5, 7), (70, 300), (40, 1), (9, 2100)].into_iter().enumerate() {
+            let (x, disp) = (noise(f * h * w, 10 + seed as u64), noise(h * w, 20 + seed as u64));
+            let (direct, tiled) = (block.forward_direct(&x, &disp, h, w), block.forward_tiled(&x, &disp, h, w));
+            let worst = direct.iter().zip(&tiled).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
+            assert!(worst < 1e-5, "{h}x{w}: max relative |Δ| {worst}");
+        }
     }
 }

@@ -81,15 +81,23 @@ fn row_patch(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [
 }
 
 /// Output rows `y0..y0+rows` of every output channel of one image:
-/// `dst[co·dst_plane + r·w + x] = conv + bias`. `patch` is scratch.
+/// `dst[co·dst_plane + r·w + x] = conv + bias`.
 ///
 /// # Safety
 /// `dst` must be valid for writes of `cout` planes of `rows·w` values at `dst_plane` apart,
 /// not touched by anyone else meanwhile.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: *mut f32, dst_plane: usize) {
     // SAFETY: forwarded contract.
-    unsafe { conv_rows_using(Method::best(s.kernel), planes, weight, bias, s, y0, rows, patch, dst, dst_plane) }
+    unsafe { conv_rows_using(Method::best(s.kernel), planes, weight, bias, s, y0, rows, scratch, dst, dst_plane) }
+}
+
+/// Per-thread scratch of [`conv_rows`], reused across tiles.
+#[derive(Debug, Default)]
+pub struct ConvScratch {
+    patch: Vec<f32>,
+    #[cfg(target_arch = "x86_64")]
+    direct: DirectScratch,
 }
 
 /// Which code computes the k×k (k > 1) tiles.
@@ -128,15 +136,16 @@ impl Method {
 /// # Safety
 /// As [`conv_rows`].
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: *mut f32, dst_plane: usize) {
     let (w, hw, kk) = (s.w, s.h * s.w, s.cin * s.kernel * s.kernel);
     assert!(planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h, "conv tile inputs");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     #[cfg(target_arch = "x86_64")]
     if method == Method::Direct && s.kernel == 3 {
         // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
-        return unsafe { conv_rows_direct(planes, weight, bias, s, y0, rows, patch, dst, dst_plane) };
+        return unsafe { conv_rows_direct(planes, weight, bias, s, y0, rows, &mut scratch.direct, dst, dst_plane) };
     }
+    let patch = &mut scratch.patch;
     for co in 0..s.cout {
         // SAFETY: plane co of the destination, valid by the caller's contract.
         let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
@@ -205,66 +214,131 @@ unsafe fn conv_rows_shifted(planes: Planes, weight: &[f32], s: ConvShape, y0: us
 #[cfg(target_arch = "x86_64")]
 const DIRECT_TILE_PIXELS: usize = 2048;
 
-/// The 3×3 part of [`conv_rows`] through the AVX-512 direct kernel, by chunks of about
-/// [`DIRECT_TILE_PIXELS`] with the weights packed once.
+/// Geometry of the direct 3×3 kernel's input: `channels` planes of `rows + 2` rows, `w + 2`
+/// wide, zero on the border, then the slack the kernel reads past the last plane. Value
+/// (c, r, x) of the image (r < rows, x < w) sits at [`PaddedShape::index`].
+#[cfg(target_arch = "x86_64")]
+#[derive(Debug, Clone, Copy)]
+pub struct PaddedShape {
+    pub channels: usize,
+    pub rows: usize,
+    pub w: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl PaddedShape {
+    fn width(&self) -> usize {
+        self.w + 2
+    }
+
+    fn plane_len(&self) -> usize {
+        (self.rows + 2) * self.width() + 2
+    }
+
+    /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
+    pub fn buffer_len(&self) -> usize {
+        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width()) + conv_avx512::PX_BLOCK
+    }
+
+    pub fn index(&self, c: usize, r: usize, x: usize) -> usize {
+        c * self.plane_len() + (r + 1) * self.width() + x + 1
+    }
+
+    /// Scratch length [`conv3x3_padded`] needs for `cout` outputs.
+    fn tile_len(&self, cout: usize) -> usize {
+        let chunk = (DIRECT_TILE_PIXELS / self.width()).clamp(1, self.rows.max(1));
+        conv_avx512::blocks(cout) * conv_avx512::CO_BLOCK * (chunk * self.width()).next_multiple_of(conv_avx512::PX_BLOCK)
+    }
+}
+
+/// Whether [`conv3x3_padded`] runs on this CPU.
+#[cfg(target_arch = "x86_64")]
+pub fn direct_3x3_available() -> bool {
+    conv_avx512::available()
+}
+
+/// PyTorch `[cout, cin, 3, 3]` weights in the direct kernel's packed layout, into `packed`.
+#[cfg(target_arch = "x86_64")]
+pub fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
+    packed.resize(conv_avx512::blocks(cout) * cin * 9 * conv_avx512::CO_BLOCK, 0.0);
+    conv_avx512::pack_weights(weight, cin, cout, packed);
+}
+
+/// Output rows `r0..r0+rows` of the 3×3 "same" convolution of `input` (laid out as `shape`,
+/// whose zero border is the padding) with weights from [`pack_3x3`]: `emit(co, r, values)`
+/// gets the `w` values of output row r of channel co, without bias. `tile` is scratch.
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: usize, r0: usize, rows: usize, tile: &mut Vec<f32>, mut emit: impl FnMut(usize, usize, &[f32])) {
+    use conv_avx512::{Tile, PX_BLOCK};
+    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
+    assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
+    assert_eq!(packed.len(), conv_avx512::blocks(cout) * shape.channels * 9 * conv_avx512::CO_BLOCK, "packed 3x3 weights");
+    let (width, w) = (shape.width(), shape.w);
+    tile.resize(shape.tile_len(cout), 0.0);
+    let chunk = (DIRECT_TILE_PIXELS / width).max(1);
+    for c0 in (r0..r0 + rows).step_by(chunk) {
+        let n = chunk.min(r0 + rows - c0);
+        // Outputs on the padded grid: row r, column x < w is output (c0 + r, x); it reads padded
+        // rows c0 + r .. c0 + r + 2, so the tile starts at padded row c0.
+        let pixels = n * width;
+        let out_stride = pixels.next_multiple_of(PX_BLOCK);
+        let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
+        // SAFETY: AVX-512F checked above; the input slice holds required_len values (the slack
+        // in `shape.buffer_len()` covers the rounding of this chunk), and `tile` holds blocks·8 rows
+        // of out_stride values (tile_len).
+        unsafe { conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride) };
+        for co in 0..cout {
+            for r in 0..n {
+                emit(co, c0 + r, &tile[co * out_stride + r * width..][..w]);
+            }
+        }
+    }
+}
+
+/// The 3×3 part of [`conv_rows`] through the direct kernel: the tile's input rows (with a
+/// one-row halo) are copied into zero-bordered planes and convolved there.
 ///
 /// # Safety
 /// As [`conv_rows`]; the CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
-    let packed_len = conv_avx512::blocks(s.cout) * s.cin * 9 * conv_avx512::CO_BLOCK;
-    scratch.resize(packed_len, 0.0);
-    let mut packed = std::mem::take(scratch);
-    conv_avx512::pack_weights(weight, s.cin, s.cout, &mut packed);
-    let chunk = (DIRECT_TILE_PIXELS / s.w).max(1);
-    for r0 in (0..rows).step_by(chunk) {
-        // SAFETY: rows y0+r0.. of the tile, valid by the caller's contract.
-        unsafe { direct_chunk(planes, &packed, bias, s, y0 + r0, chunk.min(rows - r0), scratch, dst.add(r0 * s.w), dst_plane) };
+unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut DirectScratch, dst: *mut f32, dst_plane: usize) {
+    let (w, hw) = (s.w, s.h * s.w);
+    pack_3x3(weight, s.cin, s.cout, &mut scratch.packed);
+    // Chunks of rows keep the padded copy in cache.
+    let chunk = (DIRECT_TILE_PIXELS / w).max(1);
+    for c0 in (0..rows).step_by(chunk) {
+        let n = chunk.min(rows - c0);
+        // The chunk's rows plus one halo row each side (zero outside the image).
+        let shape = PaddedShape { channels: s.cin, rows: n + 2, w };
+        scratch.input.clear();
+        scratch.input.resize(shape.buffer_len(), 0.0);
+        for ci in 0..s.cin {
+            let plane = planes.plane(ci, hw);
+            for r in 0..n + 2 {
+                let Some(sy) = (y0 + c0 + r).checked_sub(1).filter(|&sy| sy < s.h) else { continue };
+                let at = shape.index(ci, r, 0);
+                scratch.input[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
+            }
+        }
+        conv3x3_padded(&scratch.input, shape, &scratch.packed, s.cout, 1, n, &mut scratch.tile, |co, r, values| {
+            let b = bias.map_or(0.0, |b| b[co]);
+            // SAFETY: row c0 + r − 1 < rows of plane co of the destination, valid by the
+            // caller's contract.
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane + (c0 + r - 1) * w), w) };
+            out.iter_mut().zip(values).for_each(|(o, v)| *o = v + b);
+        });
     }
-    *scratch = packed;
 }
 
-/// One chunk of [`conv_rows_direct`]: the chunk's input rows (with a one-row halo) are copied
-/// into zero-bordered planes `w + 2` wide, convolved on that padded grid, and the valid
-/// columns plus the bias written to the destination.
-///
-/// # Safety
-/// As [`conv_rows`] for `rows` rows; the CPU must support AVX-512F.
+/// Scratch of the direct 3×3 path: packed weights, padded input, output tile.
 #[cfg(target_arch = "x86_64")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn direct_chunk(planes: Planes, packed: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
-    use conv_avx512::{Tile, CO_BLOCK, PX_BLOCK};
-    let (w, hw, cin) = (s.w, s.h * s.w, s.cin);
-    let width = w + 2;
-    let plane_len = (rows + 2) * width + 2;
-    // Outputs on the padded grid: row r, column x < w is output pixel (y0 + r, x).
-    let pixels = rows * width;
-    let out_stride = pixels.next_multiple_of(PX_BLOCK);
-    let input_len = Tile::required_len(cin, plane_len, width, pixels);
-    scratch.resize(input_len + conv_avx512::blocks(s.cout) * CO_BLOCK * out_stride, 0.0);
-    let (input, tile_out) = scratch.split_at_mut(input_len);
-    input.fill(0.0);
-    for ci in 0..cin {
-        let plane = planes.plane(ci, hw);
-        // Padded row r holds input row y0 + r − 1 at columns 1..=w.
-        for r in 0..rows + 2 {
-            let Some(sy) = (y0 + r).checked_sub(1).filter(|&sy| sy < s.h) else { continue };
-            input[ci * plane_len + r * width + 1..][..w].copy_from_slice(&plane[sy * w..][..w]);
-        }
-    }
-    let tile = Tile { input, cin, plane_len, width };
-    // SAFETY: AVX-512F by the caller; `input` holds required_len values and `tile_out` holds
-    // blocks·8 rows of out_stride values.
-    unsafe { conv_avx512::conv3x3(tile, packed, pixels, tile_out.as_mut_ptr(), out_stride) };
-    for co in 0..s.cout {
-        // SAFETY: plane co of the destination, rows·w values, valid by the caller's contract.
-        let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane), rows * w) };
-        let b = bias.map_or(0.0, |b| b[co]);
-        for (o, t) in out.chunks_mut(w).zip(tile_out[co * out_stride..].chunks(width)) {
-            o.iter_mut().zip(t).for_each(|(o, t)| *o = t + b);
-        }
-    }
+#[derive(Debug, Default)]
+struct DirectScratch {
+    packed: Vec<f32>,
+    input: Vec<f32>,
+    tile: Vec<f32>,
 }
 
 /// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
@@ -280,12 +354,12 @@ fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f
     let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
-    tiles.par_iter().for_each_init(Vec::new, |patch, &(n, y0)| {
+    tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
         let out_ptr = out_ptr;
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
-        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, patch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
+        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, scratch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
     });
     out
 }
