@@ -5,7 +5,10 @@
 //! Output rows are cut into tiles of about [`TILE_COLUMNS`] pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
-//! with the `gemm` crate straight into the output planes. Tiles run in parallel.
+//! with the `gemm` crate straight into the output planes. Tiles run in parallel. On AVX-512
+//! CPUs the 3×3 tiles instead copy their rows into zero-bordered planes ([`PaddedShape`]) and
+//! run the direct kernel of `conv_avx512.rs`; callers that produce such planes themselves use
+//! [`conv3x3_padded`] without the copy. The strided and channels-last variants live here too.
 //! `reference` is the naive twin the tests compare against.
 
 use rayon::prelude::*;

@@ -107,13 +107,18 @@ impl TransitionUp {
     fn load(w: &mut WeightTaker, p: &str, channels: usize) -> Result<Self> {
         let weight = w.take(&format!("{p}.convTrans.weight"), &[channels, channels, UP_KERNEL, UP_KERNEL])?;
         let bias = w.take(&format!("{p}.convTrans.bias"), &[channels])?;
+        Ok(Self::from_parts(&weight, bias, channels))
+    }
+
+    /// From the PyTorch weight `[ci, co, 3, 3]` and bias.
+    fn from_parts(weight: &[f32], bias: Vec<f32>, channels: usize) -> Self {
         let mut regrouped = vec![0f32; weight.len()];
         // weight[ci, co, tap] → regrouped[co, tap, ci]
         for (i, &v) in weight.iter().enumerate() {
             let (ci, co, tap) = (i / (channels * UP_TAPS), (i / UP_TAPS) % channels, i % UP_TAPS);
             regrouped[(co * UP_TAPS + tap) * channels + ci] = v;
         }
-        Ok(Self { weight: regrouped, bias, channels })
+        Self { weight: regrouped, bias, channels }
     }
 
     /// Upsamples both images, centre-crops each to its skip's size, puts it before the skip.
@@ -273,11 +278,7 @@ mod tests {
         for (seed, &(c, h, w, sh, sw)) in shapes.iter().enumerate() {
             let seed = seed as u64;
             let (weight, bias) = (noise(c * c * 9, 10 + seed), noise(c, 20 + seed));
-            let mut regrouped = vec![0f32; weight.len()];
-            for (i, &v) in weight.iter().enumerate() {
-                regrouped[((i / 9) % c * 9 + i % 9) * c + i / (c * 9)] = v;
-            }
-            let up = TransitionUp { weight: regrouped, bias: bias.clone(), channels: c };
+            let up = TransitionUp::from_parts(&weight, bias.clone(), c);
             let x = FeatureMap { data: noise(c * h * w, seed), h, w };
             let skip = FeatureMap { data: noise(2 * sh * sw, 30 + seed), h: sh, w: sw };
             let got = up.forward_image(&x, skip.clone());
