@@ -8,7 +8,7 @@
 //!
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
 //! the `2L−1` distinct rows are projected once per call. Sequences are processed in groups of
-//! about [`TOKENS_PER_TASK`] tokens, in parallel: each group gathers its tokens, projects
+//! about `TOKENS_PER_TASK` tokens, in parallel: each group gathers its tokens, projects
 //! q|k|v in one GEMM, runs the fused kernel of `attention_kernel.rs` per sequence and head,
 //! applies `out_proj` and scatters the result back. Memory per thread is bounded by the group
 //! size, whatever the image size.

@@ -1,10 +1,10 @@
 //! AVX-512 register-blocked twin of the fused attention kernel (`attention_kernel.rs`) for
 //! heads of 32 channels (CSTR's 128 channels over 4 heads), one sequence and head at a time.
 //!
-//! Blocks of [`QUERIES`] queries × 16 keys keep their logits in registers: for each channel,
+//! Blocks of `QUERIES` queries × 16 keys keep their logits in registers: for each channel,
 //! `q_i·(k_j + k_r[t]) + k_j·q_r[t]` with `t = L−1−i+j` reads 16 consecutive keys (transposed
 //! keys) and 16 consecutive encodings (channel-major encodings), so the skew costs nothing and
-//! no `[L, 2L−1]` product is formed. Rows r and r + [`SHIFTS`] of a block read the same keys,
+//! no `[L, 2L−1]` product is formed. Rows r and r + `SHIFTS` of a block read the same keys,
 //! which halves the key loads (unaligned, so mostly cache-line splits: the loads, not the
 //! FMAs, bound this loop). The block's softmax runs on its `[QUERIES, L]` rows in L1, then the
 //! value product accumulates `8 × 32` outputs at a time in registers. Nothing of size `L × L`

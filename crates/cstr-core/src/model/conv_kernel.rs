@@ -2,7 +2,7 @@
 //! most of the model's convolution FLOPs: the path-fusion merges, the masknet, the dense and
 //! residual blocks, and the full-resolution context adjustment layer.
 //!
-//! Output rows are cut into tiles of about [`TILE_COLUMNS`] pixels; each tile builds its own
+//! Output rows are cut into tiles of about `TILE_COLUMNS` pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
 //! with the `gemm` crate straight into the output planes. Tiles run in parallel. On AVX-512
