@@ -16,7 +16,7 @@ use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
 #[cfg(target_arch = "x86_64")]
-use super::conv_kernel::{conv3x3_padded, direct_3x3_available, pack_3x3, PaddedShape};
+use super::conv_kernel::{conv3x3_padded, direct_3x3_available, fill_padded, pack_3x3, PaddedShape};
 use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
 use super::matmul::SharedMut;
 use crate::error::Result;
@@ -97,15 +97,7 @@ impl ResBlock {
                 let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
                 // The inner conv's input: image rows a−1 ..= b (zero outside the image).
                 let input_shape = PaddedShape { channels: cin, rows: b - a + 2, w };
-                input.clear();
-                input.resize(input_shape.buffer_len(), 0.0);
-                for (ci, plane) in planes.iter().enumerate() {
-                    for r in 0..b - a + 2 {
-                        let Some(sy) = (a + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
-                        let at = input_shape.index(ci, r, 0);
-                        input[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
-                    }
-                }
+                fill_padded(Planes::Split(&planes), h, a, input_shape, input);
                 // Inner rows a..b; their zero border is the outer conv's padding exactly where
                 // the image ends (elsewhere the halo rows are real).
                 let act_shape = PaddedShape { channels: mid, rows: b - a, w };

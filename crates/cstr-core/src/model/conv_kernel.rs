@@ -254,6 +254,23 @@ impl PaddedShape {
     }
 }
 
+/// Fills `buf` (laid out as `shape`, `w` wide) from `planes` (`[h, w]` each): row r of the
+/// shape is image row `first + r − 1`; rows outside the image and the border stay zero.
+#[cfg(target_arch = "x86_64")]
+pub fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: &mut Vec<f32>) {
+    let w = shape.w;
+    buf.clear();
+    buf.resize(shape.buffer_len(), 0.0);
+    for ci in 0..shape.channels {
+        let plane = planes.plane(ci, h * w);
+        for r in 0..shape.rows {
+            let Some(sy) = (first + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
+            let at = shape.index(ci, r, 0);
+            buf[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
+        }
+    }
+}
+
 /// Whether [`conv3x3_padded`] runs on this CPU.
 #[cfg(target_arch = "x86_64")]
 pub fn direct_3x3_available() -> bool {
@@ -307,7 +324,7 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut DirectScratch, dst: *mut f32, dst_plane: usize) {
-    let (w, hw) = (s.w, s.h * s.w);
+    let w = s.w;
     pack_3x3(weight, s.cin, s.cout, &mut scratch.packed);
     // Chunks of rows keep the padded copy in cache.
     let chunk = (DIRECT_TILE_PIXELS / w).max(1);
@@ -315,16 +332,7 @@ unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>,
         let n = chunk.min(rows - c0);
         // The chunk's rows plus one halo row each side (zero outside the image).
         let shape = PaddedShape { channels: s.cin, rows: n + 2, w };
-        scratch.input.clear();
-        scratch.input.resize(shape.buffer_len(), 0.0);
-        for ci in 0..s.cin {
-            let plane = planes.plane(ci, hw);
-            for r in 0..n + 2 {
-                let Some(sy) = (y0 + c0 + r).checked_sub(1).filter(|&sy| sy < s.h) else { continue };
-                let at = shape.index(ci, r, 0);
-                scratch.input[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
-            }
-        }
+        fill_padded(planes, s.h, y0 + c0, shape, &mut scratch.input);
         conv3x3_padded(&scratch.input, shape, &scratch.packed, s.cout, 1, n, &mut scratch.tile, |co, r, values| {
             let b = bias.map_or(0.0, |b| b[co]);
             // SAFETY: row c0 + r − 1 < rows of plane co of the destination, valid by the
