@@ -92,6 +92,21 @@ struct Buffers {
     scratch: Scratch,
 }
 
+thread_local! {
+    /// Each thread's buffers, kept from call to call: growing fresh ones in every task (zeroed
+    /// pages, then the first touches) cost more than some small GEMMs.
+    static BUFFERS: std::cell::RefCell<Buffers> = std::cell::RefCell::default();
+}
+
+/// Runs `f` with this thread's [`Buffers`]. They are taken out while `f` runs, so a task that
+/// a nested parallel call runs on this thread meanwhile gets buffers of its own.
+fn with_buffers<R>(f: impl FnOnce(&mut Buffers) -> R) -> R {
+    let mut bufs = BUFFERS.with(|b| std::mem::take(&mut *b.borrow_mut()));
+    let result = f(&mut bufs);
+    BUFFERS.with(|b| *b.borrow_mut() = bufs);
+    result
+}
+
 #[derive(Debug, Clone)]
 pub struct MultiheadAttentionRelative {
     /// `in_proj_weight` / `in_proj_bias`: outputs 0..C are q (pre-multiplied by the
@@ -184,7 +199,7 @@ impl MultiheadAttentionRelative {
         let pos = self.project_positions(pos, len);
         let shape = self.shape(len);
         let out_ptr = SharedMut(out.as_mut_ptr());
-        Self::groups(seqs).par_iter().for_each_init(Buffers::default, |bufs, group| {
+        Self::groups(seqs).par_iter().for_each(|group| with_buffers(|bufs| {
             self.project_group(seqs, query, kv, group, true, bufs);
             let n = group.len() * len;
             bufs.heads.resize(n * c, 0.0);
@@ -205,7 +220,7 @@ impl MultiheadAttentionRelative {
                     unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
                 }
             }
-        });
+        }));
     }
 
     /// The masked logits summed over heads, `[L, L]` per sequence, handed to `f(b, logits)` one
@@ -229,7 +244,7 @@ impl MultiheadAttentionRelative {
         let shape = self.shape(len);
         let per_group: Vec<Vec<R>> = Self::groups(seqs)
             .par_iter()
-            .map_init(Buffers::default, |bufs, group| {
+            .map(|group| with_buffers(|bufs| {
                 self.project_group(seqs, query, kv, group, false, bufs);
                 bufs.summed.resize(len * len, 0.0);
                 let mut results = Vec::with_capacity(group.len());
@@ -239,7 +254,7 @@ impl MultiheadAttentionRelative {
                     results.push(f(b, &bufs.summed));
                 }
                 results
-            })
+            }))
             .collect();
         per_group.into_iter().flatten().collect()
     }

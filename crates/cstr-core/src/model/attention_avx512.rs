@@ -72,9 +72,35 @@ impl Buffers {
         let l = h.len;
         self.keys_t.resize(HEAD_DIM * l, 0.0);
         self.rows.resize(QUERIES * l, 0.0);
-        for (j, key) in h.k.chunks(h.stride).take(l).enumerate() {
+        let full = l / LANES * LANES;
+        // SAFETY: AVX-512F is checked by the callers; keys j < full are inside `h.k` (checked).
+        unsafe { transpose_keys(h, full, &mut self.keys_t) };
+        for (j, key) in h.k.chunks(h.stride).take(l).enumerate().skip(full) {
             for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
                 self.keys_t[ch * l + j] = x;
+            }
+        }
+    }
+}
+
+/// `keys_t[ch·L + j] = k[j·stride + ch]` for keys `j < full` (a multiple of 16), 16 keys of
+/// one channel per gather.
+///
+/// # Safety
+/// AVX-512F must be available, `h` checked, and `full ≤ h.len`.
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_keys(h: &Head, full: usize, keys_t: &mut [f32]) {
+    let l = h.len;
+    assert!(full <= l && keys_t.len() >= HEAD_DIM * l && full % LANES == 0, "key transpose bounds");
+    let stride = i32::try_from(h.stride).expect("attention stride fits i32");
+    let offsets = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(stride));
+    for j0 in (0..full).step_by(LANES) {
+        for ch in 0..HEAD_DIM {
+            // SAFETY: the gather reads k[(j0 + lane)·stride + ch] for keys < full ≤ L, inside
+            // `h.k` by `Head::check`; the store writes keys_t[ch·L + j0..+16] < 32·L.
+            unsafe {
+                let column = _mm512_i32gather_ps::<4>(offsets, h.k.as_ptr().add(j0 * h.stride + ch).cast());
+                _mm512_storeu_ps(keys_t.as_mut_ptr().add(ch * l + j0), column);
             }
         }
     }

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 
 use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, conv2d_strided, conv_output_size, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
+use super::fast_math::multiversion;
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -256,22 +257,35 @@ impl LayerNorm {
         const ROWS_PER_TASK: usize = 256;
         out.par_chunks_mut(dim * ROWS_PER_TASK)
             .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .for_each(|(out, x)| {
-                for (o, row) in out.chunks_mut(dim).zip(x.chunks(dim)) {
-                    self.normalize_row(row, o);
-                }
-            });
+            .for_each(|(out, x)| normalize_rows(x, out, &self.weight, &self.bias));
     }
+}
 
-    fn normalize_row(&self, row: &[f32], out: &mut [f32]) {
-        let n = row.len() as f32;
-        let mean = row.iter().sum::<f32>() / n;
-        let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+/// Σ of `values` in 16 lane sums (a serial f32 sum would not vectorise).
+#[inline(always)]
+fn lane_sum(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = values.chunks_exact(16);
+    for chunk in &mut chunks {
+        lanes.iter_mut().zip(chunk).for_each(|(l, &v)| *l += f(v));
+    }
+    chunks.remainder().iter().map(|&v| f(v)).sum::<f32>() + lanes.iter().sum::<f32>()
+}
+
+multiversion! {
+/// LayerNorm of each `weight.len()`-channel row of `x` into `out`.
+fn normalize_rows(x: &[f32], out: &mut [f32], weight: &[f32], bias: &[f32]) {
+    let dim = weight.len();
+    for (o, row) in out.chunks_mut(dim).zip(x.chunks(dim)) {
+        let n = dim as f32;
+        let mean = lane_sum(row, |v| v) / n;
+        let var = lane_sum(row, |v| (v - mean) * (v - mean)) / n;
         let inv = 1.0 / (var + NORM_EPS as f32).sqrt();
-        for (((o, &v), &g), &b) in out.iter_mut().zip(row).zip(&self.weight).zip(&self.bias) {
+        for (((o, &v), &g), &b) in o.iter_mut().zip(row).zip(weight).zip(bias) {
             *o = (v - mean) * inv * g + b;
         }
     }
+}
 }
 
 /// `y = x·Wᵀ + b` on host token rows; `weight` kept in PyTorch layout `[out, in]` and read

@@ -101,8 +101,9 @@ impl ResBlock {
                 // Inner rows a..b; their zero border is the outer conv's padding exactly where
                 // the image ends (elsewhere the halo rows are real).
                 let act_shape = PaddedShape { channels: mid, rows: b - a, w };
-                act.clear();
+                // Every image row of `act` is written by the inner conv below.
                 act.resize(act_shape.buffer_len(), 0.0);
+                act_shape.zero_border(act);
                 conv3x3_padded(input, input_shape, &packed1, mid, 1, b - a, tile, |co, r, values| {
                     let at = act_shape.index(co, r - 1, 0);
                     act[at..at + w].iter_mut().zip(values).for_each(|(o, v)| *o = (v + b1[co]).max(0.0));

@@ -247,6 +247,23 @@ impl PaddedShape {
         c * self.plane_len() + (r + 1) * self.width() + x + 1
     }
 
+    /// Zeroes everything of `buf` (at least [`Self::buffer_len`] long) but the `w` image values
+    /// of each row: the borders, the gaps between rows and the slack. Cheaper than zeroing the
+    /// whole buffer when every image row is written next.
+    pub fn zero_border(&self, buf: &mut [f32]) {
+        let w = self.w;
+        let buf = &mut buf[..self.buffer_len()];
+        let mut start = 0;
+        for c in 0..self.channels {
+            for r in 0..self.rows {
+                let at = self.index(c, r, 0);
+                buf[start..at].fill(0.0);
+                start = at + w;
+            }
+        }
+        buf[start..].fill(0.0);
+    }
+
     /// Scratch length [`conv3x3_padded`] needs for `cout` outputs.
     fn tile_len(&self, cout: usize) -> usize {
         let chunk = (DIRECT_TILE_PIXELS / self.width()).clamp(1, self.rows.max(1));
@@ -259,14 +276,16 @@ impl PaddedShape {
 #[cfg(target_arch = "x86_64")]
 pub fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: &mut Vec<f32>) {
     let w = shape.w;
-    buf.clear();
     buf.resize(shape.buffer_len(), 0.0);
+    shape.zero_border(buf);
     for ci in 0..shape.channels {
         let plane = planes.plane(ci, h * w);
         for r in 0..shape.rows {
-            let Some(sy) = (first + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
             let at = shape.index(ci, r, 0);
-            buf[at..at + w].copy_from_slice(&plane[sy * w..][..w]);
+            match (first + r).checked_sub(1).filter(|&sy| sy < h) {
+                Some(sy) => buf[at..at + w].copy_from_slice(&plane[sy * w..][..w]),
+                None => buf[at..at + w].fill(0.0),
+            }
         }
     }
 }
@@ -534,6 +553,27 @@ pub fn reference_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Con
 mod tests {
     use super::*;
     use crate::testing::noise;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn padded_fill_leaves_only_image_rows_nonzero_in_a_reused_buffer() {
+        let (h, w) = (5, 7);
+        let planes: Vec<Vec<f32>> = (0..3).map(|c| noise(h * w, 40 + c)).collect();
+        let views: Vec<&[f32]> = planes.iter().map(Vec::as_slice).collect();
+        // Shape rows 0..6 hold image rows −1..=4: the first is outside the image.
+        let shape = PaddedShape { channels: 3, rows: 6, w };
+        let mut buf = vec![f32::NAN; shape.buffer_len() + 50];
+        fill_padded(Planes::Split(&views), h, 0, shape, &mut buf);
+        let mut want = vec![0f32; shape.buffer_len()];
+        for (c, plane) in planes.iter().enumerate() {
+            for r in 1..shape.rows {
+                let at = shape.index(c, r, 0);
+                want[at..at + w].copy_from_slice(&plane[(r - 1) * w..][..w]);
+            }
+        }
+        assert_eq!(buf.len(), want.len());
+        assert!(buf.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits()), "padded buffer differs");
+    }
 
     #[test]
     fn strided_conv_matches_naive_reference_on_random_shapes() {
