@@ -91,7 +91,7 @@ impl Buffers {
 #[target_feature(enable = "avx512f")]
 unsafe fn transpose_keys(h: &Head, full: usize, keys_t: &mut [f32]) {
     let l = h.len;
-    assert!(full <= l && keys_t.len() >= HEAD_DIM * l && full % LANES == 0, "key transpose bounds");
+    assert!(full <= l && keys_t.len() >= HEAD_DIM * l && full.is_multiple_of(LANES), "key transpose bounds");
     let stride = i32::try_from(h.stride).expect("attention stride fits i32");
     let offsets = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(stride));
     for j0 in (0..full).step_by(LANES) {
