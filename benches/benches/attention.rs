@@ -1,6 +1,8 @@
 //! Relative-position multi-head attention (projections, fused kernel, output projection) at the
 //! KITTI 375×1242 shapes: the main path's row attention (188 sequences of 311: 94 rows of each
-//! image) and the context path's (188 sequences of 155).
+//! image) and the context path's (188 sequences of 155); in f32 and, where the CPU has
+//! AMX-BF16, with the projections in bf16 (`_bf16`). Also the q|k|v projection alone
+//! (`projection/…`: one task's 640 tokens, 128 → 384) in both precisions.
 //!
 //! Throughput is reported as elements/s where one element is one FLOP of the attention
 //! formula (see `attention_flops`), so "Gelem/s" reads as GFLOP/s.
@@ -10,8 +12,15 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use cstr_benches::noise;
 use cstr_core::model::attention::{Axis, MultiheadAttentionRelative, Sequences};
+use cstr_core::model::blocks::Linear;
 use cstr_core::model::matmul::Accumulate;
 use cstr_core::model::position_encoding::relative_sine_encoding;
+use cstr_core::Precision;
+
+/// The precisions this CPU runs, with their bench-name suffixes.
+fn precisions() -> Vec<(Precision, &'static str)> {
+    [(Precision::F32, ""), (Precision::Bf16, "_bf16")].into_iter().filter(|(p, _)| p.is_supported()).collect()
+}
 
 const DIM: usize = 128;
 const HEADS: usize = 4;
@@ -31,20 +40,41 @@ fn attention_flops(batch: usize, len: usize) -> u64 {
 fn bench_attention(c: &mut Criterion) {
     let weights = (noise(3 * DIM * DIM, 1), noise(3 * DIM, 2), noise(DIM * DIM, 3), noise(DIM, 4));
     let scale = |v: Vec<f32>| v.into_iter().map(|x| x * 0.1).collect::<Vec<_>>();
-    let attn = MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
+    let mut attn = MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
     let mut group = c.benchmark_group("attention");
     group.sample_size(10);
-    for (name, batch, len) in [("kitti_main_311x188", 188, 311), ("kitti_context_155x188", 188, 155)] {
-        // one image of `batch` rows of `len` tokens, attended along its rows
-        let rows = Sequences { images: 1, h: batch, w: len, axis: Axis::Rows };
-        let x = noise(batch * len * DIM, 5);
-        let pos = relative_sine_encoding(len, DIM);
-        let mut out = vec![0f32; x.len()];
-        group.throughput(Throughput::Elements(attention_flops(batch, len)));
-        group.bench_function(name, |b| b.iter(|| attn.forward(rows, black_box(&x), None, &pos, black_box(&mut out), Accumulate::Overwrite)));
+    for (precision, suffix) in precisions() {
+        attn.set_precision(precision);
+        for (name, batch, len) in [("kitti_main_311x188", 188, 311), ("kitti_context_155x188", 188, 155)] {
+            // one image of `batch` rows of `len` tokens, attended along its rows
+            let rows = Sequences { images: 1, h: batch, w: len, axis: Axis::Rows };
+            let x = noise(batch * len * DIM, 5);
+            let pos = relative_sine_encoding(len, DIM);
+            let mut out = vec![0f32; x.len()];
+            group.throughput(Throughput::Elements(attention_flops(batch, len)));
+            group.bench_function(format!("{name}{suffix}"), |b| {
+                b.iter(|| attn.forward(rows, black_box(&x), None, &pos, black_box(&mut out), Accumulate::Overwrite))
+            });
+        }
     }
     group.finish();
 }
 
-criterion_group!(benches, bench_attention);
+fn bench_projection(c: &mut Criterion) {
+    const TOKENS: usize = 640;
+    let mut linear = Linear::from_parts(noise(3 * DIM * DIM, 6), noise(3 * DIM, 7), 3 * DIM, DIM);
+    let x = noise(TOKENS * DIM, 8);
+    let mut y = vec![0f32; TOKENS * 3 * DIM];
+    let mut group = c.benchmark_group("projection");
+    group.throughput(Throughput::Elements((2 * TOKENS * DIM * 3 * DIM) as u64));
+    for (precision, suffix) in precisions() {
+        linear.set_precision(precision);
+        group.bench_function(format!("qkv_640x128x384{suffix}"), |b| {
+            b.iter(|| linear.forward_block(0..3 * DIM, black_box(&x), DIM, TOKENS, black_box(&mut y), 3 * DIM, Accumulate::Overwrite))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_attention, bench_projection);
 criterion_main!(benches);

@@ -40,6 +40,23 @@ fn ndarray_backend_with_threads_matches_the_reference() {
 }
 
 #[test]
+fn bf16_precision_runs_where_supported_and_is_refused_elsewhere() {
+    let out_dir = scratch("bf16");
+    let disp = out_dir.join("disp.pfm");
+    let out = predict(&["--precision", "bf16", "--disparity", path(&disp)]);
+    if !cstr_core::Precision::Bf16.is_supported() {
+        assert_bad_input(&out, "AMX-BF16");
+        assert!(files_in(&out_dir).is_empty());
+        return;
+    }
+    assert!(out.status.success(), "{}", stderr(&out));
+    // Not the parity bar (see the core's bf16 test): close to the reference, and not equal.
+    let (got, want) = (pfm::read(&disp).unwrap().data, reference(&fixture()).0);
+    let mean = got.iter().zip(&want).map(|(g, w)| (g - w).abs() as f64).sum::<f64>() / want.len() as f64;
+    assert!(mean > 0.0 && mean < 3.0, "bf16 disparity mean |Δ| {mean} px");
+}
+
+#[test]
 fn kitti_png_and_occlusion_png_encodings() {
     let out_dir = scratch("png");
     let (disp, occ, prob, color) =
@@ -134,6 +151,11 @@ fn bad_inputs_exit_2_and_leave_no_output() {
 
     let out = predict(&["--threads", "0", "--disparity", path(&disp)]);
     assert_bad_input(&out, "thread");
+
+    // An argument error: clap's usage message (several lines), exit 2.
+    let out = predict(&["--precision", "fp16", "--disparity", path(&disp)]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("unknown precision `fp16` (expected f32 or bf16)"), "{}", stderr(&out));
 
     let out = predict(&["--disparity", path(&out_dir.join("disp.tiff"))]);
     assert_bad_input(&out, "disp.tiff");

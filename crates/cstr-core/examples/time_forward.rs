@@ -1,13 +1,14 @@
-//! Times one forward pass at a given size on synthetic input: `time_forward WEIGHTS H W [backend]`.
+//! Times one forward pass at a given size on synthetic input: `time_forward WEIGHTS H W [backend] [precision]`.
 use std::time::Instant;
 
-use cstr_core::{Backend, Model, NormalizedImage};
+use cstr_core::{Backend, Model, NormalizedImage, Precision};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();
     let (h, w): (usize, usize) = (args[2].parse()?, args[3].parse()?);
     let backend: Backend = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or_default();
-    let model = Model::load(&args[1], backend)?;
+    let precision: Precision = args.get(5).map(|s| s.parse()).transpose()?.unwrap_or_default();
+    let model = Model::load(&args[1], backend)?.with_precision(precision)?;
     let img = |shift: usize| {
         let data = (0..3 * h * w).map(|i| (((i % w + shift) * 7 + i / w) % 23) as f32 / 11.0 - 1.0).collect();
         NormalizedImage::from_normalized(data, w, h)
@@ -15,6 +16,6 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (l, r) = (img(0)?, img(5)?);
     let t = Instant::now();
     let p = model.predict_normalized(&l, &r)?;
-    println!("{h}x{w} {} layers on {backend}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
+    println!("{h}x{w} {} layers on {backend}, {precision}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
     Ok(())
 }

@@ -48,6 +48,8 @@ pub enum Error {
         format: &'static str,
         reason: String,
     },
+    #[error("{precision} precision is not supported on this machine: it needs {needs} (use f32)")]
+    UnsupportedPrecision { precision: &'static str, needs: &'static str },
     #[error("a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)")]
     OverMemoryLimit {
         width: usize,

@@ -18,6 +18,7 @@ pub mod formats;
 pub mod input;
 pub mod metrics;
 pub mod model;
+pub mod precision;
 pub mod predictor;
 #[doc(hidden)]
 pub mod testing;
@@ -27,5 +28,6 @@ pub use backend::{set_num_threads, Backend};
 pub use convert::{convert_checkpoint, ConvertReport};
 pub use error::{Error, Result};
 pub use input::{load_image, NormalizedImage};
+pub use precision::Precision;
 pub use predictor::{estimate_peak_bytes, Model, Prediction};
 pub use weights::{HostTensor, StateDict};

@@ -8,6 +8,7 @@ use crate::backend::Backend;
 use crate::error::{Error, Result};
 use crate::input::{check_pair, crop, padded_size, NormalizedImage};
 use crate::model::{Cstr, RawOutput, Trace};
+use crate::precision::Precision;
 use crate::weights::StateDict;
 
 /// What the model predicts for one pair, at the input's size.
@@ -30,6 +31,7 @@ pub struct Prediction {
 pub struct Model {
     net: Cstr,
     backend: Backend,
+    precision: Precision,
     max_memory: Option<u64>,
 }
 
@@ -60,8 +62,27 @@ impl Model {
         Ok(Self {
             net: Cstr::from_state_dict(dict, &backend.device())?,
             backend,
+            precision: Precision::F32,
             max_memory: None,
         })
+    }
+
+    /// Runs the forward pass in `precision` (f32 on loading). An error, and no change, where
+    /// this machine cannot run it.
+    pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
+        if !precision.is_supported() {
+            return Err(Error::UnsupportedPrecision {
+                precision: precision.name(),
+                needs: "a CPU with AMX-BF16 (Intel Sapphire Rapids or later) and Linux",
+            });
+        }
+        self.net.set_precision(precision);
+        self.precision = precision;
+        Ok(self)
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,

@@ -13,11 +13,19 @@
 use std::path::{Path, PathBuf};
 
 use cstr_core::model::Trace;
-use cstr_core::{Backend, Model, NormalizedImage, StateDict};
+use cstr_core::{Backend, Model, NormalizedImage, Precision, StateDict};
 
 const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
 const STAGE_REL_TOL: f32 = 1e-4;
+/// bf16 bounds, about twice the worst measured on the three sets (logits 1.5e-2; disparity mean
+/// 1.5 px and 26 % of pixels over 1 px; occlusion mean 1.0e-3). These weights are random, so
+/// their attention is nearly flat and small logit changes move the argmax: trained weights,
+/// with peaked attention, should deviate less, but none are available to measure.
+const BF16_LOGITS_REL: f32 = 3e-2;
+const BF16_DISPARITY_MEAN_PX: f64 = 3.0;
+const BF16_DISPARITY_BAD_SHARE: f64 = 0.5;
+const BF16_OCCLUSION_MEAN: f64 = 3e-3;
 
 fn fixture_sets() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -149,5 +157,40 @@ fn golden_sets_match_official_on_flex() {
 fn golden_sets_match_official_on_ndarray() {
     for dir in fixture_sets() {
         check_set(&dir, Backend::NdArray);
+    }
+}
+
+/// Deviation of `got` from `want`: (mean |Δ|, share of entries with |Δ| > `bad`, max |Δ|).
+fn deviation(got: &[f32], want: &[f32], bad: f32) -> (f64, f64, f32) {
+    let diffs: Vec<f32> = got.iter().zip(want).map(|(g, w)| (g - w).abs()).collect();
+    let mean = diffs.iter().map(|&d| d as f64).sum::<f64>() / diffs.len() as f64;
+    let share = diffs.iter().filter(|&&d| d > bad).count() as f64 / diffs.len() as f64;
+    (mean, share, diffs.iter().copied().fold(0.0, f32::max))
+}
+
+/// bf16 is not held to the parity bar: its projections round inputs and weights to 8-bit
+/// mantissas (relative error up to 2^-9 each). It is held to bounds on the deviation from the
+/// f64 truth that are loose for that rounding and far below what a wrong product gives (a
+/// transposed or shifted weight moves most pixels by many pixels); the logits' deviation is
+/// also bounded, and must be non-zero, which shows that the bf16 path ran.
+#[test]
+fn bf16_precision_stays_close_to_official_outputs() {
+    if !Precision::Bf16.is_supported() {
+        eprintln!("skipped: this CPU has no AMX-BF16");
+        return;
+    }
+    for dir in fixture_sets() {
+        let set = format!("{}[bf16]", dir.file_name().unwrap().to_string_lossy());
+        let g = Golden::load(&dir);
+        let model = Model::load(dir.join("weights.safetensors"), Backend::Flex).unwrap().with_precision(Precision::Bf16).unwrap();
+        assert_eq!(model.precision(), Precision::Bf16);
+        let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
+        let logits = max_diff("attn_raw", &trace.attn_raw, g.get("attn_raw")) / max_abs(g.get("attn_raw"));
+        let (d_mean, d_bad, d_max) = deviation(&pred.disparity, g.get("disp_pred_f64"), 1.0);
+        let (o_mean, o_bad, o_max) = deviation(&pred.occlusion, g.get("occ_pred_f64"), 0.1);
+        eprintln!("{set}: logits max|Δ|/max|ref| {logits:.2e}; disparity mean|Δ| {d_mean:.3e} px, >1 px {:.3}%, max {d_max:.3e}; occlusion mean|Δ| {o_mean:.3e}, >0.1 {:.3}%, max {o_max:.3e}", d_bad * 100.0, o_bad * 100.0);
+        assert!(logits > 0.0 && logits < BF16_LOGITS_REL, "{set}: logits deviate by {logits:e}");
+        assert!(d_mean < BF16_DISPARITY_MEAN_PX && d_bad < BF16_DISPARITY_BAD_SHARE, "{set}: disparity mean |Δ| {d_mean} px, {d_bad} over 1 px");
+        assert!(o_mean < BF16_OCCLUSION_MEAN, "{set}: occlusion mean |Δ| {o_mean}");
     }
 }

@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use cstr_core::{Backend, Model, NormalizedImage, Prediction};
+use cstr_core::{Backend, Model, NormalizedImage, Precision, Prediction};
 use numpy::PyArray2;
 use pyo3::exceptions::PyKeyError;
 use pyo3::prelude::*;
@@ -23,6 +23,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 /// Args:
 ///     path: the weights file (``str`` or ``os.PathLike``).
 ///     backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
+///         transformer's projections on AMX tiles: faster, not bit-faithful; needs a CPU
+///         with AMX-BF16, else ``ValueError``).
 ///     threads: size of the process-wide compute thread pool; ``None`` keeps the default
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
@@ -44,13 +47,14 @@ pub struct PyModel {
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (path, backend = "flex", threads = None, max_memory = None))]
-    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, max_memory: Option<u64>) -> PyResult<Self> {
+    #[pyo3(signature = (path, backend = "flex", threads = None, max_memory = None, precision = "f32"))]
+    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, max_memory: Option<u64>, precision: &str) -> PyResult<Self> {
         let backend: Backend = backend.parse().map_err(to_py)?;
+        let precision: Precision = precision.parse().map_err(to_py)?;
         if let Some(threads) = threads {
             cstr_core::set_num_threads(threads).map_err(to_py)?;
         }
-        let inner = py.detach(|| Model::load(&path, backend)).map_err(to_py)?.with_max_memory(max_memory);
+        let inner = py.detach(|| Model::load(&path, backend)?.with_precision(precision)).map_err(to_py)?.with_max_memory(max_memory);
         Ok(Self { inner, path })
     }
 
@@ -127,11 +131,18 @@ impl PyModel {
         self.inner.backend().name()
     }
 
+    /// The arithmetic, ``"f32"`` or ``"bf16"``.
+    #[getter]
+    fn precision(&self) -> &'static str {
+        self.inner.precision().name()
+    }
+
     fn __repr__(&self) -> String {
         format!(
-            "Model('{}', backend='{}', num_layers={})",
+            "Model('{}', backend='{}', precision='{}', num_layers={})",
             self.path.display(),
             self.inner.backend().name(),
+            self.inner.precision().name(),
             self.inner.num_layers()
         )
     }

@@ -49,6 +49,11 @@ def test_unknown_backend_is_value_error():
         cstr_rs.Model(WEIGHTS, backend="cuda")
 
 
+def test_unknown_precision_is_value_error():
+    with pytest.raises(ValueError, match="unknown precision `fp16`"):
+        cstr_rs.Model(WEIGHTS, precision="fp16")
+
+
 def test_zero_threads_is_value_error():
     with pytest.raises(ValueError, match="at least 1"):
         cstr_rs.Model(WEIGHTS, threads=0)

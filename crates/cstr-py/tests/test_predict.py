@@ -21,6 +21,20 @@ def test_ndarray_backend_matches_official_outputs(pair, reference):
     assert_matches_reference(model.predict(*pair), reference)
 
 
+def test_bf16_precision_is_close_to_official_outputs_or_refused(pair, reference):
+    try:
+        model = cstr_rs.Model(str(WEIGHTS), precision="bf16")
+    except ValueError as err:
+        assert "AMX-BF16" in str(err)
+        pytest.skip("this CPU has no AMX-BF16")
+    assert model.precision == "bf16"
+    pred = model.predict(*pair)
+    # Not the parity bar (bf16 rounds the projections' inputs): close, and not equal.
+    deviation = np.abs(pred.disparity - reference["disp_pred_f64"]).mean()
+    assert 0 < deviation < 3.0
+    assert np.abs(pred.occlusion - reference["occ_pred_f64"]).mean() < 3e-3
+
+
 def test_float_input_matches_official_outputs(model, pair, reference):
     left, right = (image.astype(np.float32) / 255 for image in pair)
     assert_matches_reference(model.predict(left, right), reference)
@@ -123,4 +137,4 @@ def test_prediction_is_dict_like(baseline):
 def test_model_attributes(model):
     assert model.num_layers == 2
     assert model.backend == "flex"
-    assert repr(model) == f"Model('{WEIGHTS}', backend='flex', num_layers=2)"
+    assert repr(model) == f"Model('{WEIGHTS}', backend='flex', precision='f32', num_layers=2)"

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use cstr_core::{Backend, Model};
+use cstr_core::{Backend, Model, Precision};
 
 use crate::failure::bad_input;
 
@@ -22,6 +22,10 @@ pub struct ModelArgs {
     /// CPU backend
     #[arg(long, default_value_t = Backend::Flex, value_parser = parse_backend)]
     pub backend: Backend,
+    /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's projections on
+    /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
+    #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
+    pub precision: Precision,
     /// Worker threads (default: one per core)
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
@@ -68,6 +72,10 @@ fn parse_backend(text: &str) -> Result<Backend, String> {
     text.parse().map_err(|e: cstr_core::Error| e.to_string())
 }
 
+fn parse_precision(text: &str) -> Result<Precision, String> {
+    text.parse().map_err(|e: cstr_core::Error| e.to_string())
+}
+
 impl ModelArgs {
     /// Sizes the thread pool (before any parallel work starts) and loads the weights.
     pub fn load(&self) -> Result<Model> {
@@ -78,7 +86,7 @@ impl ModelArgs {
         let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
         // Weights errors from the model name tensors, not the file: add it.
         let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
-        Ok(model.with_max_memory(limit))
+        Ok(model.with_precision(self.precision)?.with_max_memory(limit))
     }
 
     /// `--weights`, else `$CSTR_WEIGHTS`, else trained weights dropped into `shared/weights`.

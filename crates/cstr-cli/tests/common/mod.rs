@@ -25,12 +25,31 @@ pub fn shared() -> Option<PathBuf> {
     }
 }
 
-/// A fresh, empty scratch folder for one test.
-pub fn scratch(tag: &str) -> PathBuf {
+/// A fresh, empty scratch folder for one test, removed when the test is done with it (kept
+/// when the test fails, for a look).
+pub struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = PathBuf;
+
+    fn deref(&self) -> &PathBuf {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
+pub fn scratch(tag: &str) -> Scratch {
     let dir = std::env::temp_dir().join(format!("cstr-cli-test-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    Scratch(dir)
 }
 
 pub fn cli(args: &[&str]) -> Output {

@@ -21,6 +21,7 @@ use super::attention_kernel::{self, Projections, Scratch, Shape};
 use super::blocks::Linear;
 use super::matmul::{matmul, Accumulate, Operand, SharedMut};
 use crate::error::Result;
+use crate::precision::Precision;
 use crate::weights::WeightTaker;
 
 pub use super::attention_kernel::Mask;
@@ -74,7 +75,7 @@ impl Sequences {
 }
 
 /// Tokens per task: bounds the per-thread buffers (gathered rows, q|k|v, head outputs).
-const TOKENS_PER_TASK: usize = 2048;
+const TOKENS_PER_TASK: usize = 640;
 
 /// Per-thread buffers of one attention call.
 #[derive(Debug, Default)]
@@ -135,6 +136,12 @@ impl MultiheadAttentionRelative {
             out_proj: Linear::from_parts(out_weight, out_bias, dim, dim),
             num_heads,
         }
+    }
+
+    /// Switches the in- and out-projections to `precision`.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.in_proj.set_precision(precision);
+        self.out_proj.set_precision(precision);
     }
 
     fn dim(&self) -> usize {

@@ -11,6 +11,9 @@ use rayon::prelude::*;
 use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, conv2d_strided, conv_output_size, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
 use super::fast_math::multiversion;
+#[cfg(amx)]
+use super::matmul_amx;
+use crate::precision::Precision;
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -296,13 +299,33 @@ pub struct Linear {
     weight: Vec<f32>,
     bias: Vec<f32>,
     in_dim: usize,
+    /// The weight rounded and packed for the AMX kernel, in bf16 precision only.
+    #[cfg(amx)]
+    bf16: Option<matmul_amx::PackedWeight>,
 }
 
 impl Linear {
     pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize) -> Self {
         assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
         assert_eq!(bias.len(), out_dim, "linear bias size");
-        Self { weight, bias, in_dim }
+        Self {
+            weight,
+            bias,
+            in_dim,
+            #[cfg(amx)]
+            bf16: None,
+        }
+    }
+
+    /// Packs the weight for bf16 products, or drops the packed copy for f32. The caller
+    /// checks that the precision is supported.
+    pub fn set_precision(&mut self, precision: Precision) {
+        #[cfg(amx)]
+        {
+            self.bf16 = (precision == Precision::Bf16).then(|| matmul_amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
+        }
+        #[cfg(not(amx))]
+        assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
     }
 
     pub fn out_dim(&self) -> usize {
@@ -317,6 +340,8 @@ impl Linear {
     /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
     /// the official code applies after the projection).
     pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {
+        #[cfg(amx)]
+        assert!(self.bf16.is_none(), "scale a linear layer before packing it");
         let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
         self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
         self.bias[outputs].iter_mut().for_each(scale);
@@ -333,6 +358,11 @@ impl Linear {
         assert!(outputs.end <= self.out_dim() && x_stride >= k && y_stride >= n);
         assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear buffers");
         let bias = &self.bias[outputs.clone()];
+        #[cfg(amx)]
+        if let Some(packed) = self.bf16.as_ref().filter(|_| matmul_amx::takes_outputs(&outputs)) {
+            matmul_amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            return;
+        }
         for row in y.chunks_mut(y_stride).take(rows) {
             match acc {
                 Accumulate::Overwrite => row[..n].copy_from_slice(bias),

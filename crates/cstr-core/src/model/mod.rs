@@ -19,6 +19,8 @@ pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
 pub mod matmul;
+#[cfg(amx)]
+pub mod matmul_amx;
 pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;
@@ -34,6 +36,7 @@ use self::regression_head::{assemble, convex_upsample, regress_logits_row, Regre
 use self::tokenizer::Tokenizer;
 use self::transformer::{Encodings, PairFeatures, Transformer};
 use crate::error::Result;
+use crate::precision::Precision;
 use crate::weights::{StateDict, WeightTaker};
 
 /// Smallest height and width the official network accepts: below it the 1/8 map is smaller
@@ -134,6 +137,12 @@ impl Cstr {
         };
         w.finish()?;
         Ok(model)
+    }
+
+    /// Switches the transformer's linear projections to `precision` (the caller checks that
+    /// this CPU supports it).
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.transformer.set_precision(precision);
     }
 
     pub fn config(&self) -> &CstrConfig {

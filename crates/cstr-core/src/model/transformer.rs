@@ -19,9 +19,10 @@
 //!   and an attention output there, and drops them).
 
 use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
-use super::blocks::{linear_taps, Conv2d, ConvSpec, LayerNorm};
-use super::matmul::{matmul, Accumulate, Operand};
+use super::blocks::{linear_taps, Conv2d, ConvSpec, LayerNorm, Linear};
+use super::matmul::Accumulate;
 use crate::error::Result;
+use crate::precision::Precision;
 use crate::weights::WeightTaker;
 use rayon::prelude::*;
 
@@ -117,6 +118,12 @@ impl TransformerSelfAttnLayer {
         })
     }
 
+    fn set_precision(&mut self, precision: Precision) {
+        for attn in [&mut self.self_attn1, &mut self.self_attn2, &mut self.self_attn3, &mut self.self_attn4] {
+            attn.set_precision(precision);
+        }
+    }
+
     fn forward_main(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
         axial_attention(feat, &self.norm1, &self.self_attn2, &self.self_attn1, &enc.x, &enc.y, ws);
     }
@@ -132,8 +139,31 @@ pub struct TransformerCrossAttnLayer {
     cross_attn1: MultiheadAttentionRelative,
     norm1: LayerNorm,
     norm2: LayerNorm,
-    /// `merge.0` (1×1, 256→128) and `merge.1` (3×3, 128→128), both with bias, no activation.
-    merge: [Conv2d; 2],
+    /// `merge.0`: 1×1 conv 2C→C with bias.
+    merge0: MergeProjection,
+    /// `merge.1`: 3×3 conv C→C with bias (no activation between the two).
+    merge1: Conv2d,
+}
+
+/// A 1×1 convolution over `[context, main]` channels as two linear layers over one pixel's
+/// channels: `context` takes inputs 0..C (and the bias), `main` inputs C..2C (zero bias).
+#[derive(Debug, Clone)]
+struct MergeProjection {
+    context: Linear,
+    main: Linear,
+}
+
+impl MergeProjection {
+    fn load(w: &mut WeightTaker, p: &str, dim: usize) -> Result<Self> {
+        let weight = w.take(&format!("{p}.weight"), &[dim, 2 * dim, 1, 1])?;
+        let bias = w.take(&format!("{p}.bias"), &[dim])?;
+        // weight[o] is [2C]: the context block, then the main one.
+        let block = |half: usize| weight.chunks(2 * dim).flat_map(|row| &row[half * dim..(half + 1) * dim]).copied().collect();
+        Ok(Self {
+            context: Linear::from_parts(block(0), bias, dim, dim),
+            main: Linear::from_parts(block(1), vec![0.0; dim], dim, dim),
+        })
+    }
 }
 
 /// `target += attn(query, kv)` along the rows `rows` of one image.
@@ -148,11 +178,16 @@ impl TransformerCrossAttnLayer {
             cross_attn1: MultiheadAttentionRelative::load(w, &format!("{p}.cross_attn1"), dim, heads)?,
             norm1: LayerNorm::load(w, &format!("{p}.norm1"), dim)?,
             norm2: LayerNorm::load(w, &format!("{p}.norm2"), dim)?,
-            merge: [
-                Conv2d::load(w, &format!("{p}.merge.0"), ConvSpec::new(2 * dim, dim, 1), true)?,
-                Conv2d::load(w, &format!("{p}.merge.1"), ConvSpec::new(dim, dim, 3), true)?,
-            ],
+            merge0: MergeProjection::load(w, &format!("{p}.merge.0"), dim)?,
+            merge1: Conv2d::load(w, &format!("{p}.merge.1"), ConvSpec::new(dim, dim, 3), true)?,
         })
+    }
+
+    fn set_precision(&mut self, precision: Precision) {
+        self.cross_attn.set_precision(precision);
+        self.cross_attn1.set_precision(precision);
+        self.merge0.context.set_precision(precision);
+        self.merge0.main.set_precision(precision);
     }
 
     /// The main path up to the left update: right ← right + attn(norm(right), norm(left)); then
@@ -193,34 +228,27 @@ impl TransformerCrossAttnLayer {
         // are dead once merge.0 has read them.
         let merged = sized(&mut ws.normed, feat.data.len());
         self.merge_inputs(feat, &ws.tmp[..2 * ctx_half], ctx.w, merged);
-        self.merge[1].forward_channels_last(merged, 1, 2 * feat.h, feat.w, &mut feat.data);
+        self.merge1.forward_channels_last(merged, 1, 2 * feat.h, feat.w, &mut feat.data);
     }
 
     /// `merge.0` on `[context resized to w, main]` per pixel of the `2h × w` plane. As the
-    /// resize is linear with weights summing to one, the context block of the 1×1 conv is
-    /// applied at the context width first and resized after (half the work).
+    /// resize is linear with weights summing to one, the context block of the 1×1 conv (with
+    /// the bias) is applied at the context width first and resized after (half the work).
     fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize, out: &mut [f32]) {
         let (w, c) = (main.w, main.c);
-        let (weight, bias) = self.merge[0].weights();
-        let bias = bias.expect("merge.0 has a bias");
         let taps = linear_taps(ctx_w, w);
         out.par_chunks_mut(w * c)
             .zip(main.data.par_chunks(w * c))
             .zip(ctx.par_chunks(ctx_w * c))
             .for_each_init(Vec::new, |projected: &mut Vec<f32>, ((out_row, main_row), ctx_row)| {
                 projected.resize(ctx_w * c, 0.0);
-                // SAFETY: ctx_row is [ctx_w, C]; weight is [C, 2C] read transposed (inputs 0..C
-                // are the context channels); projected is [ctx_w, C].
-                unsafe { matmul(ctx_w, c, c, projected.as_mut_ptr(), c, Operand::rows(ctx_row, c), Operand::transposed(weight, 2 * c), Accumulate::Overwrite) };
+                self.merge0.context.forward_block(0..c, ctx_row, c, ctx_w, projected, c, Accumulate::Overwrite);
                 for (px, &(i0, i1, lambda)) in out_row.chunks_mut(c).zip(&taps) {
                     let (a, b) = (&projected[i0 * c..][..c], &projected[i1 * c..][..c]);
                     let lambda = lambda as f32;
-                    for (((o, &a), &b), &bias) in px.iter_mut().zip(a).zip(b).zip(bias) {
-                        *o = (1.0 - lambda) * a + lambda * b + bias;
-                    }
+                    px.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o = (1.0 - lambda) * a + lambda * b);
                 }
-                // SAFETY: main_row is [w, C]; inputs C..2C of the weight are the main channels.
-                unsafe { matmul(w, c, c, out_row.as_mut_ptr(), c, Operand::rows(main_row, c), Operand::transposed(&weight[c..], 2 * c), Accumulate::Add) };
+                self.merge0.main.forward_block(0..c, main_row, c, w, out_row, c, Accumulate::Add);
             });
     }
 
@@ -256,6 +284,12 @@ impl Transformer {
 
     pub fn num_layers(&self) -> usize {
         self.self_attn_layers.len()
+    }
+
+    /// Switches every linear projection (attention in/out, `merge.0`) to `precision`.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.self_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));
+        self.cross_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));
     }
 
     /// `main`, `context`: the tokenizer's features of both images. The last layer's masked

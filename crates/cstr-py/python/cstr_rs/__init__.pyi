@@ -52,13 +52,17 @@ class Model:
     Args:
         path: the weights file.
         backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+        precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
+            transformer's projections on AMX tiles: faster, not bit-faithful; needs a CPU
+            with AMX-BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
         CstrError: the file is not CSTR weights.
-        ValueError: unknown backend or bad thread count.
+        ValueError: unknown backend or precision, bf16 on a CPU without AMX-BF16, or bad
+            thread count.
 
     Example:
         >>> import numpy as np, cstr_rs
@@ -74,6 +78,7 @@ class Model:
         backend: Literal["flex", "ndarray"] = "flex",
         threads: Optional[int] = None,
         max_memory: Optional[int] = None,
+        precision: Literal["f32", "bf16"] = "f32",
     ) -> None: ...
     @property
     def num_layers(self) -> int:
@@ -81,6 +86,9 @@ class Model:
     @property
     def backend(self) -> str:
         """``"flex"`` or ``"ndarray"``."""
+    @property
+    def precision(self) -> str:
+        """``"f32"`` or ``"bf16"``."""
     def predict(self, left: _Image, right: _Image) -> Prediction:
         """Predicts one rectified pair: ``(H, W, 3)`` RGB or ``(H, W)`` grayscale, ``uint8``
         (0-255) or ``float32`` (0-1), both of one size. Runs without the GIL.

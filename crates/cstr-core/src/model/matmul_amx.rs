@@ -1,0 +1,469 @@
+//! bf16 matrix products on Intel AMX tiles, for the opt-in bf16 precision: the transformer's
+//! linear projections and the fusion's 1×1 convolution, `y (+)= x·Wᵀ + b` with `x` rounded to
+//! bf16 per call, `W` rounded and packed once, products summed in f32 by the tiles.
+//!
+//! Layout: `W` (`[n, k]`, PyTorch's `[out, in]`) is packed in the tiles' pair-interleaved
+//! ("VNNI") order, one 1 KiB tile per block of 16 outputs × 32 inputs, rows of 16 output
+//! columns × 2 consecutive inputs. Per block of 32 input rows, `x` is rounded into a
+//! `[32, k]` bf16 buffer once and reused for every output block; 2 × 2 accumulator tiles
+//! (32 rows × 32 outputs) take the products over `k` in steps of 32, then go through an f32
+//! buffer where bias and accumulation are applied, so the edges need no partial tiles.
+//!
+//! Tiles need the OS to enable their state for the process (`arch_prctl`); [`available`]
+//! asks once. The tile configuration is per thread: every call loads it and releases the
+//! tiles at the end. `reference` is the naive twin the tests compare against (the same
+//! bf16 rounding, f64 sums).
+
+use std::arch::asm;
+use std::arch::x86_64::*;
+use std::sync::OnceLock;
+
+use super::matmul::Accumulate;
+
+/// Rows and outputs per tile; inputs per tile step (16 pairs of bf16).
+const TILE: usize = 16;
+const K_STEP: usize = 32;
+/// Rows per block of `x`: two tiles.
+const ROWS: usize = 2 * TILE;
+/// Outputs per block: two tiles.
+const OUTS: usize = 2 * TILE;
+
+/// Whether this CPU and OS run the AMX kernel (AMX-TILE, AMX-BF16, AVX-512F, and the tile
+/// state granted to this process).
+pub fn available() -> bool {
+    static GRANTED: OnceLock<bool> = OnceLock::new();
+    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && std::arch::is_x86_feature_detected!("avx512f") && request_tile_permission())
+}
+
+fn cpu_has_amx_bf16() -> bool {
+    // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE (leaf 7 exists when the max leaf ≥ 7).
+    if __cpuid(0).eax < 7 {
+        return false;
+    }
+    let edx = __cpuid_count(7, 0).edx;
+    edx & (1 << 22) != 0 && edx & (1 << 24) != 0
+}
+
+/// Asks Linux for the AMX tile-data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`).
+fn request_tile_permission() -> bool {
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: arch_prctl with these arguments only changes this process's XSAVE permissions.
+    unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
+}
+
+/// f32 → bf16, rounding to nearest even (finite inputs).
+pub fn to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
+}
+
+pub fn from_bf16(x: u16) -> f32 {
+    f32::from_bits((x as u32) << 16)
+}
+
+/// 64 bytes, 64-byte aligned: tile rows that straddle cache lines load and store at about
+/// half speed, so every buffer the tiles touch is built from these.
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(64))]
+struct Line([u32; 16]);
+
+/// A growable buffer of `T` (`f32` or `u16`) on cache-line boundaries.
+#[derive(Debug, Clone, Default)]
+struct Aligned<T> {
+    lines: Vec<Line>,
+    len: usize,
+    _t: std::marker::PhantomData<T>,
+}
+
+impl<T: Copy + Default> Aligned<T> {
+    /// Grows to at least `len` values (zero); keeps the contents otherwise.
+    fn fit(&mut self, len: usize) {
+        let lines = (len * size_of::<T>()).div_ceil(64);
+        if self.lines.len() < lines {
+            self.lines.resize(lines, Line::default());
+        }
+        self.len = self.lines.len() * 64 / size_of::<T>();
+    }
+
+    fn as_slice(&self) -> &[T] {
+        // SAFETY: the lines hold `len` values of T (plain numbers, every bit pattern valid).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
+    }
+
+    fn as_mut_slice(&mut self) -> &mut [T] {
+        // SAFETY: as in `as_slice`, and the borrow is unique.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
+    }
+}
+
+/// A weight `[n, k]` rounded to bf16 and packed in tiles (see the module header); outputs
+/// padded to a multiple of 32 and inputs to a multiple of 32 with zeros.
+#[derive(Debug, Clone)]
+pub struct PackedWeight {
+    n: usize,
+    k: usize,
+    /// tiles, output block major: tile (ob, kb) at `(ob·k_steps + kb)·512`
+    data: Aligned<u16>,
+}
+
+impl PackedWeight {
+    /// Packs `weight` (`[n, k]` row-major, PyTorch layout).
+    pub fn new(weight: &[f32], n: usize, k: usize) -> Self {
+        assert_eq!(weight.len(), n * k, "packed weight size");
+        let (blocks, steps) = (n.div_ceil(OUTS) * 2, k.div_ceil(K_STEP));
+        let mut aligned = Aligned::default();
+        aligned.fit(blocks * steps * TILE * K_STEP);
+        let data = aligned.as_mut_slice();
+        for o in 0..n {
+            let (ob, col) = (o / TILE, o % TILE);
+            for i in 0..k {
+                let (kb, pair, half) = (i / K_STEP, (i % K_STEP) / 2, i % 2);
+                data[((ob * steps + kb) * TILE + pair) * K_STEP + col * 2 + half] = to_bf16(weight[o * k + i]);
+            }
+        }
+        Self { n, k, data: aligned }
+    }
+
+    fn k_steps(&self) -> usize {
+        self.k.div_ceil(K_STEP)
+    }
+
+    fn tile(&self, output_block: usize, step: usize) -> *const u16 {
+        self.data.as_slice()[(output_block * self.k_steps() + step) * TILE * K_STEP..].as_ptr()
+    }
+}
+
+/// Per-thread buffers: `x` rows in bf16 and the accumulators in f32.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    rows: Aligned<u16>,
+    acc: Aligned<f32>,
+    /// 32 rows of the bias
+    bias: Aligned<f32>,
+}
+
+/// The tile configuration: palette 1, tiles 0..8 of 16 rows × 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+impl TileConfig {
+    fn sixteen_by_sixty_four() -> Self {
+        let mut cfg = Self { palette: 1, start_row: 0, reserved: [0; 14], colsb: [0; 16], rows: [0; 16] };
+        for t in 0..8 {
+            cfg.colsb[t] = 64;
+            cfg.rows[t] = TILE as u8;
+        }
+        cfg
+    }
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Whether [`linear`] takes this block of outputs (it must start on a 32-output block).
+pub fn takes_outputs(outputs: &std::ops::Range<usize>) -> bool {
+    outputs.start.is_multiple_of(OUTS)
+}
+
+/// `y[r, j] (+)= Σ_i x[r, i]·W[outputs.start + j, i] + bias[j]` for `rows` rows and the
+/// outputs `outputs` of `w` (see [`takes_outputs`]). `x` rows at `x_stride`, `y` rows at
+/// `y_stride`. Single-threaded, on this thread's scratch buffers.
+#[allow(clippy::too_many_arguments)]
+pub fn linear(w: &PackedWeight, outputs: std::ops::Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate) {
+    SCRATCH.with(|s| linear_with(w, outputs, bias, x, x_stride, rows, y, y_stride, acc, &mut s.borrow_mut()));
+}
+
+#[allow(clippy::too_many_arguments)]
+fn linear_with(w: &PackedWeight, outputs: std::ops::Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate, scratch: &mut Scratch) {
+    let (k, n) = (w.k, outputs.len());
+    if rows == 0 || n == 0 {
+        return;
+    }
+    assert!(available(), "AMX kernel on a CPU or OS without AMX-BF16");
+    assert!(takes_outputs(&outputs) && outputs.end <= w.n && bias.len() == n, "AMX output block");
+    assert!(x_stride >= k && y_stride >= n, "AMX strides");
+    assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "AMX buffers");
+    let padded_k = w.k_steps() * K_STEP;
+    scratch.rows.fit(ROWS * padded_k);
+    scratch.acc.fit(ROWS * OUTS);
+    scratch.bias.fit(ROWS * n);
+    for row in scratch.bias.as_mut_slice().chunks_exact_mut(n).take(ROWS) {
+        row.copy_from_slice(bias);
+    }
+    // SAFETY: AMX and AVX-512F are available (checked); every access is bounded by the
+    // asserts above and the scratch sizes just set (see `linear_tiles`).
+    unsafe { linear_tiles(w, outputs.start / TILE, n, bias, x, x_stride, rows, y, y_stride, acc, scratch) }
+}
+
+/// Where the accumulator tiles of a 32 × 32 block start from and go: `rows` f32 rows at
+/// `stride` bytes (tiles 0, 1 at rows 0..16, columns 0..16 and 16..32; tiles 2, 3 at rows
+/// 16..32).
+#[derive(Clone, Copy)]
+struct Block {
+    ptr: *mut f32,
+    stride: usize,
+}
+
+impl Block {
+    fn tile(self, t: usize) -> *mut f32 {
+        // SAFETY (of the offsets): callers give blocks of 32 rows × 32 columns.
+        unsafe { self.ptr.byte_add((t / 2) * TILE * self.stride).add((t % 2) * TILE) }
+    }
+}
+
+/// One 32 × 32 output block over all input steps: tiles start from zero or from `init`,
+/// take the products of the rounded rows `a` (`a_stride` bytes per row) with output blocks
+/// `block`, `block + 1` of `w`, and are stored to `out`.
+///
+/// # Safety
+/// AMX configured as [`TileConfig::sixteen_by_sixty_four`]; `a` holds 32 rows of all steps;
+/// `block + 1` is a packed block; `init` and `out` are 32 × 32 blocks of valid memory.
+#[target_feature(enable = "avx512f")]
+unsafe fn block_product(a: *const u16, a_stride: usize, w: &PackedWeight, block: usize, init: Option<Block>, out: Block) {
+    // SAFETY: as documented above; tiles 4, 5 read rows 0..16 and 16..32 of `a` at byte
+    // offset 64·step < a_stride, tiles 6, 7 whole packed tiles (16 rows of 64 bytes).
+    unsafe {
+        match init {
+            None => asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem)),
+            Some(c) => accumulators(c, Transfer::Load),
+        }
+        for step in 0..w.k_steps() {
+            let (a0, a1) = (a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64));
+            let (b0, b1) = (w.tile(block, step), w.tile(block + 1, step));
+            asm!(
+                "tileloadd tmm4, [{a0} + {sa}]",
+                "tileloadd tmm5, [{a1} + {sa}]",
+                "tileloadd tmm6, [{b0} + {sb}]",
+                "tileloadd tmm7, [{b1} + {sb}]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
+                sa = in(reg) a_stride, sb = in(reg) 64usize,
+                options(nostack, readonly),
+            );
+        }
+        accumulators(out, Transfer::Store);
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Transfer {
+    Load,
+    Store,
+}
+
+/// Loads the accumulator tiles 0..4 from, or stores them to, the 32 × 32 block `c`.
+///
+/// # Safety
+/// AMX configured; `c` is a valid 32 × 32 block (written only when storing).
+unsafe fn accumulators(c: Block, transfer: Transfer) {
+    let tiles = [c.tile(0), c.tile(1), c.tile(2), c.tile(3)];
+    // SAFETY: as documented above: four 16 × 16 f32 tiles at `stride` bytes per row.
+    unsafe {
+        match transfer {
+            Transfer::Load => asm!(
+                "tileloadd tmm0, [{c0} + {s}]", "tileloadd tmm1, [{c1} + {s}]",
+                "tileloadd tmm2, [{c2} + {s}]", "tileloadd tmm3, [{c3} + {s}]",
+                c0 = in(reg) tiles[0], c1 = in(reg) tiles[1], c2 = in(reg) tiles[2], c3 = in(reg) tiles[3],
+                s = in(reg) c.stride, options(nostack, readonly),
+            ),
+            Transfer::Store => asm!(
+                "tilestored [{c0} + {s}], tmm0", "tilestored [{c1} + {s}], tmm1",
+                "tilestored [{c2} + {s}], tmm2", "tilestored [{c3} + {s}], tmm3",
+                c0 = in(reg) tiles[0], c1 = in(reg) tiles[1], c2 = in(reg) tiles[2], c3 = in(reg) tiles[3],
+                s = in(reg) c.stride, options(nostack),
+            ),
+        }
+    }
+}
+
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate, scratch: &mut Scratch) {
+    let (k, steps) = (w.k, w.k_steps());
+    let a_stride = steps * K_STEP * 2; // bytes per bf16 row
+    // Tiles go straight to y where its rows are on cache lines.
+    let y_aligned = (y.as_ptr() as usize).is_multiple_of(64) && (y_stride * 4).is_multiple_of(64);
+    let cfg = TileConfig::sixteen_by_sixty_four();
+    // SAFETY: the configuration is a valid palette-1 layout; it stays loaded until the
+    // `tilerelease` at the end of this function.
+    unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
+    let acc_block = Block { ptr: scratch.acc.as_mut_slice().as_mut_ptr(), stride: OUTS * 4 };
+    let bias_rows = scratch.bias.as_slice().as_ptr();
+    for r0 in (0..rows).step_by(ROWS) {
+        let valid = ROWS.min(rows - r0);
+        round_rows(&x[r0 * x_stride..], x_stride, valid, k, steps * K_STEP, scratch.rows.as_mut_slice());
+        let a = scratch.rows.as_slice().as_ptr();
+        for j0 in (0..n).step_by(OUTS) {
+            let block = first_block + j0 / TILE;
+            let cols = OUTS.min(n - j0);
+            let b = &bias[j0..j0 + cols];
+            if y_aligned && valid == ROWS && cols == OUTS {
+                // A whole block: the tiles start from the bias or from y (plus the bias) and
+                // are stored straight to y.
+                let out = Block { ptr: y[r0 * y_stride + j0..].as_mut_ptr(), stride: y_stride * 4 };
+                let init = match acc {
+                    // SAFETY: j0 < n, inside the first bias row.
+                    Accumulate::Overwrite => Block { ptr: unsafe { bias_rows.add(j0) }.cast_mut(), stride: n * 4 },
+                    Accumulate::Add => {
+                        for r in 0..ROWS {
+                            y[(r0 + r) * y_stride + j0..][..OUTS].iter_mut().zip(b).for_each(|(o, &b)| *o += b);
+                        }
+                        out
+                    }
+                };
+                // SAFETY: rows r0..r0+32 and columns j0..j0+32 of y are inside y (asserted by
+                // the caller), as are 32 rows of 32 bias values from j0 in bias_rows (n per
+                // row); the tiles only read `init` (bias_rows is not written).
+                unsafe { block_product(a, a_stride, w, block, Some(init), out) };
+                continue;
+            }
+            // An edge block: through the 32 × 32 accumulator buffer, started like a whole
+            // block (so that results do not depend on where y lies in memory).
+            let sums = scratch.acc.as_mut_slice();
+            for r in 0..ROWS {
+                let row = &mut sums[r * OUTS..(r + 1) * OUTS];
+                row.fill(0.0);
+                if r < valid {
+                    row[..cols].copy_from_slice(b);
+                    if acc == Accumulate::Add {
+                        row.iter_mut().zip(&y[(r0 + r) * y_stride + j0..][..cols]).for_each(|(s, &y)| *s = y + *s);
+                    }
+                }
+            }
+            // SAFETY: the accumulator buffer holds 32 × 32 values.
+            unsafe { block_product(a, a_stride, w, block, Some(acc_block), acc_block) };
+            for r in 0..valid {
+                y[(r0 + r) * y_stride + j0..][..cols].copy_from_slice(&scratch.acc.as_slice()[r * OUTS..][..cols]);
+            }
+        }
+    }
+    // SAFETY: releases the tiles configured above.
+    unsafe { asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// Rounds `valid` rows of `k` values of `x` (rows at `x_stride`) to bf16 into `dst`
+/// (`[32, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
+#[target_feature(enable = "avx512f")]
+fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, padded_k: usize, dst: &mut [u16]) {
+    for r in 0..ROWS {
+        let out = &mut dst[r * padded_k..(r + 1) * padded_k];
+        if r >= valid {
+            out.fill(0);
+            continue;
+        }
+        let row = &x[r * x_stride..][..k];
+        let full = k / 16 * 16;
+        for i in (0..full).step_by(16) {
+            // SAFETY: i + 16 ≤ k ≤ row.len() and ≤ out.len().
+            unsafe {
+                let bits = _mm512_castps_si512(_mm512_loadu_ps(row.as_ptr().add(i)));
+                let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
+                let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))));
+                _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), _mm512_cvtepi32_epi16(rounded));
+            }
+        }
+        for i in full..k {
+            out[i] = to_bf16(row[i]);
+        }
+        out[k..].fill(0);
+    }
+}
+
+/// Naive twin of [`linear`] (Overwrite): the same bf16 rounding of `x` and `W`, sums in f64.
+pub fn reference(weight: &[f32], bias: &[f32], n: usize, k: usize, x: &[f32], rows: usize) -> Vec<f32> {
+    let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+    let mut y = vec![0f32; rows * n];
+    for r in 0..rows {
+        for o in 0..n {
+            let dot: f64 = (0..k).map(|i| round(x[r * k + i]) * round(weight[o * k + i])).sum();
+            y[r * n + o] = (dot + bias[o] as f64) as f32;
+        }
+    }
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    #[test]
+    fn bf16_rounding_is_to_nearest_even() {
+        assert_eq!(to_bf16(1.0), 0x3f80);
+        // 1 + 2^-8 is halfway between bf16 1.0 and 1 + 2^-7: ties go to the even mantissa (1.0).
+        assert_eq!(to_bf16(1.0 + 1.0 / 256.0), 0x3f80);
+        assert_eq!(to_bf16(1.0 + 3.0 / 256.0), 0x3f82);
+        assert_eq!(from_bf16(to_bf16(-2.5)), -2.5);
+    }
+
+    /// A zeroed-then-`fill` slice of `len` values starting `offset` floats past a cache line.
+    fn placed(storage: &mut Vec<f32>, len: usize, offset: usize, fill: &[f32]) -> std::ops::Range<usize> {
+        storage.clear();
+        storage.resize(len + 32, f32::NAN);
+        let start = (16 - (storage.as_ptr() as usize % 64) / 4) % 16 + offset;
+        storage[start..start + len].copy_from_slice(fill);
+        start..start + len
+    }
+
+    #[test]
+    fn amx_products_match_naive_reference_on_random_shapes() {
+        if !available() {
+            eprintln!("skipped: no AMX-BF16 on this CPU or OS");
+            return;
+        }
+        // (rows, outputs, inputs): the projections' 128→384 and 128→128, and edges (rows not a
+        // multiple of 32, outputs of a partial block, inputs not a multiple of 32).
+        let shapes = [(2048, 384, 128), (37, 128, 128), (1, 32, 32), (50, 70, 45), (33, 96, 256), (64, 64, 128)];
+        let close = |g: f32, w: f32| (g - w).abs() <= 1e-4 * (1.0 + w.abs());
+        let mut storage = Vec::new();
+        for (seed, (rows, n, k)) in shapes.into_iter().enumerate() {
+            let seed = seed as u64;
+            let (weight, bias, x) = (noise(n * k, seed), noise(n, 10 + seed), noise(rows * k, 20 + seed));
+            let want = reference(&weight, &bias, n, k, &x, rows);
+            let packed = PackedWeight::new(&weight, n, k);
+            // y on a cache line (whole blocks go straight to y) and off one (all through the
+            // accumulator buffer): the same bits either way.
+            let mut results = Vec::new();
+            for offset in [0, 3] {
+                let at = placed(&mut storage, rows * n, offset, &vec![f32::NAN; rows * n]);
+                linear(&packed, 0..n, &bias, &x, k, rows, &mut storage[at.clone()], n, Accumulate::Overwrite);
+                results.push(storage[at].to_vec());
+            }
+            assert!(results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows}x{n}x{k}: placement changed the result");
+            for (g, w) in results[0].iter().zip(&want) {
+                assert!(close(*g, *w), "{rows}x{n}x{k}: {g} vs {w}");
+            }
+            // A later output block, accumulated into a strided destination (16 columns past
+            // the block, untouched; rows on cache lines when n is a multiple of 16).
+            if n > OUTS {
+                let (start, width, stride) = (OUTS, n - OUTS, n - OUTS + 16);
+                let before = noise(rows * stride, 30 + seed);
+                let mut results = Vec::new();
+                for offset in [0, 5] {
+                    let at = placed(&mut storage, rows * stride, offset, &before);
+                    linear(&packed, start..n, &bias[start..], &x, k, rows, &mut storage[at.clone()], stride, Accumulate::Add);
+                    results.push(storage[at].to_vec());
+                }
+                assert!(results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows}x{n}x{k}: placement changed the sum");
+                for r in 0..rows {
+                    for j in 0..stride {
+                        let (g, b) = (results[0][r * stride + j], before[r * stride + j]);
+                        let w = if j < width { b + want[r * n + start + j] } else { b };
+                        assert!(close(g, w), "{rows}x{n}x{k} block at {start}: {g} vs {w}");
+                    }
+                }
+            }
+        }
+    }
+}
