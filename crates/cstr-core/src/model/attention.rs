@@ -115,6 +115,8 @@ pub struct MultiheadAttentionRelative {
     in_proj: Linear,
     out_proj: Linear,
     num_heads: usize,
+    /// bf16 also rounds the value product's inputs (see `attention_kernel::attend`).
+    precision: Precision,
 }
 
 impl MultiheadAttentionRelative {
@@ -135,13 +137,15 @@ impl MultiheadAttentionRelative {
             in_proj,
             out_proj: Linear::from_parts(out_weight, out_bias, dim, dim),
             num_heads,
+            precision: Precision::F32,
         }
     }
 
-    /// Switches the in- and out-projections to `precision`.
+    /// Switches the in- and out-projections and the value product to `precision`.
     pub fn set_precision(&mut self, precision: Precision) {
         self.in_proj.set_precision(precision);
         self.out_proj.set_precision(precision);
+        self.precision = precision;
     }
 
     fn dim(&self) -> usize {
@@ -212,7 +216,7 @@ impl MultiheadAttentionRelative {
             bufs.heads.resize(n * c, 0.0);
             for i in 0..group.len() {
                 let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
-                attention_kernel::attend(shape, &p, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
+                attention_kernel::attend(shape, &p, self.precision, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
             }
             // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
             // distinct sequences are distinct, and each group owns its sequences.

@@ -16,6 +16,8 @@
 use std::arch::x86_64::*;
 
 use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+#[cfg(amx)]
+use super::matmul_amx as amx;
 
 
 /// Channels per head this kernel is written for.
@@ -40,8 +42,13 @@ pub fn available() -> bool {
 pub struct Buffers {
     /// `[32, L]`
     keys_t: Vec<f32>,
-    /// `[QUERIES, L]`
+    /// `[2·QUERIES, L]`
     rows: Vec<f32>,
+    /// The head's values in bf16 tiles, for the AMX value product
+    #[cfg(amx)]
+    values: amx::PackedValues,
+    #[cfg(amx)]
+    value_scratch: amx::ValueScratch,
 }
 
 /// One head of one sequence, as slices starting at the head's first channel.
@@ -71,7 +78,8 @@ impl Buffers {
     fn prepare(&mut self, h: &Head) {
         let l = h.len;
         self.keys_t.resize(HEAD_DIM * l, 0.0);
-        self.rows.resize(QUERIES * l, 0.0);
+        // two blocks of queries: the AMX value product takes 32 rows at a time
+        self.rows.resize(2 * QUERIES * l, 0.0);
         let full = l / LANES * LANES;
         // SAFETY: AVX-512F is checked by the callers; keys j < full are inside `h.k` (checked).
         unsafe { transpose_keys(h, full, &mut self.keys_t) };
@@ -107,15 +115,51 @@ unsafe fn transpose_keys(h: &Head, full: usize, keys_t: &mut [f32]) {
 }
 
 /// Attention output of one head: `out[i·out_stride + ch]` for query i and ch < 32 (`out`
-/// starts at the head's first output channel).
-pub fn attend_head(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+/// starts at the head's first output channel). With `bf16_values` (on AMX CPUs only), the
+/// probabilities and values are rounded to bf16 for the value product.
+pub fn attend_head(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize, bf16_values: bool) {
     assert!(available(), "AVX-512 kernel on a CPU without AVX-512");
     h.check();
     assert!(out_stride >= HEAD_DIM && out.len() >= (h.len - 1) * out_stride + HEAD_DIM, "attention output rows");
     bufs.prepare(h);
+    #[cfg(amx)]
+    if bf16_values {
+        // SAFETY: as below.
+        return unsafe { attend_head_amx(h, bufs, out, out_stride) };
+    }
+    assert!(!bf16_values, "bf16 value products need the AMX kernel");
     // SAFETY: AVX-512F was checked above; every pointer offset is bounded by the checks on
     // `h` and `out` (see the block functions).
     unsafe { attend_head_avx512(h, bufs, out, out_stride) }
+}
+
+/// [`attend_head_avx512`] with the value product on AMX tiles: the block's 16 rows of
+/// softmax numerators, rounded to bf16, times the head's values packed once.
+#[cfg(amx)]
+#[target_feature(enable = "avx512f")]
+fn attend_head_amx(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+    const ROWS: usize = amx::VALUE_ROWS;
+    const { assert!(ROWS == 2 * QUERIES && HEAD_DIM == amx::HEAD_DIM) };
+    let l = h.len;
+    bufs.values.pack(h.v, h.stride, l);
+    let tiles = amx::TileScope::new();
+    for i0 in (0..l).step_by(ROWS) {
+        let valid = ROWS.min(l - i0);
+        for q0 in (0..valid).step_by(QUERIES) {
+            // SAFETY: see `logits_block`; the block's rows are rows q0.. of `rows`.
+            unsafe { logits_block(h, &bufs.keys_t, i0 + q0, &mut bufs.rows[q0 * l..]) };
+        }
+        let mut inv = [0f32; ROWS];
+        for (r, inv) in inv.iter_mut().enumerate().take(valid) {
+            // SAFETY: AVX-512F is enabled in this function.
+            *inv = 1.0 / unsafe { softmax_numerators(&mut bufs.rows[r * l..(r + 1) * l]) };
+        }
+        let sums = amx::weighted_values(&tiles, &bufs.rows, valid, &bufs.values, &mut bufs.value_scratch);
+        for (r, (row, &inv)) in sums.chunks(HEAD_DIM).zip(&inv).enumerate().take(valid) {
+            let dst = &mut out[(i0 + r) * out_stride..][..HEAD_DIM];
+            dst.iter_mut().zip(row).for_each(|(o, &x)| *o = x * inv);
+        }
+    }
 }
 
 /// Adds the logits of one head into `summed` (`[L, L]`).

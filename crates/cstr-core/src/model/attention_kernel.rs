@@ -14,6 +14,7 @@
 use super::attention_avx512 as avx512;
 use super::fast_math::{multiversion, softmax_numerators};
 use super::matmul::{matmul, Accumulate, Operand};
+use crate::precision::Precision;
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
 /// cross-attention layer does (right index > left index cannot be a match).
@@ -177,17 +178,21 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
-/// side by side on channels.
-pub fn attend(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32]) {
+/// side by side on channels. In bf16 precision the value product rounds the probabilities
+/// and values to bf16 where the AMX kernel runs (heads of 32 on AMX CPUs); everything else
+/// is f32.
+pub fn attend(s: Shape, p: &Projections, precision: Precision, scratch: &mut Scratch, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if use_avx512(s) {
         p.check(s);
         let d = s.head_dim();
+        let bf16_values = precision == Precision::Bf16 && precision.is_supported();
         for e in 0..s.heads {
-            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim);
+            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16_values);
         }
         return;
     }
+    let _ = precision;
     attend_portable(s, p, scratch, out);
 }
 
@@ -310,7 +315,8 @@ mod tests {
             let mut scratch = Scratch::default();
             type Logits = fn(Shape, &Projections, Mask, &mut Scratch, &mut [f32]);
             type Attend = fn(Shape, &Projections, &mut Scratch, &mut [f32]);
-            let paths: [(&str, Logits, Attend); 2] = [("dispatch", summed_logits, attend), ("portable", summed_logits_portable, attend_portable)];
+            let f32_dispatch: Attend = |s, p, scratch, out| attend(s, p, Precision::F32, scratch, out);
+            let paths: [(&str, Logits, Attend); 2] = [("dispatch", summed_logits, f32_dispatch), ("portable", summed_logits_portable, attend_portable)];
             for (path, logits_fn, attend_fn) in paths {
                 for mask in [Mask::None, Mask::FutureKeys] {
                     let (want_out, want_logits) = reference(s, &p, mask);
@@ -326,6 +332,16 @@ mod tests {
                             assert!((g - w).abs() < 1e-5, "{path} {s:?}: output {g} vs {w}");
                         }
                     }
+                }
+            }
+            // bf16 value products: probabilities and values rounded to 8-bit mantissas, so
+            // outputs (weighted means of values in [−1, 1]) are within a few 2^-9.
+            if Precision::Bf16.is_supported() {
+                let want_out = reference(s, &p, Mask::None).0;
+                let mut got_out = vec![0f32; len * s.dim];
+                attend(s, &p, Precision::Bf16, &mut scratch, &mut got_out);
+                for (g, w) in got_out.iter().zip(&want_out) {
+                    assert!((g - w).abs() < 1e-2, "bf16 {s:?}: output {g} vs {w}");
                 }
             }
         }

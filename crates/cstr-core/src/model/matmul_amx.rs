@@ -173,6 +173,125 @@ pub fn takes_outputs(outputs: &std::ops::Range<usize>) -> bool {
     outputs.start.is_multiple_of(OUTS)
 }
 
+/// The tiles configured (as [`TileConfig::sixteen_by_sixty_four`]) on this thread while it
+/// lives; released when dropped (a thread holding tiles makes every context switch save them).
+pub struct TileScope(());
+
+impl TileScope {
+    pub fn new() -> Self {
+        assert!(available(), "AMX kernel on a CPU or OS without AMX-BF16");
+        let cfg = TileConfig::sixteen_by_sixty_four();
+        // SAFETY: AMX is available and the configuration is a valid palette-1 layout.
+        unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
+        Self(())
+    }
+}
+
+impl Default for TileScope {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for TileScope {
+    fn drop(&mut self) {
+        // SAFETY: releases the tiles this scope configured.
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+}
+
+/// Channels of one attention head, for [`weighted_values`].
+pub const HEAD_DIM: usize = 32;
+/// Rows of probabilities per [`weighted_values`] call: two tiles, so that four accumulator
+/// tiles hide the latency of the tile products (one accumulator's chain of products runs at
+/// a third of their throughput).
+pub const VALUE_ROWS: usize = 2 * TILE;
+
+/// One head's values, `[len, 32]`, rounded to bf16 and packed in tiles: per step of 32 keys,
+/// channels 0..16 then 16..32, each 16 key pairs × 16 channels × 2 keys. Keys past `len` are
+/// zero.
+#[derive(Debug, Default)]
+pub struct PackedValues {
+    data: Aligned<u16>,
+    steps: usize,
+    len: usize,
+}
+
+impl PackedValues {
+    /// Packs rows `0..len` of `v` (32 channels each, `stride` apart).
+    pub fn pack(&mut self, v: &[f32], stride: usize, len: usize) {
+        assert!(len > 0 && stride >= HEAD_DIM && v.len() >= (len - 1) * stride + HEAD_DIM, "packed values shape");
+        self.steps = len.div_ceil(K_STEP);
+        self.len = len;
+        self.data.fit(self.steps * 2 * TILE * K_STEP);
+        let data = self.data.as_mut_slice();
+        data[len / K_STEP * 2 * TILE * K_STEP..].fill(0);
+        // SAFETY: AVX-512F comes with AMX (`available` checks both); bounds as in the loop.
+        unsafe { pack_value_pairs(v, stride, len, data) };
+    }
+
+    fn tile(&self, step: usize, half: usize) -> *const u16 {
+        self.data.as_slice()[(step * 2 + half) * TILE * K_STEP..].as_ptr()
+    }
+}
+
+/// The tile rows of [`PackedValues`]: for keys j, j+1 and 16 channels, the 32 bf16 values
+/// `v[j][c], v[j+1][c]` interleaved, which is `bf16(v[j]) | bf16(v[j+1]) << 16` per 32-bit
+/// lane (a missing key j+1 past `len` gives zeros).
+///
+/// # Safety
+/// AVX-512F; `v` holds `len` rows of 32 at `stride`, `data` the packed tiles of all steps.
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_value_pairs(v: &[f32], stride: usize, len: usize, data: &mut [u16]) {
+    assert!(data.len() >= len.div_ceil(K_STEP) * 2 * TILE * K_STEP && v.len() >= (len - 1) * stride + HEAD_DIM);
+    for j in (0..len).step_by(2) {
+        let (step, pair) = (j / K_STEP, (j % K_STEP) / 2);
+        for half in 0..2 {
+            // SAFETY: rows j (and j + 1 when < len) hold 32 channels; the store writes one
+            // 64-byte tile row inside `data` (asserted).
+            unsafe {
+                let first = round16(_mm512_loadu_ps(v.as_ptr().add(j * stride + half * TILE)));
+                let second = if j + 1 < len { round16(_mm512_loadu_ps(v.as_ptr().add((j + 1) * stride + half * TILE))) } else { _mm512_setzero_si512() };
+                let row = _mm512_or_si512(first, _mm512_slli_epi32::<16>(second));
+                _mm512_storeu_si512(data.as_mut_ptr().add(((step * 2 + half) * TILE + pair) * K_STEP).cast(), row);
+            }
+        }
+    }
+}
+
+/// Per-thread buffers of [`weighted_values`].
+#[derive(Debug, Default)]
+pub struct ValueScratch {
+    probs: Aligned<u16>,
+    acc: Aligned<f32>,
+}
+
+/// `Σ_j probs[r·len + j] · v[j, c]` for the first `valid` of 32 rows of probabilities
+/// (`[32, len]` f32, rounded to bf16 here), returned as `[32, 32]` (rows past `valid` are zero).
+pub fn weighted_values<'a>(_tiles: &TileScope, probs: &[f32], valid: usize, values: &PackedValues, scratch: &'a mut ValueScratch) -> &'a [f32] {
+    let (len, steps) = (values.len, values.steps);
+    assert!(valid <= VALUE_ROWS && probs.len() >= valid * len, "probability rows");
+    let padded = steps * K_STEP;
+    scratch.probs.fit(VALUE_ROWS * padded);
+    scratch.acc.fit(VALUE_ROWS * HEAD_DIM);
+    // SAFETY: AVX-512F comes with AMX (checked by `TileScope::new`); the buffer holds 16 rows
+    // of `padded` values.
+    unsafe { round_rows(probs, len, valid, len, VALUE_ROWS, padded, scratch.probs.as_mut_slice()) };
+    let (a, a_stride) = (scratch.probs.as_slice().as_ptr(), padded * 2);
+    let acc = Block { ptr: scratch.acc.as_mut_slice().as_mut_ptr(), stride: HEAD_DIM * 4 };
+    // SAFETY: the tiles are configured (`_tiles`); tiles 4, 5 read rows 0..16 and 16..32 (64
+    // bytes each, at byte offset 64·step < a_stride) of the rounded probabilities, tiles 6, 7
+    // whole packed value tiles of step < steps; the stores write the [32, 32] f32 accumulator.
+    unsafe {
+        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+        for step in 0..steps {
+            product_step([a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)], a_stride, [values.tile(step, 0), values.tile(step, 1)]);
+        }
+        accumulators(acc, Transfer::Store);
+    }
+    &scratch.acc.as_slice()[..VALUE_ROWS * HEAD_DIM]
+}
+
 /// `y[r, j] (+)= Σ_i x[r, i]·W[outputs.start + j, i] + bias[j]` for `rows` rows and the
 /// outputs `outputs` of `w` (see [`takes_outputs`]). `x` rows at `x_stride`, `y` rows at
 /// `y_stride`. Single-threaded, on this thread's scratch buffers.
@@ -236,23 +355,34 @@ unsafe fn block_product(a: *const u16, a_stride: usize, w: &PackedWeight, block:
             Some(c) => accumulators(c, Transfer::Load),
         }
         for step in 0..w.k_steps() {
-            let (a0, a1) = (a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64));
-            let (b0, b1) = (w.tile(block, step), w.tile(block + 1, step));
-            asm!(
-                "tileloadd tmm4, [{a0} + {sa}]",
-                "tileloadd tmm5, [{a1} + {sa}]",
-                "tileloadd tmm6, [{b0} + {sb}]",
-                "tileloadd tmm7, [{b1} + {sb}]",
-                "tdpbf16ps tmm0, tmm4, tmm6",
-                "tdpbf16ps tmm1, tmm4, tmm7",
-                "tdpbf16ps tmm2, tmm5, tmm6",
-                "tdpbf16ps tmm3, tmm5, tmm7",
-                a0 = in(reg) a0, a1 = in(reg) a1, b0 = in(reg) b0, b1 = in(reg) b1,
-                sa = in(reg) a_stride, sb = in(reg) 64usize,
-                options(nostack, readonly),
-            );
+            product_step([a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)], a_stride, [w.tile(block, step), w.tile(block + 1, step)]);
         }
         accumulators(out, Transfer::Store);
+    }
+}
+
+/// One step of 32 inputs of a 2 × 2 tile product: accumulators 0..4 += `a[row]` (16 rows of
+/// 32 bf16 at `a_stride` bytes) · `b[col]` (packed 16 × 16 pairs), for row, col in 0..2.
+///
+/// # Safety
+/// AMX configured; the four tiles lie in valid memory.
+#[inline(always)]
+unsafe fn product_step(a: [*const u16; 2], a_stride: usize, b: [*const u16; 2]) {
+    // SAFETY: as documented above.
+    unsafe {
+        asm!(
+            "tileloadd tmm4, [{a0} + {sa}]",
+            "tileloadd tmm5, [{a1} + {sa}]",
+            "tileloadd tmm6, [{b0} + {sb}]",
+            "tileloadd tmm7, [{b1} + {sb}]",
+            "tdpbf16ps tmm0, tmm4, tmm6",
+            "tdpbf16ps tmm1, tmm4, tmm7",
+            "tdpbf16ps tmm2, tmm5, tmm6",
+            "tdpbf16ps tmm3, tmm5, tmm7",
+            a0 = in(reg) a[0], a1 = in(reg) a[1], b0 = in(reg) b[0], b1 = in(reg) b[1],
+            sa = in(reg) a_stride, sb = in(reg) 64usize,
+            options(nostack, readonly),
+        );
     }
 }
 
@@ -294,15 +424,12 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
     let a_stride = steps * K_STEP * 2; // bytes per bf16 row
     // Tiles go straight to y where its rows are on cache lines.
     let y_aligned = (y.as_ptr() as usize).is_multiple_of(64) && (y_stride * 4).is_multiple_of(64);
-    let cfg = TileConfig::sixteen_by_sixty_four();
-    // SAFETY: the configuration is a valid palette-1 layout; it stays loaded until the
-    // `tilerelease` at the end of this function.
-    unsafe { asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly)) };
+    let _tiles = TileScope::new();
     let acc_block = Block { ptr: scratch.acc.as_mut_slice().as_mut_ptr(), stride: OUTS * 4 };
     let bias_rows = scratch.bias.as_slice().as_ptr();
     for r0 in (0..rows).step_by(ROWS) {
         let valid = ROWS.min(rows - r0);
-        round_rows(&x[r0 * x_stride..], x_stride, valid, k, steps * K_STEP, scratch.rows.as_mut_slice());
+        round_rows(&x[r0 * x_stride..], x_stride, valid, k, ROWS, steps * K_STEP, scratch.rows.as_mut_slice());
         let a = scratch.rows.as_slice().as_ptr();
         for j0 in (0..n).step_by(OUTS) {
             let block = first_block + j0 / TILE;
@@ -348,15 +475,23 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
             }
         }
     }
-    // SAFETY: releases the tiles configured above.
-    unsafe { asm!("tilerelease", options(nostack, nomem)) };
+}
+
+/// [`to_bf16`] on 16 lanes: the bf16 bits in the low half of each 32-bit lane.
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn round16(x: __m512) -> __m512i {
+    let bits = _mm512_castps_si512(x);
+    let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
+    _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))))
 }
 
 /// Rounds `valid` rows of `k` values of `x` (rows at `x_stride`) to bf16 into `dst`
-/// (`[32, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
+/// (`[rows, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
 #[target_feature(enable = "avx512f")]
-fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, padded_k: usize, dst: &mut [u16]) {
-    for r in 0..ROWS {
+#[allow(clippy::too_many_arguments)]
+fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, rows: usize, padded_k: usize, dst: &mut [u16]) {
+    for r in 0..rows {
         let out = &mut dst[r * padded_k..(r + 1) * padded_k];
         if r >= valid {
             out.fill(0);
@@ -367,9 +502,7 @@ fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, padded_k: usiz
         for i in (0..full).step_by(16) {
             // SAFETY: i + 16 ≤ k ≤ row.len() and ≤ out.len().
             unsafe {
-                let bits = _mm512_castps_si512(_mm512_loadu_ps(row.as_ptr().add(i)));
-                let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
-                let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))));
+                let rounded = round16(_mm512_loadu_ps(row.as_ptr().add(i)));
                 _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), _mm512_cvtepi32_epi16(rounded));
             }
         }
@@ -414,6 +547,33 @@ mod tests {
         let start = (16 - (storage.as_ptr() as usize % 64) / 4) % 16 + offset;
         storage[start..start + len].copy_from_slice(fill);
         start..start + len
+    }
+
+    #[test]
+    fn amx_weighted_values_match_naive_sums() {
+        if !available() {
+            eprintln!("skipped: no AMX-BF16 on this CPU or OS");
+            return;
+        }
+        let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+        let (mut values, mut scratch) = (PackedValues::default(), ValueScratch::default());
+        // lengths below, at and across the 32-key steps; strided value rows; partial row blocks
+        for (seed, (len, stride, valid)) in [(1, 32, 1), (31, 40, 16), (32, 32, 9), (311, 96, 16), (70, 32, 3)].into_iter().enumerate() {
+            let seed = seed as u64;
+            let v = noise(len * stride, 50 + seed);
+            let probs: Vec<f32> = noise(VALUE_ROWS * len, 60 + seed).iter().map(|x| x.abs()).collect();
+            values.pack(&v, stride, len);
+            let tiles = TileScope::new();
+            let got = weighted_values(&tiles, &probs, valid, &values, &mut scratch).to_vec();
+            drop(tiles);
+            for r in 0..VALUE_ROWS {
+                for c in 0..HEAD_DIM {
+                    let want = if r < valid { (0..len).map(|j| round(probs[r * len + j]) * round(v[j * stride + c])).sum::<f64>() } else { 0.0 };
+                    let g = got[r * HEAD_DIM + c] as f64;
+                    assert!((g - want).abs() <= 1e-4 * (1.0 + want.abs()), "len {len} row {r} channel {c}: {g} vs {want}");
+                }
+            }
+        }
     }
 
     #[test]
