@@ -17,6 +17,8 @@ use std::arch::x86_64::*;
 
 use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
 #[cfg(amx)]
+use super::attention_amx;
+#[cfg(amx)]
 use super::matmul_amx as amx;
 
 
@@ -49,6 +51,9 @@ pub struct Buffers {
     values: amx::PackedValues,
     #[cfg(amx)]
     value_scratch: amx::ValueScratch,
+    /// The head's queries, keys and encodings in bf16 tiles, for the AMX logits
+    #[cfg(amx)]
+    head: attention_amx::PackedHead,
 }
 
 /// One head of one sequence, as slices starting at the head's first channel.
@@ -115,39 +120,40 @@ unsafe fn transpose_keys(h: &Head, full: usize, keys_t: &mut [f32]) {
 }
 
 /// Attention output of one head: `out[i·out_stride + ch]` for query i and ch < 32 (`out`
-/// starts at the head's first output channel). With `bf16_values` (on AMX CPUs only), the
-/// probabilities and values are rounded to bf16 for the value product.
-pub fn attend_head(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize, bf16_values: bool) {
+/// starts at the head's first output channel). With `bf16` (on AMX CPUs only), the logits'
+/// and the value product's inputs are rounded to bf16 (`attention_amx.rs`).
+pub fn attend_head(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize, bf16: bool) {
     assert!(available(), "AVX-512 kernel on a CPU without AVX-512");
     h.check();
     assert!(out_stride >= HEAD_DIM && out.len() >= (h.len - 1) * out_stride + HEAD_DIM, "attention output rows");
-    bufs.prepare(h);
     #[cfg(amx)]
-    if bf16_values {
+    if bf16 {
         // SAFETY: as below.
         return unsafe { attend_head_amx(h, bufs, out, out_stride) };
     }
-    assert!(!bf16_values, "bf16 value products need the AMX kernel");
+    assert!(!bf16, "bf16 attention needs the AMX kernel");
+    bufs.prepare(h);
     // SAFETY: AVX-512F was checked above; every pointer offset is bounded by the checks on
     // `h` and `out` (see the block functions).
     unsafe { attend_head_avx512(h, bufs, out, out_stride) }
 }
 
-/// [`attend_head_avx512`] with the value product on AMX tiles: the block's 16 rows of
-/// softmax numerators, rounded to bf16, times the head's values packed once.
+/// [`attend_head_avx512`] on AMX tiles: logits of 16 queries at a time (`attention_amx`),
+/// the softmax in f32, then 32 rows of numerators, rounded to bf16, times the head's values.
 #[cfg(amx)]
 #[target_feature(enable = "avx512f")]
 fn attend_head_amx(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
     const ROWS: usize = amx::VALUE_ROWS;
-    const { assert!(ROWS == 2 * QUERIES && HEAD_DIM == amx::HEAD_DIM) };
+    const { assert!(ROWS == 2 * attention_amx::BLOCK && HEAD_DIM == amx::HEAD_DIM && HEAD_DIM == attention_amx::HEAD_DIM) };
     let l = h.len;
     bufs.values.pack(h.v, h.stride, l);
+    bufs.head.pack(l, h.q, h.k, h.stride, h.q_r, h.k_r);
+    bufs.rows.resize(ROWS * l, 0.0);
     let tiles = amx::TileScope::new();
     for i0 in (0..l).step_by(ROWS) {
         let valid = ROWS.min(l - i0);
-        for q0 in (0..valid).step_by(QUERIES) {
-            // SAFETY: see `logits_block`; the block's rows are rows q0.. of `rows`.
-            unsafe { logits_block(h, &bufs.keys_t, i0 + q0, &mut bufs.rows[q0 * l..]) };
+        for q0 in (0..valid).step_by(attention_amx::BLOCK) {
+            bufs.head.logits(&tiles, i0 + q0, &mut bufs.rows[q0 * l..]);
         }
         let mut inv = [0f32; ROWS];
         for (r, inv) in inv.iter_mut().enumerate().take(valid) {

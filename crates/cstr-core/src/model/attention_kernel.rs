@@ -178,17 +178,16 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
-/// side by side on channels. In bf16 precision the value product rounds the probabilities
-/// and values to bf16 where the AMX kernel runs (heads of 32 on AMX CPUs); everything else
-/// is f32.
+/// side by side on channels. In bf16 precision the logits and the value product take bf16
+/// inputs where the AMX kernels run (heads of 32 on AMX CPUs); the softmax stays f32.
 pub fn attend(s: Shape, p: &Projections, precision: Precision, scratch: &mut Scratch, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if use_avx512(s) {
         p.check(s);
         let d = s.head_dim();
-        let bf16_values = precision == Precision::Bf16 && precision.is_supported();
+        let bf16 = precision == Precision::Bf16 && precision.is_supported();
         for e in 0..s.heads {
-            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16_values);
+            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16);
         }
         return;
     }
@@ -334,14 +333,18 @@ mod tests {
                     }
                 }
             }
-            // bf16 value products: probabilities and values rounded to 8-bit mantissas, so
-            // outputs (weighted means of values in [−1, 1]) are within a few 2^-9.
+            // bf16: against the reference on inputs rounded to bf16 as the kernels round them,
+            // which leaves the rounding of the probabilities (2^-9 relative) and f32 sums: the
+            // outputs, weighted means of values in [−1, 1], are within a few 2^-9.
+            #[cfg(amx)]
             if Precision::Bf16.is_supported() {
-                let want_out = reference(s, &p, Mask::None).0;
+                let rounded: Vec<Vec<f32>> = data.iter().map(|d| d.iter().map(|&x| super::super::matmul_amx::from_bf16(super::super::matmul_amx::to_bf16(x))).collect()).collect();
+                let pr = Projections { q: &rounded[0], k: &rounded[1], v: &rounded[2], stride, q_r: &rounded[3], k_r: &rounded[4] };
+                let want_out = reference(s, &pr, Mask::None).0;
                 let mut got_out = vec![0f32; len * s.dim];
                 attend(s, &p, Precision::Bf16, &mut scratch, &mut got_out);
                 for (g, w) in got_out.iter().zip(&want_out) {
-                    assert!((g - w).abs() < 1e-2, "bf16 {s:?}: output {g} vs {w}");
+                    assert!((g - w).abs() < 5e-3, "bf16 {s:?}: output {g} vs {w}");
                 }
             }
         }

@@ -70,7 +70,7 @@ struct Line([u32; 16]);
 
 /// A growable buffer of `T` (`f32` or `u16`) on cache-line boundaries.
 #[derive(Debug, Clone, Default)]
-struct Aligned<T> {
+pub(crate) struct Aligned<T> {
     lines: Vec<Line>,
     len: usize,
     _t: std::marker::PhantomData<T>,
@@ -78,7 +78,7 @@ struct Aligned<T> {
 
 impl<T: Copy + Default> Aligned<T> {
     /// Grows to at least `len` values (zero); keeps the contents otherwise.
-    fn fit(&mut self, len: usize) {
+    pub(crate) fn fit(&mut self, len: usize) {
         let lines = (len * size_of::<T>()).div_ceil(64);
         if self.lines.len() < lines {
             self.lines.resize(lines, Line::default());
@@ -86,12 +86,12 @@ impl<T: Copy + Default> Aligned<T> {
         self.len = self.lines.len() * 64 / size_of::<T>();
     }
 
-    fn as_slice(&self) -> &[T] {
+    pub(crate) fn as_slice(&self) -> &[T] {
         // SAFETY: the lines hold `len` values of T (plain numbers, every bit pattern valid).
         unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
     }
 
-    fn as_mut_slice(&mut self) -> &mut [T] {
+    pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
         // SAFETY: as in `as_slice`, and the borrow is unique.
         unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
     }
@@ -480,7 +480,7 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
 /// [`to_bf16`] on 16 lanes: the bf16 bits in the low half of each 32-bit lane.
 #[inline]
 #[target_feature(enable = "avx512f")]
-fn round16(x: __m512) -> __m512i {
+pub(crate) fn round16(x: __m512) -> __m512i {
     let bits = _mm512_castps_si512(x);
     let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
     _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))))

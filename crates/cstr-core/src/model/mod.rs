@@ -11,6 +11,8 @@ pub mod attention;
 pub mod attention_kernel;
 #[cfg(target_arch = "x86_64")]
 pub mod attention_avx512;
+#[cfg(amx)]
+pub mod attention_amx;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
