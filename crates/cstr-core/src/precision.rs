@@ -11,10 +11,12 @@ pub enum Precision {
     /// f32 everywhere: matches the official code (the parity tests' bar).
     #[default]
     F32,
-    /// The transformer's linear projections and the fusion's 1×1 convolutions take bf16
-    /// inputs and weights on AMX tiles (sums in f32); everything else stays f32. Faster,
-    /// not bit-faithful: see the README for the measured deviation. Needs a CPU with
-    /// AMX-BF16 (Intel Sapphire Rapids or later) and Linux.
+    /// The transformer on AMX tiles with bf16 inputs and f32 sums: its linear projections,
+    /// the attention logits and value products (heads of 32), and the fusion convolutions
+    /// (`merge.0`, `merge.1`). The softmax, LayerNorm, the backbone, the tokenizer, the
+    /// regression head and the context adjustment stay f32. Faster, not bit-faithful: see the
+    /// README for the measured deviation. Needs a CPU with AMX-BF16 (Intel Sapphire Rapids or
+    /// later) and Linux.
     Bf16,
 }
 

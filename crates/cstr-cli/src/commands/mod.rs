@@ -22,7 +22,7 @@ pub struct ModelArgs {
     /// CPU backend
     #[arg(long, default_value_t = Backend::Flex, value_parser = parse_backend)]
     pub backend: Backend,
-    /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's projections on
+    /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's products on
     /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
     #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
     pub precision: Precision,

@@ -100,6 +100,9 @@ pub struct Conv2d {
     spec: ConvSpec,
     weight: Vec<f32>,
     bias: Option<Vec<f32>>,
+    /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 precision only.
+    #[cfg(amx)]
+    bf16: Option<matmul_amx::PackedConv3x3>,
 }
 
 /// Shape of one convolution as the state dict stores it.
@@ -135,7 +138,26 @@ impl ConvSpec {
 
 impl Conv2d {
     pub(crate) fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
-        Self { spec, weight, bias }
+        Self {
+            spec,
+            weight,
+            bias,
+            #[cfg(amx)]
+            bf16: None,
+        }
+    }
+
+    /// bf16 packs the weight for [`Self::forward_channels_last`] where the AMX kernel takes
+    /// it (stride-1 3×3, input channels a multiple of 32); f32 drops the packed copy.
+    pub fn set_precision(&mut self, precision: Precision) {
+        #[cfg(amx)]
+        {
+            let s = self.spec;
+            let takes = self.is_same() && s.kernel == 3 && matmul_amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
+            self.bf16 = (precision == Precision::Bf16 && takes).then(|| matmul_amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
+        }
+        #[cfg(not(amx))]
+        assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
     }
 
     fn is_same(&self) -> bool {
@@ -219,6 +241,18 @@ impl Conv2d {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
         assert!(self.is_same(), "channels-last convolutions are stride-1 and same-padded");
+        #[cfg(amx)]
+        if let Some(packed) = &self.bf16 {
+            let zeros;
+            let bias = match &self.bias {
+                Some(b) => b.as_slice(),
+                None => {
+                    zeros = vec![0.0; s.out_channels];
+                    &zeros
+                }
+            };
+            return matmul_amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
+        }
         conv2d_same_nhwc(x, &self.weight, self.bias.as_deref(), shape, out);
     }
 

@@ -477,6 +477,139 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
     }
 }
 
+/// A stride-1 3×3 "same" convolution's weight (`[cout, cin, 3, 3]`, cin a multiple of 32) as
+/// the weight of one product over `9·cin` inputs, tap-major: input `tap·cin + ci`.
+#[derive(Debug, Clone)]
+pub struct PackedConv3x3 {
+    weight: PackedWeight,
+    cin: usize,
+    cout: usize,
+}
+
+impl PackedConv3x3 {
+    /// Whether the kernel takes these channel counts.
+    pub fn takes(cin: usize, cout: usize) -> bool {
+        cin.is_multiple_of(K_STEP) && cout > 0
+    }
+
+    pub fn new(weight: &[f32], cin: usize, cout: usize) -> Self {
+        assert!(Self::takes(cin, cout) && weight.len() == cout * cin * 9, "3x3 conv weight");
+        let mut by_tap = vec![0f32; weight.len()];
+        for (i, &v) in weight.iter().enumerate() {
+            let (co, ci, tap) = (i / (cin * 9), (i / 9) % cin, i % 9);
+            by_tap[co * 9 * cin + tap * cin + ci] = v;
+        }
+        Self { weight: PackedWeight::new(&by_tap, cout, 9 * cin), cin, cout }
+    }
+}
+
+/// Output pixels (of the zero-bordered grid) per task of [`conv3x3_channels_last`].
+const CONV_TILE_PIXELS: usize = 2048;
+
+/// Per-thread buffers of [`conv3x3_channels_last`].
+#[derive(Debug, Default)]
+struct ConvScratch {
+    /// the tile's input rows with a zero border, bf16, `[pixels, cin]`
+    input: Aligned<u16>,
+    /// `[pixels↑32, cout]` outputs on the bordered grid
+    output: Aligned<f32>,
+    /// 32 rows of the bias
+    bias: Aligned<f32>,
+}
+
+/// `out = conv3x3(x) + bias` over `batch` channels-last images `[h, w, cin]` → `[h, w, cout]`
+/// (zero padding): per tile of rows, the rows with a one-pixel zero border rounded to bf16,
+/// then for each block of 32 consecutive grid pixels (columns past w are junk and dropped)
+/// nine shifted views times the tap's weights, accumulated in the tiles. Parallel over tiles.
+pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: usize, h: usize, width: usize, out: &mut [f32]) {
+    use rayon::prelude::*;
+    let (cin, cout) = (w.cin, w.cout);
+    assert!(available(), "AMX kernel on a CPU or OS without AMX-BF16");
+    assert!(x.len() == batch * h * width * cin && out.len() == batch * h * width * cout && bias.len() == cout, "conv buffers");
+    let grid_w = width + 2;
+    let rows_per_tile = (CONV_TILE_PIXELS / grid_w).clamp(1, h.max(1));
+    let tiles: Vec<(usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let out_ptr = super::matmul::SharedMut(out.as_mut_ptr());
+    tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
+        let out_ptr = out_ptr;
+        let rows = rows_per_tile.min(h - y0);
+        let image = &x[n * h * width * cin..][..h * width * cin];
+        // SAFETY: AMX checked above; the tile writes output rows y0..y0+rows of image n,
+        // which no other tile writes.
+        unsafe {
+            let dst = std::slice::from_raw_parts_mut(out_ptr.0.add((n * h + y0) * width * cout), rows * width * cout);
+            conv_tile(w, bias, image, h, width, y0, rows, scratch, dst);
+        }
+    });
+}
+
+/// One tile of [`conv3x3_channels_last`]: output rows `y0..y0+rows` of `image` into `dst`.
+///
+/// # Safety
+/// AMX available.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_tile(w: &PackedConv3x3, bias: &[f32], image: &[f32], h: usize, width: usize, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: &mut [f32]) {
+    let (cin, cout) = (w.cin, w.cout);
+    let grid_w = width + 2;
+    let pixels = rows * grid_w;
+    let blocks = pixels.div_ceil(ROWS);
+    // Grid rows y0−1 ..= y0+rows (zero outside the image), then slack for the last block's taps.
+    let grid_pixels = (rows + 2) * grid_w + 2 + ROWS;
+    scratch.input.fit(grid_pixels * cin);
+    let input = scratch.input.as_mut_slice();
+    input[..grid_pixels * cin].fill(0);
+    for r in 0..rows + 2 {
+        let Some(sy) = (y0 + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
+        let src = &image[sy * width * cin..][..width * cin];
+        let at = (r * grid_w + 1) * cin;
+        for (chunk, out) in src.chunks_exact(16).zip(input[at..at + width * cin].chunks_exact_mut(16)) {
+            // SAFETY: 16 values each side (cin is a multiple of 32).
+            unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), _mm512_cvtepi32_epi16(round16(_mm512_loadu_ps(chunk.as_ptr())))) };
+        }
+    }
+    let padded_cout = cout.next_multiple_of(OUTS);
+    scratch.output.fit(blocks * ROWS * padded_cout);
+    scratch.bias.fit(ROWS * padded_cout);
+    let bias_rows = scratch.bias.as_mut_slice();
+    for row in bias_rows.chunks_exact_mut(padded_cout).take(ROWS) {
+        row[..cout].copy_from_slice(bias);
+        row[cout..].fill(0.0);
+    }
+    let (a, a_stride) = (scratch.input.as_slice().as_ptr(), cin * 2);
+    let steps_per_tap = cin / K_STEP;
+    let out = scratch.output.as_mut_slice().as_mut_ptr();
+    let bias_rows = scratch.bias.as_slice().as_ptr();
+    let _tiles = TileScope::new();
+    for block in 0..blocks {
+        for ob in (0..padded_cout).step_by(OUTS) {
+            let init = Block { ptr: bias_rows.wrapping_add(ob).cast_mut(), stride: padded_cout * 4 };
+            let c = Block { ptr: out.wrapping_add(block * ROWS * padded_cout + ob), stride: padded_cout * 4 };
+            // SAFETY: tiles configured; A rows are grid pixels block·32 + tap offset + 0..32
+            // (< grid_pixels by the slack), 64 bytes from channel 32·kb; B tiles are packed
+            // output blocks ob/16, ob/16 + 1; init and c are 32 × 32 blocks of the bias rows
+            // and of the output buffer (32·blocks rows of padded_cout).
+            unsafe {
+                accumulators(init, Transfer::Load);
+                for step in 0..9 * steps_per_tap {
+                    let (tap, kb) = (step / steps_per_tap, step % steps_per_tap);
+                    let first = block * ROWS + (tap / 3) * grid_w + tap % 3;
+                    let a0 = a.byte_add(first * a_stride + kb * 64);
+                    product_step([a0, a0.byte_add(TILE * a_stride)], a_stride, [w.weight.tile(ob / TILE, step), w.weight.tile(ob / TILE + 1, step)]);
+                }
+                accumulators(c, Transfer::Store);
+            }
+        }
+    }
+    let output = scratch.output.as_slice();
+    for r in 0..rows {
+        for x in 0..width {
+            let px = r * grid_w + x;
+            dst[(r * width + x) * cout..][..cout].copy_from_slice(&output[px * padded_cout..][..cout]);
+        }
+    }
+}
+
 /// [`to_bf16`] on 16 lanes: the bf16 bits in the low half of each 32-bit lane.
 #[inline]
 #[target_feature(enable = "avx512f")]
@@ -547,6 +680,43 @@ mod tests {
         let start = (16 - (storage.as_ptr() as usize % 64) / 4) % 16 + offset;
         storage[start..start + len].copy_from_slice(fill);
         start..start + len
+    }
+
+    #[test]
+    fn amx_3x3_conv_matches_naive_reference() {
+        if !available() {
+            eprintln!("skipped: no AMX-BF16 on this CPU or OS");
+            return;
+        }
+        let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+        // (batch, h, w, cin, cout): the fusion's 128 → 128 on a narrow plane, and edges (one
+        // row, outputs of a partial block, several tiles of rows)
+        for (seed, (batch, h, w, cin, cout)) in [(1, 5, 7, 128, 128), (2, 1, 3, 32, 40), (1, 9, 300, 32, 32)].into_iter().enumerate() {
+            let seed = seed as u64;
+            let (x, weight, bias) = (noise(batch * h * w * cin, 70 + seed), noise(cout * cin * 9, 80 + seed), noise(cout, 90 + seed));
+            let packed = PackedConv3x3::new(&weight, cin, cout);
+            let mut got = vec![f32::NAN; batch * h * w * cout];
+            conv3x3_channels_last(&packed, &bias, &x, batch, h, w, &mut got);
+            for n in 0..batch {
+                for y in 0..h {
+                    for px in 0..w {
+                        for co in 0..cout {
+                            let mut want = bias[co] as f64;
+                            for tap in 0..9 {
+                                let (sy, sx) = ((y + tap / 3) as isize - 1, (px + tap % 3) as isize - 1);
+                                if sy < 0 || sx < 0 || sy >= h as isize || sx >= w as isize {
+                                    continue;
+                                }
+                                let at = ((n * h + sy as usize) * w + sx as usize) * cin;
+                                want += (0..cin).map(|ci| round(x[at + ci]) * round(weight[(co * cin + ci) * 9 + tap])).sum::<f64>();
+                            }
+                            let g = got[((n * h + y) * w + px) * cout + co] as f64;
+                            assert!((g - want).abs() <= 1e-4 * (1.0 + want.abs()), "{batch}x{h}x{w} {cin}->{cout} at ({n},{y},{px},{co}): {g} vs {want}");
+                        }
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -3,9 +3,10 @@
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`matmul`, `fast_math`, `conv_kernel`, `conv_avx512`, `attention_kernel`,
-//! `attention_avx512`) ← `blocks` ← `backbone`, `tokenizer`, `position_encoding`, `attention`
-//! ← `transformer` ← `regression_head`, `context_adjustment` ← this file.
+//! kernels (`matmul`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`,
+//! `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
+//! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
+//! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
 
 pub mod attention;
 pub mod attention_kernel;

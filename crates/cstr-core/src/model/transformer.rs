@@ -188,6 +188,7 @@ impl TransformerCrossAttnLayer {
         self.cross_attn1.set_precision(precision);
         self.merge0.context.set_precision(precision);
         self.merge0.main.set_precision(precision);
+        self.merge1.set_precision(precision);
     }
 
     /// The main path up to the left update: right ← right + attn(norm(right), norm(left)); then
@@ -286,7 +287,8 @@ impl Transformer {
         self.self_attn_layers.len()
     }
 
-    /// Switches every linear projection (attention in/out, `merge.0`) to `precision`.
+    /// Switches the attention layers and the fusion convolutions (`merge.0`, `merge.1`) to
+    /// `precision`.
     pub fn set_precision(&mut self, precision: Precision) {
         self.self_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));
         self.cross_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));

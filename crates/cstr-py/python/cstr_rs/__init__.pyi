@@ -53,7 +53,7 @@ class Model:
         path: the weights file.
         backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
-            transformer's projections on AMX tiles: faster, not bit-faithful; needs a CPU
+            transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
             with AMX-BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
