@@ -503,19 +503,57 @@ impl PackedConv3x3 {
     }
 }
 
+/// A channels-last bf16 grid of `rows + 2` rows of `w + 2` pixels of `channels` (the
+/// convolution's input rows with a one-row halo each side and a zero column each side), then
+/// slack for the last block's taps.
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    rows: usize,
+    w: usize,
+    channels: usize,
+}
+
+impl Grid {
+    fn width(&self) -> usize {
+        self.w + 2
+    }
+
+    fn len(&self) -> usize {
+        ((self.rows + 2) * self.width() + 2 + ROWS) * self.channels
+    }
+
+    /// Offset of image column 0 of grid row `gr` (0 is the upper halo row).
+    fn row_start(&self, gr: usize) -> usize {
+        (gr * self.width() + 1) * self.channels
+    }
+}
+
+/// A zero-filled buffer for `g` (grown as needed, kept between calls).
+fn zeroed_grid(buf: &mut Aligned<u16>, g: Grid) -> &mut [u16] {
+    buf.fit(g.len());
+    let grid = &mut buf.as_mut_slice()[..g.len()];
+    grid.fill(0);
+    grid
+}
+
+/// The results of [`conv_grid`]: output pixel `r·(w+2) + x` (x < w) of row r at
+/// `pixel·stride`.
+#[derive(Debug, Default)]
+struct ConvOutput {
+    data: Aligned<f32>,
+    bias: Aligned<f32>,
+    stride: usize,
+}
+
+impl ConvOutput {
+    fn values(&self) -> &[f32] {
+        self.data.as_slice()
+    }
+}
+
 /// Output pixels (of the zero-bordered grid) per task of [`conv3x3_channels_last`].
 const CONV_TILE_PIXELS: usize = 2048;
 
-/// Per-thread buffers of [`conv3x3_channels_last`].
-#[derive(Debug, Default)]
-struct ConvScratch {
-    /// the tile's input rows with a zero border, bf16, `[pixels, cin]`
-    input: Aligned<u16>,
-    /// `[pixels↑32, cout]` outputs on the bordered grid
-    output: Aligned<f32>,
-    /// 32 rows of the bias
-    bias: Aligned<f32>,
-}
 
 /// `out = conv3x3(x) + bias` over `batch` channels-last images `[h, w, cin]` → `[h, w, cout]`
 /// (zero padding): per tile of rows, the rows with a one-pixel zero border rounded to bf16,
@@ -543,6 +581,13 @@ pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: 
     });
 }
 
+/// Per-thread buffers of [`conv3x3_channels_last`].
+#[derive(Debug, Default)]
+struct ConvScratch {
+    grid: Aligned<u16>,
+    output: ConvOutput,
+}
+
 /// One tile of [`conv3x3_channels_last`]: output rows `y0..y0+rows` of `image` into `dst`.
 ///
 /// # Safety
@@ -551,61 +596,67 @@ pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: 
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_tile(w: &PackedConv3x3, bias: &[f32], image: &[f32], h: usize, width: usize, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: &mut [f32]) {
     let (cin, cout) = (w.cin, w.cout);
-    let grid_w = width + 2;
-    let pixels = rows * grid_w;
-    let blocks = pixels.div_ceil(ROWS);
-    // Grid rows y0−1 ..= y0+rows (zero outside the image), then slack for the last block's taps.
-    let grid_pixels = (rows + 2) * grid_w + 2 + ROWS;
-    scratch.input.fit(grid_pixels * cin);
-    let input = scratch.input.as_mut_slice();
-    input[..grid_pixels * cin].fill(0);
-    for r in 0..rows + 2 {
-        let Some(sy) = (y0 + r).checked_sub(1).filter(|&sy| sy < h) else { continue };
+    let g = Grid { rows, w: width, channels: cin };
+    let grid = zeroed_grid(&mut scratch.grid, g);
+    for gr in 0..rows + 2 {
+        let Some(sy) = (y0 + gr).checked_sub(1).filter(|&sy| sy < h) else { continue };
         let src = &image[sy * width * cin..][..width * cin];
-        let at = (r * grid_w + 1) * cin;
-        for (chunk, out) in src.chunks_exact(16).zip(input[at..at + width * cin].chunks_exact_mut(16)) {
+        let at = g.row_start(gr);
+        for (chunk, out) in src.chunks_exact(16).zip(grid[at..at + width * cin].chunks_exact_mut(16)) {
             // SAFETY: 16 values each side (cin is a multiple of 32).
             unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), _mm512_cvtepi32_epi16(round16(_mm512_loadu_ps(chunk.as_ptr())))) };
         }
     }
+    conv_grid(w, bias, g, scratch.grid.as_slice(), &mut scratch.output);
+    let (output, stride) = (scratch.output.values(), scratch.output.stride);
+    for r in 0..rows {
+        for x in 0..width {
+            let px = r * g.width() + x;
+            dst[(r * width + x) * cout..][..cout].copy_from_slice(&output[px * stride..][..cout]);
+        }
+    }
+}
+
+/// The 3×3 convolution plus `bias` of grid `g` (`input`, laid out as [`Grid`] with the
+/// weight's input channels) for its `g.rows` output rows, into `out`: for each block of
+/// 32 consecutive grid pixels (the two border columns give junk outputs), nine shifted views
+/// times the tap's weights, accumulated in the tiles from the bias.
+fn conv_grid(w: &PackedConv3x3, bias: &[f32], g: Grid, input: &[u16], out: &mut ConvOutput) {
+    let (cin, cout) = (w.cin, w.cout);
+    assert!(g.channels == cin && input.len() >= g.len() && bias.len() == cout, "conv grid");
+    let pixels = g.rows * g.width();
+    let blocks = pixels.div_ceil(ROWS);
     let padded_cout = cout.next_multiple_of(OUTS);
-    scratch.output.fit(blocks * ROWS * padded_cout);
-    scratch.bias.fit(ROWS * padded_cout);
-    let bias_rows = scratch.bias.as_mut_slice();
-    for row in bias_rows.chunks_exact_mut(padded_cout).take(ROWS) {
+    out.stride = padded_cout;
+    out.data.fit(blocks * ROWS * padded_cout);
+    out.bias.fit(ROWS * padded_cout);
+    for row in out.bias.as_mut_slice().chunks_exact_mut(padded_cout).take(ROWS) {
         row[..cout].copy_from_slice(bias);
         row[cout..].fill(0.0);
     }
-    let (a, a_stride) = (scratch.input.as_slice().as_ptr(), cin * 2);
+    let (a, a_stride) = (input.as_ptr(), cin * 2);
     let steps_per_tap = cin / K_STEP;
-    let out = scratch.output.as_mut_slice().as_mut_ptr();
-    let bias_rows = scratch.bias.as_slice().as_ptr();
+    let data = out.data.as_mut_slice().as_mut_ptr();
+    let bias_rows = out.bias.as_slice().as_ptr();
     let _tiles = TileScope::new();
     for block in 0..blocks {
         for ob in (0..padded_cout).step_by(OUTS) {
             let init = Block { ptr: bias_rows.wrapping_add(ob).cast_mut(), stride: padded_cout * 4 };
-            let c = Block { ptr: out.wrapping_add(block * ROWS * padded_cout + ob), stride: padded_cout * 4 };
+            let c = Block { ptr: data.wrapping_add(block * ROWS * padded_cout + ob), stride: padded_cout * 4 };
             // SAFETY: tiles configured; A rows are grid pixels block·32 + tap offset + 0..32
-            // (< grid_pixels by the slack), 64 bytes from channel 32·kb; B tiles are packed
-            // output blocks ob/16, ob/16 + 1; init and c are 32 × 32 blocks of the bias rows
-            // and of the output buffer (32·blocks rows of padded_cout).
+            // (< the grid's pixels by its slack), 64 bytes from channel 32·kb; B tiles are
+            // packed output blocks ob/16, ob/16 + 1; init and c are 32 × 32 blocks of the bias
+            // rows and of the output buffer (32·blocks rows of padded_cout).
             unsafe {
                 accumulators(init, Transfer::Load);
                 for step in 0..9 * steps_per_tap {
                     let (tap, kb) = (step / steps_per_tap, step % steps_per_tap);
-                    let first = block * ROWS + (tap / 3) * grid_w + tap % 3;
+                    let first = block * ROWS + (tap / 3) * g.width() + tap % 3;
                     let a0 = a.byte_add(first * a_stride + kb * 64);
                     product_step([a0, a0.byte_add(TILE * a_stride)], a_stride, [w.weight.tile(ob / TILE, step), w.weight.tile(ob / TILE + 1, step)]);
                 }
                 accumulators(c, Transfer::Store);
             }
-        }
-    }
-    let output = scratch.output.as_slice();
-    for r in 0..rows {
-        for x in 0..width {
-            let px = r * grid_w + x;
-            dst[(r * width + x) * cout..][..cout].copy_from_slice(&output[px * padded_cout..][..cout]);
         }
     }
 }
