@@ -464,7 +464,7 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
                 if r < valid {
                     row[..cols].copy_from_slice(b);
                     if acc == Accumulate::Add {
-                        row.iter_mut().zip(&y[(r0 + r) * y_stride + j0..][..cols]).for_each(|(s, &y)| *s = y + *s);
+                        row.iter_mut().zip(&y[(r0 + r) * y_stride + j0..][..cols]).for_each(|(s, &y)| *s += y);
                     }
                 }
             }
