@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use super::attention_kernel::{self, Projections, Scratch, Shape};
 use super::blocks::Linear;
-use super::matmul::{matmul, Accumulate, Operand, SharedMut};
+use super::matmul::{matmul, Accumulate, Aligned, Operand, SharedMut};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -85,7 +85,7 @@ struct Buffers {
     /// gathered key/value rows `[n, C]` (cross-attention)
     kv: Vec<f32>,
     /// `[n, 3C]`: q (scaled) | k | v of each token
-    qkv: Vec<f32>,
+    qkv: Aligned<f32>,
     /// `[n, C]`: attention outputs before `out_proj`
     heads: Vec<f32>,
     /// `[L, L]`: summed logits of one sequence
@@ -117,6 +117,17 @@ pub struct MultiheadAttentionRelative {
     num_heads: usize,
     /// bf16 also rounds the value product's inputs (see `attention_kernel::attend`).
     precision: Precision,
+    /// `in_proj ∘ previous.out_proj` when the tokens come from [`Self::forward_heads`] of a
+    /// previous attention (see [`Self::fold_previous_output`]); the encodings still go
+    /// through `in_proj`.
+    token_in_proj: Option<Linear>,
+}
+
+/// What [`MultiheadAttentionRelative`] writes: its output, or the heads before `out_proj`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Output {
+    Projected(Accumulate),
+    Heads,
 }
 
 impl MultiheadAttentionRelative {
@@ -138,6 +149,7 @@ impl MultiheadAttentionRelative {
             out_proj: Linear::from_parts(out_weight, out_bias, dim, dim),
             num_heads,
             precision: Precision::F32,
+            token_in_proj: None,
         }
     }
 
@@ -145,7 +157,23 @@ impl MultiheadAttentionRelative {
     pub fn set_precision(&mut self, precision: Precision) {
         self.in_proj.set_precision(precision);
         self.out_proj.set_precision(precision);
+        if let Some(folded) = &mut self.token_in_proj {
+            folded.set_precision(precision);
+        }
         self.precision = precision;
+    }
+
+    /// Takes its tokens from `previous`'s [`Self::forward_heads`] from now on: `out_proj` of
+    /// `previous` is folded into this layer's token projection (one `C×C` product fewer per
+    /// token; linear layers compose exactly, up to rounding).
+    pub fn fold_previous_output(&mut self, previous: &MultiheadAttentionRelative) {
+        let mut folded = self.in_proj.after(&previous.out_proj);
+        folded.set_precision(self.precision);
+        self.token_in_proj = Some(folded);
+    }
+
+    fn token_projection(&self) -> &Linear {
+        self.token_in_proj.as_ref().unwrap_or(&self.in_proj)
     }
 
     fn dim(&self) -> usize {
@@ -185,14 +213,17 @@ impl MultiheadAttentionRelative {
     fn project_group(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, group: &Range<usize>, values: bool, bufs: &mut Buffers) {
         let (c, n) = (self.dim(), group.len() * seqs.len());
         let kv_end = if values { 3 * c } else { 2 * c };
-        bufs.qkv.resize(n * 3 * c, 0.0);
+        // on cache lines: the bf16 projections store their tiles straight into it
+        bufs.qkv.fit(n * 3 * c);
+        let qkv = &mut bufs.qkv.as_mut_slice()[..n * 3 * c];
         let q_rows = group_rows(seqs, query, c, group, &mut bufs.query);
+        let proj = self.token_projection();
         match kv {
-            None => self.in_proj.forward_block(0..kv_end, q_rows, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite),
+            None => proj.forward_block(0..kv_end, q_rows, c, n, qkv, 3 * c, Accumulate::Overwrite),
             Some(kv) => {
-                self.in_proj.forward_block(0..c, q_rows, c, n, &mut bufs.qkv, 3 * c, Accumulate::Overwrite);
+                proj.forward_block(0..c, q_rows, c, n, qkv, 3 * c, Accumulate::Overwrite);
                 let kv_rows = group_rows(seqs, kv, c, group, &mut bufs.kv);
-                self.in_proj.forward_block(c..kv_end, kv_rows, c, n, &mut bufs.qkv[c..], 3 * c, Accumulate::Overwrite);
+                proj.forward_block(c..kv_end, kv_rows, c, n, &mut qkv[c..], 3 * c, Accumulate::Overwrite);
             }
         }
     }
@@ -202,6 +233,16 @@ impl MultiheadAttentionRelative {
     /// (`[≥2L−1, C]`). The result is written to or added into `out` at the query positions.
     /// All buffers are `[images·h·w, C]`.
     pub fn forward(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32], acc: Accumulate) {
+        self.run(seqs, query, kv, pos, out, Output::Projected(acc));
+    }
+
+    /// [`Self::forward`] without `out_proj`: the heads, side by side on channels, written to
+    /// `out` (for an attention that [`Self::fold_previous_output`]s this one).
+    pub fn forward_heads(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32]) {
+        self.run(seqs, query, kv, pos, out, Output::Heads);
+    }
+
+    fn run(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32], output: Output) {
         let (c, len) = (self.dim(), seqs.len());
         check_buffers(seqs, c, query, kv, out.len());
         if seqs.is_empty() {
@@ -215,21 +256,22 @@ impl MultiheadAttentionRelative {
             let n = group.len() * len;
             bufs.heads.resize(n * c, 0.0);
             for i in 0..group.len() {
-                let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
+                let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
                 attention_kernel::attend(shape, &p, self.precision, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
             }
             // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
             // distinct sequences are distinct, and each group owns its sequences.
-            match seqs.contiguous(group) {
-                Some(tokens) => {
+            match (seqs.contiguous(group), output) {
+                (Some(tokens), Output::Projected(acc)) => {
                     let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(tokens.start * c), tokens.len() * c) };
                     self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
                 }
-                None => {
+                (None, Output::Projected(acc)) => {
                     bufs.query.resize(n * c, 0.0);
                     self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
                     unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
                 }
+                (_, Output::Heads) => unsafe { scatter(seqs, &bufs.heads[..n * c], c, group, out_ptr, Accumulate::Overwrite) },
             }
         }));
     }
@@ -260,7 +302,7 @@ impl MultiheadAttentionRelative {
                 bufs.summed.resize(len * len, 0.0);
                 let mut results = Vec::with_capacity(group.len());
                 for (i, b) in group.clone().enumerate() {
-                    let p = sequence_projections(&bufs.qkv, i, len, c, &pos);
+                    let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
                     attention_kernel::summed_logits(shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
                     results.push(f(b, &bufs.summed));
                 }
@@ -327,6 +369,42 @@ unsafe fn scatter(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, 
                 Accumulate::Overwrite => out.copy_from_slice(row),
                 Accumulate::Add => out.iter_mut().zip(row).for_each(|(o, v)| *o += v),
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::position_encoding::relative_sine_encoding;
+    use crate::testing::noise;
+
+    fn attention(dim: usize, heads: usize, seed: u64) -> MultiheadAttentionRelative {
+        let scaled = |n: usize, s: u64| noise(n, s).into_iter().map(|v| v * 0.2).collect::<Vec<f32>>();
+        MultiheadAttentionRelative::from_parts(scaled(3 * dim * dim, seed), noise(3 * dim, seed + 1), scaled(dim * dim, seed + 2), noise(dim, seed + 3), dim, heads)
+    }
+
+    #[test]
+    fn folded_row_after_column_heads_matches_the_two_attentions() {
+        // heads of 32 (the AVX-512 kernel) and of 8 (the portable one); rows and columns of
+        // both images, as the axial self-attention uses them.
+        for (dim, heads, h, w) in [(128, 4, 6, 9), (16, 2, 5, 4)] {
+            let (column, mut row) = (attention(dim, heads, 1), attention(dim, heads, 10));
+            let x = noise(2 * h * w * dim, 20);
+            let (pos_y, pos_x) = (relative_sine_encoding(h, dim), relative_sine_encoding(w, dim));
+            let (columns, rows) = (Sequences { images: 2, h, w, axis: Axis::Columns }, Sequences { images: 2, h, w, axis: Axis::Rows });
+            let mut mid = vec![0f32; x.len()];
+            column.forward(columns, &x, None, &pos_y, &mut mid, Accumulate::Overwrite);
+            let mut want = x.clone();
+            row.forward(rows, &mid, None, &pos_x, &mut want, Accumulate::Add);
+
+            row.fold_previous_output(&column);
+            column.forward_heads(columns, &x, None, &pos_y, &mut mid);
+            let mut got = x.clone();
+            row.forward(rows, &mid, None, &pos_x, &mut got, Accumulate::Add);
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let worst = got.iter().zip(&want).fold(0f32, |m, (g, w)| m.max((g - w).abs()));
+            assert!(worst <= 1e-5 * scale, "dim {dim}: max |Δ| {worst} (max |ref| {scale})");
         }
     }
 }

@@ -371,6 +371,22 @@ impl Linear {
         (&self.weight, &self.bias)
     }
 
+    /// `self ∘ inner`: one layer computing `self(inner(x))` (sums in f64, rounded once).
+    pub fn after(&self, inner: &Linear) -> Linear {
+        let (n, mid, k) = (self.out_dim(), self.in_dim, inner.in_dim);
+        assert_eq!(inner.out_dim(), mid, "composed linear layers' sizes");
+        let mut weight = vec![0f32; n * k];
+        let mut bias = vec![0f32; n];
+        for o in 0..n {
+            let row = &self.weight[o * mid..(o + 1) * mid];
+            for i in 0..k {
+                weight[o * k + i] = row.iter().enumerate().map(|(m, &w)| w as f64 * inner.weight[m * k + i] as f64).sum::<f64>() as f32;
+            }
+            bias[o] = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64) as f32;
+        }
+        Linear::from_parts(weight, bias, n, k)
+    }
+
     /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
     /// the official code applies after the projection).
     pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {

@@ -54,6 +54,42 @@ pub unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: us
     }
 }
 
+/// 64 bytes, 64-byte aligned: the unit of [`Aligned`].
+#[derive(Debug, Clone, Copy, Default)]
+#[repr(C, align(64))]
+struct Line([u32; 16]);
+
+/// A growable buffer of `T` (`f32` or `u16`) on cache-line boundaries: AMX tile rows that
+/// straddle cache lines load and store at about half speed, so every buffer the tiles touch
+/// is one of these.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Aligned<T> {
+    lines: Vec<Line>,
+    len: usize,
+    _t: std::marker::PhantomData<T>,
+}
+
+impl<T: Copy + Default> Aligned<T> {
+    /// Grows to at least `len` values (zero); keeps the contents otherwise.
+    pub(crate) fn fit(&mut self, len: usize) {
+        let lines = (len * size_of::<T>()).div_ceil(64);
+        if self.lines.len() < lines {
+            self.lines.resize(lines, Line::default());
+        }
+        self.len = self.lines.len() * 64 / size_of::<T>();
+    }
+
+    pub(crate) fn as_slice(&self) -> &[T] {
+        // SAFETY: the lines hold `len` values of T (plain numbers, every bit pattern valid).
+        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
+    }
+
+    pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
+        // SAFETY: as in `as_slice`, and the borrow is unique.
+        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
+    }
+}
+
 /// A pointer that tasks of one parallel loop share to write disjoint parts of one buffer.
 #[derive(Debug, Clone, Copy)]
 pub struct SharedMut(pub *mut f32);

@@ -18,6 +18,7 @@ use std::arch::asm;
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
+pub(crate) use super::matmul::Aligned;
 use super::matmul::Accumulate;
 
 /// Rows and outputs per tile; inputs per tile step (16 pairs of bf16).
@@ -60,41 +61,6 @@ pub fn to_bf16(x: f32) -> u16 {
 
 pub fn from_bf16(x: u16) -> f32 {
     f32::from_bits((x as u32) << 16)
-}
-
-/// 64 bytes, 64-byte aligned: tile rows that straddle cache lines load and store at about
-/// half speed, so every buffer the tiles touch is built from these.
-#[derive(Debug, Clone, Copy, Default)]
-#[repr(C, align(64))]
-struct Line([u32; 16]);
-
-/// A growable buffer of `T` (`f32` or `u16`) on cache-line boundaries.
-#[derive(Debug, Clone, Default)]
-pub(crate) struct Aligned<T> {
-    lines: Vec<Line>,
-    len: usize,
-    _t: std::marker::PhantomData<T>,
-}
-
-impl<T: Copy + Default> Aligned<T> {
-    /// Grows to at least `len` values (zero); keeps the contents otherwise.
-    pub(crate) fn fit(&mut self, len: usize) {
-        let lines = (len * size_of::<T>()).div_ceil(64);
-        if self.lines.len() < lines {
-            self.lines.resize(lines, Line::default());
-        }
-        self.len = self.lines.len() * 64 / size_of::<T>();
-    }
-
-    pub(crate) fn as_slice(&self) -> &[T] {
-        // SAFETY: the lines hold `len` values of T (plain numbers, every bit pattern valid).
-        unsafe { std::slice::from_raw_parts(self.lines.as_ptr().cast(), self.len) }
-    }
-
-    pub(crate) fn as_mut_slice(&mut self) -> &mut [T] {
-        // SAFETY: as in `as_slice`, and the borrow is unique.
-        unsafe { std::slice::from_raw_parts_mut(self.lines.as_mut_ptr().cast(), self.len) }
-    }
 }
 
 /// A weight `[n, k]` rounded to bf16 and packed in tiles (see the module header); outputs

@@ -86,7 +86,9 @@ pub struct TransformerSelfAttnLayer {
 }
 
 /// `feat += row(column(norm(feat)))`: column attention (sequence = height, all columns of both
-/// images), then row attention on its output, then the residual add.
+/// images), then row attention on its output, then the residual add. The column attention
+/// hands over its heads: its `out_proj` is folded into the row attention's token projection
+/// (see `TransformerSelfAttnLayer::load`).
 fn axial_attention(
     feat: &mut PairFeatures,
     norm: &LayerNorm,
@@ -100,14 +102,17 @@ fn axial_attention(
     let normed = sized(&mut ws.normed, n);
     norm.forward_into(&feat.data, normed);
     let tmp = sized(&mut ws.tmp, n);
-    column.forward(feat.sequences(2, Axis::Columns), normed, None, pos_y, tmp, Accumulate::Overwrite);
+    column.forward_heads(feat.sequences(2, Axis::Columns), normed, None, pos_y, tmp);
     row.forward(feat.sequences(2, Axis::Rows), tmp, None, pos_x, &mut feat.data, Accumulate::Add);
 }
 
 impl TransformerSelfAttnLayer {
     fn load(w: &mut WeightTaker, p: &str, dim: usize, heads: usize) -> Result<Self> {
         let mut attn = |i: usize| MultiheadAttentionRelative::load(w, &format!("{p}.self_attn{i}"), dim, heads);
-        let (self_attn1, self_attn2, self_attn3, self_attn4) = (attn(1)?, attn(2)?, attn(3)?, attn(4)?);
+        let (mut self_attn1, self_attn2, mut self_attn3, self_attn4) = (attn(1)?, attn(2)?, attn(3)?, attn(4)?);
+        // The row attentions (1, 3) read only the column attentions' (2, 4) outputs.
+        self_attn1.fold_previous_output(&self_attn2);
+        self_attn3.fold_previous_output(&self_attn4);
         Ok(Self {
             self_attn1,
             self_attn2,
