@@ -19,13 +19,13 @@ const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
 const STAGE_REL_TOL: f32 = 1e-4;
 /// bf16 bounds, about twice the worst measured on the three sets (logits 1.5e-2; disparity
-/// mean 1.6 px and 29 % of pixels over 1 px; occlusion mean 1.1e-3). These weights are random,
+/// mean 1.3 px and 25 % of pixels over 1 px; occlusion mean 4.7e-4). These weights are random,
 /// so their attention is nearly flat and small logit changes move the argmax: trained weights,
 /// with peaked attention, should deviate less, but none are available to measure.
 const BF16_LOGITS_REL: f32 = 3e-2;
-const BF16_DISPARITY_MEAN_PX: f64 = 3.5;
-const BF16_DISPARITY_BAD_SHARE: f64 = 0.6;
-const BF16_OCCLUSION_MEAN: f64 = 3e-3;
+const BF16_DISPARITY_MEAN_PX: f64 = 3.0;
+const BF16_DISPARITY_BAD_SHARE: f64 = 0.5;
+const BF16_OCCLUSION_MEAN: f64 = 1e-3;
 
 fn fixture_sets() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
