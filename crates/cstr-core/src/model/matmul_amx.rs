@@ -139,7 +139,7 @@ pub fn takes_outputs(outputs: &std::ops::Range<usize>) -> bool {
     outputs.start.is_multiple_of(OUTS)
 }
 
-/// The tiles configured (as [`TileConfig::sixteen_by_sixty_four`]) on this thread while it
+/// The tiles configured (eight tiles of 16 rows × 64 bytes) on this thread while it
 /// lives; released when dropped (a thread holding tiles makes every context switch save them).
 pub struct TileScope(());
 
