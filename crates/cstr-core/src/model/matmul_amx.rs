@@ -1,18 +1,23 @@
-//! bf16 matrix products on Intel AMX tiles, for the opt-in bf16 precision: the transformer's
-//! linear projections and the fusion's 1×1 convolution, `y (+)= x·Wᵀ + b` with `x` rounded to
-//! bf16 per call, `W` rounded and packed once, products summed in f32 by the tiles.
+//! bf16 products on Intel AMX tiles, for the opt-in bf16 precision; inputs rounded to bf16,
+//! products summed in f32 by the tiles:
+//! - [`linear`]: `y (+)= x·Wᵀ + b` (the transformer's projections, the fusion's 1×1 conv);
+//! - [`conv3x3_channels_last`]: the fusion's 3×3 conv, nine shifted views of a zero-bordered
+//!   bf16 grid times the taps' weights;
+//! - [`weighted_values`]: the attention's value product (used by `attention_avx512.rs`).
 //!
-//! Layout: `W` (`[n, k]`, PyTorch's `[out, in]`) is packed in the tiles' pair-interleaved
+//! Layout: a weight `[n, k]` (PyTorch's `[out, in]`) is packed in the tiles' pair-interleaved
 //! ("VNNI") order, one 1 KiB tile per block of 16 outputs × 32 inputs, rows of 16 output
-//! columns × 2 consecutive inputs. Per block of 32 input rows, `x` is rounded into a
-//! `[32, k]` bf16 buffer once and reused for every output block; 2 × 2 accumulator tiles
-//! (32 rows × 32 outputs) take the products over `k` in steps of 32, then go through an f32
-//! buffer where bias and accumulation are applied, so the edges need no partial tiles.
+//! columns × 2 consecutive inputs. Per block of 32 input rows, `x` is rounded into a `[32, k]`
+//! bf16 buffer once and reused for every output block; 2 × 2 accumulator tiles (32 rows × 32
+//! outputs) start from the bias (plus `y` when adding) and take the products over `k` in
+//! steps of 32. Whole blocks are stored straight to `y` where its rows lie on cache lines,
+//! the others through an f32 buffer started the same way, so results do not depend on where
+//! buffers lie.
 //!
 //! Tiles need the OS to enable their state for the process (`arch_prctl`); [`available`]
-//! asks once. The tile configuration is per thread: every call loads it and releases the
-//! tiles at the end. `reference` is the naive twin the tests compare against (the same
-//! bf16 rounding, f64 sums).
+//! asks once. The tile configuration is per thread: [`TileScope`] loads it and releases the
+//! tiles when dropped. `reference` and the tests' sums are the naive twins (the same bf16
+//! rounding, f64 sums).
 
 use std::arch::asm;
 use std::arch::x86_64::*;
