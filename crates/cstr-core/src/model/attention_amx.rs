@@ -13,7 +13,7 @@
 use std::arch::asm;
 use std::arch::x86_64::*;
 
-use super::matmul_amx::{round16, Aligned, TileScope};
+use super::matmul_amx::{round16, round_rows, Aligned, TileScope};
 
 /// Channels per head.
 pub const HEAD_DIM: usize = 32;
@@ -39,22 +39,6 @@ pub struct PackedHead {
     q_r: Aligned<u16>,
     /// the five products of one block: content `[16, 16]`, then `[16, 32]` twice
     products: Aligned<f32>,
-}
-
-/// f32 → bf16 bits of 32 channels (`src` at least 32 long) into `dst` (32 values).
-///
-/// # Safety
-/// AVX-512F.
-#[target_feature(enable = "avx512f")]
-unsafe fn round_row(src: &[f32], dst: &mut [u16]) {
-    assert!(src.len() >= HEAD_DIM && dst.len() >= HEAD_DIM);
-    for half in 0..2 {
-        // SAFETY: 16 values from 16·half inside both slices (asserted).
-        unsafe {
-            let bits = round16(_mm512_loadu_ps(src.as_ptr().add(half * 16)));
-            _mm256_storeu_si256(dst.as_mut_ptr().add(half * 16).cast(), _mm512_cvtepi32_epi16(bits));
-        }
-    }
 }
 
 /// Interleaves channel rows `2p` and `2p+1` of channel-major encodings (`np` positions per
@@ -96,12 +80,9 @@ impl PackedHead {
         self.len = len;
         for (rows, src) in [(&mut self.q, q), (&mut self.k, k)] {
             rows.fit(padded * HEAD_DIM);
-            let dst = rows.as_mut_slice();
-            dst[len * HEAD_DIM..padded * HEAD_DIM].fill(0);
-            for (j, row) in src.chunks(stride).take(len).enumerate() {
-                // SAFETY: AVX-512F comes with AMX (`TileScope` checks it before any product).
-                unsafe { round_row(row, &mut dst[j * HEAD_DIM..]) };
-            }
+            // SAFETY: AVX-512F comes with AMX (`TileScope` checks it before any product);
+            // rows 0..len of `src` are inside it (asserted), rows len..padded become zero.
+            unsafe { round_rows(src, stride, len, HEAD_DIM, padded, HEAD_DIM, rows.as_mut_slice()) };
         }
         self.keys_t.fit(padded * HEAD_DIM);
         {
@@ -122,7 +103,7 @@ impl PackedHead {
         for (dst, enc) in [(&mut self.k_r, k_r), (&mut self.q_r, q_r)] {
             dst.fit(PAIRS * row_len);
             assert!(enc.len() >= HEAD_DIM * np, "attention head encodings");
-            // SAFETY: as for `round_row`; sizes checked just above.
+            // SAFETY: as for the rows above; sizes checked just above.
             unsafe { pack_encodings(enc, np, dst.as_mut_slice()) };
         }
         self.products.fit(BLOCK * (BLOCK + 4 * BLOCK));

@@ -645,7 +645,7 @@ pub(crate) fn round16(x: __m512) -> __m512i {
 /// (`[rows, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, rows: usize, padded_k: usize, dst: &mut [u16]) {
+pub(crate) fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, rows: usize, padded_k: usize, dst: &mut [u16]) {
     for r in 0..rows {
         let out = &mut dst[r * padded_k..(r + 1) * padded_k];
         if r >= valid {
