@@ -7,16 +7,19 @@
 //! `out_conv`, residual to the normalised disparity, de-normalised. Occlusion head: four
 //! weight-normed convs with ReLUs after the 2nd and 4th, a plain conv and a sigmoid.
 //!
-//! Everything runs on host planes (NCHW, one image). Each residual block is fused and tiled by
-//! rows: a tile computes its 64-channel inner activation (with a one-row halo) in a per-thread
-//! buffer, so the `[64, h, w]` plane — 1.5 GB at 2000×3000 — never exists. With the AVX-512
-//! direct 3×3 kernel that buffer is already the zero-bordered layout the outer conv reads.
+//! Everything runs on host planes (NCHW, one image). Each residual block is fused, so the
+//! `[64, h, w]` inner activation — 1.5 GB at 2000×3000 — never exists: the portable path tiles
+//! it by rows (with a one-row halo) in a per-thread buffer; the AVX-512 path walks bands of
+//! rows keeping only three activation rows of a column strip, in the zero-bordered layout the
+//! direct 3×3 kernel reads.
 
 use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
 #[cfg(target_arch = "x86_64")]
-use super::conv_kernel::{conv3x3_padded, direct_3x3_available, fill_padded, pack_3x3, PaddedShape};
+use super::conv_kernel::{direct_3x3_available, RowRing};
+#[cfg(target_arch = "x86_64")]
+use super::winograd::{conv3x3_pair, Filters, Scratch};
 use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
 use super::matmul::SharedMut;
 use crate::error::Result;
@@ -48,6 +51,15 @@ struct ResBlock {
     module: [Conv2d; 2],
 }
 
+/// Rows per band of the Winograd residual block: each band recomputes one activation row above
+/// and below it.
+#[cfg(target_arch = "x86_64")]
+const BAND_ROWS: usize = 32;
+/// Columns per strip of the Winograd residual block: 2·48·5 − 2, so that the inner conv's
+/// `cols + 2` outputs per row fill whole register blocks of column pairs.
+#[cfg(target_arch = "x86_64")]
+const STRIP_COLUMNS: usize = 478;
+
 /// Output pixels per residual-block tile (whole rows, at least [`MIN_TILE_ROWS`]).
 const TILE_PIXELS: usize = 16384;
 /// Fewer rows would spend most of the inner conv on the two halo rows.
@@ -58,7 +70,7 @@ impl ResBlock {
     fn forward(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         #[cfg(target_arch = "x86_64")]
         if direct_3x3_available() {
-            return self.forward_direct(x, disp, h, w);
+            return self.forward_winograd(x, disp, h, w);
         }
         self.forward_tiled(x, disp, h, w)
     }
@@ -69,53 +81,74 @@ impl ResBlock {
         (rows_per_tile, (0..h).step_by(rows_per_tile).collect())
     }
 
-    /// [`ResBlock::forward`] through the AVX-512 direct 3×3 kernel: per tile, the inner conv
-    /// writes `relu(conv + bias)` straight into the zero-bordered planes the outer conv reads,
-    /// and the outer conv's rows go straight into the output, so the 64-channel activation is
-    /// never copied.
+    /// [`ResBlock::forward`] through the AVX-512 Winograd kernel, by bands of rows and strips of
+    /// columns. A band walks down its rows two at a time, keeping four rows of the input and
+    /// of the 64-channel inner activation in [`RowRing`]s: each step computes two activation
+    /// rows and the two output rows above them, so the activation is computed once per band
+    /// (plus a halo row each side) and both rings stay in L2.
     #[cfg(target_arch = "x86_64")]
-    fn forward_direct(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+    fn forward_winograd(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         let [inner, outer] = &self.module;
         let ((w1, b1), (w2, b2)) = (inner.weights(), outer.weights());
         let (b1, b2) = (b1.expect("residual convs have a bias"), b2.expect("residual convs have a bias"));
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
-        let (rows_per_tile, tiles) = Self::tiles(h, w);
-        let (mut packed1, mut packed2) = (Vec::new(), Vec::new());
-        pack_3x3(w1, cin, mid, &mut packed1);
-        pack_3x3(w2, mid, cout, &mut packed2);
-        // Every tile writes x + update for its own rows.
+        let (f1, f2) = (Filters::new(w1, cin, mid), Filters::new(w2, mid, cout));
+        // Every task writes x + update for its own band and strip.
         let mut out = vec![0f32; x.len()];
         let out_ptr = SharedMut(out.as_mut_ptr());
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
-        tiles.par_iter().for_each_init(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(input, act, tile): &mut (Vec<f32>, Vec<f32>, Vec<f32>), &y0| {
+        let planes = Planes::Split(&planes);
+        let tasks: Vec<(usize, usize)> = (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
+        tasks.par_iter().for_each_init(
+            || (RowRing::default(), RowRing::default(), Scratch::default(), Vec::new()),
+            |(input, act, scratch, pair): &mut (RowRing, RowRing, Scratch, Vec<f32>), &(y0, x0)| {
                 let out_ptr = out_ptr;
-                let rows = rows_per_tile.min(h - y0);
-                // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
-                let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
-                // The inner conv's input: image rows a−1 ..= b (zero outside the image).
-                let input_shape = PaddedShape { channels: cin, rows: b - a + 2, w };
-                fill_padded(Planes::Split(&planes), h, a, input_shape, input);
-                // Inner rows a..b; their zero border is the outer conv's padding exactly where
-                // the image ends (elsewhere the halo rows are real).
-                let act_shape = PaddedShape { channels: mid, rows: b - a, w };
-                // Every image row of `act` is written by the inner conv below.
-                act.resize(act_shape.buffer_len(), 0.0);
-                act_shape.zero_border(act);
-                conv3x3_padded(input, input_shape, &packed1, mid, 1, b - a, tile, |co, r, values| {
-                    let at = act_shape.index(co, r - 1, 0);
-                    act[at..at + w].iter_mut().zip(values).for_each(|(o, v)| *o = (v + b1[co]).max(0.0));
-                });
-                conv3x3_padded(act, act_shape, &packed2, cout, y0 - a, rows, tile, |co, r, values| {
-                    let at = co * hw + (a + r) * w;
-                    // SAFETY: row a + r ∈ y0..y0+rows of plane co belongs to this tile only.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), w) };
-                    for ((o, &skip), &v) in dst.iter_mut().zip(&x[at..at + w]).zip(values) {
-                        *o = skip + (v + b2[co]);
+                let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
+                let cols = x1 - x0;
+                // Ring columns: the input from image column x0 − 2, the activation from x0 − 1.
+                input.reset(cin, cols + 4, 4);
+                act.reset(mid, cols + 2, 4);
+                let (rows, y0, y1, first) = (h as isize, y0 as isize, y1 as isize, x0 as isize - 2);
+                input.fill_row(planes, h, w, y0 - 2, first);
+                input.fill_row(planes, h, w, y0 - 1, first);
+                // Activation rows a, a + 1 from a = y0 − 1 down to the band's last row + 1 (rounded
+                // to the pair), each pair followed by the output pair a − 1, a above it.
+                for a in (y0 - 1..y0 + (y1 - y0 + 1) / 2 * 2).step_by(2) {
+                    input.fill_row(planes, h, w, a + 1, first);
+                    input.fill_row(planes, h, w, a + 2, first);
+                    let stride = conv3x3_pair(input, a - 1, &f1, scratch, pair);
+                    for (k, r) in [a, a + 1].into_iter().enumerate() {
+                        for co in 0..mid {
+                            let row = act.row_mut(co, r);
+                            if r < 0 || r >= rows {
+                                row.fill(0.0);
+                                continue;
+                            }
+                            row.iter_mut().zip(&pair[(2 * co + k) * stride..]).for_each(|(a, v)| *a = (v + b1[co]).max(0.0));
+                            // The outer conv's zero padding where the strip meets the image edge.
+                            if x0 == 0 {
+                                row[0] = 0.0;
+                            }
+                            if x1 == w {
+                                row[cols + 1] = 0.0;
+                            }
+                        }
                     }
-                });
+                    if a > y0 {
+                        let stride = conv3x3_pair(act, a - 2, &f2, scratch, pair);
+                        for (k, q) in [a - 1, a].into_iter().enumerate().filter(|&(_, q)| q < y1) {
+                            for co in 0..cout {
+                                let at = co * hw + q as usize * w + x0;
+                                // SAFETY: row q, columns x0..x1 of plane co belong to this task only.
+                                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), cols) };
+                                for ((o, &skip), &v) in dst.iter_mut().zip(&x[at..at + cols]).zip(&pair[(2 * co + k) * stride..]) {
+                                    *o = skip + (v + b2[co]);
+                                }
+                            }
+                        }
+                    }
+                }
             },
         );
         out
@@ -243,23 +276,42 @@ impl ContextAdjustmentLayer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::conv_kernel::reference;
     use crate::testing::noise;
 
-    #[cfg(target_arch = "x86_64")]
+    /// The naive twin of [`ResBlock::forward`]: f64 sums, the inner activation materialised.
+    fn reference_block(block: &ResBlock, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let [inner, outer] = &block.module;
+        let ((w1, b1), (w2, b2)) = (inner.weights(), outer.weights());
+        let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
+        let input = [disp, x].concat();
+        let mut act = reference(&input, w1, b1, ConvShape { batch: 1, cin, cout: mid, h, w, kernel: 3 });
+        relu_in_place(&mut act);
+        let update = reference(&act, w2, b2, ConvShape { batch: 1, cin: mid, cout, h, w, kernel: 3 });
+        update.iter().zip(x).map(|(u, x)| u + x).collect()
+    }
+
     #[test]
-    fn direct_residual_block_matches_the_tiled_one() {
-        if !direct_3x3_available() {
-            return;
-        }
-        let (f, mid) = (3, 8);
+    fn residual_block_paths_match_the_naive_reference() {
         let conv = |cin, cout, seed| Conv2d::from_parts(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)));
-        let block = ResBlock { module: [conv(f + 1, mid, 1), conv(mid, f, 3)] };
-        // One tile, several tiles (rows below and above MIN_TILE_ROWS), one-pixel-wide rows.
-        for (seed, (h, w)) in [(5, 7), (70, 300), (40, 1), (9, 2100)].into_iter().enumerate() {
+        // One band and strip, several of each (odd and even row counts, a one-row band, a
+        // one-column strip), one-pixel-wide rows; the official 16/64 channels last.
+        for (seed, (f, mid, h, w)) in [(3, 8, 5, 7), (3, 8, 70, 300), (3, 8, 40, 1), (3, 8, 9, 2100), (3, 8, 33, 479), (16, 64, 36, 500)].into_iter().enumerate() {
+            let block = ResBlock { module: [conv(f + 1, mid, 3 * seed as u64), conv(mid, f, 3 * seed as u64 + 2)] };
             let (x, disp) = (noise(f * h * w, 10 + seed as u64), noise(h * w, 20 + seed as u64));
-            let (direct, tiled) = (block.forward_direct(&x, &disp, h, w), block.forward_tiled(&x, &disp, h, w));
-            let worst = direct.iter().zip(&tiled).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
-            assert!(worst < 1e-5, "{h}x{w}: max relative |Δ| {worst}");
+            let want = reference_block(&block, &x, &disp, h, w);
+            let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+            let mut paths = vec![("tiled", block.forward_tiled(&x, &disp, h, w))];
+            #[cfg(target_arch = "x86_64")]
+            if direct_3x3_available() {
+                paths.push(("winograd", block.forward_winograd(&x, &disp, h, w)));
+            }
+            for (name, got) in paths {
+                let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;
+                // f32 sums of up to 17·9 and 64·9 products, cancelling: both paths measured
+                // below 7e-7 of the largest output (Winograd's reassociation is no worse).
+                assert!(worst < 2e-6, "{name} {f}/{mid} {h}x{w}: max |Δ| {worst} of the largest output");
+            }
         }
     }
 }

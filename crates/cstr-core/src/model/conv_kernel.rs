@@ -240,7 +240,7 @@ impl PaddedShape {
 
     /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
     pub fn buffer_len(&self) -> usize {
-        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width()) + conv_avx512::PX_BLOCK
+        conv_avx512::Tile::required_len(self.channels, self.plane_len(), [0, self.width(), 2 * self.width()], self.rows * self.width()) + conv_avx512::PX_BLOCK
     }
 
     pub fn index(&self, c: usize, r: usize, x: usize) -> usize {
@@ -322,7 +322,7 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
         // rows c0 + r .. c0 + r + 2, so the tile starts at padded row c0.
         let pixels = n * width;
         let out_stride = pixels.next_multiple_of(PX_BLOCK);
-        let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
+        let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), rows: [0, width, 2 * width] };
         // SAFETY: AVX-512F checked above; the input slice holds required_len values (the slack
         // in `shape.buffer_len()` covers the rounding of this chunk), and `tile` holds blocks·8 rows
         // of out_stride values (tile_len).
@@ -333,6 +333,101 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
             }
         }
     }
+}
+
+/// A few rows of `channels` planes, `len` values each (one column of zero padding on either
+/// side of the `len − 2` a convolution emits), kept as a ring: row r lives in slot r mod
+/// `slots`, so stepping down overwrites only the oldest rows, and a strip of a few hundred
+/// columns of 64 channels stays in L2 where whole padded tiles did not. Three slots feed the
+/// direct 3×3 kernel, four the Winograd one (two output rows per step).
+#[cfg(target_arch = "x86_64")]
+#[derive(Debug, Default)]
+pub struct RowRing {
+    channels: usize,
+    len: usize,
+    slots: usize,
+    stride: usize,
+    data: Vec<f32>,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl RowRing {
+    /// Reshapes the ring for `slots` rows of `channels` planes of `len ≥ 3` values; old contents
+    /// stay as junk.
+    pub fn reset(&mut self, channels: usize, len: usize, slots: usize) {
+        assert!(len >= 3 && slots >= 3, "a ring holds three rows of at least one output and its padding");
+        // Slack past `len`: both kernels read up to a register block (48 outputs, 96 columns
+        // for Winograd's column pairs) past the last output; junk there reaches only outputs
+        // past the row's end. A cache-line multiple keeps every slot equally aligned.
+        let stride = (len + 2 * conv_avx512::PX_BLOCK).next_multiple_of(16);
+        *self = Self { channels, len, slots, stride, data: std::mem::take(&mut self.data) };
+        self.data.resize(channels * slots * stride, 0.0);
+    }
+
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Values per row, padding included.
+    pub fn row_len(&self) -> usize {
+        self.len
+    }
+
+    fn slot_offset(&self, row: isize) -> usize {
+        row.rem_euclid(self.slots as isize) as usize * self.stride
+    }
+
+    /// The `len` values of row `row` of channel `c`.
+    pub fn row_mut(&mut self, c: usize, row: isize) -> &mut [f32] {
+        let at = (c * self.slots) * self.stride + self.slot_offset(row);
+        &mut self.data[at..at + self.len]
+    }
+
+    /// Row `row` of channel `c` with its slack: `len + 96` values or more.
+    pub fn row(&self, c: usize, row: isize) -> &[f32] {
+        let at = (c * self.slots) * self.stride + self.slot_offset(row);
+        &self.data[at..at + self.stride]
+    }
+
+    /// Row `row` of every channel from `planes` (`[h, w]` each), columns `first_col ..` of the
+    /// image; columns and rows outside the image are zero.
+    pub fn fill_row(&mut self, planes: Planes, h: usize, w: usize, row: isize, first_col: isize) {
+        let len = self.len as isize;
+        // The image columns of the ring row, as ring positions lo..hi.
+        let (lo, hi) = ((-first_col).clamp(0, len), (w as isize - first_col).clamp(0, len));
+        for c in 0..self.channels {
+            let dst = self.row_mut(c, row);
+            if row < 0 || row >= h as isize || lo >= hi {
+                dst.fill(0.0);
+                continue;
+            }
+            let (lo, hi) = (lo as usize, hi as usize);
+            let src = row as usize * w + (first_col + lo as isize) as usize;
+            dst[..lo].fill(0.0);
+            dst[lo..hi].copy_from_slice(&planes.plane(c, h * w)[src..src + hi - lo]);
+            dst[hi..].fill(0.0);
+        }
+    }
+}
+
+/// Output row `center` of the 3×3 convolution of rows `center − 1 ..= center + 1` of `ring`
+/// with weights from [`pack_3x3`], without bias: `ring.len − 2` values per output channel, the
+/// one of channel co at `out[co · stride..]`. Returns `stride`.
+#[cfg(target_arch = "x86_64")]
+pub fn conv3x3_ring(ring: &RowRing, center: isize, packed: &[f32], cout: usize, out: &mut Vec<f32>) -> usize {
+    use conv_avx512::{Tile, PX_BLOCK};
+    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
+    assert_eq!(packed.len(), conv_avx512::blocks(cout) * ring.channels * 9 * conv_avx512::CO_BLOCK, "packed 3x3 weights");
+    let pixels = ring.len - 2;
+    let stride = pixels.next_multiple_of(PX_BLOCK);
+    out.resize(conv_avx512::blocks(cout) * conv_avx512::CO_BLOCK * stride, 0.0);
+    let rows = [center - 1, center, center + 1].map(|r| ring.slot_offset(r));
+    let tile = Tile { input: &ring.data, cin: ring.channels, plane_len: ring.slots * ring.stride, rows };
+    // SAFETY: AVX-512F checked above; the slots' stride covers the kernel's reach past the
+    // row (reset), so the ring holds required_len values, and `out` holds blocks·8 rows of
+    // `stride` values.
+    unsafe { conv_avx512::conv3x3(tile, packed, pixels, out.as_mut_ptr(), stride) };
+    stride
 }
 
 /// The 3×3 part of [`conv_rows`] through the direct kernel: the tile's input rows (with a

@@ -3,7 +3,7 @@
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`matmul`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`,
+//! kernels (`matmul`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
 //! `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
 //! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
 //! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
@@ -28,6 +28,8 @@ pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;
 pub mod transformer;
+#[cfg(target_arch = "x86_64")]
+pub mod winograd;
 
 use burn::tensor::Device;
 

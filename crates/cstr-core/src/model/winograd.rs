@@ -1,0 +1,274 @@
+//! Winograd F(2×2, 3×3) convolution on AVX-512 (Lavin & Gray, "Fast Algorithms for
+//! Convolutional Neural Networks", CVPR 2016) for the context adjustment's residual blocks,
+//! the full-resolution 3×3 convolutions that are most of its FLOPs.
+//!
+//! A 2×2 block of outputs is `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A` over the 4×4 input patch d around it:
+//! 16 products per input/output channel pair instead of 36, so the per-position channel sums
+//! (sixteen `[cout × cin] · [cin × tiles]` products, one per frequency ξ) do 2.25× fewer FLOPs
+//! than the direct kernel. The input and output transforms only add and subtract; the filter
+//! transform halves, and is done once per call in f64. The result differs from a direct
+//! convolution by reassociation only: a few ulp of the sums' magnitude, measured in the tests.
+//!
+//! Input rows come from a four-slot [`RowRing`]: one call turns ring rows `top ..= top + 3`
+//! into output rows `top + 1` and `top + 2`. Column tiles (output column pairs) run along the
+//! vector lanes, in chunks of [`CHUNK_TILES`] so that the transformed input and the products
+//! stay in L1/L2. Only compiled for x86-64; callers check `conv_avx512::available` first.
+
+use std::arch::x86_64::*;
+
+use super::conv_kernel::RowRing;
+
+const LANES: usize = 16;
+const CO_BLOCK: usize = 8;
+/// Vectors of tiles per register block (24 accumulators, as in the direct kernel).
+const TILE_VECS: usize = 3;
+const TILE_BLOCK: usize = TILE_VECS * LANES;
+/// Column tiles per pass through transform, products and inverse transform: one register
+/// block, so that the transformed input of 17 channels (52 KiB) stays about in L1; with more,
+/// its stores missed L1 and cost as much as the products.
+const CHUNK_TILES: usize = TILE_BLOCK;
+/// Frequencies of a 4×4 transformed patch.
+const XI: usize = 16;
+/// Extra floats between the frequencies' slices of the scratch buffers: unpadded, their
+/// strides are multiples of 4 KiB, so the sixteen stores of a transformed tile (and the
+/// sixteen loads of an inverse transform) all hit one L1 set.
+const XI_PAD: usize = 16;
+/// Frequency stride of a register block's products: 8 × 48 values, 24 KiB in all.
+const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
+
+/// `G g Gᵀ` of every 3×3 filter, laid out `[ξ][cout / 8][cin][8]` (channels past `cout` zero)
+/// so that a register block's broadcasts are consecutive.
+#[derive(Debug, Clone)]
+pub struct Filters {
+    cin: usize,
+    cout: usize,
+    u: Vec<f32>,
+}
+
+impl Filters {
+    /// From PyTorch `[cout, cin, 3, 3]` weights.
+    pub fn new(weight: &[f32], cin: usize, cout: usize) -> Self {
+        assert_eq!(weight.len(), cout * cin * 9, "3x3 weight size");
+        const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
+        let blocks = cout.div_ceil(CO_BLOCK);
+        let mut u = vec![0f32; XI * blocks * cin * CO_BLOCK];
+        for (co, ci) in (0..cout).flat_map(|co| (0..cin).map(move |ci| (co, ci))) {
+            let g = &weight[(co * cin + ci) * 9..][..9];
+            for (i, j) in (0..4).flat_map(|i| (0..4).map(move |j| (i, j))) {
+                let v: f64 = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| G[i][a] * g[a * 3 + b] as f64 * G[j][b]).sum();
+                u[((i * 4 + j) * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK] = v as f32;
+            }
+        }
+        Self { cin, cout, u }
+    }
+
+    fn blocks(&self) -> usize {
+        self.cout.div_ceil(CO_BLOCK)
+    }
+}
+
+/// Per-thread buffers: transformed input `[ξ][cin][CHUNK_TILES]` (each frequency's slice
+/// [`XI_PAD`] longer) and one register block's products `[ξ][8][48]`.
+#[derive(Debug, Default)]
+pub struct Scratch {
+    v: Vec<f32>,
+    m: Vec<f32>,
+}
+
+/// Output rows `top + 1` and `top + 2` of the 3×3 "same" convolution whose input rows
+/// `top ..= top + 3` are in `ring` (zero-padded by one column each side), without bias: the
+/// `ring.row_len() − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
+/// Returns `stride`.
+pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
+    assert!(super::conv_avx512::available(), "Winograd kernel on a CPU without AVX-512");
+    assert_eq!(ring.channels(), filters.cin, "Winograd input channels");
+    let cols = ring.row_len() - 2;
+    let tiles = cols.div_ceil(2).next_multiple_of(TILE_BLOCK);
+    let stride = 2 * tiles;
+    let v_stride = filters.cin * CHUNK_TILES + XI_PAD;
+    out.resize(2 * filters.blocks() * CO_BLOCK * stride, 0.0);
+    scratch.v.resize(XI * v_stride, 0.0);
+    scratch.m.resize(XI * M_XI_STRIDE, 0.0);
+    for t0 in (0..tiles).step_by(CHUNK_TILES) {
+        let n = CHUNK_TILES.min(tiles - t0);
+        for ci in 0..filters.cin {
+            let rows: [&[f32]; 4] = std::array::from_fn(|i| ring.row(ci, top + i as isize));
+            // SAFETY: AVX-512F checked above; the ring rows' slack covers reads up to column
+            // 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
+            unsafe { transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
+        }
+        for (b, t) in (0..filters.blocks()).flat_map(|b| (0..n).step_by(TILE_BLOCK).map(move |t| (b, t))) {
+            // SAFETY: as above; v holds the chunk and m one block of every frequency.
+            unsafe { products(filters, b, &scratch.v[t..], v_stride, &mut scratch.m) };
+            for co in b * CO_BLOCK..(b + 1) * CO_BLOCK {
+                let (row0, row1) = out[2 * co * stride..][..2 * stride].split_at_mut(stride);
+                let at = 2 * (t0 + t);
+                // SAFETY: as above; m holds 48 tiles of (ξ, co), the rows 2·(t0 + t + 48) ≤ stride.
+                unsafe { transform_output(&scratch.m[(co % CO_BLOCK) * TILE_BLOCK..], M_XI_STRIDE, TILE_BLOCK, &mut row0[at..], &mut row1[at..]) };
+            }
+        }
+    }
+    stride
+}
+
+/// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
+#[target_feature(enable = "avx512f")]
+fn deinterleave_indices() -> (__m512i, __m512i) {
+    let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    (even, _mm512_add_epi32(even, _mm512_set1_epi32(1)))
+}
+
+/// `Bᵀ d B` for the `n` tiles (multiple of 16) starting at padded column `c0` of four input rows:
+/// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
+///
+/// # Safety
+/// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
+    assert!(rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n, "Winograd input transform bounds");
+    let (even, odd) = deinterleave_indices();
+    for t in (0..n).step_by(LANES) {
+        // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
+        let cols = rows.map(|r| {
+            let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
+            // SAFETY: p + 34 ≤ the row's end (checked above).
+            let (a, b, a2, b2) = unsafe { (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(LANES)), _mm512_loadu_ps(p.add(2)), _mm512_loadu_ps(p.add(2 + LANES))) };
+            [_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b), _mm512_permutex2var_ps(a2, even, b2), _mm512_permutex2var_ps(a2, odd, b2)]
+        });
+        // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
+        let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
+            let [d0, d1, d2, d3] = [cols[0][k], cols[1][k], cols[2][k], cols[3][k]];
+            [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
+        });
+        for (i, [e, o, e2, o2]) in (0..4).map(|i| (i, [z[0][i], z[1][i], z[2][i], z[3][i]])) {
+            // · B over columns, the same combination.
+            let out = [_mm512_sub_ps(e, e2), _mm512_add_ps(o, e2), _mm512_sub_ps(e2, o), _mm512_sub_ps(o, o2)];
+            for (j, value) in out.into_iter().enumerate() {
+                // SAFETY: (4i + j)·xi_stride + t + 16 ≤ v.len() (checked above).
+                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add((i * 4 + j) * xi_stride + t), value) };
+            }
+        }
+    }
+}
+
+/// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b`, the 48
+/// tiles from the start of `v` (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
+/// [`M_XI_STRIDE`]-strided buffer that stays in L1 for the inverse transform.
+///
+/// # Safety
+/// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
+#[target_feature(enable = "avx512f")]
+unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32]) {
+    let (cin, blocks) = (filters.cin, filters.blocks());
+    assert!(v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks, "Winograd product bounds");
+    for xi in 0..XI {
+        let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
+        // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
+        // 48 from ξ·M_XI_STRIDE (checked above).
+        unsafe { register_block(u, v.as_ptr().add(xi * v_stride), cin, m.as_mut_ptr().add(xi * M_XI_STRIDE)) };
+    }
+}
+
+/// 8 output channels × 48 tiles of one frequency: input rows `CHUNK_TILES` apart, output rows
+/// `TILE_BLOCK` apart.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn register_block(u: &[f32], v: *const f32, cin: usize, m: *mut f32) {
+    let mut acc = [[_mm512_setzero_ps(); TILE_VECS]; CO_BLOCK];
+    for (ci, u) in u.chunks_exact(CO_BLOCK).take(cin).enumerate() {
+        // SAFETY: row ci of v, 48 values (the caller's contract).
+        let x: [__m512; TILE_VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(v.add(ci * CHUNK_TILES + k * LANES)) });
+        for (acc, &w) in acc.iter_mut().zip(u) {
+            let w = _mm512_set1_ps(w);
+            for (a, &x) in acc.iter_mut().zip(&x) {
+                *a = _mm512_fmadd_ps(x, w, *a);
+            }
+        }
+    }
+    for (co, acc) in acc.iter().enumerate() {
+        for (k, &a) in acc.iter().enumerate() {
+            // SAFETY: row co of the block, 48 values (the caller's contract).
+            unsafe { _mm512_storeu_ps(m.add(co * TILE_BLOCK + k * LANES), a) };
+        }
+    }
+}
+
+/// `Aᵀ M A` for the `n` tiles of one output channel (frequency ξ at `m[ξ·xi_stride..]`): the
+/// two outputs of tile t in each row go to columns 2t and 2t + 1 of `row0` and `row1`.
+///
+/// # Safety
+/// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
+    assert!(m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n, "Winograd output transform bounds");
+    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
+    for t in (0..n).step_by(LANES) {
+        // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
+        let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
+        // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column.
+        let s: [[__m512; 4]; 2] = std::array::from_fn(|r| {
+            std::array::from_fn(|j| {
+                let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
+                if r == 0 {
+                    _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
+                } else {
+                    _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
+                }
+            })
+        });
+        for (r, row) in [&mut *row0, &mut *row1].into_iter().enumerate() {
+            let [s0, s1, s2, s3] = s[r];
+            let (y0, y1) = (_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3));
+            // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
+            unsafe {
+                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
+                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t + LANES), _mm512_permutex2var_ps(y0, hi, y1));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::conv_kernel::{reference, ConvShape, Planes};
+    use crate::testing::noise;
+
+    /// Every output row pair of random images against the naive direct convolution.
+    #[test]
+    fn pairs_match_the_naive_convolution_on_random_shapes() {
+        if !super::super::conv_avx512::available() {
+            return;
+        }
+        // Widths below, at and past one chunk of tiles, odd and even; channels past a block.
+        for (seed, (cin, cout, h, w)) in [(3, 5, 4, 7), (17, 64, 6, 96), (64, 16, 5, 193), (2, 9, 3, 1), (5, 3, 4, 250)].into_iter().enumerate() {
+            let seed = seed as u64 * 10;
+            let (x, weight) = (noise(cin * h * w, seed), noise(cout * cin * 9, seed + 1));
+            let want = reference(&x, &weight, None, ConvShape { batch: 1, cin, cout, h, w, kernel: 3 });
+            let filters = Filters::new(&weight, cin, cout);
+            let (mut ring, mut scratch, mut out) = (RowRing::default(), Scratch::default(), Vec::new());
+            ring.reset(cin, w + 2, 4);
+            // Output rows 0, 1 | 2, 3 | ...: ring rows top = −1, 1, ...; the last pair may overhang.
+            let mut worst = 0f32;
+            for top in (-1..h as isize - 1).step_by(2) {
+                for r in top..top + 4 {
+                    ring.fill_row(Planes::Image(&x), h, w, r, -1);
+                }
+                let stride = conv3x3_pair(&ring, top, &filters, &mut scratch, &mut out);
+                for (co, r) in (0..cout).flat_map(|co| (0..2).map(move |r| (co, r))) {
+                    let y = (top + 1 + r as isize) as usize;
+                    if y >= h {
+                        continue;
+                    }
+                    let got = &out[(2 * co + r) * stride..][..w];
+                    for (g, e) in got.iter().zip(&want[(co * h + y) * w..][..w]) {
+                        worst = worst.max((g - e).abs() / (1.0 + e.abs()));
+                    }
+                }
+            }
+            // Reassociated f32 sums of up to 64·9 products of unit-scale values.
+            assert!(worst < 2e-5, "{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
+        }
+    }
+}
