@@ -3,11 +3,9 @@
 //! context adjustment layer above all, whose 16- and 64-channel products are too narrow for
 //! the `gemm` crate to run near peak, and which spends a third of its time packing).
 //!
-//! Each input channel of a tile is one plane with a zero border, and the three rows a tap row
-//! ky reads start at offsets `rows[ky]` in it, so that tap (ky, kx) of output pixel p is element
-//! `rows[ky] + p + kx` of the plane: no im2col and no packing of the input. For a whole padded
-//! image `rows` is `[0, width, 2·width]` and p runs over the padded grid; for a ring of three
-//! row slots (`conv_kernel::RowRing`) it is the slots' offsets and p runs along one row. A register block is
+//! Each input channel of a tile is one plane `width` = `w + 2` pixels wide with a zero border,
+//! so that tap (ky, kx) of output pixel p (counted on the padded grid) is element
+//! `p + ky·width + kx` of the plane: no im2col and no packing of the input. A register block is
 //! [`CO_BLOCK`] output channels × [`PX_BLOCK`] pixels (24 accumulators); every tap costs three
 //! unaligned loads and 24 FMAs with broadcast weights. Weights are repacked once per call as
 //! `[cout/8][cin·9][8]` so that a block's broadcasts are consecutive. Only compiled for
@@ -47,21 +45,20 @@ pub fn pack_weights(weight: &[f32], cin: usize, cout: usize, packed: &mut [f32])
     }
 }
 
-/// A tile of zero-bordered input planes: `cin` planes `plane_len` apart; tap row ky of every
-/// plane starts at offset `rows[ky]`.
+/// A tile of zero-bordered input planes: `cin` planes `plane_len` apart, rows `width` apart.
 #[derive(Debug, Clone, Copy)]
 pub struct Tile<'a> {
     pub input: &'a [f32],
     pub cin: usize,
     pub plane_len: usize,
-    pub rows: [usize; 3],
+    pub width: usize,
 }
 
 impl Tile<'_> {
     /// Input values a tile of `pixels` outputs needs: `pixels` rounded up to [`PX_BLOCK`] plus
     /// the reach of the last tap into the last plane.
-    pub fn required_len(cin: usize, plane_len: usize, rows: [usize; 3], pixels: usize) -> usize {
-        (cin - 1) * plane_len + rows.into_iter().max().unwrap_or(0) + pixels.next_multiple_of(PX_BLOCK) + 2
+    pub fn required_len(cin: usize, plane_len: usize, width: usize, pixels: usize) -> usize {
+        (cin - 1) * plane_len + pixels.next_multiple_of(PX_BLOCK) + 2 * width + 2
     }
 }
 
@@ -78,7 +75,7 @@ impl Tile<'_> {
 pub unsafe fn conv3x3(t: Tile, packed: &[f32], pixels: usize, out: *mut f32, out_stride: usize) {
     let kk = t.cin * TAPS;
     let padded_pixels = pixels.next_multiple_of(PX_BLOCK);
-    assert!(t.input.len() >= Tile::required_len(t.cin, t.plane_len, t.rows, pixels), "3x3 tile input");
+    assert!(t.input.len() >= Tile::required_len(t.cin, t.plane_len, t.width, pixels), "3x3 tile input");
     assert!(packed.len().is_multiple_of(kk * CO_BLOCK) && out_stride >= padded_pixels, "3x3 tile output");
     for (b, weights) in packed.chunks_exact(kk * CO_BLOCK).enumerate() {
         for p0 in (0..padded_pixels).step_by(PX_BLOCK) {
@@ -97,10 +94,10 @@ unsafe fn register_block(t: Tile, weights: &[f32], p0: usize, out: *mut f32, out
     let input = t.input.as_ptr();
     let mut w = weights.as_ptr();
     for ci in 0..t.cin {
-        for row in t.rows {
+        for ky in 0..3 {
             for kx in 0..3 {
-                // SAFETY: row + p0 + kx + 47 < required_len in plane ci (caller's check).
-                let src = unsafe { input.add(ci * t.plane_len + row + p0 + kx) };
+                // SAFETY: p0 + ky·width + kx + 47 < required_len in plane ci (caller's check).
+                let src = unsafe { input.add(ci * t.plane_len + p0 + ky * t.width + kx) };
                 let x: [__m512; PX_VECS] = std::array::from_fn(|v| unsafe { _mm512_loadu_ps(src.add(v * LANES)) });
                 for (co, acc) in acc.iter_mut().enumerate() {
                     // SAFETY: w walks the block's cin·9·8 weights, one tap of 8 at a time.

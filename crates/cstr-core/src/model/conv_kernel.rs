@@ -240,7 +240,7 @@ impl PaddedShape {
 
     /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
     pub fn buffer_len(&self) -> usize {
-        conv_avx512::Tile::required_len(self.channels, self.plane_len(), [0, self.width(), 2 * self.width()], self.rows * self.width()) + conv_avx512::PX_BLOCK
+        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width()) + conv_avx512::PX_BLOCK
     }
 
     pub fn index(&self, c: usize, r: usize, x: usize) -> usize {
@@ -322,7 +322,7 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
         // rows c0 + r .. c0 + r + 2, so the tile starts at padded row c0.
         let pixels = n * width;
         let out_stride = pixels.next_multiple_of(PX_BLOCK);
-        let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), rows: [0, width, 2 * width] };
+        let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
         // SAFETY: AVX-512F checked above; the input slice holds required_len values (the slack
         // in `shape.buffer_len()` covers the rounding of this chunk), and `tile` holds blocks·8 rows
         // of out_stride values (tile_len).
@@ -338,8 +338,8 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
 /// A few rows of `channels` planes, `len` values each (one column of zero padding on either
 /// side of the `len − 2` a convolution emits), kept as a ring: row r lives in slot r mod
 /// `slots`, so stepping down overwrites only the oldest rows, and a strip of a few hundred
-/// columns of 64 channels stays in L2 where whole padded tiles did not. Three slots feed the
-/// direct 3×3 kernel, four the Winograd one (two output rows per step).
+/// columns of 64 channels stays in L2 where whole padded tiles did not. The Winograd kernel
+/// reads four slots (two output rows per step).
 #[cfg(target_arch = "x86_64")]
 #[derive(Debug, Default)]
 pub struct RowRing {
@@ -356,9 +356,9 @@ impl RowRing {
     /// stay as junk.
     pub fn reset(&mut self, channels: usize, len: usize, slots: usize) {
         assert!(len >= 3 && slots >= 3, "a ring holds three rows of at least one output and its padding");
-        // Slack past `len`: both kernels read up to a register block (48 outputs, 96 columns
-        // for Winograd's column pairs) past the last output; junk there reaches only outputs
-        // past the row's end. A cache-line multiple keeps every slot equally aligned.
+        // Slack past `len`: the Winograd kernel reads up to a register block of column pairs
+        // (96 columns) past the last output; junk there reaches only outputs past the row's
+        // end. A cache-line multiple keeps every slot equally aligned.
         let stride = (len + 2 * conv_avx512::PX_BLOCK).next_multiple_of(16);
         *self = Self { channels, len, slots, stride, data: std::mem::take(&mut self.data) };
         self.data.resize(channels * slots * stride, 0.0);
@@ -366,6 +366,10 @@ impl RowRing {
 
     pub fn channels(&self) -> usize {
         self.channels
+    }
+
+    pub fn slots(&self) -> usize {
+        self.slots
     }
 
     /// Values per row, padding included.
@@ -408,26 +412,6 @@ impl RowRing {
             dst[hi..].fill(0.0);
         }
     }
-}
-
-/// Output row `center` of the 3×3 convolution of rows `center − 1 ..= center + 1` of `ring`
-/// with weights from [`pack_3x3`], without bias: `ring.len − 2` values per output channel, the
-/// one of channel co at `out[co · stride..]`. Returns `stride`.
-#[cfg(target_arch = "x86_64")]
-pub fn conv3x3_ring(ring: &RowRing, center: isize, packed: &[f32], cout: usize, out: &mut Vec<f32>) -> usize {
-    use conv_avx512::{Tile, PX_BLOCK};
-    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
-    assert_eq!(packed.len(), conv_avx512::blocks(cout) * ring.channels * 9 * conv_avx512::CO_BLOCK, "packed 3x3 weights");
-    let pixels = ring.len - 2;
-    let stride = pixels.next_multiple_of(PX_BLOCK);
-    out.resize(conv_avx512::blocks(cout) * conv_avx512::CO_BLOCK * stride, 0.0);
-    let rows = [center - 1, center, center + 1].map(|r| ring.slot_offset(r));
-    let tile = Tile { input: &ring.data, cin: ring.channels, plane_len: ring.slots * ring.stride, rows };
-    // SAFETY: AVX-512F checked above; the slots' stride covers the kernel's reach past the
-    // row (reset), so the ring holds required_len values, and `out` holds blocks·8 rows of
-    // `stride` values.
-    unsafe { conv_avx512::conv3x3(tile, packed, pixels, out.as_mut_ptr(), stride) };
-    stride
 }
 
 /// The 3×3 part of [`conv_rows`] through the direct kernel: the tile's input rows (with a

@@ -82,6 +82,7 @@ pub struct Scratch {
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
     assert!(super::conv_avx512::available(), "Winograd kernel on a CPU without AVX-512");
     assert_eq!(ring.channels(), filters.cin, "Winograd input channels");
+    assert!(ring.slots() >= 4, "a Winograd step reads four distinct ring rows");
     let cols = ring.row_len() - 2;
     let tiles = cols.div_ceil(2).next_multiple_of(TILE_BLOCK);
     let stride = 2 * tiles;
