@@ -13,6 +13,8 @@ use super::matmul::{matmul, Accumulate, Operand};
 use super::fast_math::multiversion;
 #[cfg(amx)]
 use super::matmul_amx;
+#[cfg(target_arch = "x86_64")]
+use super::winograd;
 use crate::precision::Precision;
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -103,6 +105,9 @@ pub struct Conv2d {
     /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 precision only.
     #[cfg(amx)]
     bf16: Option<matmul_amx::PackedConv3x3>,
+    /// The Winograd-transformed weight, where [`Self::forward_batch`] takes that path.
+    #[cfg(target_arch = "x86_64")]
+    winograd: Option<winograd::Filters>,
 }
 
 /// Shape of one convolution as the state dict stores it.
@@ -126,6 +131,11 @@ impl ConvSpec {
         }
     }
 
+    /// Stride 1 and padding k/2: the output keeps the input's size.
+    pub fn is_same(&self) -> bool {
+        self.stride == 1 && self.kernel % 2 == 1 && self.padding == self.kernel / 2
+    }
+
     pub const fn stride(mut self, stride: usize) -> Self {
         self.stride = stride;
         self
@@ -138,12 +148,16 @@ impl ConvSpec {
 
 impl Conv2d {
     pub(crate) fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        let winograd = (spec.is_same() && spec.kernel == 3 && spec.out_channels >= WINOGRAD_MIN_OUTPUTS && winograd::available()).then(|| winograd::Filters::new(&weight, spec.in_channels, spec.out_channels));
         Self {
             spec,
             weight,
             bias,
             #[cfg(amx)]
             bf16: None,
+            #[cfg(target_arch = "x86_64")]
+            winograd,
         }
     }
 
@@ -161,8 +175,7 @@ impl Conv2d {
     }
 
     fn is_same(&self) -> bool {
-        let s = self.spec;
-        s.stride == 1 && s.kernel % 2 == 1 && s.padding == s.kernel / 2
+        self.spec.is_same()
     }
 
     /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
@@ -210,10 +223,15 @@ impl Conv2d {
         Ok(Self::from_parts(spec, weight, Some(bias)))
     }
 
-    /// `[batch, cin, h, w]` on the host; returns `[batch, cout, oh, ow]` and (oh, ow).
+    /// `[batch, cin, h, w]` on the host; returns `[batch, cout, oh, ow]` and (oh, ow). The
+    /// stride-1 3×3 ones run as Winograd on AVX-512 CPUs where they have enough outputs.
     pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
+        #[cfg(target_arch = "x86_64")]
+        if let Some(filters) = &self.winograd {
+            return (winograd::conv2d_same(x, filters, self.bias.as_deref(), batch, h, w), h, w);
+        }
         if self.is_same() {
             (conv2d_same(x, &self.weight, self.bias.as_deref(), shape), h, w)
         } else {
@@ -270,7 +288,18 @@ impl Conv2d {
     pub fn weights(&self) -> (&[f32], Option<&[f32]>) {
         (&self.weight, self.bias.as_deref())
     }
+
+    /// The Winograd-transformed weight, on CPUs and convolutions that take that path.
+    #[cfg(target_arch = "x86_64")]
+    pub fn winograd_filters(&self) -> Option<&winograd::Filters> {
+        self.winograd.as_ref()
+    }
 }
+
+/// Fewer output channels than one register block (8) would waste most of the Winograd
+/// kernel's products; the direct kernel wastes the same, but without the transforms.
+#[cfg(target_arch = "x86_64")]
+const WINOGRAD_MIN_OUTPUTS: usize = 8;
 
 /// LayerNorm over the channels of host token rows (`weight`, `bias`), in f32 like PyTorch.
 #[derive(Debug, Clone)]

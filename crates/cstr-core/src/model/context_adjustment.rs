@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
 #[cfg(target_arch = "x86_64")]
-use super::conv_kernel::{direct_3x3_available, RowRing};
+use super::conv_kernel::RowRing;
 #[cfg(target_arch = "x86_64")]
 use super::winograd::{conv3x3_pair, Filters, Scratch};
 use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
@@ -69,8 +69,8 @@ impl ResBlock {
     /// `x + conv(relu(conv([disp, x])))` for `x` `[f, h, w]`, `disp` `[h, w]`.
     fn forward(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         #[cfg(target_arch = "x86_64")]
-        if direct_3x3_available() {
-            return self.forward_winograd(x, disp, h, w);
+        if let [Some(f1), Some(f2)] = self.module.each_ref().map(|c| c.winograd_filters()) {
+            return self.forward_winograd(f1, f2, x, disp, h, w);
         }
         self.forward_tiled(x, disp, h, w)
     }
@@ -87,13 +87,12 @@ impl ResBlock {
     /// rows and the two output rows above them, so the activation is computed once per band
     /// (plus a halo row each side) and both rings stay in L2.
     #[cfg(target_arch = "x86_64")]
-    fn forward_winograd(&self, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
+    fn forward_winograd(&self, f1: &Filters, f2: &Filters, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
         let [inner, outer] = &self.module;
-        let ((w1, b1), (w2, b2)) = (inner.weights(), outer.weights());
+        let ((_, b1), (_, b2)) = (inner.weights(), outer.weights());
         let (b1, b2) = (b1.expect("residual convs have a bias"), b2.expect("residual convs have a bias"));
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
-        let (f1, f2) = (Filters::new(w1, cin, mid), Filters::new(w2, mid, cout));
         // Every task writes x + update for its own band and strip.
         let mut out = vec![0f32; x.len()];
         let out_ptr = SharedMut(out.as_mut_ptr());
@@ -117,7 +116,7 @@ impl ResBlock {
                 for a in (y0 - 1..y0 + (y1 - y0 + 1) / 2 * 2).step_by(2) {
                     input.fill_row(planes, h, w, a + 1, first);
                     input.fill_row(planes, h, w, a + 2, first);
-                    let stride = conv3x3_pair(input, a - 1, &f1, scratch, pair);
+                    let stride = conv3x3_pair(input, a - 1, f1, scratch, pair);
                     for (k, r) in [a, a + 1].into_iter().enumerate() {
                         for co in 0..mid {
                             let row = act.row_mut(co, r);
@@ -136,7 +135,7 @@ impl ResBlock {
                         }
                     }
                     if a > y0 {
-                        let stride = conv3x3_pair(act, a - 2, &f2, scratch, pair);
+                        let stride = conv3x3_pair(act, a - 2, f2, scratch, pair);
                         for (k, q) in [a - 1, a].into_iter().enumerate().filter(|&(_, q)| q < y1) {
                             for co in 0..cout {
                                 let at = co * hw + q as usize * w + x0;
@@ -296,15 +295,16 @@ mod tests {
         let conv = |cin, cout, seed| Conv2d::from_parts(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)));
         // One band and strip, several of each (odd and even row counts, a one-row band, a
         // one-column strip), one-pixel-wide rows; the official 16/64 channels last.
-        for (seed, (f, mid, h, w)) in [(3, 8, 5, 7), (3, 8, 70, 300), (3, 8, 40, 1), (3, 8, 9, 2100), (3, 8, 33, 479), (16, 64, 36, 500)].into_iter().enumerate() {
+        // Eight channels or more take the Winograd path on AVX-512.
+        for (seed, (f, mid, h, w)) in [(8, 8, 5, 7), (8, 8, 70, 300), (8, 16, 40, 1), (8, 8, 9, 2100), (8, 8, 33, 479), (16, 64, 36, 500), (3, 4, 9, 20)].into_iter().enumerate() {
             let block = ResBlock { module: [conv(f + 1, mid, 3 * seed as u64), conv(mid, f, 3 * seed as u64 + 2)] };
             let (x, disp) = (noise(f * h * w, 10 + seed as u64), noise(h * w, 20 + seed as u64));
             let want = reference_block(&block, &x, &disp, h, w);
             let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
             let mut paths = vec![("tiled", block.forward_tiled(&x, &disp, h, w))];
             #[cfg(target_arch = "x86_64")]
-            if direct_3x3_available() {
-                paths.push(("winograd", block.forward_winograd(&x, &disp, h, w)));
+            if let [Some(f1), Some(f2)] = block.module.each_ref().map(|c| c.winograd_filters()) {
+                paths.push(("winograd", block.forward_winograd(f1, f2, &x, &disp, h, w)));
             }
             for (name, got) in paths {
                 let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;

@@ -16,11 +16,14 @@
 
 use std::arch::x86_64::*;
 
-use super::conv_kernel::RowRing;
+use rayon::prelude::*;
+
+use super::conv_kernel::{Planes, RowRing};
+use super::matmul::SharedMut;
 
 const LANES: usize = 16;
 const CO_BLOCK: usize = 8;
-/// Vectors of tiles per register block (24 accumulators, as in the direct kernel).
+/// Vectors of tiles per full register block (24 accumulators, as in the direct kernel).
 const TILE_VECS: usize = 3;
 const TILE_BLOCK: usize = TILE_VECS * LANES;
 /// Column tiles per pass through transform, products and inverse transform: one register
@@ -84,7 +87,8 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
     assert_eq!(ring.channels(), filters.cin, "Winograd input channels");
     assert!(ring.slots() >= 4, "a Winograd step reads four distinct ring rows");
     let cols = ring.row_len() - 2;
-    let tiles = cols.div_ceil(2).next_multiple_of(TILE_BLOCK);
+    // Whole vectors of tiles; the last register block may hold one or two of them.
+    let tiles = cols.div_ceil(2).next_multiple_of(LANES);
     let stride = 2 * tiles;
     let v_stride = filters.cin * CHUNK_TILES + XI_PAD;
     out.resize(2 * filters.blocks() * CO_BLOCK * stride, 0.0);
@@ -98,18 +102,74 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
             // 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
             unsafe { transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
         }
-        for (b, t) in (0..filters.blocks()).flat_map(|b| (0..n).step_by(TILE_BLOCK).map(move |t| (b, t))) {
-            // SAFETY: as above; v holds the chunk and m one block of every frequency.
-            unsafe { products(filters, b, &scratch.v[t..], v_stride, &mut scratch.m) };
+        for b in 0..filters.blocks() {
+            // SAFETY: as above; v holds the chunk's n ≤ 48 tiles and m one block of every
+            // frequency.
+            unsafe { products(filters, b, &scratch.v, v_stride, &mut scratch.m, n) };
             for co in b * CO_BLOCK..(b + 1) * CO_BLOCK {
                 let (row0, row1) = out[2 * co * stride..][..2 * stride].split_at_mut(stride);
-                let at = 2 * (t0 + t);
-                // SAFETY: as above; m holds 48 tiles of (ξ, co), the rows 2·(t0 + t + 48) ≤ stride.
-                unsafe { transform_output(&scratch.m[(co % CO_BLOCK) * TILE_BLOCK..], M_XI_STRIDE, TILE_BLOCK, &mut row0[at..], &mut row1[at..]) };
+                // SAFETY: as above; m holds n tiles of (ξ, co), the rows 2·(t0 + n) ≤ stride.
+                unsafe { transform_output(&scratch.m[(co % CO_BLOCK) * TILE_BLOCK..], M_XI_STRIDE, n, &mut row0[2 * t0..], &mut row1[2 * t0..]) };
             }
         }
     }
     stride
+}
+
+/// Whether [`conv2d_same`] runs on this CPU.
+pub fn available() -> bool {
+    super::conv_avx512::available()
+}
+
+/// Columns per strip of [`conv2d_same`]: 2·48·5 − 2, whole register blocks of column pairs
+/// once the padding is added.
+pub const STRIP_COLUMNS: usize = 478;
+
+/// The 3×3 stride-1 "same" convolution of `x` `[batch, cin, h, w]` with `filters`, plus
+/// `bias`: `[batch, cout, h, w]`. Tasks are bands of rows × strips of columns (bands short
+/// enough for every thread to get several); each walks down its band two output rows at a
+/// time over a four-row input ring.
+pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: usize, h: usize, w: usize) -> Vec<f32> {
+    let (cin, cout, hw) = (filters.cin, filters.cout, h * w);
+    assert_eq!(x.len(), batch * cin * hw, "conv input size");
+    assert!(bias.is_none_or(|b| b.len() == cout), "conv bias size");
+    let mut out = vec![0f32; batch * cout * hw];
+    let out_ptr = SharedMut(out.as_mut_ptr());
+    let strips = w.div_ceil(STRIP_COLUMNS);
+    let band = (batch * strips * h).div_ceil(8 * rayon::current_num_threads()).clamp(2, 32).next_multiple_of(2);
+    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0)))).collect();
+    tasks.par_iter().for_each_init(
+        || (RowRing::default(), Scratch::default(), Vec::new()),
+        |(ring, scratch, pair): &mut (RowRing, Scratch, Vec<f32>), &(n, y0, x0)| {
+            let out_ptr = out_ptr;
+            let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
+            let cols = x1 - x0;
+            let planes = Planes::Image(&x[n * cin * hw..][..cin * hw]);
+            // Ring position i is image column x0 − 1 + i.
+            ring.reset(cin, cols + 2, 4);
+            let first = x0 as isize - 1;
+            for r in [y0 as isize - 1, y0 as isize] {
+                ring.fill_row(planes, h, w, r, first);
+            }
+            for q in (y0..y1).step_by(2) {
+                // Output rows q, q + 1 read input rows q − 1 ..= q + 2.
+                for r in [q as isize + 1, q as isize + 2] {
+                    ring.fill_row(planes, h, w, r, first);
+                }
+                let stride = conv3x3_pair(ring, q as isize - 1, filters, scratch, pair);
+                for (k, row) in [q, q + 1].into_iter().enumerate().filter(|&(_, row)| row < y1) {
+                    for co in 0..cout {
+                        let at = (n * cout + co) * hw + row * w + x0;
+                        // SAFETY: row `row`, columns x0..x1 of plane (n, co) belong to this task only.
+                        let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), cols) };
+                        let b = bias.map_or(0.0, |b| b[co]);
+                        dst.iter_mut().zip(&pair[(2 * co + k) * stride..]).for_each(|(o, v)| *o = v + b);
+                    }
+                }
+            }
+        },
+    );
+    out
 }
 
 /// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
@@ -152,33 +212,41 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
     }
 }
 
-/// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b`, the 48
-/// tiles from the start of `v` (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
+/// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
+/// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
 /// [`M_XI_STRIDE`]-strided buffer that stays in L1 for the inverse transform.
 ///
 /// # Safety
 /// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
 #[target_feature(enable = "avx512f")]
-unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32]) {
+unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
     let (cin, blocks) = (filters.cin, filters.blocks());
     assert!(v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks, "Winograd product bounds");
     for xi in 0..XI {
         let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
+        let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
         // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
         // 48 from ξ·M_XI_STRIDE (checked above).
-        unsafe { register_block(u, v.as_ptr().add(xi * v_stride), cin, m.as_mut_ptr().add(xi * M_XI_STRIDE)) };
+        unsafe {
+            match n {
+                48 => register_block::<3>(u, v, cin, m),
+                32 => register_block::<2>(u, v, cin, m),
+                16 => register_block::<1>(u, v, cin, m),
+                _ => unreachable!("chunks are whole vectors of tiles, at most three"),
+            }
+        }
     }
 }
 
-/// 8 output channels × 48 tiles of one frequency: input rows `CHUNK_TILES` apart, output rows
-/// `TILE_BLOCK` apart.
+/// 8 output channels × `16·VECS` tiles of one frequency: input rows `CHUNK_TILES` apart,
+/// output rows `TILE_BLOCK` apart.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn register_block(u: &[f32], v: *const f32, cin: usize, m: *mut f32) {
-    let mut acc = [[_mm512_setzero_ps(); TILE_VECS]; CO_BLOCK];
+unsafe fn register_block<const VECS: usize>(u: &[f32], v: *const f32, cin: usize, m: *mut f32) {
+    let mut acc = [[_mm512_setzero_ps(); VECS]; CO_BLOCK];
     for (ci, u) in u.chunks_exact(CO_BLOCK).take(cin).enumerate() {
-        // SAFETY: row ci of v, 48 values (the caller's contract).
-        let x: [__m512; TILE_VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(v.add(ci * CHUNK_TILES + k * LANES)) });
+        // SAFETY: row ci of v, 16·VECS values (the caller's contract).
+        let x: [__m512; VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(v.add(ci * CHUNK_TILES + k * LANES)) });
         for (acc, &w) in acc.iter_mut().zip(u) {
             let w = _mm512_set1_ps(w);
             for (a, &x) in acc.iter_mut().zip(&x) {
@@ -188,7 +256,7 @@ unsafe fn register_block(u: &[f32], v: *const f32, cin: usize, m: *mut f32) {
     }
     for (co, acc) in acc.iter().enumerate() {
         for (k, &a) in acc.iter().enumerate() {
-            // SAFETY: row co of the block, 48 values (the caller's contract).
+            // SAFETY: row co of the block, 16·VECS ≤ 48 values (the caller's contract).
             unsafe { _mm512_storeu_ps(m.add(co * TILE_BLOCK + k * LANES), a) };
         }
     }
@@ -235,6 +303,23 @@ mod tests {
     use super::*;
     use crate::model::conv_kernel::{reference, ConvShape, Planes};
     use crate::testing::noise;
+
+    #[test]
+    fn same_convolution_matches_the_naive_one_on_random_shapes() {
+        if !available() {
+            return;
+        }
+        // Batch > 1, odd and even heights, one-pixel and one-row images, widths past a strip
+        // and past a strip plus one column.
+        for (seed, (batch, cin, cout, h, w)) in [(2, 4, 8, 5, 7), (1, 16, 16, 33, 479), (1, 3, 9, 1, 1), (3, 8, 24, 2, 957), (1, 64, 64, 12, 40)].into_iter().enumerate() {
+            let seed = 7 + seed as u64 * 10;
+            let (x, weight, bias) = (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
+            let want = reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 });
+            let got = conv2d_same(&x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
+            let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
+            assert!(worst < 2e-5, "{batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
+        }
+    }
 
     /// Every output row pair of random images against the naive direct convolution.
     #[test]
