@@ -17,9 +17,7 @@ use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
 #[cfg(target_arch = "x86_64")]
-use super::conv_kernel::RowRing;
-#[cfg(target_arch = "x86_64")]
-use super::winograd::{conv3x3_pair, Filters, Scratch};
+use super::winograd::{conv3x3_pair, with_workspace, Filters, Workspace};
 use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
 use super::matmul::SharedMut;
 use crate::error::Result;
@@ -99,9 +97,9 @@ impl ResBlock {
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
         let planes = Planes::Split(&planes);
         let tasks: Vec<(usize, usize)> = (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
-        tasks.par_iter().for_each_init(
-            || (RowRing::default(), RowRing::default(), Scratch::default(), Vec::new()),
-            |(input, act, scratch, pair): &mut (RowRing, RowRing, Scratch, Vec<f32>), &(y0, x0)| {
+        tasks.par_iter().for_each(|&(y0, x0)| {
+            with_workspace(|ws| {
+                let Workspace { rings: [input, act], scratch, pair } = ws;
                 let out_ptr = out_ptr;
                 let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
                 let cols = x1 - x0;
@@ -148,8 +146,8 @@ impl ResBlock {
                         }
                     }
                 }
-            },
-        );
+            })
+        });
         out
     }
 

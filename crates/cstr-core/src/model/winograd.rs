@@ -78,6 +78,27 @@ pub struct Scratch {
     m: Vec<f32>,
 }
 
+/// One thread's buffers for a band walk: two input rings (a residual block chains two
+/// convolutions), the transform scratch and the output pair.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    pub rings: [RowRing; 2],
+    pub scratch: Scratch,
+    pub pair: Vec<f32>,
+}
+
+thread_local! {
+    /// Each thread's workspace, kept from task to task and call to call: `for_each_init` state
+    /// is rebuilt for every job rayon splits off, and zeroing fresh rings and scratch there
+    /// cost about 1 % of the forward pass.
+    static WORKSPACE: std::cell::RefCell<Workspace> = std::cell::RefCell::default();
+}
+
+/// Runs `f` with this thread's [`Workspace`] (not re-entrant: `f` must not call it again).
+pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
+    WORKSPACE.with(|ws| f(&mut ws.borrow_mut()))
+}
+
 /// Output rows `top + 1` and `top + 2` of the 3×3 "same" convolution whose input rows
 /// `top ..= top + 3` are in `ring` (zero-padded by one column each side), without bias: the
 /// `ring.row_len() − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
@@ -138,9 +159,9 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
     let strips = w.div_ceil(STRIP_COLUMNS);
     let band = (batch * strips * h).div_ceil(8 * rayon::current_num_threads()).clamp(2, 32).next_multiple_of(2);
     let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0)))).collect();
-    tasks.par_iter().for_each_init(
-        || (RowRing::default(), Scratch::default(), Vec::new()),
-        |(ring, scratch, pair): &mut (RowRing, Scratch, Vec<f32>), &(n, y0, x0)| {
+    tasks.par_iter().for_each(|&(n, y0, x0)| {
+        with_workspace(|ws| {
+            let Workspace { rings: [ring, _], scratch, pair } = ws;
             let out_ptr = out_ptr;
             let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
             let cols = x1 - x0;
@@ -167,8 +188,8 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
                     }
                 }
             }
-        },
-    );
+        })
+    });
     out
 }
 
