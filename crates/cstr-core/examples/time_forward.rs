@@ -1,4 +1,5 @@
-//! Times one forward pass at a given size on synthetic input: `time_forward WEIGHTS H W [backend] [precision]`.
+//! Times forward passes at a given size on synthetic input:
+//! `time_forward WEIGHTS H W [backend] [precision] [runs]` (one run unless told; each printed).
 use std::time::Instant;
 
 use cstr_core::{Backend, Model, NormalizedImage, Precision};
@@ -13,9 +14,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let data = (0..3 * h * w).map(|i| (((i % w + shift) * 7 + i / w) % 23) as f32 / 11.0 - 1.0).collect();
         NormalizedImage::from_normalized(data, w, h)
     };
+    let runs: usize = args.get(6).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let (l, r) = (img(0)?, img(5)?);
-    let t = Instant::now();
-    let p = model.predict_normalized(&l, &r)?;
-    println!("{h}x{w} {} layers on {backend}, {precision}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
+    for _ in 0..runs {
+        let t = Instant::now();
+        let p = model.predict_normalized(&l, &r)?;
+        println!("{h}x{w} {} layers on {backend}, {precision}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
+    }
     Ok(())
 }
