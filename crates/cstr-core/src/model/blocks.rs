@@ -406,13 +406,17 @@ impl Linear {
         assert_eq!(inner.out_dim(), mid, "composed linear layers' sizes");
         let mut weight = vec![0f32; n * k];
         let mut bias = vec![0f32; n];
-        for o in 0..n {
+        // One output row at a time, the sum over m outermost: the same order of f64 additions
+        // per element as a dot product, but over contiguous rows of `inner` (vectorised).
+        weight.par_chunks_mut(k).zip(bias.par_iter_mut()).enumerate().for_each(|(o, (out, b))| {
             let row = &self.weight[o * mid..(o + 1) * mid];
-            for i in 0..k {
-                weight[o * k + i] = row.iter().enumerate().map(|(m, &w)| w as f64 * inner.weight[m * k + i] as f64).sum::<f64>() as f32;
+            let mut acc = vec![0f64; k];
+            for (&w, inner_row) in row.iter().zip(inner.weight.chunks_exact(k)) {
+                acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
             }
-            bias[o] = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64) as f32;
-        }
+            out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
+            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64) as f32;
+        });
         Linear::from_parts(weight, bias, n, k)
     }
 

@@ -57,8 +57,11 @@ impl Filters {
         let mut u = vec![0f32; XI * blocks * cin * CO_BLOCK];
         for (co, ci) in (0..cout).flat_map(|co| (0..cin).map(move |ci| (co, ci))) {
             let g = &weight[(co * cin + ci) * 9..][..9];
+            // G g (4×3), then (G g) Gᵀ (4×4). G's entries are 0, ±½ and 1, so these f64 sums of
+            // at most three f32 terms are exact and any order gives the same f32.
+            let gg: [[f64; 3]; 4] = std::array::from_fn(|i| std::array::from_fn(|b| (0..3).map(|a| G[i][a] * g[a * 3 + b] as f64).sum()));
             for (i, j) in (0..4).flat_map(|i| (0..4).map(move |j| (i, j))) {
-                let v: f64 = (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| G[i][a] * g[a * 3 + b] as f64 * G[j][b]).sum();
+                let v: f64 = (0..3).map(|b| gg[i][b] * G[j][b]).sum();
                 u[((i * 4 + j) * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK] = v as f32;
             }
         }
