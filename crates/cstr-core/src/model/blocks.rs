@@ -14,7 +14,7 @@ use super::fast_math::multiversion;
 #[cfg(amx)]
 use super::matmul_amx;
 #[cfg(target_arch = "x86_64")]
-use super::winograd;
+use super::{winograd, winograd_nhwc};
 use crate::precision::Precision;
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -105,9 +105,12 @@ pub struct Conv2d {
     /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 precision only.
     #[cfg(amx)]
     bf16: Option<matmul_amx::PackedConv3x3>,
-    /// The Winograd-transformed weight, where [`Self::forward_batch`] takes that path.
+    /// The Winograd-transformed weight in each layout, made on first use (a convolution
+    /// runs in one of them only).
     #[cfg(target_arch = "x86_64")]
-    winograd: Option<winograd::Filters>,
+    winograd: std::sync::OnceLock<Option<winograd::Filters>>,
+    #[cfg(target_arch = "x86_64")]
+    winograd_nhwc: std::sync::OnceLock<Option<winograd_nhwc::Filters>>,
 }
 
 /// Shape of one convolution as the state dict stores it.
@@ -148,8 +151,6 @@ impl ConvSpec {
 
 impl Conv2d {
     pub(crate) fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
-        #[cfg(target_arch = "x86_64")]
-        let winograd = (spec.is_same() && spec.kernel == 3 && spec.out_channels >= WINOGRAD_MIN_OUTPUTS && winograd::available()).then(|| winograd::Filters::new(&weight, spec.in_channels, spec.out_channels));
         Self {
             spec,
             weight,
@@ -157,7 +158,9 @@ impl Conv2d {
             #[cfg(amx)]
             bf16: None,
             #[cfg(target_arch = "x86_64")]
-            winograd,
+            winograd: Default::default(),
+            #[cfg(target_arch = "x86_64")]
+            winograd_nhwc: Default::default(),
         }
     }
 
@@ -229,7 +232,7 @@ impl Conv2d {
         let s = self.spec;
         let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
         #[cfg(target_arch = "x86_64")]
-        if let Some(filters) = &self.winograd {
+        if let Some(filters) = self.winograd_filters() {
             return (winograd::conv2d_same(x, filters, self.bias.as_deref(), batch, h, w), h, w);
         }
         if self.is_same() {
@@ -271,6 +274,11 @@ impl Conv2d {
             };
             return matmul_amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
         }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(filters) = self.winograd_nhwc_filters() {
+            let zeros = vec![0.0; s.out_channels];
+            return winograd_nhwc::conv2d_same(x, filters, self.bias.as_deref().unwrap_or(&zeros), batch, h, w, out);
+        }
         conv2d_same_nhwc(x, &self.weight, self.bias.as_deref(), shape, out);
     }
 
@@ -289,10 +297,25 @@ impl Conv2d {
         (&self.weight, self.bias.as_deref())
     }
 
-    /// The Winograd-transformed weight, on CPUs and convolutions that take that path.
+    fn is_winograd_3x3(&self) -> bool {
+        self.spec.is_same() && self.spec.kernel == 3
+    }
+
+    /// The Winograd-transformed weight (NCHW kernel), on CPUs and convolutions that take that
+    /// path: 3×3 "same" with at least [`WINOGRAD_MIN_OUTPUTS`] outputs.
     #[cfg(target_arch = "x86_64")]
     pub fn winograd_filters(&self) -> Option<&winograd::Filters> {
-        self.winograd.as_ref()
+        let s = self.spec;
+        let takes = self.is_winograd_3x3() && s.out_channels >= WINOGRAD_MIN_OUTPUTS && winograd::available();
+        self.winograd.get_or_init(|| takes.then(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels))).as_ref()
+    }
+
+    /// The Winograd-transformed weight for the channels-last kernel, where it takes this conv.
+    #[cfg(target_arch = "x86_64")]
+    fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
+        let s = self.spec;
+        let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
+        self.winograd_nhwc.get_or_init(|| takes.then(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels))).as_ref()
     }
 }
 

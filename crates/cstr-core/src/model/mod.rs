@@ -4,7 +4,7 @@
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
 //! kernels (`matmul`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
-//! `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
+//! `winograd_nhwc`, `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
 //! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
 //! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
 
@@ -30,6 +30,8 @@ pub mod tokenizer;
 pub mod transformer;
 #[cfg(target_arch = "x86_64")]
 pub mod winograd;
+#[cfg(target_arch = "x86_64")]
+pub mod winograd_nhwc;
 
 use burn::tensor::Device;
 

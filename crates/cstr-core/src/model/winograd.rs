@@ -31,13 +31,35 @@ const TILE_BLOCK: usize = TILE_VECS * LANES;
 /// its stores missed L1 and cost as much as the products.
 const CHUNK_TILES: usize = TILE_BLOCK;
 /// Frequencies of a 4×4 transformed patch.
-const XI: usize = 16;
+pub(crate) const XI: usize = 16;
 /// Extra floats between the frequencies' slices of the scratch buffers: unpadded, their
 /// strides are multiples of 4 KiB, so the sixteen stores of a transformed tile (and the
 /// sixteen loads of an inverse transform) all hit one L1 set.
 const XI_PAD: usize = 16;
 /// Frequency stride of a register block's products: 8 × 48 values, 24 KiB in all.
 const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
+
+/// `G g Gᵀ` of every filter of PyTorch `[cout, cin, 3, 3]` weights into a buffer of `len`
+/// values (zero elsewhere): frequency ξ of filter (co, ci) at `index(ξ, co, ci)`.
+pub(crate) fn transform_filters(weight: &[f32], cin: usize, cout: usize, len: usize, index: impl Fn(usize, usize, usize) -> usize) -> Vec<f32> {
+    assert_eq!(weight.len(), cout * cin * 9, "3x3 weight size");
+    let mut u = vec![0f32; len];
+    for (co, ci) in (0..cout).flat_map(|co| (0..cin).map(move |ci| (co, ci))) {
+        for (xi, v) in transform_filter(&weight[(co * cin + ci) * 9..][..9]).into_iter().enumerate() {
+            u[index(xi, co, ci)] = v;
+        }
+    }
+    u
+}
+
+/// `G g Gᵀ` of one 3×3 filter `g` (row-major), frequency ξ = 4i + j at index ξ.
+fn transform_filter(g: &[f32]) -> [f32; XI] {
+    const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
+    // G g (4×3), then (G g) Gᵀ (4×4). G's entries are 0, ±½ and 1, so these f64 sums of at
+    // most three f32 terms are exact and any order gives the same f32.
+    let gg: [[f64; 3]; 4] = std::array::from_fn(|i| std::array::from_fn(|b| (0..3).map(|a| G[i][a] * g[a * 3 + b] as f64).sum()));
+    std::array::from_fn(|xi| (0..3).map(|b| gg[xi / 4][b] * G[xi % 4][b]).sum::<f64>() as f32)
+}
 
 /// `G g Gᵀ` of every 3×3 filter, laid out `[ξ][cout / 8][cin][8]` (channels past `cout` zero)
 /// so that a register block's broadcasts are consecutive.
@@ -51,20 +73,8 @@ pub struct Filters {
 impl Filters {
     /// From PyTorch `[cout, cin, 3, 3]` weights.
     pub fn new(weight: &[f32], cin: usize, cout: usize) -> Self {
-        assert_eq!(weight.len(), cout * cin * 9, "3x3 weight size");
-        const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
         let blocks = cout.div_ceil(CO_BLOCK);
-        let mut u = vec![0f32; XI * blocks * cin * CO_BLOCK];
-        for (co, ci) in (0..cout).flat_map(|co| (0..cin).map(move |ci| (co, ci))) {
-            let g = &weight[(co * cin + ci) * 9..][..9];
-            // G g (4×3), then (G g) Gᵀ (4×4). G's entries are 0, ±½ and 1, so these f64 sums of
-            // at most three f32 terms are exact and any order gives the same f32.
-            let gg: [[f64; 3]; 4] = std::array::from_fn(|i| std::array::from_fn(|b| (0..3).map(|a| G[i][a] * g[a * 3 + b] as f64).sum()));
-            for (i, j) in (0..4).flat_map(|i| (0..4).map(move |j| (i, j))) {
-                let v: f64 = (0..3).map(|b| gg[i][b] * G[j][b]).sum();
-                u[((i * 4 + j) * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK] = v as f32;
-            }
-        }
+        let u = transform_filters(weight, cin, cout, XI * blocks * cin * CO_BLOCK, |xi, co, ci| (xi * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK);
         Self { cin, cout, u }
     }
 

@@ -1,0 +1,247 @@
+//! Channels-last twin of `winograd.rs`: Winograd F(2×2, 3×3) for the path-fusion convolution
+//! (`merge.1`, 128 → 128 channels on the `[2h, w, C]` token plane of every layer), whose
+//! products ran as nine shifted GEMMs. Same transforms (`Bᵀ d B`, `G g Gᵀ`, `Aᵀ M A`), but the
+//! vector lanes run along the channels, so no lane shuffles are needed.
+//!
+//! A task is one pair of output rows × a chunk of [`CHUNK_TILES`] column tiles: transform
+//! the chunk's 4×4 input patches (`[ξ][tile][cin]`), sixteen `[tiles × cin] · [cin × cout]`
+//! products in 6-tile × 64-channel register blocks (`[ξ][tile][cout]`), inverse transform
+//! into the output with the bias. Only compiled for x86-64; callers check [`takes`].
+
+use std::arch::x86_64::*;
+
+use rayon::prelude::*;
+
+use super::matmul::SharedMut;
+use super::winograd::{transform_filters, XI};
+
+const LANES: usize = 16;
+/// Tiles × output vectors of a register block (24 accumulators).
+const TILE_ROWS: usize = 6;
+const CO_VECS: usize = 4;
+const CO_BLOCK: usize = CO_VECS * LANES;
+/// Column tiles per task: the transformed chunk and its products (192 KiB each at 128
+/// channels) stay in L2.
+const CHUNK_TILES: usize = 4 * TILE_ROWS;
+/// Extra floats between frequencies in the scratch buffers (their strides are otherwise
+/// multiples of 4 KiB, and the sixteen stores of one transformed patch would share an L1 set).
+const XI_PAD: usize = 16;
+
+/// Whether [`conv2d_same`] takes a convolution with these channels on this CPU.
+pub fn takes(cin: usize, cout: usize) -> bool {
+    cin.is_multiple_of(LANES) && cout.is_multiple_of(CO_BLOCK) && super::conv_avx512::available()
+}
+
+/// `G g Gᵀ` of every filter as `[ξ][cin][cout]`: one right-hand matrix per frequency.
+#[derive(Debug, Clone)]
+pub struct Filters {
+    cin: usize,
+    cout: usize,
+    u: Vec<f32>,
+}
+
+impl Filters {
+    /// From PyTorch `[cout, cin, 3, 3]` weights.
+    pub fn new(weight: &[f32], cin: usize, cout: usize) -> Self {
+        let u = transform_filters(weight, cin, cout, XI * cin * cout, |xi, co, ci| (xi * cin + ci) * cout + co);
+        Self { cin, cout, u }
+    }
+}
+
+thread_local! {
+    /// Each thread's transformed patches and products, kept across tasks and calls.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = std::cell::RefCell::default();
+}
+
+/// The 3×3 "same" convolution of `x` `[batch, h, w, cin]` into `out` `[batch, h, w, cout]`,
+/// plus `bias`.
+pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
+    let (cin, cout) = (filters.cin, filters.cout);
+    assert!(takes(cin, cout), "channels-last Winograd on unsupported channels or CPU");
+    assert!(x.len() == batch * h * w * cin && out.len() == batch * h * w * cout && bias.len() == cout, "conv buffers");
+    let tiles = w.div_ceil(2);
+    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(2).flat_map(move |r| (0..tiles).step_by(CHUNK_TILES).map(move |t| (n, r, t)))).collect();
+    let out_ptr = SharedMut(out.as_mut_ptr());
+    let (v_stride, m_stride) = (CHUNK_TILES * cin + XI_PAD, CHUNK_TILES * cout + XI_PAD);
+    tasks.par_iter().for_each(|&(n, r0, t0)| {
+        let out_ptr = out_ptr;
+        SCRATCH.with(|s| {
+            let (v, m) = &mut *s.borrow_mut();
+            v.resize(XI * v_stride, 0.0);
+            m.resize(XI * m_stride, 0.0);
+            let image = &x[n * h * w * cin..][..h * w * cin];
+            let count = CHUNK_TILES.min(tiles - t0).next_multiple_of(TILE_ROWS);
+            let shape = Shape { h, w, cin, cout };
+            // SAFETY: AVX-512F checked by `takes`; the scratch holds XI frequencies of
+            // CHUNK_TILES ≥ count tiles; the task writes output rows r0, r0 + 1 (below h),
+            // columns 2·t0 .. 2·(t0 + count) (below w) of image n, which no other task writes.
+            unsafe {
+                transform_input(image, shape, r0, t0, count, v, v_stride);
+                products(filters, v, v_stride, m, m_stride, count);
+                let image_out = std::slice::from_raw_parts_mut(out_ptr.0.add(n * h * w * cout), h * w * cout);
+                transform_output(m, m_stride, shape, r0, t0, count, bias, image_out);
+            }
+        });
+    });
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Shape {
+    h: usize,
+    w: usize,
+    cin: usize,
+    cout: usize,
+}
+
+/// `Bᵀ d B` of the 4×4 patches (input rows r0 − 1 ..= r0 + 2, columns 2t − 1 ..= 2t + 2, zero
+/// outside the image) of tiles t0 .. t0 + count: `v[ξ·v_stride + t·cin + c]`.
+///
+/// # Safety
+/// AVX-512F; `v` must hold `XI·v_stride` values with `v_stride ≥ count·cin`.
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usize, v: &mut [f32], v_stride: usize) {
+    assert!(v.len() >= XI * v_stride && v_stride >= count * s.cin && x.len() == s.h * s.w * s.cin, "Winograd input transform bounds");
+    let pixel = |row: isize, col: isize| -> Option<usize> { (row >= 0 && col >= 0 && (row as usize) < s.h && (col as usize) < s.w).then(|| (row as usize * s.w + col as usize) * s.cin) };
+    for t in 0..count {
+        let offsets: [[Option<usize>; 4]; 4] = std::array::from_fn(|a| std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize)));
+        for c in (0..s.cin).step_by(LANES) {
+            // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
+            let d: [[__m512; 4]; 4] = offsets.map(|row| row.map(|at| at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) })));
+            // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), then the same over columns.
+            let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
+                let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
+                [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
+            });
+            for (i, [e, o, e2, o2]) in (0..4).map(|i| (i, [z[0][i], z[1][i], z[2][i], z[3][i]])) {
+                let out = [_mm512_sub_ps(e, e2), _mm512_add_ps(o, e2), _mm512_sub_ps(e2, o), _mm512_sub_ps(o, o2)];
+                for (j, value) in out.into_iter().enumerate() {
+                    // SAFETY: (4i + j)·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
+                    unsafe { _mm512_storeu_ps(v.as_mut_ptr().add((i * 4 + j) * v_stride + t * s.cin + c), value) };
+                }
+            }
+        }
+    }
+}
+
+/// `m[ξ][t][co] = Σ_ci v[ξ][t][ci] · u[ξ][ci][co]` for the chunk's `count` tiles (a multiple of 6).
+///
+/// # Safety
+/// AVX-512F; `v`, `m` as in [`conv2d_same`].
+#[target_feature(enable = "avx512f")]
+unsafe fn products(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
+    let (cin, cout) = (f.cin, f.cout);
+    assert!(count.is_multiple_of(TILE_ROWS) && v.len() >= XI * v_stride && v_stride >= count * cin && m.len() >= XI * m_stride && m_stride >= count * cout, "Winograd product bounds");
+    for xi in 0..XI {
+        for co in (0..cout).step_by(CO_BLOCK) {
+            for t in (0..count).step_by(TILE_ROWS) {
+                // SAFETY: rows t..t+6 of frequency ξ's [count, cin] and [count, cout] blocks,
+                // columns co..co+64 of its [cin, cout] filter matrix (checked above).
+                unsafe {
+                    register_block(
+                        v.as_ptr().add(xi * v_stride + t * cin),
+                        f.u.as_ptr().add(xi * cin * cout + co),
+                        cin,
+                        cout,
+                        m.as_mut_ptr().add(xi * m_stride + t * cout + co),
+                    )
+                };
+            }
+        }
+    }
+}
+
+/// 6 tiles × 64 output channels: `v` rows `cin` apart, `u` and `m` rows `cout` apart.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32) {
+    let mut acc = [[_mm512_setzero_ps(); CO_VECS]; TILE_ROWS];
+    for ci in 0..cin {
+        // SAFETY: row ci of u, 64 values from co (the caller's contract).
+        let w: [__m512; CO_VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(u.add(ci * cout + k * LANES)) });
+        for (r, acc) in acc.iter_mut().enumerate() {
+            // SAFETY: value ci of tile row r.
+            let x = _mm512_set1_ps(unsafe { *v.add(r * cin + ci) });
+            for (a, &w) in acc.iter_mut().zip(&w) {
+                *a = _mm512_fmadd_ps(x, w, *a);
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (k, &a) in acc.iter().enumerate() {
+            // SAFETY: tile row r, 64 values from co (the caller's contract).
+            unsafe { _mm512_storeu_ps(m.add(r * cout + k * LANES), a) };
+        }
+    }
+}
+
+/// `Aᵀ M A + bias` of the chunk's tiles into output rows r0, r0 + 1 and columns 2t, 2t + 1,
+/// where those are inside the image.
+///
+/// # Safety
+/// AVX-512F; `m` as in [`conv2d_same`]; `out` is the image's `[h, w, cout]`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn transform_output(m: &[f32], m_stride: usize, s: Shape, r0: usize, t0: usize, count: usize, bias: &[f32], out: &mut [f32]) {
+    assert!(m.len() >= XI * m_stride && m_stride >= count * s.cout && out.len() == s.h * s.w * s.cout && bias.len() == s.cout, "Winograd output transform bounds");
+    for t in 0..count {
+        let col = 2 * (t0 + t);
+        if col >= s.w {
+            break;
+        }
+        for c in (0..s.cout).step_by(LANES) {
+            // SAFETY: ξ·m_stride + t·cout + c + 16 ≤ XI·m_stride (checked above).
+            let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
+            // SAFETY: c + 16 ≤ cout = bias.len().
+            let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(c)) };
+            for r in 0..2 {
+                if r0 + r >= s.h {
+                    continue;
+                }
+                // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), then the same over columns.
+                let row: [__m512; 4] = std::array::from_fn(|j| {
+                    let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
+                    if r == 0 {
+                        _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
+                    } else {
+                        _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
+                    }
+                });
+                let y = [_mm512_add_ps(_mm512_add_ps(row[0], row[1]), row[2]), _mm512_sub_ps(_mm512_sub_ps(row[1], row[2]), row[3])];
+                for (k, y) in y.into_iter().enumerate().filter(|&(k, _)| col + k < s.w) {
+                    // SAFETY: pixel (r0 + r, col + k) is inside the image, c + 16 ≤ cout.
+                    unsafe { _mm512_storeu_ps(out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c), _mm512_add_ps(y, b)) };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::conv_kernel::{reference, ConvShape};
+    use crate::testing::noise;
+
+    fn channels_last(x: &[f32], batch: usize, c: usize, hw: usize) -> Vec<f32> {
+        (0..batch * hw * c).map(|i| x[(i / (hw * c)) * c * hw + (i % c) * hw + (i / c) % hw]).collect()
+    }
+
+    #[test]
+    fn matches_the_naive_convolution_on_random_shapes() {
+        // Batch > 1, odd heights and widths, a width past one chunk, one-pixel images.
+        for (seed, (batch, cin, cout, h, w)) in [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50)].into_iter().enumerate() {
+            if !takes(cin, cout) {
+                return;
+            }
+            let seed = 3 + seed as u64 * 10;
+            let (x, weight, bias) = (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
+            let want = channels_last(&reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 }), batch, cout, h * w);
+            let mut got = vec![f32::NAN; want.len()];
+            conv2d_same(&channels_last(&x, batch, cin, h * w), &Filters::new(&weight, cin, cout), &bias, batch, h, w, &mut got);
+            // The output starts as NaN: a pixel left unwritten fails.
+            assert!(got.iter().all(|v| v.is_finite()), "{batch}x{cin}->{cout} {h}x{w}: unwritten outputs");
+            let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
+            assert!(worst < 2e-5, "{batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
+        }
+    }
+}
