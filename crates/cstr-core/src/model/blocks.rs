@@ -302,7 +302,7 @@ impl Conv2d {
     }
 
     /// The Winograd-transformed weight (NCHW kernel), on CPUs and convolutions that take that
-    /// path: 3×3 "same" with at least [`WINOGRAD_MIN_OUTPUTS`] outputs.
+    /// path: 3×3 "same" with at least `WINOGRAD_MIN_OUTPUTS` outputs.
     #[cfg(target_arch = "x86_64")]
     pub fn winograd_filters(&self) -> Option<&winograd::Filters> {
         let s = self.spec;

@@ -1,18 +1,22 @@
 //! Winograd F(2×2, 3×3) convolution on AVX-512 (Lavin & Gray, "Fast Algorithms for
-//! Convolutional Neural Networks", CVPR 2016) for the context adjustment's residual blocks,
-//! the full-resolution 3×3 convolutions that are most of its FLOPs.
+//! Convolutional Neural Networks", CVPR 2016) for the stride-1 3×3 convolutions of NCHW
+//! planes: the context adjustment's full-resolution residual blocks above all, then the
+//! backbone, tokenizer and regression head.
 //!
 //! A 2×2 block of outputs is `Aᵀ [(G g Gᵀ) ⊙ (Bᵀ d B)] A` over the 4×4 input patch d around it:
 //! 16 products per input/output channel pair instead of 36, so the per-position channel sums
 //! (sixteen `[cout × cin] · [cin × tiles]` products, one per frequency ξ) do 2.25× fewer FLOPs
 //! than the direct kernel. The input and output transforms only add and subtract; the filter
-//! transform halves, and is done once per call in f64. The result differs from a direct
-//! convolution by reassociation only: a few ulp of the sums' magnitude, measured in the tests.
+//! transform halves, and is done once per convolution in f64. The result differs from a
+//! direct convolution by reassociation only: a few ulp of the sums' magnitude, measured in
+//! the tests.
 //!
-//! Input rows come from a four-slot [`RowRing`]: one call turns ring rows `top ..= top + 3`
-//! into output rows `top + 1` and `top + 2`. Column tiles (output column pairs) run along the
-//! vector lanes, in chunks of [`CHUNK_TILES`] so that the transformed input and the products
-//! stay in L1/L2. Only compiled for x86-64; callers check `conv_avx512::available` first.
+//! Input rows come from a four-slot [`RowRing`]: one [`conv3x3_pair`] turns ring rows
+//! `top ..= top + 3` into output rows `top + 1` and `top + 2`; [`conv2d_same`] walks bands of
+//! rows that way (the context adjustment chains two such walks per residual block). Column
+//! tiles (output column pairs) run along the vector lanes, in chunks of `CHUNK_TILES` so
+//! that the transformed input and the products stay in L1/L2. Only compiled for x86-64;
+//! callers check [`available`] first.
 
 use std::arch::x86_64::*;
 
@@ -84,7 +88,7 @@ impl Filters {
 }
 
 /// Per-thread buffers: transformed input `[ξ][cin][CHUNK_TILES]` (each frequency's slice
-/// [`XI_PAD`] longer) and one register block's products `[ξ][8][48]`.
+/// `XI_PAD` longer) and one register block's products `[ξ][8][48]`.
 #[derive(Debug, Default)]
 pub struct Scratch {
     v: Vec<f32>,
@@ -248,7 +252,7 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
 
 /// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
 /// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
-/// [`M_XI_STRIDE`]-strided buffer that stays in L1 for the inverse transform.
+/// `M_XI_STRIDE`-strided buffer that stays in L1 for the inverse transform.
 ///
 /// # Safety
 /// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.

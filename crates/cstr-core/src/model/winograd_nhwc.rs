@@ -3,7 +3,7 @@
 //! products ran as nine shifted GEMMs. Same transforms (`Bᵀ d B`, `G g Gᵀ`, `Aᵀ M A`), but the
 //! vector lanes run along the channels, so no lane shuffles are needed.
 //!
-//! A task is one pair of output rows × a chunk of [`CHUNK_TILES`] column tiles: transform
+//! A task is one pair of output rows × a chunk of `CHUNK_TILES` column tiles: transform
 //! the chunk's 4×4 input patches (`[ξ][tile][cin]`), sixteen `[tiles × cin] · [cin × cout]`
 //! products in 6-tile × 64-channel register blocks (`[ξ][tile][cout]`), inverse transform
 //! into the output with the bias. Only compiled for x86-64; callers check [`takes`].
