@@ -9,9 +9,8 @@
 //!
 //! Everything runs on host planes (NCHW, one image). Each residual block is fused, so the
 //! `[64, h, w]` inner activation — 1.5 GB at 2000×3000 — never exists: the portable path tiles
-//! it by rows (with a one-row halo) in a per-thread buffer; the AVX-512 path walks bands of
-//! rows keeping only three activation rows of a column strip, in the zero-bordered layout the
-//! direct 3×3 kernel reads.
+//! it by rows (with a one-row halo) in a per-thread buffer; the AVX-512 path (Winograd, see
+//! `winograd.rs`) walks bands of rows keeping only four activation rows of a column strip.
 
 use rayon::prelude::*;
 
@@ -81,7 +80,7 @@ impl ResBlock {
 
     /// [`ResBlock::forward`] through the AVX-512 Winograd kernel, by bands of rows and strips of
     /// columns. A band walks down its rows two at a time, keeping four rows of the input and
-    /// of the 64-channel inner activation in [`RowRing`]s: each step computes two activation
+    /// of the 64-channel inner activation in ring buffers: each step computes two activation
     /// rows and the two output rows above them, so the activation is computed once per band
     /// (plus a halo row each side) and both rings stay in L2.
     #[cfg(target_arch = "x86_64")]
