@@ -103,8 +103,8 @@ impl ResBlock {
                 let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
                 let cols = x1 - x0;
                 // Ring columns: the input from image column x0 − 2, the activation from x0 − 1.
-                input.reset(cin, cols + 4, 4);
-                act.reset(mid, cols + 2, 4);
+                input.reset(cin, cols + 4);
+                act.reset(mid, cols + 2);
                 let (rows, y0, y1, first) = (h as isize, y0 as isize, y1 as isize, x0 as isize - 2);
                 input.fill_row(planes, h, w, y0 - 2, first);
                 input.fill_row(planes, h, w, y0 - 1, first);

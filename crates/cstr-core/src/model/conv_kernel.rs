@@ -47,7 +47,7 @@ impl Planes<'_> {
         }
     }
 
-    fn plane(&self, ci: usize, hw: usize) -> &[f32] {
+    pub(crate) fn plane(&self, ci: usize, hw: usize) -> &[f32] {
         match self {
             Planes::Image(x) => &x[ci * hw..(ci + 1) * hw],
             Planes::Split(p) => p[ci],
@@ -331,85 +331,6 @@ pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: u
             for r in 0..n {
                 emit(co, c0 + r, &tile[co * out_stride + r * width..][..w]);
             }
-        }
-    }
-}
-
-/// A few rows of `channels` planes, `len` values each (one column of zero padding on either
-/// side of the `len − 2` a convolution emits), kept as a ring: row r lives in slot r mod
-/// `slots`, so stepping down overwrites only the oldest rows, and a strip of a few hundred
-/// columns of 64 channels stays in L2 where whole padded tiles did not. The Winograd kernel
-/// reads four slots (two output rows per step).
-#[cfg(target_arch = "x86_64")]
-#[derive(Debug, Default)]
-pub struct RowRing {
-    channels: usize,
-    len: usize,
-    slots: usize,
-    stride: usize,
-    data: Vec<f32>,
-}
-
-#[cfg(target_arch = "x86_64")]
-impl RowRing {
-    /// Reshapes the ring for `slots` rows of `channels` planes of `len ≥ 3` values; old contents
-    /// stay as junk.
-    pub fn reset(&mut self, channels: usize, len: usize, slots: usize) {
-        assert!(len >= 3 && slots >= 3, "a ring holds three rows of at least one output and its padding");
-        // Slack past `len`: the Winograd kernel reads up to a register block of column pairs
-        // (96 columns) past the last output; junk there reaches only outputs past the row's
-        // end. A cache-line multiple keeps every slot equally aligned.
-        let stride = (len + 2 * conv_avx512::PX_BLOCK).next_multiple_of(16);
-        *self = Self { channels, len, slots, stride, data: std::mem::take(&mut self.data) };
-        self.data.resize(channels * slots * stride, 0.0);
-    }
-
-    pub fn channels(&self) -> usize {
-        self.channels
-    }
-
-    pub fn slots(&self) -> usize {
-        self.slots
-    }
-
-    /// Values per row, padding included.
-    pub fn row_len(&self) -> usize {
-        self.len
-    }
-
-    fn slot_offset(&self, row: isize) -> usize {
-        row.rem_euclid(self.slots as isize) as usize * self.stride
-    }
-
-    /// The `len` values of row `row` of channel `c`.
-    pub fn row_mut(&mut self, c: usize, row: isize) -> &mut [f32] {
-        let at = (c * self.slots) * self.stride + self.slot_offset(row);
-        &mut self.data[at..at + self.len]
-    }
-
-    /// Row `row` of channel `c` with its slack: `len + 96` values or more.
-    pub fn row(&self, c: usize, row: isize) -> &[f32] {
-        let at = (c * self.slots) * self.stride + self.slot_offset(row);
-        &self.data[at..at + self.stride]
-    }
-
-    /// Row `row` of every channel from `planes` (`[h, w]` each), columns `first_col ..` of the
-    /// image; columns and rows outside the image are zero.
-    pub fn fill_row(&mut self, planes: Planes, h: usize, w: usize, row: isize, first_col: isize) {
-        let len = self.len as isize;
-        // The image columns of the ring row, as ring positions lo..hi.
-        let (lo, hi) = ((-first_col).clamp(0, len), (w as isize - first_col).clamp(0, len));
-        for c in 0..self.channels {
-            let dst = self.row_mut(c, row);
-            if row < 0 || row >= h as isize || lo >= hi {
-                dst.fill(0.0);
-                continue;
-            }
-            let (lo, hi) = (lo as usize, hi as usize);
-            let src = row as usize * w + (first_col + lo as isize) as usize;
-            dst[..lo].fill(0.0);
-            dst[lo..hi].copy_from_slice(&planes.plane(c, h * w)[src..src + hi - lo]);
-            dst[hi..].fill(0.0);
         }
     }
 }

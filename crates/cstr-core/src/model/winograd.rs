@@ -22,7 +22,7 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use super::conv_kernel::{Planes, RowRing};
+use super::conv_kernel::Planes;
 use super::matmul::SharedMut;
 
 const LANES: usize = 16;
@@ -87,6 +87,71 @@ impl Filters {
     }
 }
 
+/// Rows per [`RowRing`]: a step reads four (two output rows' worth of 3×3 taps).
+const RING_SLOTS: usize = 4;
+
+/// Four rows of `channels` planes, `len` values each (one column of zero padding on either
+/// side of the `len − 2` a convolution emits), kept as a ring: row r lives in slot r mod 4, so
+/// stepping down two rows overwrites only the oldest two, and a strip of a few hundred columns
+/// of 64 channels stays in L2 where whole padded tiles did not.
+#[derive(Debug, Default)]
+pub struct RowRing {
+    channels: usize,
+    len: usize,
+    stride: usize,
+    data: Vec<f32>,
+}
+
+impl RowRing {
+    /// Reshapes the ring for rows of `channels` planes of `len ≥ 3` values; old contents stay
+    /// as junk.
+    pub fn reset(&mut self, channels: usize, len: usize) {
+        assert!(len >= 3, "a ring row holds at least one output and its padding");
+        // Slack past `len`: [`conv3x3_pair`] reads up to a register block of column pairs (96
+        // columns) past the last output; junk there reaches only outputs past the row's end.
+        // A cache-line multiple keeps every slot equally aligned.
+        let stride = (len + 2 * TILE_BLOCK).next_multiple_of(LANES);
+        *self = Self { channels, len, stride, data: std::mem::take(&mut self.data) };
+        self.data.resize(channels * RING_SLOTS * stride, 0.0);
+    }
+
+    fn offset(&self, c: usize, row: isize) -> usize {
+        (c * RING_SLOTS + row.rem_euclid(RING_SLOTS as isize) as usize) * self.stride
+    }
+
+    /// The `len` values of row `row` of channel `c`.
+    pub fn row_mut(&mut self, c: usize, row: isize) -> &mut [f32] {
+        let at = self.offset(c, row);
+        &mut self.data[at..at + self.len]
+    }
+
+    /// Row `row` of channel `c` with its slack: `len + 96` values or more.
+    fn row(&self, c: usize, row: isize) -> &[f32] {
+        let at = self.offset(c, row);
+        &self.data[at..at + self.stride]
+    }
+
+    /// Row `row` of every channel from `planes` (`[h, w]` each), columns `first_col ..` of the
+    /// image; columns and rows outside the image are zero.
+    pub fn fill_row(&mut self, planes: Planes, h: usize, w: usize, row: isize, first_col: isize) {
+        let len = self.len as isize;
+        // The image columns of the ring row, as ring positions lo..hi.
+        let (lo, hi) = ((-first_col).clamp(0, len), (w as isize - first_col).clamp(0, len));
+        for c in 0..self.channels {
+            let dst = self.row_mut(c, row);
+            if row < 0 || row >= h as isize || lo >= hi {
+                dst.fill(0.0);
+                continue;
+            }
+            let (lo, hi) = (lo as usize, hi as usize);
+            let src = row as usize * w + (first_col + lo as isize) as usize;
+            dst[..lo].fill(0.0);
+            dst[lo..hi].copy_from_slice(&planes.plane(c, h * w)[src..src + hi - lo]);
+            dst[hi..].fill(0.0);
+        }
+    }
+}
+
 /// Per-thread buffers: transformed input `[ξ][cin][CHUNK_TILES]` (each frequency's slice
 /// `XI_PAD` longer) and one register block's products `[ξ][8][48]`.
 #[derive(Debug, Default)]
@@ -118,13 +183,12 @@ pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
 
 /// Output rows `top + 1` and `top + 2` of the 3×3 "same" convolution whose input rows
 /// `top ..= top + 3` are in `ring` (zero-padded by one column each side), without bias: the
-/// `ring.row_len() − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
+/// `ring.len − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
 /// Returns `stride`.
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
     assert!(super::conv_avx512::available(), "Winograd kernel on a CPU without AVX-512");
-    assert_eq!(ring.channels(), filters.cin, "Winograd input channels");
-    assert!(ring.slots() >= 4, "a Winograd step reads four distinct ring rows");
-    let cols = ring.row_len() - 2;
+    assert_eq!(ring.channels, filters.cin, "Winograd input channels");
+    let cols = ring.len - 2;
     // Whole vectors of tiles; the last register block may hold one or two of them.
     let tiles = cols.div_ceil(2).next_multiple_of(LANES);
     let stride = 2 * tiles;
@@ -184,7 +248,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
             let cols = x1 - x0;
             let planes = Planes::Image(&x[n * cin * hw..][..cin * hw]);
             // Ring position i is image column x0 − 1 + i.
-            ring.reset(cin, cols + 2, 4);
+            ring.reset(cin, cols + 2);
             let first = x0 as isize - 1;
             for r in [y0 as isize - 1, y0 as isize] {
                 ring.fill_row(planes, h, w, r, first);
@@ -208,6 +272,46 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
         })
     });
     out
+}
+
+/// `Bᵀ d B` of a 4×4 patch `d[row][column]` (one vector per position): frequency ξ = 4i + j
+/// at index ξ. Only adds and subtracts.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) fn input_transform(d: [[__m512; 4]; 4]) -> [__m512; XI] {
+    // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
+    let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
+        let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
+        [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
+    });
+    // · B over columns, the same combination.
+    std::array::from_fn(|xi| {
+        let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
+        match xi % 4 {
+            0 => _mm512_sub_ps(e, e2),
+            1 => _mm512_add_ps(o, e2),
+            2 => _mm512_sub_ps(e2, o),
+            _ => _mm512_sub_ps(o, o2),
+        }
+    })
+}
+
+/// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
+#[target_feature(enable = "avx512f")]
+#[inline]
+pub(crate) fn output_transform(f: &[__m512; XI]) -> [[__m512; 2]; 2] {
+    // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column; then the same over columns.
+    std::array::from_fn(|r| {
+        let [s0, s1, s2, s3]: [__m512; 4] = std::array::from_fn(|j| {
+            let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
+            if r == 0 {
+                _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
+            } else {
+                _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
+            }
+        });
+        [_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3)]
+    })
 }
 
 /// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
@@ -234,18 +338,9 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
             let (a, b, a2, b2) = unsafe { (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(LANES)), _mm512_loadu_ps(p.add(2)), _mm512_loadu_ps(p.add(2 + LANES))) };
             [_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b), _mm512_permutex2var_ps(a2, even, b2), _mm512_permutex2var_ps(a2, odd, b2)]
         });
-        // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
-        let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
-            let [d0, d1, d2, d3] = [cols[0][k], cols[1][k], cols[2][k], cols[3][k]];
-            [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
-        });
-        for (i, [e, o, e2, o2]) in (0..4).map(|i| (i, [z[0][i], z[1][i], z[2][i], z[3][i]])) {
-            // · B over columns, the same combination.
-            let out = [_mm512_sub_ps(e, e2), _mm512_add_ps(o, e2), _mm512_sub_ps(e2, o), _mm512_sub_ps(o, o2)];
-            for (j, value) in out.into_iter().enumerate() {
-                // SAFETY: (4i + j)·xi_stride + t + 16 ≤ v.len() (checked above).
-                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add((i * 4 + j) * xi_stride + t), value) };
-            }
+        for (xi, value) in input_transform(cols).into_iter().enumerate() {
+            // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
+            unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
         }
     }
 }
@@ -313,20 +408,8 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
     for t in (0..n).step_by(LANES) {
         // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
         let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
-        // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column.
-        let s: [[__m512; 4]; 2] = std::array::from_fn(|r| {
-            std::array::from_fn(|j| {
-                let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-                if r == 0 {
-                    _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
-                } else {
-                    _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
-                }
-            })
-        });
-        for (r, row) in [&mut *row0, &mut *row1].into_iter().enumerate() {
-            let [s0, s1, s2, s3] = s[r];
-            let (y0, y1) = (_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3));
+        let y = output_transform(&f);
+        for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
             // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
             unsafe {
                 _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
@@ -372,7 +455,7 @@ mod tests {
             let want = reference(&x, &weight, None, ConvShape { batch: 1, cin, cout, h, w, kernel: 3 });
             let filters = Filters::new(&weight, cin, cout);
             let (mut ring, mut scratch, mut out) = (RowRing::default(), Scratch::default(), Vec::new());
-            ring.reset(cin, w + 2, 4);
+            ring.reset(cin, w + 2);
             // Output rows 0, 1 | 2, 3 | ...: ring rows top = −1, 1, ...; the last pair may overhang.
             let mut worst = 0f32;
             for top in (-1..h as isize - 1).step_by(2) {

@@ -13,7 +13,7 @@ use std::arch::x86_64::*;
 use rayon::prelude::*;
 
 use super::matmul::SharedMut;
-use super::winograd::{transform_filters, XI};
+use super::winograd::{input_transform, output_transform, transform_filters, XI};
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
@@ -107,17 +107,9 @@ unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usiz
         for c in (0..s.cin).step_by(LANES) {
             // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
             let d: [[__m512; 4]; 4] = offsets.map(|row| row.map(|at| at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) })));
-            // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), then the same over columns.
-            let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
-                let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
-                [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
-            });
-            for (i, [e, o, e2, o2]) in (0..4).map(|i| (i, [z[0][i], z[1][i], z[2][i], z[3][i]])) {
-                let out = [_mm512_sub_ps(e, e2), _mm512_add_ps(o, e2), _mm512_sub_ps(e2, o), _mm512_sub_ps(o, o2)];
-                for (j, value) in out.into_iter().enumerate() {
-                    // SAFETY: (4i + j)·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
-                    unsafe { _mm512_storeu_ps(v.as_mut_ptr().add((i * 4 + j) * v_stride + t * s.cin + c), value) };
-                }
+            for (xi, value) in input_transform(d).into_iter().enumerate() {
+                // SAFETY: ξ·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
+                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * v_stride + t * s.cin + c), value) };
             }
         }
     }
@@ -193,20 +185,7 @@ unsafe fn transform_output(m: &[f32], m_stride: usize, s: Shape, r0: usize, t0: 
             let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
             // SAFETY: c + 16 ≤ cout = bias.len().
             let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(c)) };
-            for r in 0..2 {
-                if r0 + r >= s.h {
-                    continue;
-                }
-                // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), then the same over columns.
-                let row: [__m512; 4] = std::array::from_fn(|j| {
-                    let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-                    if r == 0 {
-                        _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
-                    } else {
-                        _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
-                    }
-                });
-                let y = [_mm512_add_ps(_mm512_add_ps(row[0], row[1]), row[2]), _mm512_sub_ps(_mm512_sub_ps(row[1], row[2]), row[3])];
+            for (r, y) in output_transform(&f).into_iter().enumerate().filter(|&(r, _)| r0 + r < s.h) {
                 for (k, y) in y.into_iter().enumerate().filter(|&(k, _)| col + k < s.w) {
                     // SAFETY: pixel (r0 + r, col + k) is inside the image, c + 16 ≤ cout.
                     unsafe { _mm512_storeu_ps(out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c), _mm512_add_ps(y, b)) };
