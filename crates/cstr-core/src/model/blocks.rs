@@ -297,6 +297,7 @@ impl Conv2d {
         (&self.weight, self.bias.as_deref())
     }
 
+    #[cfg(target_arch = "x86_64")]
     fn is_winograd_3x3(&self) -> bool {
         self.spec.is_same() && self.spec.kernel == 3
     }

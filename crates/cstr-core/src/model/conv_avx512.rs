@@ -1,7 +1,7 @@
 //! AVX-512 direct 3×3 convolution over zero-bordered NCHW tiles: the register-blocked twin of
-//! the GEMM path in `conv_kernel.rs` for the 3×3 stride-1 convolutions (the full-resolution
-//! context adjustment layer above all, whose 16- and 64-channel products are too narrow for
-//! the `gemm` crate to run near peak, and which spends a third of its time packing).
+//! the GEMM path in `conv_kernel.rs` for the 3×3 stride-1 convolutions that the Winograd
+//! kernels do not take (fewer than 8 outputs), whose narrow products the `gemm` crate runs
+//! far from peak.
 //!
 //! Each input channel of a tile is one plane `width` = `w + 2` pixels wide with a zero border,
 //! so that tap (ky, kx) of output pixel p (counted on the padded grid) is element

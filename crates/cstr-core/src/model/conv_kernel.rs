@@ -1,14 +1,14 @@
-//! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3) that carry
-//! most of the model's convolution FLOPs: the path-fusion merges, the masknet, the dense and
-//! residual blocks, and the full-resolution context adjustment layer.
+//! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3): the 1×1s,
+//! the 3×3s that the Winograd kernels (`winograd.rs`, `winograd_nhwc.rs`) do not take (fewer
+//! than 8 outputs, or no AVX-512), and the portable context adjustment path.
 //!
 //! Output rows are cut into tiles of about `TILE_COLUMNS` pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
 //! with the `gemm` crate straight into the output planes. Tiles run in parallel. On AVX-512
-//! CPUs the 3×3 tiles instead copy their rows into zero-bordered planes ([`PaddedShape`]) and
-//! run the direct kernel of `conv_avx512.rs`; callers that produce such planes themselves use
-//! [`conv3x3_padded`] without the copy. The strided and channels-last variants live here too.
+//! CPUs the 3×3 tiles instead copy their rows into zero-bordered planes (`PaddedShape`) and
+//! run the direct kernel of `conv_avx512.rs`. The strided and channels-last variants live here
+//! too.
 //! `reference` is the naive twin the tests compare against.
 
 use rayon::prelude::*;
@@ -222,10 +222,10 @@ const DIRECT_TILE_PIXELS: usize = 2048;
 /// (c, r, x) of the image (r < rows, x < w) sits at [`PaddedShape::index`].
 #[cfg(target_arch = "x86_64")]
 #[derive(Debug, Clone, Copy)]
-pub struct PaddedShape {
-    pub channels: usize,
-    pub rows: usize,
-    pub w: usize,
+struct PaddedShape {
+    channels: usize,
+    rows: usize,
+    w: usize,
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -239,18 +239,18 @@ impl PaddedShape {
     }
 
     /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
-    pub fn buffer_len(&self) -> usize {
+    fn buffer_len(&self) -> usize {
         conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width()) + conv_avx512::PX_BLOCK
     }
 
-    pub fn index(&self, c: usize, r: usize, x: usize) -> usize {
+    fn index(&self, c: usize, r: usize, x: usize) -> usize {
         c * self.plane_len() + (r + 1) * self.width() + x + 1
     }
 
     /// Zeroes everything of `buf` (at least [`Self::buffer_len`] long) but the `w` image values
     /// of each row: the borders, the gaps between rows and the slack. Cheaper than zeroing the
     /// whole buffer when every image row is written next.
-    pub fn zero_border(&self, buf: &mut [f32]) {
+    fn zero_border(&self, buf: &mut [f32]) {
         let w = self.w;
         let buf = &mut buf[..self.buffer_len()];
         let mut start = 0;
@@ -274,7 +274,7 @@ impl PaddedShape {
 /// Fills `buf` (laid out as `shape`, `w` wide) from `planes` (`[h, w]` each): row r of the
 /// shape is image row `first + r − 1`; rows outside the image and the border stay zero.
 #[cfg(target_arch = "x86_64")]
-pub fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: &mut Vec<f32>) {
+fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: &mut Vec<f32>) {
     let w = shape.w;
     buf.resize(shape.buffer_len(), 0.0);
     shape.zero_border(buf);
@@ -292,13 +292,13 @@ pub fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, b
 
 /// Whether [`conv3x3_padded`] runs on this CPU.
 #[cfg(target_arch = "x86_64")]
-pub fn direct_3x3_available() -> bool {
+fn direct_3x3_available() -> bool {
     conv_avx512::available()
 }
 
 /// PyTorch `[cout, cin, 3, 3]` weights in the direct kernel's packed layout, into `packed`.
 #[cfg(target_arch = "x86_64")]
-pub fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
+fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
     packed.resize(conv_avx512::blocks(cout) * cin * 9 * conv_avx512::CO_BLOCK, 0.0);
     conv_avx512::pack_weights(weight, cin, cout, packed);
 }
@@ -308,7 +308,7 @@ pub fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) 
 /// gets the `w` values of output row r of channel co, without bias. `tile` is scratch.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-pub fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: usize, r0: usize, rows: usize, tile: &mut Vec<f32>, mut emit: impl FnMut(usize, usize, &[f32])) {
+fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: usize, r0: usize, rows: usize, tile: &mut Vec<f32>, mut emit: impl FnMut(usize, usize, &[f32])) {
     use conv_avx512::{Tile, PX_BLOCK};
     assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
     assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
