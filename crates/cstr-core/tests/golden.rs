@@ -18,10 +18,13 @@ use cstr_core::{Backend, Model, NormalizedImage, Precision, StateDict};
 const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
 const STAGE_REL_TOL: f32 = 1e-4;
-/// bf16 bounds, about twice the worst measured on the three sets (logits 1.5e-2; disparity
-/// mean 1.3 px and 25 % of pixels over 1 px; occlusion mean 4.7e-4). These weights are random,
-/// so their attention is nearly flat and small logit changes move the argmax: trained weights,
-/// with peaked attention, should deviate less, but none are available to measure.
+/// bf16 bounds, set at about twice the worst measured on the three sets when bf16 landed
+/// (logits 1.5e-2; disparity mean 1.3 px and 25 % of pixels over 1 px; occlusion mean
+/// 4.7e-4). The Winograd convolutions moved the f32 inputs by ~1e-7 and these figures with
+/// them (now logits 1.6e-2; disparity 1.45 px and 31 %; occlusion 6.8e-4, all on
+/// syn-136x212-L2): these weights are random, so their attention is nearly flat and small
+/// changes move the argmax. Trained weights, with peaked attention, should deviate less, but
+/// none are available to measure.
 const BF16_LOGITS_REL: f32 = 3e-2;
 const BF16_DISPARITY_MEAN_PX: f64 = 3.0;
 const BF16_DISPARITY_BAD_SHARE: f64 = 0.5;
