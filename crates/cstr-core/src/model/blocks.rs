@@ -14,7 +14,7 @@ use super::fast_math::multiversion;
 #[cfg(amx)]
 use super::matmul_amx;
 #[cfg(target_arch = "x86_64")]
-use super::{winograd, winograd_nhwc};
+use super::{linear_avx512, winograd, winograd_nhwc};
 use crate::precision::Precision;
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -389,6 +389,9 @@ pub struct Linear {
     /// The weight rounded and packed for the AMX kernel, in bf16 precision only.
     #[cfg(amx)]
     bf16: Option<matmul_amx::PackedWeight>,
+    /// The weight packed for the AVX-512 f32 kernel, made on first use.
+    #[cfg(target_arch = "x86_64")]
+    f32_packed: std::sync::OnceLock<Option<linear_avx512::PackedWeight>>,
 }
 
 impl Linear {
@@ -401,6 +404,8 @@ impl Linear {
             in_dim,
             #[cfg(amx)]
             bf16: None,
+            #[cfg(target_arch = "x86_64")]
+            f32_packed: Default::default(),
         }
     }
 
@@ -452,6 +457,16 @@ impl Linear {
         let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
         self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
         self.bias[outputs].iter_mut().for_each(scale);
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.f32_packed = Default::default();
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn packed_f32(&self) -> Option<&linear_avx512::PackedWeight> {
+        let packed = || linear_avx512::available().then(|| linear_avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim)).flatten();
+        self.f32_packed.get_or_init(packed).as_ref()
     }
 
     /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` into
@@ -468,6 +483,11 @@ impl Linear {
         #[cfg(amx)]
         if let Some(packed) = self.bf16.as_ref().filter(|_| matmul_amx::takes_outputs(&outputs)) {
             matmul_amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(packed) = self.packed_f32().filter(|_| linear_avx512::takes_outputs(&outputs)) {
+            linear_avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
             return;
         }
         for row in y.chunks_mut(y_stride).take(rows) {
@@ -528,6 +548,41 @@ mod tests {
         let value = |(i0, i1, l): (usize, usize, f64)| [10.0, 20.0][i0] * (1.0 - l) + [10.0, 20.0][i1] * l;
         let got: Vec<f64> = taps.into_iter().map(value).collect();
         assert_eq!(got, vec![10.0, 12.5, 17.5, 20.0]);
+    }
+
+    /// `forward_block` against f64 sums, for output ranges the packed kernel takes (whole
+    /// vectors) and ranges it leaves to the `gemm` path, overwriting and accumulating.
+    fn check_linear(layer: &Linear, weight: &[f32], bias: &[f32], in_dim: usize, x: &[f32], rows: usize) {
+        for outputs in [0..48, 16..48, 0..8, 8..40] {
+            let n = outputs.len();
+            let start = crate::testing::noise(rows * n, 7);
+            for acc in [Accumulate::Overwrite, Accumulate::Add] {
+                let mut got = start.clone();
+                layer.forward_block(outputs.clone(), x, in_dim, rows, &mut got, n, acc);
+                for (i, &g) in got.iter().enumerate() {
+                    let (r, o) = (i / n, outputs.start + i % n);
+                    let dot: f64 = (0..in_dim).map(|t| x[r * in_dim + t] as f64 * weight[o * in_dim + t] as f64).sum();
+                    let want = dot + bias[o] as f64 + if acc == Accumulate::Add { start[i] as f64 } else { 0.0 };
+                    assert!((g as f64 - want).abs() < 1e-5, "outputs {outputs:?} {acc:?} at ({r}, {o}): {g} vs {want}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn linear_blocks_match_naive_sums_on_both_paths_and_after_scaling() {
+        let (out_dim, in_dim, rows) = (48, 37, 11);
+        let weight = crate::testing::noise(out_dim * in_dim, 1);
+        let bias = crate::testing::noise(out_dim, 2);
+        let x = crate::testing::noise(rows * in_dim, 3);
+        let mut layer = Linear::from_parts(weight.clone(), bias.clone(), out_dim, in_dim);
+        check_linear(&layer, &weight, &bias, in_dim, &x, rows);
+        // Scaling after a first use must reach the packed copy as well.
+        layer.scale_outputs(8..24, 0.5);
+        let (mut weight, mut bias) = (weight, bias);
+        weight[8 * in_dim..24 * in_dim].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
+        bias[8..24].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
+        check_linear(&layer, &weight, &bias, in_dim, &x, rows);
     }
 
     #[test]

@@ -3,7 +3,7 @@
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`matmul`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
+//! kernels (`matmul`, `linear_avx512`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
 //! `winograd_nhwc`, `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
 //! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
 //! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
@@ -21,6 +21,8 @@ pub mod context_adjustment;
 pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
+#[cfg(target_arch = "x86_64")]
+pub mod linear_avx512;
 pub mod matmul;
 #[cfg(amx)]
 pub mod matmul_amx;
