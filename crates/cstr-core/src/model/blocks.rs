@@ -8,6 +8,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
+use super::buffers;
 use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, conv2d_strided, conv_output_size, ConvShape};
 use super::matmul::{matmul, Accumulate, Operand};
 use super::fast_math::multiversion;
@@ -86,7 +87,7 @@ impl Affine {
     /// `relu(x·scale + shift)` of one image `[C, hw]`, planes in parallel.
     pub fn forward_relu(&self, x: &[f32], hw: usize) -> Vec<f32> {
         assert_eq!(x.len(), self.scale.len() * hw, "affine input size");
-        let mut out = vec![0f32; x.len()];
+        let mut out = buffers::zeros(x.len());
         out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)).for_each(|((o, x), (&a, &b))| {
             o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
         });

@@ -15,6 +15,7 @@
 use rayon::prelude::*;
 
 use super::blocks::{relu_in_place, Conv2d, ConvSpec};
+use super::buffers;
 #[cfg(target_arch = "x86_64")]
 use super::winograd::{conv3x3_pair, with_workspace, Filters, Workspace};
 use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
@@ -91,7 +92,7 @@ impl ResBlock {
         let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);
         let hw = h * w;
         // Every task writes x + update for its own band and strip.
-        let mut out = vec![0f32; x.len()];
+        let mut out = buffers::zeros(x.len());
         let out_ptr = SharedMut(out.as_mut_ptr());
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
         let planes = Planes::Split(&planes);
@@ -159,7 +160,7 @@ impl ResBlock {
         let hw = h * w;
         let (rows_per_tile, tiles) = Self::tiles(h, w);
         // Every tile writes x + update for its own rows.
-        let mut out = vec![0f32; x.len()];
+        let mut out = buffers::zeros(x.len());
         let out_ptr = SharedMut(out.as_mut_ptr());
         // The inner conv's input, [disp, x], as planes: never concatenated.
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();

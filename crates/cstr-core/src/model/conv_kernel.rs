@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 use super::conv_avx512;
+use super::buffers;
 use super::matmul::{matmul, Accumulate, Operand, SharedMut};
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
@@ -380,7 +381,7 @@ pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape
 fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
-    let mut out = vec![0f32; s.batch * s.cout * hw];
+    let mut out = buffers::zeros(s.batch * s.cout * hw);
     let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
@@ -492,7 +493,7 @@ pub fn conv2d_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvSh
     let (hw, ohw, kk) = (s.h * s.w, oh * ow, s.cin * s.kernel * s.kernel);
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
-    let mut out = vec![0f32; s.batch * s.cout * ohw];
+    let mut out = buffers::zeros(s.batch * s.cout * ohw);
     let rows_per_tile = (TILE_COLUMNS / ow).clamp(1, oh);
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());

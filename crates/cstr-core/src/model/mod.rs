@@ -3,7 +3,7 @@
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
 //! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`matmul`, `linear_avx512`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
+//! kernels (`buffers`, `matmul`, `linear_avx512`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
 //! `winograd_nhwc`, `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
 //! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
 //! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
@@ -16,6 +16,7 @@ pub mod attention_avx512;
 pub mod attention_amx;
 pub mod backbone;
 pub mod blocks;
+pub mod buffers;
 pub mod context_adjustment;
 #[cfg(target_arch = "x86_64")]
 pub mod conv_avx512;
@@ -36,6 +37,7 @@ pub mod winograd;
 pub mod winograd_nhwc;
 
 use burn::tensor::Device;
+use rayon::prelude::*;
 
 use self::backbone::SppBackbone;
 use self::blocks::{resize_nearest, FeatureMap};
@@ -118,11 +120,11 @@ pub struct Cstr {
 fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
     let (c, h, w) = (tokens[0].channels(), tokens[0].h, tokens[0].w);
     let hw = h * w;
-    let mut data = vec![0f32; 2 * hw * c];
+    let mut data = buffers::zeros(2 * hw * c);
     for (image, planes) in data.chunks_mut(hw * c).zip(tokens) {
-        for (p, pixel) in image.chunks_mut(c).enumerate() {
+        image.par_chunks_mut(c).enumerate().with_min_len(1024).for_each(|(p, pixel)| {
             pixel.iter_mut().enumerate().for_each(|(ch, v)| *v = planes.data[ch * hw + p]);
-        }
+        });
     }
     PairFeatures::new(data, h, w, c)
 }

@@ -14,6 +14,7 @@ use rayon::prelude::*;
 
 use super::backbone::BackboneFeatures;
 use super::blocks::{Affine, Conv2d, ConvSpec, FeatureMap};
+use super::buffers;
 use super::matmul::{matmul, Accumulate, Operand};
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -69,7 +70,7 @@ impl DenseBlock {
         x.data.reserve(self.layers.len() * GROWTH * x.hw());
         for layer in &self.layers {
             let new = layer.forward(&x);
-            x.data.extend_from_slice(&new);
+            buffers::extend(&mut x.data, &new);
         }
         x
     }
@@ -132,9 +133,9 @@ impl TransitionUp {
         let (full_h, full_w) = ((x.h - 1) * UP_STRIDE + UP_KERNEL, (x.w - 1) * UP_STRIDE + UP_KERNEL);
         let crop = Crop { top: (full_h - skip.h) / 2, left: (full_w - skip.w) / 2, h: skip.h, w: skip.w };
         let plane = crop.h * crop.w;
-        let mut data = vec![0f32; c * plane + skip.data.len()];
+        let mut data = buffers::zeros(c * plane + skip.data.len());
         let (up, rest) = data.split_at_mut(c * plane);
-        rest.copy_from_slice(&skip.data);
+        buffers::copy(rest, &skip.data);
         up.par_chunks_mut(UP_CO_BLOCK * plane)
             .enumerate()
             .for_each_init(Vec::new, |taps, (b, planes)| self.upsample_block(x, b * UP_CO_BLOCK, planes, crop, taps));

@@ -20,6 +20,7 @@
 
 use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
 use super::blocks::{linear_taps, Conv2d, ConvSpec, LayerNorm, Linear};
+use super::buffers;
 use super::matmul::Accumulate;
 use crate::error::Result;
 use crate::precision::Precision;
@@ -71,7 +72,7 @@ struct Workspace {
 
 /// Resizes `buf` to `len` values, keeping its allocation.
 fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
-    buf.resize(len, 0.0);
+    buffers::resize_zeroed(buf, len);
     &mut buf[..len]
 }
 
@@ -223,7 +224,7 @@ impl TransformerCrossAttnLayer {
         self.norm2.forward_into(&ctx.data, ctx_n);
         let (ctx_left_n, ctx_right_n) = ctx_n.split_at(ctx_half);
         let updated = sized(&mut ws.tmp, 2 * ctx_half);
-        updated.copy_from_slice(&ctx.data);
+        buffers::copy(updated, &ctx.data);
         let (ctx_left, ctx_right) = updated.split_at_mut(ctx_half);
         let ctx_rows = ctx.sequences(1, Axis::Rows);
         cross_update(&self.cross_attn1, ctx_rows, ctx_right_n, ctx_left_n, &enc.x_context_flipped, ctx_right);

@@ -22,6 +22,7 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
+use super::buffers;
 use super::conv_kernel::Planes;
 use super::matmul::SharedMut;
 
@@ -235,7 +236,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
     let (cin, cout, hw) = (filters.cin, filters.cout, h * w);
     assert_eq!(x.len(), batch * cin * hw, "conv input size");
     assert!(bias.is_none_or(|b| b.len() == cout), "conv bias size");
-    let mut out = vec![0f32; batch * cout * hw];
+    let mut out = buffers::zeros(batch * cout * hw);
     let out_ptr = SharedMut(out.as_mut_ptr());
     let strips = w.div_ceil(STRIP_COLUMNS);
     let band = (batch * strips * h).div_ceil(8 * rayon::current_num_threads()).clamp(2, 32).next_multiple_of(2);

@@ -1,0 +1,80 @@
+//! Large host buffers filled by the rayon pool instead of the calling thread.
+//!
+//! The kernels write their outputs from many tasks, but the buffers they write into were
+//! zeroed (`vec![0.0; n]`, `Vec::resize`) or copied by the one thread that called them while
+//! the others waited. glibc serves large allocations from freed heap memory after the first
+//! few, so even `calloc` clears them by hand. At KITTI size the calling thread alone ran for
+//! about 10 % of `predict`'s wall time, mostly zeroing and copying; with these fills, about
+//! 4.5 % (perf samples of that thread, one run each).
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+/// Values per task: below this a fill is not worth splitting.
+const MIN_CHUNK: usize = 1 << 15;
+
+/// `len` zeros.
+pub fn zeros(len: usize) -> Vec<f32> {
+    let mut buf = Vec::new();
+    resize_zeroed(&mut buf, len);
+    buf
+}
+
+/// Resizes `buf` to `len` values: new ones are zero, the kept ones unchanged.
+pub fn resize_zeroed(buf: &mut Vec<f32>, len: usize) {
+    if len <= buf.len() {
+        buf.truncate(len);
+        return;
+    }
+    let old = buf.len();
+    buf.reserve_exact(len - old);
+    buf.spare_capacity_mut()[..len - old].par_chunks_mut(MIN_CHUNK).for_each(|chunk| chunk.fill(MaybeUninit::new(0.0)));
+    // SAFETY: values old..len were all written just above.
+    unsafe { buf.set_len(len) };
+}
+
+/// `dst.copy_from_slice(src)`, in parallel chunks.
+pub fn copy(dst: &mut [f32], src: &[f32]) {
+    assert_eq!(dst.len(), src.len(), "copy lengths");
+    dst.par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(|(d, s)| d.copy_from_slice(s));
+}
+
+/// Appends `src` to `buf`, in parallel chunks.
+pub fn extend(buf: &mut Vec<f32>, src: &[f32]) {
+    let old = buf.len();
+    buf.reserve(src.len());
+    buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(|(d, s)| {
+        d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(s));
+    });
+    // SAFETY: values old..old + src.len() were all written just above.
+    unsafe { buf.set_len(old + src.len()) };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fills_and_copies_match_the_serial_ones() {
+        for len in [0, 1, MIN_CHUNK - 1, 3 * MIN_CHUNK + 7] {
+            assert_eq!(zeros(len), vec![0f32; len]);
+            let src: Vec<f32> = (0..len).map(|i| i as f32 + 0.5).collect();
+            let mut dst = vec![f32::NAN; len];
+            copy(&mut dst, &src);
+            assert_eq!(dst, src);
+
+            let mut grown = src.clone();
+            resize_zeroed(&mut grown, 2 * len + 1);
+            let mut want = src.clone();
+            want.resize(2 * len + 1, 0.0);
+            assert_eq!(grown, want);
+            resize_zeroed(&mut grown, len / 2);
+            assert_eq!(grown, src[..len / 2]);
+
+            let mut appended = src.clone();
+            extend(&mut appended, &src);
+            assert_eq!(appended, [src.as_slice(), &src].concat());
+        }
+    }
+}
