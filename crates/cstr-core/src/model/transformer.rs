@@ -70,9 +70,13 @@ struct Workspace {
     tmp: Vec<f32>,
 }
 
-/// Resizes `buf` to `len` values, keeping its allocation.
+/// The first `len` values of `buf`, grown if needed; their contents are whatever was there
+/// (every caller overwrites them). The buffer never shrinks, so going from the context size
+/// back to the main one does not clear the difference again in every layer.
 fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
-    buffers::resize_zeroed(buf, len);
+    if buf.len() < len {
+        buffers::resize_zeroed(buf, len);
+    }
     &mut buf[..len]
 }
 
