@@ -80,7 +80,7 @@ impl PackedHead {
         self.len = len;
         for (rows, src) in [(&mut self.q, q), (&mut self.k, k)] {
             rows.fit(padded * HEAD_DIM);
-            // SAFETY: AVX-512F comes with AMX (`TileScope` checks it before any product);
+            // SAFETY: AVX-512F and AVX512-BF16 come with AMX (`TileScope` checks it before any product);
             // rows 0..len of `src` are inside it (asserted), rows len..padded become zero.
             unsafe { round_rows(src, stride, len, HEAD_DIM, padded, HEAD_DIM, rows.as_mut_slice()) };
         }

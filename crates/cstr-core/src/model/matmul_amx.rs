@@ -34,11 +34,12 @@ const ROWS: usize = 2 * TILE;
 /// Outputs per block: two tiles.
 const OUTS: usize = 2 * TILE;
 
-/// Whether this CPU and OS run the AMX kernel (AMX-TILE, AMX-BF16, AVX-512F, and the tile
-/// state granted to this process).
+/// Whether this CPU and OS run the AMX kernel (AMX-TILE, AMX-BF16, AVX-512F and AVX512-BF16,
+/// which every AMX-BF16 CPU has, and the tile state granted to this process).
 pub fn available() -> bool {
     static GRANTED: OnceLock<bool> = OnceLock::new();
-    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && std::arch::is_x86_feature_detected!("avx512f") && request_tile_permission())
+    let vector = || std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bf16");
+    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && vector() && request_tile_permission())
 }
 
 fn cpu_has_amx_bf16() -> bool {
@@ -245,7 +246,7 @@ pub fn weighted_values<'a>(_tiles: &TileScope, probs: &[f32], valid: usize, valu
     let padded = steps * K_STEP;
     scratch.probs.fit(VALUE_ROWS * padded);
     scratch.acc.fit(VALUE_ROWS * HEAD_DIM);
-    // SAFETY: AVX-512F comes with AMX (checked by `TileScope::new`); the buffer holds 16 rows
+    // SAFETY: AVX-512F and AVX512-BF16 come with AMX (checked by `TileScope::new`); the buffer holds 16 rows
     // of `padded` values.
     unsafe { round_rows(probs, len, valid, len, VALUE_ROWS, padded, scratch.probs.as_mut_slice()) };
     let (a, a_stride) = (scratch.probs.as_slice().as_ptr(), padded * 2);
@@ -400,7 +401,8 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
     let bias_rows = scratch.bias.as_slice().as_ptr();
     for r0 in (0..rows).step_by(ROWS) {
         let valid = ROWS.min(rows - r0);
-        round_rows(&x[r0 * x_stride..], x_stride, valid, k, ROWS, steps * K_STEP, scratch.rows.as_mut_slice());
+        // SAFETY: AVX512-BF16 comes with AMX here (`available`).
+        unsafe { round_rows(&x[r0 * x_stride..], x_stride, valid, k, ROWS, steps * K_STEP, scratch.rows.as_mut_slice()) };
         let a = scratch.rows.as_slice().as_ptr();
         for j0 in (0..n).step_by(OUTS) {
             let block = first_block + j0 / TILE;
@@ -575,7 +577,7 @@ unsafe fn conv_tile(w: &PackedConv3x3, bias: &[f32], image: &[f32], h: usize, wi
         let at = g.row_start(gr);
         for (chunk, out) in src.chunks_exact(16).zip(grid[at..at + width * cin].chunks_exact_mut(16)) {
             // SAFETY: 16 values each side (cin is a multiple of 32).
-            unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), _mm512_cvtepi32_epi16(round16(_mm512_loadu_ps(chunk.as_ptr())))) };
+            unsafe { _mm256_storeu_si256(out.as_mut_ptr().cast(), round16_packed(_mm512_loadu_ps(chunk.as_ptr()))) };
         }
     }
     conv_grid(w, bias, g, scratch.grid.as_slice(), &mut scratch.output);
@@ -641,9 +643,18 @@ pub(crate) fn round16(x: __m512) -> __m512i {
     _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))))
 }
 
+/// [`to_bf16`] on 16 lanes, packed: one `vcvtneps2bf16`, the same round-to-nearest-even
+/// except that inputs below f32's normal range (under 1.2e-38) become zero.
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16")]
+fn round16_packed(x: __m512) -> __m256i {
+    // SAFETY: __m256bh and __m256i are both 256 bits of plain integers.
+    unsafe { std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(x)) }
+}
+
 /// Rounds `valid` rows of `k` values of `x` (rows at `x_stride`) to bf16 into `dst`
 /// (`[rows, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, rows: usize, padded_k: usize, dst: &mut [u16]) {
     for r in 0..rows {
@@ -657,8 +668,7 @@ pub(crate) fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, row
         for i in (0..full).step_by(16) {
             // SAFETY: i + 16 ≤ k ≤ row.len() and ≤ out.len().
             unsafe {
-                let rounded = round16(_mm512_loadu_ps(row.as_ptr().add(i)));
-                _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), _mm512_cvtepi32_epi16(rounded));
+                _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), round16_packed(_mm512_loadu_ps(row.as_ptr().add(i))));
             }
         }
         for i in full..k {
