@@ -110,7 +110,7 @@ fn sceneflow_layout_with_occlusion_png() {
     std::fs::create_dir_all(root.join("disparity/left")).unwrap();
     std::fs::create_dir_all(root.join("occlusion/left")).unwrap();
     pfm::write(&root.join("disparity/left/0006.pfm"), WIDTH, HEIGHT, &truth).unwrap();
-    let occluded: Vec<bool> = (0..truth.len()).map(|i| (i / WIDTH) % 4 == 0).collect();
+    let occluded: Vec<bool> = (0..truth.len()).map(|i| (i / WIDTH).is_multiple_of(4)).collect();
     let occ_png = png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
     std::fs::write(root.join("occlusion/left/0006.png"), occ_png).unwrap();
     let want = metrics::compute(&reference, &truth, None, Some(&reference_occ), Some(&occluded));
@@ -131,7 +131,7 @@ fn sintel_layout_with_scene_folders() {
     sintel::write_disparity(&training.join("disparities/alley_1/frame_0001.png"), WIDTH, HEIGHT, &truth).unwrap();
     // the truth as the 24-bit PNG stores it
     let stored = sintel::read_disparity(&training.join("disparities/alley_1/frame_0001.png")).unwrap().data;
-    let occluded: Vec<bool> = (0..truth.len()).map(|i| (i % WIDTH) % 5 == 0).collect();
+    let occluded: Vec<bool> = (0..truth.len()).map(|i| (i % WIDTH).is_multiple_of(5)).collect();
     let occ_png = png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
     std::fs::write(training.join("occlusions/alley_1/frame_0001.png"), occ_png).unwrap();
     let want = metrics::compute(&reference, &stored, None, Some(&reference_occ), Some(&occluded));

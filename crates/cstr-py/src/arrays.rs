@@ -127,10 +127,10 @@ fn image_shape(shape: &[usize], name: &str) -> PyResult<(usize, usize, usize)> {
 fn values<T: Element + Copy>(obj: &Bound<'_, PyAny>) -> PyResult<Vec<T>> {
     let array = obj.extract::<PyReadonlyArrayDyn<'_, T>>()?;
     // `as_slice` also accepts Fortran-contiguous arrays, whose memory order is not C order.
-    if array.is_c_contiguous() {
-        if let Ok(contiguous) = array.as_slice() {
-            return Ok(contiguous.to_vec());
-        }
+    if array.is_c_contiguous()
+        && let Ok(contiguous) = array.as_slice()
+    {
+        return Ok(contiguous.to_vec());
     }
     Ok(array.as_array().iter().copied().collect())
 }

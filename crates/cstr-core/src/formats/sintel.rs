@@ -51,7 +51,7 @@ mod tests {
         assert_eq!(decode_pixel([0, 64, 0]), 1.0);
         assert_eq!(decode_pixel([0, 0, 1]), 1.0 / 16384.0);
         assert_eq!(decode_pixel([10, 32, 128]), 40.0 + 0.5 + 128.0 / 16384.0);
-        assert_eq!(encode_pixel(40.5078125), [10, 32, 128]);
+        assert_eq!(encode_pixel(40.507_813), [10, 32, 128]);
         assert_eq!(encode_pixel(-3.0), [0, 0, 0]);
         assert_eq!(encode_pixel(5000.0), [255, 255, 255]);
     }

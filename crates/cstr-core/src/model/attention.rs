@@ -263,7 +263,7 @@ impl MultiheadAttentionRelative {
             // distinct sequences are distinct, and each group owns its sequences.
             match (seqs.contiguous(group), output) {
                 (Some(tokens), Output::Projected(acc)) => {
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(tokens.start * c), tokens.len() * c) };
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(tokens.start * c), tokens.len() * c) };
                     self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
                 }
                 (None, Output::Projected(acc)) => {
@@ -364,7 +364,7 @@ unsafe fn scatter(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, 
     for (i, b) in group.clone().enumerate() {
         for t in 0..seqs.len() {
             let row = &src[(i * seqs.len() + t) * c..][..c];
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.0.add(seqs.token(b, t) * c), c) };
+            let out = unsafe { std::slice::from_raw_parts_mut(dst.get().add(seqs.token(b, t) * c), c) };
             match acc {
                 Accumulate::Overwrite => out.copy_from_slice(row),
                 Accumulate::Add => out.iter_mut().zip(row).for_each(|(o, v)| *o += v),

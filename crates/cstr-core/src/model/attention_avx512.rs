@@ -306,7 +306,8 @@ fn range_mask(start: isize, end: isize) -> __mmask16 {
 /// position outside 0..2L−1, row ≥ valid) is masked off; unmasked only when all rows are valid,
 /// `0 ≤ j0` and `j0+SHIFTS−1+16 ≤ L`.
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
+// The shift s and the row r also place the loads and the accumulators: indices read clearer.
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, valid: usize, j0: isize, rows: &mut [f32]) {
     let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
     // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
@@ -357,6 +358,8 @@ unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: 
 /// # Safety
 /// AVX-512F; `h` checked, `rows` `[QUERIES, L]`, `out` checked for L rows at `out_stride`.
 #[target_feature(enable = "avx512f")]
+// Row r also offsets the probabilities it reads.
+#[allow(clippy::needless_range_loop)]
 unsafe fn value_block(h: &Head, rows: &[f32], inv: &[f32; VALUE_ROWS], i0: usize, valid: usize, out: &mut [f32], out_stride: usize) {
     let l = h.len;
     let mut acc = [[_mm512_setzero_ps(); 2]; VALUE_ROWS];

@@ -100,7 +100,6 @@ impl ResBlock {
         tasks.par_iter().for_each(|&(y0, x0)| {
             with_workspace(|ws| {
                 let Workspace { rings: [input, act], scratch, pair } = ws;
-                let out_ptr = out_ptr;
                 let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
                 let cols = x1 - x0;
                 // Ring columns: the input from image column x0 − 2, the activation from x0 − 1.
@@ -138,7 +137,7 @@ impl ResBlock {
                             for co in 0..cout {
                                 let at = co * hw + q as usize * w + x0;
                                 // SAFETY: row q, columns x0..x1 of plane co belong to this task only.
-                                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), cols) };
+                                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(at), cols) };
                                 for ((o, &skip), &v) in dst.iter_mut().zip(&x[at..at + cols]).zip(&pair[(2 * co + k) * stride..]) {
                                     *o = skip + (v + b2[co]);
                                 }
@@ -167,7 +166,6 @@ impl ResBlock {
         tiles.par_iter().for_each_init(
             || (ConvScratch::default(), Vec::new(), Vec::new()),
             |(patch, inner_act, update): &mut (ConvScratch, Vec<f32>, Vec<f32>), &y0| {
-                let out_ptr = out_ptr;
                 let rows = rows_per_tile.min(h - y0);
                 // Inner rows a..b: the tile's rows plus one halo row each side inside the image.
                 let (a, b) = (y0.saturating_sub(1), (y0 + rows + 1).min(h));
@@ -184,7 +182,7 @@ impl ResBlock {
                 unsafe { conv_rows(Planes::Image(inner_act), w2, b2, s2, y0 - a, rows, patch, update.as_mut_ptr(), rows * w) };
                 for (c, delta) in update.chunks(rows * w).enumerate() {
                     // SAFETY: rows y0..y0+rows of each plane of `out` belong to this tile only.
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(c * hw + y0 * w), rows * w) };
+                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(c * hw + y0 * w), rows * w) };
                     let skip = &x[c * hw + y0 * w..][..rows * w];
                     dst.iter_mut().zip(skip).zip(delta).for_each(|((o, x), d)| *o = x + d);
                 }

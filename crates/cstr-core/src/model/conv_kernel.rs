@@ -386,11 +386,10 @@ fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
-        let out_ptr = out_ptr;
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
-        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, scratch, out_ptr.0.add(n * s.cout * hw + y0 * s.w), hw) };
+        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, scratch, out_ptr.get().add(n * s.cout * hw + y0 * s.w), hw) };
     });
     out
 }
@@ -425,7 +424,6 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
     tiles.par_iter().for_each_init(
         || (vec![0f32; padded_len], vec![0f32; rows_per_tile * padded_w * cout]),
         |(padded, tile_out), &(n, y0)| {
-            let out_ptr = out_ptr;
             let rows = rows_per_tile.min(s.h - y0);
             padded.fill(0.0);
             for r in 0..rows + 2 * pad {
@@ -445,7 +443,7 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
             }
             for r in 0..rows {
                 // SAFETY: row y0+r of image n belongs to this tile only.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add((n * s.h + y0 + r) * s.w * cout), s.w * cout) };
+                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add((n * s.h + y0 + r) * s.w * cout), s.w * cout) };
                 dst.copy_from_slice(&tile_out[r * padded_w * cout..][..s.w * cout]);
                 if let Some(b) = bias {
                     dst.chunks_mut(cout).for_each(|px| px.iter_mut().zip(b).for_each(|(o, b)| *o += b));
@@ -461,6 +459,7 @@ pub fn conv_output_size(input: usize, kernel: usize, stride: usize, padding: usi
 }
 
 /// Fills `patch` (`[cin·k², rows·ow]`) for output rows `oy0..oy0+rows` of a strided conv.
+#[allow(clippy::too_many_arguments)]
 fn strided_patch(x: &[f32], s: ConvShape, stride: usize, pad: usize, oy0: usize, rows: usize, ow: usize, patch: &mut [f32]) {
     let (h, w, k) = (s.h as isize, s.w as isize, s.kernel);
     let cols = rows * ow;
@@ -498,12 +497,11 @@ pub fn conv2d_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvSh
     let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(Vec::new, |patch: &mut Vec<f32>, &(n, oy0)| {
-        let out_ptr = out_ptr;
         let rows = rows_per_tile.min(oh - oy0);
         let cols = rows * ow;
         patch.resize(kk * cols, 0.0);
         strided_patch(&x[n * s.cin * hw..(n + 1) * s.cin * hw], s, stride, pad, oy0, rows, ow, patch);
-        let dst = unsafe { out_ptr.0.add(n * s.cout * ohw + oy0 * ow) };
+        let dst = unsafe { out_ptr.get().add(n * s.cout * ohw + oy0 * ow) };
         for co in 0..s.cout {
             // SAFETY: rows oy0..oy0+rows of plane co of image n belong to this tile only.
             let plane = unsafe { std::slice::from_raw_parts_mut(dst.add(co * ohw), cols) };

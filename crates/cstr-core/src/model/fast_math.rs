@@ -7,7 +7,7 @@ pub const EXP_LN2_HI: f32 = 0.693_359_4;
 pub const EXP_LN2_LO: f32 = -2.121_944_4e-4;
 /// The Cephes `expf` minimax polynomial, highest degree first:
 /// `e^r ≈ 1 + r + r²·P(r)` for `|r| ≤ ln2/2`.
-pub const EXP_POLY: [f32; 6] = [1.987_569_2e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+pub const EXP_POLY: [f32; 6] = [1.987_569_2e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5e-1];
 
 /// `e^x` for f32, within 2 ulp of the exact value for x ≥ −87.3; smaller arguments (and
 /// `−inf`) give 0, arguments above 88.37 saturate at e^88.37 (the callers' arguments are logits

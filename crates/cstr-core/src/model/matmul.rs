@@ -97,6 +97,14 @@ pub struct SharedMut(pub *mut f32);
 unsafe impl Send for SharedMut {}
 unsafe impl Sync for SharedMut {}
 
+impl SharedMut {
+    /// The pointer. Closures call this rather than read `.0`, so that they capture the whole
+    /// `SharedMut` (`Send`), not its raw-pointer field (which is not).
+    pub fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

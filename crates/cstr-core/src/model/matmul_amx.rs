@@ -542,13 +542,12 @@ pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: 
     let tiles: Vec<(usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = super::matmul::SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
-        let out_ptr = out_ptr;
         let rows = rows_per_tile.min(h - y0);
         let image = &x[n * h * width * cin..][..h * width * cin];
         // SAFETY: AMX checked above; the tile writes output rows y0..y0+rows of image n,
         // which no other tile writes.
         unsafe {
-            let dst = std::slice::from_raw_parts_mut(out_ptr.0.add((n * h + y0) * width * cout), rows * width * cout);
+            let dst = std::slice::from_raw_parts_mut(out_ptr.get().add((n * h + y0) * width * cout), rows * width * cout);
             conv_tile(w, bias, image, h, width, y0, rows, scratch, dst);
         }
     });

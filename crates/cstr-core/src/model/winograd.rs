@@ -244,7 +244,6 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
     tasks.par_iter().for_each(|&(n, y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [ring, _], scratch, pair } = ws;
-            let out_ptr = out_ptr;
             let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
             let cols = x1 - x0;
             let planes = Planes::Image(&x[n * cin * hw..][..cin * hw]);
@@ -264,7 +263,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
                     for co in 0..cout {
                         let at = (n * cout + co) * hw + row * w + x0;
                         // SAFETY: row `row`, columns x0..x1 of plane (n, co) belong to this task only.
-                        let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.0.add(at), cols) };
+                        let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(at), cols) };
                         let b = bias.map_or(0.0, |b| b[co]);
                         dst.iter_mut().zip(&pair[(2 * co + k) * stride..]).for_each(|(o, v)| *o = v + b);
                     }

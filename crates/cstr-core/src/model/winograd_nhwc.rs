@@ -64,7 +64,6 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: 
     let out_ptr = SharedMut(out.as_mut_ptr());
     let (v_stride, m_stride) = (CHUNK_TILES * cin + XI_PAD, CHUNK_TILES * cout + XI_PAD);
     tasks.par_iter().for_each(|&(n, r0, t0)| {
-        let out_ptr = out_ptr;
         SCRATCH.with(|s| {
             let (v, m) = &mut *s.borrow_mut();
             v.resize(XI * v_stride, 0.0);
@@ -78,7 +77,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: 
             unsafe {
                 transform_input(image, shape, r0, t0, count, v, v_stride);
                 products(filters, v, v_stride, m, m_stride, count);
-                let image_out = std::slice::from_raw_parts_mut(out_ptr.0.add(n * h * w * cout), h * w * cout);
+                let image_out = std::slice::from_raw_parts_mut(out_ptr.get().add(n * h * w * cout), h * w * cout);
                 transform_output(m, m_stride, shape, r0, t0, count, bias, image_out);
             }
         });
