@@ -45,8 +45,8 @@ pub struct PackedHead {
 /// row) into `dst` rows of `PAD + np + PAD` pairs (zero pads).
 ///
 /// # Safety
-/// AVX-512F; `enc` holds 32 rows of `np`.
-#[target_feature(enable = "avx512f")]
+/// AVX-512F and AVX512-BF16; `enc` holds 32 rows of `np`.
+#[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn pack_encodings(enc: &[f32], np: usize, dst: &mut [u16]) {
     let row_len = 2 * (PAD + np + PAD);
     assert!(enc.len() >= HEAD_DIM * np && dst.len() >= PAIRS * row_len);

@@ -198,7 +198,8 @@ impl PackedValues {
         self.data.fit(self.steps * 2 * TILE * K_STEP);
         let data = self.data.as_mut_slice();
         data[len / K_STEP * 2 * TILE * K_STEP..].fill(0);
-        // SAFETY: AVX-512F comes with AMX (`available` checks both); bounds as in the loop.
+        // SAFETY: AVX-512F and AVX512-BF16 come with AMX (`available` checks them); bounds as
+        // in the loop.
         unsafe { pack_value_pairs(v, stride, len, data) };
     }
 
@@ -212,8 +213,9 @@ impl PackedValues {
 /// lane (a missing key j+1 past `len` gives zeros).
 ///
 /// # Safety
-/// AVX-512F; `v` holds `len` rows of 32 at `stride`, `data` the packed tiles of all steps.
-#[target_feature(enable = "avx512f")]
+/// AVX-512F and AVX512-BF16; `v` holds `len` rows of 32 at `stride`, `data` the packed
+/// tiles of all steps.
+#[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn pack_value_pairs(v: &[f32], stride: usize, len: usize, data: &mut [u16]) {
     assert!(data.len() >= len.div_ceil(K_STEP) * 2 * TILE * K_STEP && v.len() >= (len - 1) * stride + HEAD_DIM);
     for j in (0..len).step_by(2) {
@@ -633,13 +635,12 @@ fn conv_grid(w: &PackedConv3x3, bias: &[f32], g: Grid, input: &[u16], out: &mut 
     }
 }
 
-/// [`to_bf16`] on 16 lanes: the bf16 bits in the low half of each 32-bit lane.
+/// [`round16_packed`] widened: the bf16 bits in the low half of each 32-bit lane, for the
+/// kernels that interleave two rows into pairs.
 #[inline]
-#[target_feature(enable = "avx512f")]
+#[target_feature(enable = "avx512f,avx512bf16")]
 pub(crate) fn round16(x: __m512) -> __m512i {
-    let bits = _mm512_castps_si512(x);
-    let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(bits), _mm512_set1_epi32(1));
-    _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, _mm512_add_epi32(odd, _mm512_set1_epi32(0x7fff))))
+    _mm512_cvtepu16_epi32(round16_packed(x))
 }
 
 /// [`to_bf16`] on 16 lanes, packed: one `vcvtneps2bf16`, the same round-to-nearest-even

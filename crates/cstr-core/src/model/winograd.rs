@@ -40,7 +40,7 @@ pub(crate) const XI: usize = 16;
 /// Extra floats between the frequencies' slices of the scratch buffers: unpadded, their
 /// strides are multiples of 4 KiB, so the sixteen stores of a transformed tile (and the
 /// sixteen loads of an inverse transform) all hit one L1 set.
-const XI_PAD: usize = 16;
+pub(crate) const XI_PAD: usize = 16;
 /// Frequency stride of a register block's products: 8 × 48 values, 24 KiB in all.
 const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
 

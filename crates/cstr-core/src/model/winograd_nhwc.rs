@@ -13,7 +13,7 @@ use std::arch::x86_64::*;
 use rayon::prelude::*;
 
 use super::matmul::SharedMut;
-use super::winograd::{input_transform, output_transform, transform_filters, XI};
+use super::winograd::{input_transform, output_transform, transform_filters, XI, XI_PAD};
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
@@ -23,9 +23,6 @@ const CO_BLOCK: usize = CO_VECS * LANES;
 /// Column tiles per task: the transformed chunk and its products (192 KiB each at 128
 /// channels) stay in L2.
 const CHUNK_TILES: usize = 4 * TILE_ROWS;
-/// Extra floats between frequencies in the scratch buffers (their strides are otherwise
-/// multiples of 4 KiB, and the sixteen stores of one transformed patch would share an L1 set).
-const XI_PAD: usize = 16;
 
 /// Whether [`conv2d_same`] takes a convolution with these channels on this CPU.
 pub fn takes(cin: usize, cout: usize) -> bool {
