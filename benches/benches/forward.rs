@@ -9,7 +9,7 @@ use cstr_benches::{six_layer_weights, synthetic_pair};
 use cstr_core::{Backend, Model, Precision};
 
 fn bench_forward(c: &mut Criterion) {
-    let f32_model = Model::from_state_dict(&six_layer_weights(), Backend::Flex).expect("model");
+    let f32_model = Model::from_state_dict(&six_layer_weights(), Backend::Native).expect("model");
     let mut group = c.benchmark_group("forward");
     group.sample_size(10).measurement_time(Duration::from_secs(20));
     for (precision, suffix) in [(Precision::F32, ""), (Precision::Bf16, "_bf16")] {

@@ -215,7 +215,7 @@ fn every_golden_set_reproduces_the_float64_outputs_on_both_backends() {
     }
     for dir in sets {
         let (want_disp, want_occ) = reference(&dir);
-        for backend in ["flex", "ndarray"] {
+        for backend in ["native", "flex", "ndarray"] {
             let out_dir = scratch(&format!("golden-{backend}"));
             let (disp, occ) = (out_dir.join("d.pfm"), out_dir.join("o.pfm"));
             let weights = dir.join("weights.safetensors");

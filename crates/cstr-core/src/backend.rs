@@ -1,4 +1,4 @@
-//! CPU backend selection and thread count.
+//! Engine selection and thread count.
 
 use std::fmt;
 use std::str::FromStr;
@@ -7,22 +7,24 @@ use burn::tensor::Device;
 
 use crate::error::{Error, Result};
 
-/// The burn CPU backend the model runs on.
+/// The engine (and, for burn, the device) the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// burn-flex: im2col + gemm, the maintained and faster CPU backend.
+    /// The host kernels (AVX-512, AMX, portable GEMM): the fastest and the default.
     #[default]
+    Native,
+    /// burn-flex: im2col + gemm, the maintained and faster CPU backend.
     Flex,
     /// burn-ndarray: deprecated upstream, kept selectable and tested.
     NdArray,
 }
 
 impl Backend {
-    pub const ALL: [Backend; 2] = [Backend::Flex, Backend::NdArray];
+    pub const ALL: [Backend; 3] = [Backend::Native, Backend::Flex, Backend::NdArray];
 
     pub fn device(self) -> Device {
         match self {
-            Backend::Flex => Device::flex(),
+            Backend::Native | Backend::Flex => Device::flex(),
             #[allow(deprecated)]
             Backend::NdArray => Device::ndarray(),
         }
@@ -30,6 +32,7 @@ impl Backend {
 
     pub fn name(self) -> &'static str {
         match self {
+            Backend::Native => "native",
             Backend::Flex => "flex",
             Backend::NdArray => "ndarray",
         }
@@ -47,9 +50,10 @@ impl FromStr for Backend {
 
     fn from_str(s: &str) -> Result<Self> {
         match s.to_ascii_lowercase().as_str() {
+            "native" => Ok(Backend::Native),
             "flex" => Ok(Backend::Flex),
             "ndarray" => Ok(Backend::NdArray),
-            other => Err(Error::InvalidInput(format!("unknown backend `{other}` (expected flex or ndarray)"))),
+            other => Err(Error::InvalidInput(format!("unknown backend `{other}` (expected native, flex or ndarray)"))),
         }
     }
 }

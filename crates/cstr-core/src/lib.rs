@@ -3,7 +3,7 @@
 //!
 //! ```no_run
 //! use cstr_core::{Backend, Model};
-//! let model = Model::load("cstr.safetensors", Backend::Flex)?;
+//! let model = Model::load("cstr.safetensors", Backend::Native)?;
 //! let left = image::open("left.png").unwrap();
 //! let right = image::open("right.png").unwrap();
 //! let out = model.predict(&left, &right)?;

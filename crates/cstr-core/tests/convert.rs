@@ -55,7 +55,7 @@ fn official_training_checkpoint_converts_and_reproduces_golden_outputs() {
         assert_eq!(official.get(key), Some(tensor), "{key} differs from the official weights");
     }
 
-    let model = Model::load(&out, Backend::Flex).unwrap();
+    let model = Model::load(&out, Backend::Native).unwrap();
     let left = NormalizedImage::from_image(&image::open(set.join("left.png")).unwrap());
     let right = NormalizedImage::from_image(&image::open(set.join("right.png")).unwrap());
     let pred = model.predict_normalized(&left, &right).unwrap();

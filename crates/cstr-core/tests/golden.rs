@@ -150,6 +150,13 @@ fn check_set(dir: &Path, backend: Backend) {
 }
 
 #[test]
+fn golden_sets_match_official_on_native() {
+    for dir in fixture_sets() {
+        check_set(&dir, Backend::Native);
+    }
+}
+
+#[test]
 fn golden_sets_match_official_on_flex() {
     for dir in fixture_sets() {
         check_set(&dir, Backend::Flex);
@@ -185,7 +192,7 @@ fn bf16_precision_stays_close_to_official_outputs() {
     for dir in fixture_sets() {
         let set = format!("{}[bf16]", dir.file_name().unwrap().to_string_lossy());
         let g = Golden::load(&dir);
-        let model = Model::load(dir.join("weights.safetensors"), Backend::Flex).unwrap().with_precision(Precision::Bf16).unwrap();
+        let model = Model::load(dir.join("weights.safetensors"), Backend::Native).unwrap().with_precision(Precision::Bf16).unwrap();
         assert_eq!(model.precision(), Precision::Bf16);
         let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
         let logits = max_diff("attn_raw", &trace.attn_raw, g.get("attn_raw")) / max_abs(g.get("attn_raw"));

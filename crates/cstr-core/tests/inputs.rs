@@ -13,7 +13,7 @@ fn fixture(name: &str) -> PathBuf {
 
 fn model() -> &'static Model {
     static MODEL: OnceLock<Model> = OnceLock::new();
-    MODEL.get_or_init(|| Model::load(fixture("weights.safetensors"), Backend::Flex).expect("fixture weights"))
+    MODEL.get_or_init(|| Model::load(fixture("weights.safetensors"), Backend::Native).expect("fixture weights"))
 }
 
 fn pair() -> (NormalizedImage, NormalizedImage) {

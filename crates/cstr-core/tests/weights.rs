@@ -13,7 +13,7 @@ fn dict() -> StateDict {
 }
 
 fn load(d: &StateDict) -> Result<Model, Error> {
-    Model::from_state_dict(d, Backend::Flex)
+    Model::from_state_dict(d, Backend::Native)
 }
 
 #[test]
@@ -121,13 +121,13 @@ fn garbage_and_truncated_files_are_not_safetensors() {
     std::fs::create_dir_all(&dir).unwrap();
     let garbage = dir.join("garbage.safetensors");
     std::fs::write(&garbage, b"definitely not a tensor file").unwrap();
-    assert!(matches!(Model::load(&garbage, Backend::Flex).unwrap_err(), Error::NotSafetensors { .. }));
+    assert!(matches!(Model::load(&garbage, Backend::Native).unwrap_err(), Error::NotSafetensors { .. }));
     let bytes = std::fs::read(fixture_weights()).unwrap();
     let truncated = dir.join("truncated.safetensors");
     std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
-    assert!(matches!(Model::load(&truncated, Backend::Flex).unwrap_err(), Error::NotSafetensors { .. }));
+    assert!(matches!(Model::load(&truncated, Backend::Native).unwrap_err(), Error::NotSafetensors { .. }));
     let missing = dir.join("missing.safetensors");
-    let err = Model::load(&missing, Backend::Flex).unwrap_err();
+    let err = Model::load(&missing, Backend::Native).unwrap_err();
     assert!(matches!(err, Error::Io { .. }) && err.to_string().contains("missing.safetensors"));
     std::fs::remove_dir_all(&dir).ok();
 }

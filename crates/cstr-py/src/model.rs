@@ -22,7 +22,7 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///
 /// Args:
 ///     path: the weights file (``str`` or ``os.PathLike``).
-///     backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+///     backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
 ///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
 ///         transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
 ///         with AMX-BF16, else ``ValueError``).
@@ -47,7 +47,7 @@ pub struct PyModel {
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (path, backend = "flex", threads = None, max_memory = None, precision = "f32"))]
+    #[pyo3(signature = (path, backend = "native", threads = None, max_memory = None, precision = "f32"))]
     fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, max_memory: Option<u64>, precision: &str) -> PyResult<Self> {
         let backend: Backend = backend.parse().map_err(to_py)?;
         let precision: Precision = precision.parse().map_err(to_py)?;

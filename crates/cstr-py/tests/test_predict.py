@@ -136,5 +136,5 @@ def test_prediction_is_dict_like(baseline):
 
 def test_model_attributes(model):
     assert model.num_layers == 2
-    assert model.backend == "flex"
-    assert repr(model) == f"Model('{WEIGHTS}', backend='flex', precision='f32', num_layers=2)"
+    assert model.backend == "native"
+    assert repr(model) == f"Model('{WEIGHTS}', backend='native', precision='f32', num_layers=2)"

@@ -19,8 +19,8 @@ pub struct ModelArgs {
     /// Default: $CSTR_WEIGHTS, else the first .safetensors in ../shared/weights or shared/weights
     #[arg(long, value_name = "W.safetensors")]
     pub weights: Option<PathBuf>,
-    /// CPU backend
-    #[arg(long, default_value_t = Backend::Flex, value_parser = parse_backend)]
+    /// Engine: native (the host kernels), flex or ndarray
+    #[arg(long, default_value_t = Backend::Native, value_parser = parse_backend)]
     pub backend: Backend,
     /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's products on
     /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)

@@ -2,7 +2,7 @@
 
 Example:
     >>> import numpy as np, cstr_rs
-    >>> model = cstr_rs.Model("cstr.safetensors")            # backend="flex", threads=None
+    >>> model = cstr_rs.Model("cstr.safetensors")            # backend="native", threads=None
     >>> pred = model.predict(left, right)                     # (H, W, 3) uint8 arrays
     >>> pred.disparity.shape, pred.occlusion.dtype
     ((375, 1242), dtype('float32'))

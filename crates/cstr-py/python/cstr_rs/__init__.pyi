@@ -51,7 +51,7 @@ class Model:
 
     Args:
         path: the weights file.
-        backend: ``"flex"`` (default, fastest) or ``"ndarray"``.
+        backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
             transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
             with AMX-BF16).
@@ -75,7 +75,7 @@ class Model:
     def __init__(
         self,
         path: _Path,
-        backend: Literal["flex", "ndarray"] = "flex",
+        backend: Literal["native", "flex", "ndarray"] = "native",
         threads: Optional[int] = None,
         max_memory: Optional[int] = None,
         precision: Literal["f32", "bf16"] = "f32",
