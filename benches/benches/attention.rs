@@ -9,13 +9,13 @@
 
 use std::hint::black_box;
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use cstr_benches::noise;
+use cstr_core::Precision;
 use cstr_core::model::attention::{Axis, MultiheadAttentionRelative, Sequences};
 use cstr_core::model::blocks::Linear;
 use cstr_core::model::matmul::Accumulate;
 use cstr_core::model::position_encoding::relative_sine_encoding;
-use cstr_core::Precision;
 
 /// The precisions this CPU runs, with their bench-name suffixes.
 fn precisions() -> Vec<(Precision, &'static str)> {
@@ -40,7 +40,8 @@ fn attention_flops(batch: usize, len: usize) -> u64 {
 fn bench_attention(c: &mut Criterion) {
     let weights = (noise(3 * DIM * DIM, 1), noise(3 * DIM, 2), noise(DIM * DIM, 3), noise(DIM, 4));
     let scale = |v: Vec<f32>| v.into_iter().map(|x| x * 0.1).collect::<Vec<_>>();
-    let mut attn = MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
+    let mut attn =
+        MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
     let mut group = c.benchmark_group("attention");
     group.sample_size(10);
     for (precision, suffix) in precisions() {
@@ -70,7 +71,17 @@ fn bench_projection(c: &mut Criterion) {
     for (precision, suffix) in precisions() {
         linear.set_precision(precision);
         group.bench_function(format!("qkv_640x128x384{suffix}"), |b| {
-            b.iter(|| linear.forward_block(0..3 * DIM, black_box(&x), DIM, TOKENS, black_box(&mut y), 3 * DIM, Accumulate::Overwrite))
+            b.iter(|| {
+                linear.forward_block(
+                    0..3 * DIM,
+                    black_box(&x),
+                    DIM,
+                    TOKENS,
+                    black_box(&mut y),
+                    3 * DIM,
+                    Accumulate::Overwrite,
+                )
+            })
         });
     }
     group.finish();

@@ -4,7 +4,7 @@
 use std::hint::black_box;
 use std::time::Duration;
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{Criterion, criterion_group, criterion_main};
 use cstr_benches::{six_layer_weights, synthetic_pair};
 use cstr_core::{Backend, Model, Precision};
 
@@ -19,7 +19,9 @@ fn bench_forward(c: &mut Criterion) {
         let model = f32_model.clone().with_precision(precision).expect("supported precision");
         for (name, h, w) in [("kitti_half_188x621", 188, 621), ("kitti_375x1242", 375, 1242)] {
             let (left, right) = synthetic_pair(h, w, 9);
-            group.bench_function(format!("{name}{suffix}"), |b| b.iter(|| black_box(model.predict_normalized(&left, &right).expect("forward"))));
+            group.bench_function(format!("{name}{suffix}"), |b| {
+                b.iter(|| black_box(model.predict_normalized(&left, &right).expect("forward")))
+            });
         }
     }
     group.finish();

@@ -30,13 +30,11 @@ pub fn six_layer_weights() -> StateDict {
 
 /// Splits `transformer.self_attn_layers.1.norm1.weight` into (`…layers.`, 1, `.norm1.weight`).
 fn layer_of(key: &str) -> Option<(&str, usize, &str)> {
-    ["transformer.self_attn_layers.", "transformer.cross_attn_layers."]
-        .iter()
-        .find_map(|prefix| {
-            let rest = key.strip_prefix(prefix)?;
-            let (index, _) = rest.split_once('.')?;
-            Some((&key[..prefix.len()], index.parse().ok()?, &rest[index.len()..]))
-        })
+    ["transformer.self_attn_layers.", "transformer.cross_attn_layers."].iter().find_map(|prefix| {
+        let rest = key.strip_prefix(prefix)?;
+        let (index, _) = rest.split_once('.')?;
+        Some((&key[..prefix.len()], index.parse().ok()?, &rest[index.len()..]))
+    })
 }
 
 /// A deterministic textured stereo pair of `h × w` (the right image shifted by `shift` px).

@@ -20,11 +20,7 @@ pub fn turbo(t: f64) -> [u8; 3] {
 /// disparity among non-occluded pixels (at least 1, so a flat map still renders).
 pub fn disparity_range(disparity: &[f32], occluded: &[bool], max: Option<f32>) -> f32 {
     max.unwrap_or_else(|| {
-        disparity
-            .iter()
-            .zip(occluded)
-            .filter(|(d, occ)| d.is_finite() && !**occ)
-            .fold(1.0f32, |m, (d, _)| m.max(*d))
+        disparity.iter().zip(occluded).filter(|(d, occ)| d.is_finite() && !**occ).fold(1.0f32, |m, (d, _)| m.max(*d))
     })
 }
 

@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use cstr_core::formats::{kitti, npy, pfm, png, write_atomic};
 use cstr_core::Prediction;
+use cstr_core::formats::{kitti, npy, pfm, png, write_atomic};
 
 use crate::colormap;
 use crate::failure::bad_input;
@@ -118,9 +118,8 @@ impl OutputRequest {
 
     /// The request for one of many pairs: `{name}` replaced, paths put under `dir`.
     pub fn for_pair(&self, dir: &Path, name: &str) -> Self {
-        let resolve = |p: &Option<PathBuf>| {
-            p.as_ref().map(|t| dir.join(t.to_string_lossy().replace(NAME_PLACEHOLDER, name)))
-        };
+        let resolve =
+            |p: &Option<PathBuf>| p.as_ref().map(|t| dir.join(t.to_string_lossy().replace(NAME_PLACEHOLDER, name)));
         Self {
             disparity: resolve(&self.disparity),
             occlusion: resolve(&self.occlusion),
@@ -163,7 +162,13 @@ impl OutputRequest {
                         .iter()
                         .map(|&o| match self.occlusion_prob {
                             true => (o.clamp(0.0, 1.0) * 255.0).round() as u8,
-                            false => if o > OCCLUDED_ABOVE { 255 } else { 0 },
+                            false => {
+                                if o > OCCLUDED_ABOVE {
+                                    255
+                                } else {
+                                    0
+                                }
+                            }
                         })
                         .collect();
                     png::encode_gray8(w, h, levels)?

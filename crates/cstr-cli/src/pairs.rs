@@ -50,13 +50,7 @@ pub fn match_folders(left_dir: &Path, right_dir: &Path) -> Result<Vec<Pair>> {
     let (left, right) = (images_by_name(left_dir)?, images_by_name(right_dir)?);
     let pairs: Vec<Pair> = left
         .iter()
-        .filter_map(|(name, l)| {
-            right.get(name).map(|r| Pair {
-                name: stem(l),
-                left: l.clone(),
-                right: r.clone(),
-            })
-        })
+        .filter_map(|(name, l)| right.get(name).map(|r| Pair { name: stem(l), left: l.clone(), right: r.clone() }))
         .collect();
     if pairs.is_empty() {
         bad_input!(
@@ -120,11 +114,7 @@ pub fn from_list(list: &Path) -> Result<Vec<Pair>> {
             bad_input!("{}:{}: expected `LEFT RIGHT`, got `{line}`", list.display(), number + 1);
         };
         let left = base.join(left);
-        pairs.push(Pair {
-            name: stem(&left),
-            right: base.join(right),
-            left,
-        });
+        pairs.push(Pair { name: stem(&left), right: base.join(right), left });
     }
     if pairs.is_empty() {
         bad_input!("{}: the list holds no pairs", list.display());
@@ -147,12 +137,7 @@ pub fn check_unique_names(pairs: &[Pair]) -> Result<()> {
     let mut seen = BTreeMap::new();
     for pair in pairs {
         if let Some(first) = seen.insert(pair.name.as_str(), &pair.left) {
-            bad_input!(
-                "{} and {} both give outputs named `{}`",
-                first.display(),
-                pair.left.display(),
-                pair.name
-            );
+            bad_input!("{} and {} both give outputs named `{}`", first.display(), pair.left.display(), pair.name);
         }
     }
     Ok(())

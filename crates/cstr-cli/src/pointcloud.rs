@@ -1,6 +1,6 @@
 //! Depth from disparity and coloured point clouds (binary little-endian PLY).
 
-use cstr_core::formats::middlebury::{depth_from_disparity, Calib};
+use cstr_core::formats::middlebury::{Calib, depth_from_disparity};
 
 /// Pinhole stereo camera: focal length and principal point in pixels, baseline in the unit depth
 /// comes out in (Middlebury: mm), `doffs` = x-difference of the principal points.
@@ -36,9 +36,7 @@ impl Camera {
 /// (interleaved, same size as the disparity). Camera frame: x right, y down, z forward.
 pub fn encode_ply(camera: &Camera, width: usize, disparity: &[f32], occluded: &[bool], rgb: &[u8]) -> Vec<u8> {
     let height = disparity.len() / width.max(1);
-    let (cx, cy) = camera
-        .principal_point
-        .unwrap_or(((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0));
+    let (cx, cy) = camera.principal_point.unwrap_or(((width as f64 - 1.0) / 2.0, (height as f64 - 1.0) / 2.0));
     let mut body = Vec::new();
     let mut count = 0usize;
     for (i, (&d, &occ)) in disparity.iter().zip(occluded).enumerate() {

@@ -27,14 +27,31 @@ fn kitti_layout_writes_templated_outputs_per_pair() {
     }
     let out_dir = root.join("out");
     let out = cli(&[
-        "predict", "--weights", &weights(), path(&root.join("training")), "--output-dir", path(&out_dir),
-        "--disparity", "{name}.png", "--occlusion", "{name}_occ.png", "--color", "{name}_color.png",
+        "predict",
+        "--weights",
+        &weights(),
+        path(&root.join("training")),
+        "--output-dir",
+        path(&out_dir),
+        "--disparity",
+        "{name}.png",
+        "--occlusion",
+        "{name}_occ.png",
+        "--color",
+        "{name}_color.png",
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(stderr(&out).contains("2 pair(s) in"), "timing summary: {}", stderr(&out));
     assert_eq!(
         files_in(&out_dir),
-        ["000001_10.png", "000001_10_color.png", "000001_10_occ.png", "000002_10.png", "000002_10_color.png", "000002_10_occ.png"]
+        [
+            "000001_10.png",
+            "000001_10_color.png",
+            "000001_10_occ.png",
+            "000002_10.png",
+            "000002_10_color.png",
+            "000002_10_occ.png"
+        ]
     );
     let (reference, _) = reference(&fixture());
     let got = kitti::read_disparity(&out_dir.join("000002_10.png")).unwrap();
@@ -49,7 +66,15 @@ fn two_folders_and_a_list_default_to_pfm() {
     copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
     copy_pair(&root.join("L/b.png"), &root.join("R/only_left_has_b.png"));
     let out_dir = root.join("out");
-    let out = cli(&["predict", "--weights", &weights(), path(&root.join("L")), path(&root.join("R")), "--output-dir", path(&out_dir)]);
+    let out = cli(&[
+        "predict",
+        "--weights",
+        &weights(),
+        path(&root.join("L")),
+        path(&root.join("R")),
+        "--output-dir",
+        path(&out_dir),
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(files_in(&out_dir), ["a.pfm"], "only pairs present in both folders run");
     assert_disparity_close(&pfm::read(&out_dir.join("a.pfm")).unwrap().data, &reference(&fixture()).0);
@@ -57,7 +82,17 @@ fn two_folders_and_a_list_default_to_pfm() {
     let list = root.join("pairs.txt");
     std::fs::write(&list, "# left right\nL/a.png R/a.png\nL/b.png R/only_left_has_b.png\n").unwrap();
     let list_out = root.join("list_out");
-    let out = cli(&["predict", "--weights", &weights(), "--list", path(&list), "--output-dir", path(&list_out), "--disparity", "{name}.npy"]);
+    let out = cli(&[
+        "predict",
+        "--weights",
+        &weights(),
+        "--list",
+        path(&list),
+        "--output-dir",
+        path(&list_out),
+        "--disparity",
+        "{name}.npy",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(files_in(&list_out), ["a.npy", "b.npy"]);
 }
@@ -72,8 +107,20 @@ fn middlebury_scene_with_calib_gives_depth_and_point_cloud() {
     std::fs::write(scene.join("calib.txt"), calib).unwrap();
     let out_dir = root.join("out");
     let out = cli(&[
-        "predict", "--weights", &weights(), path(&scene), "--calib", path(&scene.join("calib.txt")),
-        "--output-dir", path(&out_dir), "--disparity", "{name}.pfm", "--depth", "{name}_depth.pfm", "--ply", "{name}.ply",
+        "predict",
+        "--weights",
+        &weights(),
+        path(&scene),
+        "--calib",
+        path(&scene.join("calib.txt")),
+        "--output-dir",
+        path(&out_dir),
+        "--disparity",
+        "{name}.pfm",
+        "--depth",
+        "{name}_depth.pfm",
+        "--ply",
+        "{name}.ply",
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(files_in(&out_dir), ["Synthetic.pfm", "Synthetic.ply", "Synthetic_depth.pfm"]);
@@ -98,7 +145,17 @@ fn batch_mistakes_exit_2_before_any_work() {
     copy_pair(&root.join("L/b.png"), &root.join("R/b.png"));
     let (l, r, out_dir) = (root.join("L"), root.join("R"), root.join("out"));
 
-    let out = cli(&["predict", "--weights", &weights(), path(&l), path(&r), "--output-dir", path(&out_dir), "--disparity", "same.pfm"]);
+    let out = cli(&[
+        "predict",
+        "--weights",
+        &weights(),
+        path(&l),
+        path(&r),
+        "--output-dir",
+        path(&out_dir),
+        "--disparity",
+        "same.pfm",
+    ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("{name}"), "{}", stderr(&out));
 

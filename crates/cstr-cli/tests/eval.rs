@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use cstr_core::formats::{kitti, middlebury, pfm, png, sintel, GroundTruth};
+use cstr_core::formats::{GroundTruth, kitti, middlebury, pfm, png, sintel};
 use cstr_core::metrics::{self, Metrics};
 
 const WIDTH: usize = 212;
@@ -64,14 +64,25 @@ fn middlebury_layout_with_mask_and_unknown_pixels() {
         *d = f32::INFINITY;
     }
     pfm::write(&scene.join("disp0GT.pfm"), WIDTH, HEIGHT, &truth).unwrap();
-    let mask: Vec<u8> = (0..WIDTH * HEIGHT).map(|i| if i % 7 == 0 { 128 } else if i % 11 == 0 { 0 } else { 255 }).collect();
+    let mask: Vec<u8> = (0..WIDTH * HEIGHT)
+        .map(|i| {
+            if i % 7 == 0 {
+                128
+            } else if i % 11 == 0 {
+                0
+            } else {
+                255
+            }
+        })
+        .collect();
     std::fs::write(scene.join("mask0nocc.png"), png::encode_gray8(WIDTH, HEIGHT, mask.clone()).unwrap()).unwrap();
 
     let valid: Vec<bool> = (0..truth.len()).map(|i| truth[i].is_finite() && mask[i] != 0).collect();
     let occluded: Vec<bool> = mask.iter().map(|m| *m == 128).collect();
     let want = metrics::compute(&reference, &truth, Some(&valid), Some(&reference_occ), Some(&occluded));
     // pixels left: finite, known, not occluded, positive (random weights give negative disparities)
-    let expected_valid = (0..truth.len()).filter(|&i| i % 13 != 0 && i % 7 != 0 && i % 11 != 0 && truth[i] > 0.0).count();
+    let expected_valid =
+        (0..truth.len()).filter(|&i| i % 13 != 0 && i % 7 != 0 && i % 11 != 0 && truth[i] > 0.0).count();
     assert_eq!(want.n_valid, expected_valid);
     let report = run_eval("middlebury", &root, &root.join("report.json"));
     assert_report(&report, "Synthetic", &want);
@@ -111,7 +122,8 @@ fn sceneflow_layout_with_occlusion_png() {
     std::fs::create_dir_all(root.join("occlusion/left")).unwrap();
     pfm::write(&root.join("disparity/left/0006.pfm"), WIDTH, HEIGHT, &truth).unwrap();
     let occluded: Vec<bool> = (0..truth.len()).map(|i| (i / WIDTH).is_multiple_of(4)).collect();
-    let occ_png = png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
+    let occ_png =
+        png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
     std::fs::write(root.join("occlusion/left/0006.png"), occ_png).unwrap();
     let want = metrics::compute(&reference, &truth, None, Some(&reference_occ), Some(&occluded));
     assert_eq!(want.n_valid, (0..truth.len()).filter(|&i| !occluded[i] && truth[i] > 0.0).count());
@@ -123,7 +135,10 @@ fn sceneflow_layout_with_occlusion_png() {
 fn sintel_layout_with_scene_folders() {
     let root = scratch("eval-sintel");
     let training = root.join("training");
-    copy_pair(&training.join("clean_left/alley_1/frame_0001.png"), &training.join("clean_right/alley_1/frame_0001.png"));
+    copy_pair(
+        &training.join("clean_left/alley_1/frame_0001.png"),
+        &training.join("clean_right/alley_1/frame_0001.png"),
+    );
     let (reference, reference_occ) = reference(&fixture());
     let truth = offset_truth(&reference);
     std::fs::create_dir_all(training.join("disparities/alley_1")).unwrap();
@@ -132,7 +147,8 @@ fn sintel_layout_with_scene_folders() {
     // the truth as the 24-bit PNG stores it
     let stored = sintel::read_disparity(&training.join("disparities/alley_1/frame_0001.png")).unwrap().data;
     let occluded: Vec<bool> = (0..truth.len()).map(|i| (i % WIDTH).is_multiple_of(5)).collect();
-    let occ_png = png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
+    let occ_png =
+        png::encode_gray8(WIDTH, HEIGHT, occluded.iter().map(|o| if *o { 255 } else { 0 }).collect()).unwrap();
     std::fs::write(training.join("occlusions/alley_1/frame_0001.png"), occ_png).unwrap();
     let want = metrics::compute(&reference, &stored, None, Some(&reference_occ), Some(&occluded));
     assert!(want.n_valid > 0);
@@ -166,7 +182,18 @@ fn real_middlebury_sample_counts_the_right_pixels() {
     let dir = scratch("eval-real");
     let json = dir.join("mb.json");
     let weights = fixture().join("weights.safetensors");
-    let out = cli(&["eval", "--weights", path(&weights), "--dataset", "middlebury", path(&shared.join("data/MIDDLEBURY_2014")), "--json", path(&json), "--limit", "1"]);
+    let out = cli(&[
+        "eval",
+        "--weights",
+        path(&weights),
+        "--dataset",
+        "middlebury",
+        path(&shared.join("data/MIDDLEBURY_2014")),
+        "--json",
+        path(&json),
+        "--limit",
+        "1",
+    ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(report["images"][0]["name"], "Motorcycle");

@@ -91,8 +91,18 @@ fn depth_and_point_cloud_from_focal_and_baseline() {
     let out_dir = scratch("depth");
     let (disp, depth, ply) = (out_dir.join("d.pfm"), out_dir.join("z.pfm"), out_dir.join("cloud.ply"));
     let out = predict(&[
-        "--disparity", path(&disp), "--depth", path(&depth), "--ply", path(&ply),
-        "--focal", "500", "--baseline", "0.1", "--doffs", "2",
+        "--disparity",
+        path(&disp),
+        "--depth",
+        path(&depth),
+        "--ply",
+        path(&ply),
+        "--focal",
+        "500",
+        "--baseline",
+        "0.1",
+        "--doffs",
+        "2",
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let (d, z) = (pfm::read(&disp).unwrap().data, pfm::read(&depth).unwrap().data);
@@ -221,8 +231,17 @@ fn every_golden_set_reproduces_the_float64_outputs_on_both_backends() {
             let weights = dir.join("weights.safetensors");
             let (left, right) = (dir.join("left.png"), dir.join("right.png"));
             let out = cli(&[
-                "predict", "--weights", path(&weights), "--backend", backend, path(&left), path(&right),
-                "--disparity", path(&disp), "--occlusion", path(&occ),
+                "predict",
+                "--weights",
+                path(&weights),
+                "--backend",
+                backend,
+                path(&left),
+                path(&right),
+                "--disparity",
+                path(&disp),
+                "--occlusion",
+                path(&occ),
             ]);
             assert!(out.status.success(), "{} [{backend}]: {}", dir.display(), stderr(&out));
             assert_disparity_close(&pfm::read(&disp).unwrap().data, &want_disp);

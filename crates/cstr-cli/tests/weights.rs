@@ -57,8 +57,15 @@ fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
     let disp = dir.join("disp.pfm");
     let occ = dir.join("occ.pfm");
     let out = cli(&[
-        "predict", "--weights", path(&weights), path(&set.join("left.png")), path(&set.join("right.png")),
-        "--disparity", path(&disp), "--occlusion", path(&occ),
+        "predict",
+        "--weights",
+        path(&weights),
+        path(&set.join("left.png")),
+        path(&set.join("right.png")),
+        "--disparity",
+        path(&disp),
+        "--occlusion",
+        path(&occ),
     ]);
     assert!(out.status.success(), "{}", stderr(&out));
     let (want_disp, want_occ) = reference(&set);
@@ -67,7 +74,11 @@ fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
 }
 
 /// `predict` without `--weights`, run in `cwd` with the given environment.
-fn predict_without_weights(cwd: &std::path::Path, env: Option<&std::path::Path>, disp: &std::path::Path) -> std::process::Output {
+fn predict_without_weights(
+    cwd: &std::path::Path,
+    env: Option<&std::path::Path>,
+    disp: &std::path::Path,
+) -> std::process::Output {
     let dir = fixture();
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"));
     cmd.current_dir(cwd).env_remove("CSTR_WEIGHTS");

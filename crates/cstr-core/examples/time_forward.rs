@@ -19,7 +19,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for _ in 0..runs {
         let t = Instant::now();
         let p = model.predict_normalized(&l, &r)?;
-        println!("{h}x{w} {} layers on {backend}, {precision}: {:.3} s (disp[0] = {})", model.num_layers(), t.elapsed().as_secs_f64(), p.disparity[0]);
+        println!(
+            "{h}x{w} {} layers on {backend}, {precision}: {:.3} s (disp[0] = {})",
+            model.num_layers(),
+            t.elapsed().as_secs_f64(),
+            p.disparity[0]
+        );
     }
     Ok(())
 }

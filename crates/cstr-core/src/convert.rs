@@ -35,10 +35,7 @@ pub struct ConvertReport {
 }
 
 fn bad_checkpoint(path: &Path, reason: impl ToString) -> Error {
-    Error::BadCheckpoint {
-        path: path.to_path_buf(),
-        reason: reason.to_string(),
-    }
+    Error::BadCheckpoint { path: path.to_path_buf(), reason: reason.to_string() }
 }
 
 /// Top-level keys of the checkpoint, when its root is a dictionary.
@@ -64,7 +61,15 @@ fn to_f32(dtype: DType, bytes: &[u8]) -> Option<Vec<f32>> {
             .collect(),
         DType::F16 => bytes.chunks_exact(2).map(|b| half::f16::from_ne_bytes([b[0], b[1]]).to_f32()).collect(),
         DType::BF16 => bytes.chunks_exact(2).map(|b| half::bf16::from_ne_bytes([b[0], b[1]]).to_f32()).collect(),
-        DType::I64 | DType::I32 | DType::I16 | DType::I8 | DType::U64 | DType::U32 | DType::U16 | DType::U8 | DType::Bool => {
+        DType::I64
+        | DType::I32
+        | DType::I16
+        | DType::I8
+        | DType::U64
+        | DType::U32
+        | DType::U16
+        | DType::U8
+        | DType::Bool => {
             return None;
         }
     };
@@ -83,11 +88,8 @@ pub fn read_checkpoint(path: &Path) -> Result<(StateDict, Vec<String>)> {
         PytorchReader::new(path)
     }
     .map_err(|e| bad_checkpoint(path, e))?;
-    let mut dropped: Vec<String> = if is_training_checkpoint {
-        top.into_iter().filter(|k| k != STATE_DICT_KEY).collect()
-    } else {
-        Vec::new()
-    };
+    let mut dropped: Vec<String> =
+        if is_training_checkpoint { top.into_iter().filter(|k| k != STATE_DICT_KEY).collect() } else { Vec::new() };
     let strip_prefix = !reader.is_empty() && reader.keys().iter().all(|k| k.starts_with(DATA_PARALLEL_PREFIX));
     let mut dict = StateDict::new();
     for (name, tensor) in reader.tensors() {
@@ -95,8 +97,12 @@ pub fn read_checkpoint(path: &Path) -> Result<(StateDict, Vec<String>)> {
         let shape = tensor.shape().to_vec();
         let bytes = tensor.read().map_err(|e| bad_checkpoint(path, e))?;
         match to_f32(tensor.dtype(), &bytes) {
-            Some(data) if data.len() == shape.iter().product::<usize>() => dict.insert(name, HostTensor::new(shape, data)),
-            Some(_) => return Err(bad_checkpoint(path, format!("tensor `{name}`: data does not match shape {shape:?}"))),
+            Some(data) if data.len() == shape.iter().product::<usize>() => {
+                dict.insert(name, HostTensor::new(shape, data))
+            }
+            Some(_) => {
+                return Err(bad_checkpoint(path, format!("tensor `{name}`: data does not match shape {shape:?}")));
+            }
             None => dict.insert_non_float(name, format!("{:?}", tensor.dtype()), shape),
         }
     }

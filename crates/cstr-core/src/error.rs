@@ -22,51 +22,31 @@ pub enum Error {
     #[error("weights: unknown tensor `{key}` (shape {shape:?}) is not part of CSTR")]
     UnknownTensor { key: String, shape: Vec<usize> },
     #[error("weights: tensor `{key}` has shape {found:?}, expected {expected:?}")]
-    ShapeMismatch {
-        key: String,
-        expected: Vec<usize>,
-        found: Vec<usize>,
-    },
+    ShapeMismatch { key: String, expected: Vec<usize>, found: Vec<usize> },
     #[error("weights: tensor `{key}` has dtype {dtype}, expected a float type")]
     BadDtype { key: String, dtype: String },
     #[error("weights: {0}")]
     BadWeights(String),
     #[error("left image is {left_w}x{left_h} but right image is {right_w}x{right_h}; a stereo pair must have one size")]
-    SizeMismatch {
-        left_w: usize,
-        left_h: usize,
-        right_w: usize,
-        right_h: usize,
-    },
+    SizeMismatch { left_w: usize, left_h: usize, right_w: usize, right_h: usize },
     #[error("{path}: cannot decode image: {reason}")]
     BadImage { path: PathBuf, reason: String },
     #[error("invalid input: {0}")]
     InvalidInput(String),
     #[error("{path}: invalid {format} file: {reason}")]
-    BadFormat {
-        path: PathBuf,
-        format: &'static str,
-        reason: String,
-    },
+    BadFormat { path: PathBuf, format: &'static str, reason: String },
     #[error("{precision} precision is not supported on this machine: it needs {needs} (use f32)")]
     UnsupportedPrecision { precision: &'static str, needs: &'static str },
-    #[error("a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)")]
-    OverMemoryLimit {
-        width: usize,
-        height: usize,
-        needed_mb: u64,
-        limit_mb: u64,
-    },
+    #[error(
+        "a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)"
+    )]
+    OverMemoryLimit { width: usize, height: usize, needed_mb: u64, limit_mb: u64 },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io {
-            path: path.into(),
-            source,
-        }
+        Error::Io { path: path.into(), source }
     }
-
 }

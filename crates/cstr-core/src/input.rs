@@ -130,10 +130,7 @@ pub fn open_rgb8(path: &std::path::Path) -> Result<RgbImage> {
         .with_guessed_format()
         .map_err(|e| Error::io(path, e))?
         .decode()
-        .map_err(|e| Error::BadImage {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+        .map_err(|e| Error::BadImage { path: path.to_path_buf(), reason: e.to_string() })?;
     Ok(img.into_rgb8())
 }
 

@@ -24,10 +24,10 @@ pub mod predictor;
 pub mod testing;
 pub mod weights;
 
-pub use backend::{set_num_threads, Backend};
-pub use convert::{convert_checkpoint, ConvertReport};
+pub use backend::{Backend, set_num_threads};
+pub use convert::{ConvertReport, convert_checkpoint};
 pub use error::{Error, Result};
-pub use input::{load_image, NormalizedImage};
+pub use input::{NormalizedImage, load_image};
 pub use precision::Precision;
-pub use predictor::{estimate_peak_bytes, Model, Prediction};
+pub use predictor::{Model, Prediction, estimate_peak_bytes};
 pub use weights::{HostTensor, StateDict};

@@ -52,9 +52,7 @@ pub fn compute(
         assert_eq!(len, n, "mask and ground truth differ in size");
     }
     let occluded = |i: usize| gt_occ.is_some_and(|o| o[i]);
-    let evaluated = |i: usize| {
-        gt[i].is_finite() && gt[i] > 0.0 && valid.is_none_or(|v| v[i]) && !occluded(i)
-    };
+    let evaluated = |i: usize| gt[i].is_finite() && gt[i] > 0.0 && valid.is_none_or(|v| v[i]) && !occluded(i);
     let (mut sum_err, mut n_valid, mut n_px3, mut n_d1) = (0f64, 0usize, 0usize, 0usize);
     let (mut inter, mut union) = (0usize, 0usize);
     for i in 0..n {
@@ -73,7 +71,8 @@ pub fn compute(
             let (is_occ, is_noc) = (occluded(i), is_evaluated);
             // occluded class, then non-occluded class; a pixel in neither set counts in neither
             inter += usize::from(says_occluded && is_occ) + usize::from(!says_occluded && is_noc);
-            union += usize::from((says_occluded && is_noc) || is_occ) + usize::from((!says_occluded && is_occ) || is_noc);
+            union +=
+                usize::from((says_occluded && is_noc) || is_occ) + usize::from((!says_occluded && is_occ) || is_noc);
         }
     }
     Metrics {
@@ -94,7 +93,8 @@ pub fn compute(
 /// Images without evaluated pixels are skipped, as the official evaluation skips them.
 pub fn aggregate(per_image: &[Metrics]) -> Metrics {
     let counted: Vec<&Metrics> = per_image.iter().filter(|m| m.n_valid > 0).collect();
-    let mean = |values: Vec<f64>| if values.is_empty() { f64::NAN } else { values.iter().sum::<f64>() / values.len() as f64 };
+    let mean =
+        |values: Vec<f64>| if values.is_empty() { f64::NAN } else { values.iter().sum::<f64>() / values.len() as f64 };
     let ious: Vec<f64> = counted.iter().filter_map(|m| m.occ_iou).collect();
     let n_valid = counted.iter().map(|m| m.n_valid).sum();
     let n_px3 = counted.iter().map(|m| m.n_px3).sum();

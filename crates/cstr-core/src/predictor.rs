@@ -6,7 +6,7 @@ use image::DynamicImage;
 
 use crate::backend::Backend;
 use crate::error::{Error, Result};
-use crate::input::{check_pair, crop, padded_size, NormalizedImage};
+use crate::input::{NormalizedImage, check_pair, crop, padded_size};
 use crate::model::{Cstr, RawOutput, Trace};
 use crate::precision::Precision;
 use crate::weights::StateDict;
@@ -165,7 +165,11 @@ fn crop_prediction(out: RawOutput, ph: usize, pw: usize, h: usize, w: usize) -> 
         height: h,
         disparity: full(out.disparity),
         occlusion: full(out.occlusion),
-        disparity_low_res: if cropped { crop(&out.disparity_low_res, out.low_res_w, lh, lw) } else { out.disparity_low_res },
+        disparity_low_res: if cropped {
+            crop(&out.disparity_low_res, out.low_res_w, lh, lw)
+        } else {
+            out.disparity_low_res
+        },
         low_res_width: lw,
         low_res_height: lh,
     }

@@ -78,11 +78,7 @@ impl StateDict {
 
     /// Number of parameters the model uses (ignored tensors excluded).
     pub fn num_parameters(&self) -> usize {
-        self.tensors
-            .iter()
-            .filter(|(k, _)| !is_ignored(k))
-            .map(|(_, t)| t.data.len())
-            .sum()
+        self.tensors.iter().filter(|(k, _)| !is_ignored(k)).map(|(_, t)| t.data.len()).sum()
     }
 
     /// Number of transformer layers, read from the names (`transformer.self_attn_layers.{i}.…`).
@@ -104,10 +100,8 @@ impl StateDict {
 
     /// Parses safetensors bytes; `path` only names the source in errors.
     pub fn from_safetensors_bytes(bytes: &[u8], path: &Path) -> Result<Self> {
-        let st = SafeTensors::deserialize(bytes).map_err(|e| Error::NotSafetensors {
-            path: path.to_path_buf(),
-            reason: e.to_string(),
-        })?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| Error::NotSafetensors { path: path.to_path_buf(), reason: e.to_string() })?;
         let mut dict = StateDict::new();
         for (name, view) in st.tensors() {
             let shape = view.shape().to_vec();
@@ -154,18 +148,11 @@ impl StateDict {
 fn decode_float(dtype: Dtype, bytes: &[u8]) -> Option<Vec<f32>> {
     let data = match dtype {
         Dtype::F32 => bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
-        Dtype::F64 => bytes
-            .chunks_exact(8)
-            .map(|b| f64::from_le_bytes(b.try_into().expect("chunk of 8")) as f32)
-            .collect(),
-        Dtype::F16 => bytes
-            .chunks_exact(2)
-            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-            .collect(),
-        Dtype::BF16 => bytes
-            .chunks_exact(2)
-            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-            .collect(),
+        Dtype::F64 => {
+            bytes.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("chunk of 8")) as f32).collect()
+        }
+        Dtype::F16 => bytes.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+        Dtype::BF16 => bytes.chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
         _ => return None,
     };
     Some(data)
@@ -181,11 +168,7 @@ pub struct WeightTaker<'a> {
 
 impl<'a> WeightTaker<'a> {
     pub(crate) fn new(dict: &'a StateDict) -> Self {
-        Self {
-            dict,
-            taken: BTreeSet::new(),
-            missing: Vec::new(),
-        }
+        Self { dict, taken: BTreeSet::new(), missing: Vec::new() }
     }
 
     /// Takes `key` with exactly `shape`. A missing key is recorded (zeros stand in, so that every
@@ -198,17 +181,12 @@ impl<'a> WeightTaker<'a> {
             Some(t) if t.data.len() == 1 && shape.iter().product::<usize>() == 1 && t.shape.len() <= 1 => {
                 Ok(t.data.clone())
             }
-            Some(t) => Err(Error::ShapeMismatch {
-                key: key.to_string(),
-                expected: shape.to_vec(),
-                found: t.shape.clone(),
-            }),
+            Some(t) => {
+                Err(Error::ShapeMismatch { key: key.to_string(), expected: shape.to_vec(), found: t.shape.clone() })
+            }
             None => {
                 if let Some((dtype, _)) = self.dict.non_float.get(key) {
-                    return Err(Error::BadDtype {
-                        key: key.to_string(),
-                        dtype: dtype.clone(),
-                    });
+                    return Err(Error::BadDtype { key: key.to_string(), dtype: dtype.clone() });
                 }
                 self.missing.push((key.to_string(), shape.to_vec()));
                 Ok(vec![0.0; shape.iter().product()])
@@ -219,10 +197,7 @@ impl<'a> WeightTaker<'a> {
     /// Fails if anything was missing, or if the dict holds a tensor nobody took.
     pub(crate) fn finish(self) -> Result<()> {
         if let [(key, expected)] = self.missing.as_slice() {
-            return Err(Error::MissingTensor {
-                key: key.clone(),
-                expected: expected.clone(),
-            });
+            return Err(Error::MissingTensor { key: key.clone(), expected: expected.clone() });
         }
         if !self.missing.is_empty() {
             let keys = self.missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use cstr_core::{convert_checkpoint, Backend, Error, Model, NormalizedImage, StateDict};
+use cstr_core::{Backend, Error, Model, NormalizedImage, StateDict, convert_checkpoint};
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))

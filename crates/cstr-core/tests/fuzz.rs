@@ -5,8 +5,8 @@ use std::path::Path;
 
 use std::path::PathBuf;
 
-use cstr_core::formats::{kitti, middlebury, npy, pfm};
 use cstr_core::StateDict;
+use cstr_core::formats::{kitti, middlebury, npy, pfm};
 use proptest::prelude::*;
 
 fn fixtures() -> PathBuf {
@@ -29,11 +29,7 @@ fn kitti_seed() -> Vec<u8> {
 const CALIB_SEED: &str = "cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]\ncam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]\ndoffs=131.111\nbaseline=193.001\nwidth=2964\nheight=1988\nndisp=280\n";
 
 fn config() -> ProptestConfig {
-    ProptestConfig {
-        cases: 512,
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
+    ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() }
 }
 
 /// A valid PFM to mutate.

@@ -55,9 +55,7 @@ struct Golden {
 
 impl Golden {
     fn load(dir: &Path) -> Self {
-        Self {
-            io: StateDict::from_safetensors_file(&dir.join("io.safetensors")).expect("io.safetensors"),
-        }
+        Self { io: StateDict::from_safetensors_file(&dir.join("io.safetensors")).expect("io.safetensors") }
     }
 
     fn get(&self, key: &str) -> &[f32] {
@@ -192,15 +190,25 @@ fn bf16_precision_stays_close_to_official_outputs() {
     for dir in fixture_sets() {
         let set = format!("{}[bf16]", dir.file_name().unwrap().to_string_lossy());
         let g = Golden::load(&dir);
-        let model = Model::load(dir.join("weights.safetensors"), Backend::Native).unwrap().with_precision(Precision::Bf16).unwrap();
+        let model = Model::load(dir.join("weights.safetensors"), Backend::Native)
+            .unwrap()
+            .with_precision(Precision::Bf16)
+            .unwrap();
         assert_eq!(model.precision(), Precision::Bf16);
         let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
         let logits = max_diff("attn_raw", &trace.attn_raw, g.get("attn_raw")) / max_abs(g.get("attn_raw"));
         let (d_mean, d_bad, d_max) = deviation(&pred.disparity, g.get("disp_pred_f64"), 1.0);
         let (o_mean, o_bad, o_max) = deviation(&pred.occlusion, g.get("occ_pred_f64"), 0.1);
-        eprintln!("{set}: logits max|Δ|/max|ref| {logits:.2e}; disparity mean|Δ| {d_mean:.3e} px, >1 px {:.3}%, max {d_max:.3e}; occlusion mean|Δ| {o_mean:.3e}, >0.1 {:.3}%, max {o_max:.3e}", d_bad * 100.0, o_bad * 100.0);
+        eprintln!(
+            "{set}: logits max|Δ|/max|ref| {logits:.2e}; disparity mean|Δ| {d_mean:.3e} px, >1 px {:.3}%, max {d_max:.3e}; occlusion mean|Δ| {o_mean:.3e}, >0.1 {:.3}%, max {o_max:.3e}",
+            d_bad * 100.0,
+            o_bad * 100.0
+        );
         assert!(logits > 0.0 && logits < BF16_LOGITS_REL, "{set}: logits deviate by {logits:e}");
-        assert!(d_mean < BF16_DISPARITY_MEAN_PX && d_bad < BF16_DISPARITY_BAD_SHARE, "{set}: disparity mean |Δ| {d_mean} px, {d_bad} over 1 px");
+        assert!(
+            d_mean < BF16_DISPARITY_MEAN_PX && d_bad < BF16_DISPARITY_BAD_SHARE,
+            "{set}: disparity mean |Δ| {d_mean} px, {d_bad} over 1 px"
+        );
         assert!(o_mean < BF16_OCCLUSION_MEAN, "{set}: occlusion mean |Δ| {o_mean}");
     }
 }

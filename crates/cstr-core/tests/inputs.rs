@@ -70,7 +70,9 @@ fn a_padded_image_matches_the_same_image_padded_by_hand() {
     let small = model().predict(&l, &r).unwrap();
     let pad = |img: &DynamicImage| {
         let src = img.to_rgb8();
-        DynamicImage::ImageRgb8(RgbImage::from_fn(121, 121, |x, y| *src.get_pixel(x.min(w as u32 - 1), y.min(h as u32 - 1))))
+        DynamicImage::ImageRgb8(RgbImage::from_fn(121, 121, |x, y| {
+            *src.get_pixel(x.min(w as u32 - 1), y.min(h as u32 - 1))
+        }))
     };
     let big = model().predict(&pad(&l), &pad(&r)).unwrap();
     for y in 0..h {

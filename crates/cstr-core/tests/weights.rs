@@ -57,7 +57,9 @@ fn a_wrong_shape_names_both_shapes() {
     let mut d = dict();
     d.insert("transformer.cross_attn_layers.0.norm1.weight", HostTensor::new(vec![64], vec![1.0; 64]));
     let err = load(&d).unwrap_err();
-    assert!(matches!(&err, Error::ShapeMismatch { expected, found, .. } if expected == &vec![128] && found == &vec![64]));
+    assert!(
+        matches!(&err, Error::ShapeMismatch { expected, found, .. } if expected == &vec![128] && found == &vec![64])
+    );
     assert!(err.to_string().contains("[64]") && err.to_string().contains("[128]"));
 }
 

@@ -6,8 +6,7 @@
 use cstr_core::NormalizedImage;
 use numpy::ndarray::Array2;
 use numpy::{
-    Element, IntoPyArray, PyArray2, PyArrayDescrMethods, PyReadonlyArrayDyn, PyUntypedArray,
-    PyUntypedArrayMethods,
+    Element, IntoPyArray, PyArray2, PyArrayDescrMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
@@ -35,9 +34,7 @@ pub fn image(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<NormalizedImage> {
         check_unit_range(&values, name)?;
         NormalizedImage::from_unit_rgb(&to_planar(&values, channels), width, height).map_err(to_py)
     } else {
-        Err(PyValueError::new_err(format!(
-            "{name} image has dtype {dtype}; expected uint8 (0-255) or float32 (0-1)"
-        )))
+        Err(PyValueError::new_err(format!("{name} image has dtype {dtype}; expected uint8 (0-255) or float32 (0-1)")))
     }
 }
 
@@ -64,16 +61,9 @@ pub fn plane<T: Element + Copy>(obj: &Bound<'_, PyAny>, name: &str) -> PyResult<
     let (height, width) = (shape[0], shape[1]);
     let want = numpy::dtype::<T>(obj.py());
     if !array.dtype().is_equiv_to(&want) {
-        return Err(PyValueError::new_err(format!(
-            "{name} has dtype {}; expected {want}",
-            array.dtype()
-        )));
+        return Err(PyValueError::new_err(format!("{name} has dtype {}; expected {want}", array.dtype())));
     }
-    Ok(Plane {
-        width,
-        height,
-        data: values::<T>(obj)?,
-    })
+    Ok(Plane { width, height, data: values::<T>(obj)? })
 }
 
 /// A fresh `height × width` float32 array that takes ownership of `data` (no copy).
@@ -88,16 +78,9 @@ pub fn to_numpy<'py>(
     Ok(array.into_pyarray(py))
 }
 
-fn untyped<'a, 'py>(
-    obj: &'a Bound<'py, PyAny>,
-    name: &str,
-) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
+fn untyped<'a, 'py>(obj: &'a Bound<'py, PyAny>, name: &str) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
     obj.cast::<PyUntypedArray>().map_err(|_| {
-        let type_name = obj
-            .get_type()
-            .name()
-            .map(|n| n.to_string())
-            .unwrap_or_default();
+        let type_name = obj.get_type().name().map(|n| n.to_string()).unwrap_or_default();
         PyTypeError::new_err(format!("{name} must be a numpy.ndarray, got {type_name}"))
     })
 }
@@ -137,27 +120,19 @@ fn values<T: Element + Copy>(obj: &Bound<'_, PyAny>) -> PyResult<Vec<T>> {
 
 /// Interleaved RGB bytes; grayscale is replicated to three channels.
 fn to_rgb(values: Vec<u8>, channels: usize) -> Vec<u8> {
-    if channels == 3 {
-        values
-    } else {
-        values.iter().flat_map(|&v| [v; 3]).collect()
-    }
+    if channels == 3 { values } else { values.iter().flat_map(|&v| [v; 3]).collect() }
 }
 
 /// Interleaved `H×W×channels` to planar `[3, H, W]`; grayscale is replicated.
 fn to_planar(values: &[f32], channels: usize) -> Vec<f32> {
     let pixels = values.len() / channels;
-    (0..3)
-        .flat_map(|c| (0..pixels).map(move |i| values[i * channels + c.min(channels - 1)]))
-        .collect()
+    (0..3).flat_map(|c| (0..pixels).map(move |i| values[i * channels + c.min(channels - 1)])).collect()
 }
 
 /// Float images must be finite and in `[0, 1]`; 0-255 floats would otherwise run silently wrong.
 fn check_unit_range(values: &[f32], name: &str) -> PyResult<()> {
     if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
-        return Err(PyValueError::new_err(format!(
-            "{name} image holds a non-finite value ({bad})"
-        )));
+        return Err(PyValueError::new_err(format!("{name} image holds a non-finite value ({bad})")));
     }
     if let Some(bad) = values.iter().find(|v| !(0.0..=1.0).contains(*v)) {
         return Err(PyValueError::new_err(format!(
@@ -172,13 +147,6 @@ fn check_unit_range(values: &[f32], name: &str) -> PyResult<()> {
 fn shape_str(shape: &[usize]) -> String {
     match shape {
         [one] => format!("({one},)"),
-        _ => format!(
-            "({})",
-            shape
-                .iter()
-                .map(|d| d.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
+        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
     }
 }

@@ -18,9 +18,7 @@ use crate::errors::to_py;
 ///     >>> report["layers"], report["parameters"]
 #[pyfunction]
 pub fn convert_checkpoint<'py>(py: Python<'py>, src: PathBuf, dst: PathBuf) -> PyResult<Bound<'py, PyDict>> {
-    let report = py
-        .detach(|| cstr_core::convert::convert_checkpoint(&src, &dst))
-        .map_err(to_py)?;
+    let report = py.detach(|| cstr_core::convert::convert_checkpoint(&src, &dst)).map_err(to_py)?;
     let out = PyDict::new(py);
     out.set_item("layers", report.num_layers)?;
     out.set_item("parameters", report.num_parameters)?;
@@ -35,13 +33,8 @@ pub fn convert_checkpoint<'py>(py: Python<'py>, src: PathBuf, dst: PathBuf) -> P
 /// Example:
 ///     >>> gt = cstr_rs.read_kitti_disparity("disp_occ_0/000000_10.png")
 #[pyfunction]
-pub fn read_kitti_disparity<'py>(
-    py: Python<'py>,
-    path: PathBuf,
-) -> PyResult<Bound<'py, PyArray2<f32>>> {
-    let d = py
-        .detach(|| cstr_core::formats::kitti::read_disparity(&path))
-        .map_err(to_py)?;
+pub fn read_kitti_disparity<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let d = py.detach(|| cstr_core::formats::kitti::read_disparity(&path)).map_err(to_py)?;
     to_numpy(py, d.disparity, d.height, d.width)
 }
 
@@ -50,14 +43,9 @@ pub fn read_kitti_disparity<'py>(
 /// Example:
 ///     >>> cstr_rs.write_kitti_disparity("000000_10.png", pred.disparity)
 #[pyfunction]
-pub fn write_kitti_disparity(
-    py: Python<'_>,
-    path: PathBuf,
-    array: &Bound<'_, PyAny>,
-) -> PyResult<()> {
+pub fn write_kitti_disparity(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyAny>) -> PyResult<()> {
     let p = plane::<f32>(array, "array")?;
-    py.detach(|| cstr_core::formats::kitti::write_disparity(&path, p.width, p.height, &p.data))
-        .map_err(to_py)
+    py.detach(|| cstr_core::formats::kitti::write_disparity(&path, p.width, p.height, &p.data)).map_err(to_py)
 }
 
 /// Stereo metrics of a predicted disparity against ground truth.
@@ -93,9 +81,7 @@ pub fn metrics<'py>(
         &gt.data,
         valid.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
         occlusion.as_ref().map(|p: &Plane<f32>| p.data.as_slice()),
-        gt_occlusion
-            .as_ref()
-            .map(|p: &Plane<bool>| p.data.as_slice()),
+        gt_occlusion.as_ref().map(|p: &Plane<bool>| p.data.as_slice()),
     );
     let out = PyDict::new(py);
     out.set_item("epe", m.epe)?;
@@ -111,8 +97,7 @@ fn optional<T: numpy::Element + Copy>(
     obj: Option<&Bound<'_, PyAny>>,
     name: &str,
 ) -> PyResult<Option<Plane<T>>> {
-    obj.map(|o| plane::<T>(o, name).and_then(|p| same_size(pred, p, name)))
-        .transpose()
+    obj.map(|o| plane::<T>(o, name).and_then(|p| same_size(pred, p, name))).transpose()
 }
 
 fn same_size<T>(pred: &Plane<f32>, other: Plane<T>, name: &str) -> PyResult<Plane<T>> {

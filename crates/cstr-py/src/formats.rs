@@ -30,8 +30,7 @@ pub fn read_pfm<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAr
 #[pyfunction]
 pub fn write_pfm(py: Python<'_>, path: PathBuf, array: &Bound<'_, PyAny>) -> PyResult<()> {
     let p = plane::<f32>(array, "array")?;
-    py.detach(|| pfm::write(&path, p.width, p.height, &p.data))
-        .map_err(to_py)
+    py.detach(|| pfm::write(&path, p.width, p.height, &p.data)).map_err(to_py)
 }
 
 /// Decodes an image file (PNG or JPEG; gray, RGBA and 16-bit are converted to 8-bit RGB as

@@ -48,13 +48,23 @@ pub struct PyModel {
 impl PyModel {
     #[new]
     #[pyo3(signature = (path, backend = "native", threads = None, max_memory = None, precision = "f32"))]
-    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, max_memory: Option<u64>, precision: &str) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        backend: &str,
+        threads: Option<usize>,
+        max_memory: Option<u64>,
+        precision: &str,
+    ) -> PyResult<Self> {
         let backend: Backend = backend.parse().map_err(to_py)?;
         let precision: Precision = precision.parse().map_err(to_py)?;
         if let Some(threads) = threads {
             cstr_core::set_num_threads(threads).map_err(to_py)?;
         }
-        let inner = py.detach(|| Model::load(&path, backend)?.with_precision(precision)).map_err(to_py)?.with_max_memory(max_memory);
+        let inner = py
+            .detach(|| Model::load(&path, backend)?.with_precision(precision))
+            .map_err(to_py)?
+            .with_max_memory(max_memory);
         Ok(Self { inner, path })
     }
 
@@ -74,16 +84,9 @@ impl PyModel {
     /// Example:
     ///     >>> pred = model.predict(left, right)
     ///     >>> depth_m = focal_px * baseline_m / pred.disparity
-    fn predict(
-        &self,
-        py: Python<'_>,
-        left: &Bound<'_, PyAny>,
-        right: &Bound<'_, PyAny>,
-    ) -> PyResult<PyPrediction> {
+    fn predict(&self, py: Python<'_>, left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<PyPrediction> {
         let (left, right) = (image(left, "left")?, image(right, "right")?);
-        let prediction = py
-            .detach(|| self.inner.predict_normalized(&left, &right))
-            .map_err(to_py)?;
+        let prediction = py.detach(|| self.inner.predict_normalized(&left, &right)).map_err(to_py)?;
         PyPrediction::new(py, prediction)
     }
 
@@ -106,17 +109,10 @@ impl PyModel {
         let inputs = pairs
             .iter()
             .enumerate()
-            .map(|(i, (l, r))| {
-                batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}")))
-            })
+            .map(|(i, (l, r))| batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}"))))
             .collect::<PyResult<Vec<_>>>()?;
-        let predictions = py
-            .detach(|| self.inner.predict_batch(&inputs))
-            .map_err(to_py)?;
-        predictions
-            .into_iter()
-            .map(|p| PyPrediction::new(py, p))
-            .collect()
+        let predictions = py.detach(|| self.inner.predict_batch(&inputs)).map_err(to_py)?;
+        predictions.into_iter().map(|p| PyPrediction::new(py, p)).collect()
     }
 
     /// Number of transformer attention layers in the loaded weights.
@@ -149,10 +145,7 @@ impl PyModel {
 }
 
 /// One pair of a batch, normalised and size-checked (so the error can name the pair).
-fn batch_pair(
-    left: &Bound<'_, PyAny>,
-    right: &Bound<'_, PyAny>,
-) -> PyResult<(NormalizedImage, NormalizedImage)> {
+fn batch_pair(left: &Bound<'_, PyAny>, right: &Bound<'_, PyAny>) -> PyResult<(NormalizedImage, NormalizedImage)> {
     let (left, right) = (image(left, "left")?, image(right, "right")?);
     cstr_core::input::check_pair(&left, &right).map_err(to_py)?;
     Ok((left, right))
@@ -184,13 +177,7 @@ impl PyPrediction {
         Ok(Self {
             disparity: to_numpy(py, p.disparity, p.height, p.width)?.unbind(),
             occlusion: to_numpy(py, p.occlusion, p.height, p.width)?.unbind(),
-            disparity_low_res: to_numpy(
-                py,
-                p.disparity_low_res,
-                p.low_res_height,
-                p.low_res_width,
-            )?
-            .unbind(),
+            disparity_low_res: to_numpy(py, p.disparity_low_res, p.low_res_height, p.low_res_width)?.unbind(),
             width: p.width,
             height: p.height,
         })
@@ -232,10 +219,6 @@ impl PyPrediction {
     }
 
     fn __repr__(&self) -> String {
-        format!(
-            "Prediction(height={}, width={}, keys={:?})",
-            self.height, self.width, KEYS
-        )
-        .replace('"', "'")
+        format!("Prediction(height={}, width={}, keys={:?})", self.height, self.width, KEYS).replace('"', "'")
     }
 }

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use cstr_core::formats::{kitti, middlebury, pfm, png, sintel, write_atomic, GroundTruth};
-use cstr_core::metrics::{self, Metrics};
+use cstr_core::formats::{GroundTruth, kitti, middlebury, pfm, png, sintel, write_atomic};
 use cstr_core::load_image;
+use cstr_core::metrics::{self, Metrics};
 use serde_json::json;
 
 use super::ModelArgs;
@@ -98,7 +98,11 @@ fn middlebury_samples(dir: &Path) -> Result<Vec<Sample>> {
         if files.iter().all(|f| f.is_file()) {
             let [left, right, disparity] = files;
             let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            found.push(Sample { pair: Pair { name, left, right }, disparity, occlusion: existing(dir.join("mask0nocc.png")) });
+            found.push(Sample {
+                pair: Pair { name, left, right },
+                disparity,
+                occlusion: existing(dir.join("mask0nocc.png")),
+            });
         } else if depth > 0
             && let Ok(entries) = std::fs::read_dir(dir)
         {
@@ -257,10 +261,14 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let left = load_image(&sample.pair.left)?;
         let right = load_image(&sample.pair.right)?;
         let truth = read_truth(args.dataset, sample, (left.width, left.height))?;
-        let pred = model
-            .predict_normalized(&left, &right)
-            .with_context(|| format!("pair `{}`", sample.pair.name))?;
-        let m = metrics::compute(&pred.disparity, &truth.gt.disparity, Some(&truth.gt.valid), Some(&pred.occlusion), truth.occluded.as_deref());
+        let pred = model.predict_normalized(&left, &right).with_context(|| format!("pair `{}`", sample.pair.name))?;
+        let m = metrics::compute(
+            &pred.disparity,
+            &truth.gt.disparity,
+            Some(&truth.gt.valid),
+            Some(&pred.occlusion),
+            truth.occluded.as_deref(),
+        );
         bar.suspend(|| println!("{}", describe(&sample.pair.name, &m)));
         per_image.push((sample.pair.name.clone(), m));
         bar.inc(1);

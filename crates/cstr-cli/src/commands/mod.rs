@@ -54,7 +54,8 @@ pub fn parse_size(text: &str) -> Result<MemoryLimit, String> {
         "T" => 1 << 40,
         _ => return Err(format!("`{text}`: expected a size such as 512M, 4G or none")),
     };
-    let value: f64 = number.trim().parse().map_err(|_| format!("`{text}`: expected a size such as 512M, 4G or none"))?;
+    let value: f64 =
+        number.trim().parse().map_err(|_| format!("`{text}`: expected a size such as 512M, 4G or none"))?;
     if !value.is_finite() || value <= 0.0 {
         return Err(format!("`{text}`: the size must be positive"));
     }
@@ -64,7 +65,8 @@ pub fn parse_size(text: &str) -> Result<MemoryLimit, String> {
 /// 80 % of `MemTotal` from /proc/meminfo, where the system tells it.
 fn default_memory_limit() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kb: u64 = info.lines().find_map(|l| l.strip_prefix("MemTotal:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    let kb: u64 =
+        info.lines().find_map(|l| l.strip_prefix("MemTotal:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
     Some(kb * 1024 / 10 * 8)
 }
 

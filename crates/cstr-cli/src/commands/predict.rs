@@ -7,11 +7,11 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Args;
 use cstr_core::formats::{middlebury, png};
-use cstr_core::{load_image, Model};
+use cstr_core::{Model, load_image};
 
 use super::ModelArgs;
 use crate::failure::bad_input;
-use crate::outputs::{write_all, OutputRequest, NAME_PLACEHOLDER};
+use crate::outputs::{NAME_PLACEHOLDER, OutputRequest, write_all};
 use crate::pairs::{self, Pair};
 use crate::pointcloud::Camera;
 use crate::progress;
@@ -135,7 +135,9 @@ impl PredictArgs {
             }
             [left, right] => Ok(Job::Single(Pair { name: String::new(), left: left.clone(), right: right.clone() })),
             [dir] if dir.is_dir() => many(pairs::from_layout(dir)?),
-            [other] => bad_input!("{}: not a folder (give LEFT RIGHT images, or one benchmark folder)", other.display()),
+            [other] => {
+                bad_input!("{}: not a folder (give LEFT RIGHT images, or one benchmark folder)", other.display())
+            }
             _ => bad_input!("no input: give LEFT RIGHT images, a folder, or --list FILE"),
         }
     }
@@ -146,11 +148,8 @@ fn predict_pair(model: &Model, pair: &Pair, request: &OutputRequest) -> Result<(
     let left = load_image(&pair.left)?;
     let right = load_image(&pair.right)?;
     let prediction = model.predict_normalized(&left, &right)?;
-    let left_rgb = if request.needs_left_colors() {
-        Some(png::open(&pair.left, "image")?.to_rgb8().into_raw())
-    } else {
-        None
-    };
+    let left_rgb =
+        if request.needs_left_colors() { Some(png::open(&pair.left, "image")?.to_rgb8().into_raw()) } else { None };
     write_all(&request.render(&prediction, left_rgb.as_deref())?)
 }
 
@@ -191,7 +190,8 @@ pub fn run(args: PredictArgs) -> Result<()> {
             let run_started = Instant::now();
             for pair in &pairs {
                 bar.set_message(pair.name.clone());
-                predict_pair(&model, pair, &request.for_pair(&dir, &pair.name)).with_context(|| format!("pair `{}`", pair.name))?;
+                predict_pair(&model, pair, &request.for_pair(&dir, &pair.name))
+                    .with_context(|| format!("pair `{}`", pair.name))?;
                 bar.inc(1);
             }
             bar.finish_and_clear();

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use cstr_core::{convert_checkpoint, Backend, Model, StateDict};
+use cstr_core::{Backend, Model, StateDict, convert_checkpoint};
 
 const CONVERT_EXAMPLES: &str = "\
 Examples:

@@ -53,10 +53,7 @@ pub fn scratch(tag: &str) -> Scratch {
 }
 
 pub fn cli(args: &[&str]) -> Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"))
-        .args(args)
-        .output()
-        .expect("run cstr-cli")
+    std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli")).args(args).output().expect("run cstr-cli")
 }
 
 pub fn stderr(out: &Output) -> String {
@@ -95,10 +92,8 @@ pub fn assert_occlusion_close(got: &[f32], want: &[f32]) {
 
 /// Files left in a folder (none must be left after a failed run).
 pub fn files_in(dir: &Path) -> Vec<String> {
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     names.sort();
     names
 }

@@ -6,7 +6,7 @@ use image::DynamicImage;
 
 use crate::error::Result;
 
-use super::{bad_format, png, write_atomic, GroundTruth};
+use super::{GroundTruth, bad_format, png, write_atomic};
 
 const SCALE: f32 = 256.0;
 
@@ -29,11 +29,7 @@ pub fn read_disparity(path: &Path) -> Result<GroundTruth> {
 /// The KITTI code of one disparity: finite non-negative values become round(d·256) clamped to
 /// 1..=65535 (so a valid pixel never reads back as "none"); anything else is 0.
 pub fn encode_value(d: f32) -> u16 {
-    if d.is_finite() && d >= 0.0 {
-        (d * SCALE).round().clamp(1.0, 65535.0) as u16
-    } else {
-        0
-    }
+    if d.is_finite() && d >= 0.0 { (d * SCALE).round().clamp(1.0, 65535.0) as u16 } else { 0 }
 }
 
 pub fn encode_disparity(width: usize, height: usize, disparity: &[f32]) -> Result<Vec<u8>> {

@@ -7,7 +7,7 @@ use image::DynamicImage;
 
 use crate::error::{Error, Result};
 
-use super::{bad_format, pfm, png, GroundTruth};
+use super::{GroundTruth, bad_format, pfm, png};
 
 const CALIB: &str = "Middlebury calib.txt";
 const MASK: &str = "Middlebury mask PNG";
@@ -41,21 +41,14 @@ impl Calib {
 /// (a point at infinity, or no measurement).
 pub fn depth_from_disparity(disparity: f32, focal: f64, baseline: f64, doffs: f64) -> f32 {
     let denom = disparity as f64 + doffs;
-    if disparity.is_finite() && denom > 0.0 {
-        (baseline * focal / denom) as f32
-    } else {
-        f32::INFINITY
-    }
+    if disparity.is_finite() && denom > 0.0 { (baseline * focal / denom) as f32 } else { f32::INFINITY }
 }
 
 /// The nine numbers of a `[a b c; d e f; g h i]` matrix, row-major.
 fn matrix3(text: &str) -> Option<[f64; 9]> {
     let inner = text.trim().strip_prefix('[')?.strip_suffix(']')?;
-    let values: Vec<f64> = inner
-        .split([' ', ';', '\t'])
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse().ok())
-        .collect::<Option<_>>()?;
+    let values: Vec<f64> =
+        inner.split([' ', ';', '\t']).filter(|s| !s.is_empty()).map(|s| s.parse().ok()).collect::<Option<_>>()?;
     values.try_into().ok()
 }
 
@@ -147,7 +140,19 @@ mod tests {
     #[test]
     fn parses_a_real_calib_file() {
         let c = parse_calib(MOTORCYCLE).unwrap();
-        assert_eq!(c, Calib { focal: 999.421, cx: 294.182, cy: 252.932, doffs: 32.778, baseline: 193.001, width: 741, height: 497, ndisp: 70 });
+        assert_eq!(
+            c,
+            Calib {
+                focal: 999.421,
+                cx: 294.182,
+                cy: 252.932,
+                doffs: 32.778,
+                baseline: 193.001,
+                width: 741,
+                height: 497,
+                ndisp: 70
+            }
+        );
         // 193.001 · 999.421 / (40 + 32.778) = 2650.378… mm
         assert!((c.depth(40.0) - 2650.3786).abs() < 1e-2, "{}", c.depth(40.0));
         assert_eq!(c.depth(f32::NAN), f32::INFINITY);

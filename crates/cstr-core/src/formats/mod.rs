@@ -45,9 +45,5 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// The error for a file whose content is not what its format says.
 pub(crate) fn bad_format(path: &Path, format: &'static str, reason: impl Into<String>) -> Error {
-    Error::BadFormat {
-        path: path.to_path_buf(),
-        format,
-        reason: reason.into(),
-    }
+    Error::BadFormat { path: path.to_path_buf(), format, reason: reason.into() }
 }

@@ -48,12 +48,8 @@ fn header_field<'a>(header: &'a str, key: &str) -> Option<&'a str> {
 
 fn parse_shape(text: &str) -> Option<(usize, usize)> {
     let inner = text.strip_prefix('(')?.strip_suffix(')')?;
-    let dims: Vec<usize> = inner
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse().ok())
-        .collect::<Option<_>>()?;
+    let dims: Vec<usize> =
+        inner.split(',').map(str::trim).filter(|s| !s.is_empty()).map(|s| s.parse().ok()).collect::<Option<_>>()?;
     match dims.as_slice() {
         [h, w] => Some((*h, *w)),
         _ => None,
@@ -70,9 +66,7 @@ pub fn decode(bytes: &[u8]) -> std::result::Result<Pfm, String> {
         2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
         v => return Err(format!("unsupported NPY version {v}")),
     };
-    let header = bytes
-        .get(header_start..header_start.saturating_add(header_len))
-        .ok_or("truncated header")?;
+    let header = bytes.get(header_start..header_start.saturating_add(header_len)).ok_or("truncated header")?;
     let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
     let descr = header_field(header, "descr").ok_or("header lacks descr")?.trim_matches(['\'', '"']);
     let (little, size) = match descr {
@@ -85,9 +79,7 @@ pub fn decode(bytes: &[u8]) -> std::result::Result<Pfm, String> {
     if header_field(header, "fortran_order") != Some("False") {
         return Err("only C-order arrays are supported".into());
     }
-    let (height, width) = header_field(header, "shape")
-        .and_then(parse_shape)
-        .ok_or("shape is not 2-D")?;
+    let (height, width) = header_field(header, "shape").and_then(parse_shape).ok_or("shape is not 2-D")?;
     let count = width.checked_mul(height).ok_or("size overflows")?;
     let need = count.checked_mul(size).ok_or("size overflows")?;
     let body = &bytes[header_start + header_len..];

@@ -61,10 +61,7 @@ pub fn decode(bytes: &[u8]) -> std::result::Result<Pfm, String> {
     }
     // exactly one whitespace byte ends the header
     pos += 1;
-    let count = width
-        .checked_mul(height)
-        .and_then(|n| n.checked_mul(channels))
-        .ok_or("size overflows")?;
+    let count = width.checked_mul(height).and_then(|n| n.checked_mul(channels)).ok_or("size overflows")?;
     let need = count.checked_mul(4).ok_or("size overflows")?;
     let body = bytes.get(pos..).unwrap_or_default();
     if body.len() < need {
@@ -83,11 +80,7 @@ pub fn decode(bytes: &[u8]) -> std::result::Result<Pfm, String> {
 
 pub fn read(path: &Path) -> Result<Pfm> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    decode(&bytes).map_err(|reason| Error::BadFormat {
-        path: path.to_path_buf(),
-        format: "PFM",
-        reason,
-    })
+    decode(&bytes).map_err(|reason| Error::BadFormat { path: path.to_path_buf(), format: "PFM", reason })
 }
 
 #[cfg(test)]

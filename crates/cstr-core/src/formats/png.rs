@@ -18,8 +18,7 @@ pub fn open(path: &Path, format: &'static str) -> Result<DynamicImage> {
 
 fn encode(img: DynamicImage) -> Result<Vec<u8>> {
     let mut out = Cursor::new(Vec::new());
-    img.write_to(&mut out, ImageFormat::Png)
-        .map_err(|e| Error::InvalidInput(format!("cannot encode PNG: {e}")))?;
+    img.write_to(&mut out, ImageFormat::Png).map_err(|e| Error::InvalidInput(format!("cannot encode PNG: {e}")))?;
     Ok(out.into_inner())
 }
 
@@ -28,9 +27,7 @@ fn checked_size(width: usize, height: usize, len: usize, channels: usize) -> Res
     let expected = width.checked_mul(height).and_then(|n| n.checked_mul(channels));
     match (w, h) {
         (Ok(w), Ok(h)) if expected == Some(len) && width > 0 && height > 0 => Ok((w, h)),
-        _ => Err(Error::InvalidInput(format!(
-            "{width}x{height}x{channels} image cannot hold {len} values"
-        ))),
+        _ => Err(Error::InvalidInput(format!("{width}x{height}x{channels} image cannot hold {len} values"))),
     }
 }
 

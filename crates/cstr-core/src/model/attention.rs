@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use super::attention_kernel::{self, Projections, Scratch, Shape};
 use super::blocks::Linear;
-use super::matmul::{matmul, Accumulate, Aligned, Operand, SharedMut};
+use super::matmul::{Accumulate, Aligned, Operand, SharedMut, matmul};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -141,7 +141,14 @@ impl MultiheadAttentionRelative {
 
     /// From the raw PyTorch tensors: `in_proj_weight` `[3C, C]`, `in_proj_bias` `[3C]`,
     /// `out_proj.weight` `[C, C]`, `out_proj.bias` `[C]`.
-    pub fn from_parts(in_weight: Vec<f32>, in_bias: Vec<f32>, out_weight: Vec<f32>, out_bias: Vec<f32>, dim: usize, num_heads: usize) -> Self {
+    pub fn from_parts(
+        in_weight: Vec<f32>,
+        in_bias: Vec<f32>,
+        out_weight: Vec<f32>,
+        out_bias: Vec<f32>,
+        dim: usize,
+        num_heads: usize,
+    ) -> Self {
         let mut in_proj = Linear::from_parts(in_weight, in_bias, 3 * dim, dim);
         in_proj.scale_outputs(0..dim, ((dim / num_heads) as f64).powf(-0.5));
         Self {
@@ -195,7 +202,18 @@ impl MultiheadAttentionRelative {
             row.fill(b);
         }
         // SAFETY: weight rows 0..2C are [2C, C]; pos is read transposed as [C, np]; out is [2C, np].
-        unsafe { matmul(2 * c, np, c, out.as_mut_ptr(), np, Operand::rows(weight, c), Operand::transposed(pos, c), Accumulate::Add) };
+        unsafe {
+            matmul(
+                2 * c,
+                np,
+                c,
+                out.as_mut_ptr(),
+                np,
+                Operand::rows(weight, c),
+                Operand::transposed(pos, c),
+                Accumulate::Add,
+            )
+        };
         out
     }
 
@@ -210,7 +228,15 @@ impl MultiheadAttentionRelative {
 
     /// Projects the tokens of sequences `group` into `bufs.qkv` (`[n, 3C]`): q from `query`, k
     /// and v from `kv` (or from `query` for self-attention); v only when `values`.
-    fn project_group(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, group: &Range<usize>, values: bool, bufs: &mut Buffers) {
+    fn project_group(
+        &self,
+        seqs: Sequences,
+        query: &[f32],
+        kv: Option<&[f32]>,
+        group: &Range<usize>,
+        values: bool,
+        bufs: &mut Buffers,
+    ) {
         let (c, n) = (self.dim(), group.len() * seqs.len());
         let kv_end = if values { 3 * c } else { 2 * c };
         // on cache lines: the bf16 projections store their tiles straight into it
@@ -232,7 +258,15 @@ impl MultiheadAttentionRelative {
     /// same positions of `kv` (or of `query` when `None`), relative encodings `pos`
     /// (`[≥2L−1, C]`). The result is written to or added into `out` at the query positions.
     /// All buffers are `[images·h·w, C]`.
-    pub fn forward(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32], acc: Accumulate) {
+    pub fn forward(
+        &self,
+        seqs: Sequences,
+        query: &[f32],
+        kv: Option<&[f32]>,
+        pos: &[f32],
+        out: &mut [f32],
+        acc: Accumulate,
+    ) {
         self.run(seqs, query, kv, pos, out, Output::Projected(acc));
     }
 
@@ -251,29 +285,41 @@ impl MultiheadAttentionRelative {
         let pos = self.project_positions(pos, len);
         let shape = self.shape(len);
         let out_ptr = SharedMut(out.as_mut_ptr());
-        Self::groups(seqs).par_iter().for_each(|group| with_buffers(|bufs| {
-            self.project_group(seqs, query, kv, group, true, bufs);
-            let n = group.len() * len;
-            bufs.heads.resize(n * c, 0.0);
-            for i in 0..group.len() {
-                let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
-                attention_kernel::attend(shape, &p, self.precision, &mut bufs.scratch, &mut bufs.heads[i * len * c..]);
-            }
-            // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
-            // distinct sequences are distinct, and each group owns its sequences.
-            match (seqs.contiguous(group), output) {
-                (Some(tokens), Output::Projected(acc)) => {
-                    let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(tokens.start * c), tokens.len() * c) };
-                    self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
+        Self::groups(seqs).par_iter().for_each(|group| {
+            with_buffers(|bufs| {
+                self.project_group(seqs, query, kv, group, true, bufs);
+                let n = group.len() * len;
+                bufs.heads.resize(n * c, 0.0);
+                for i in 0..group.len() {
+                    let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
+                    attention_kernel::attend(
+                        shape,
+                        &p,
+                        self.precision,
+                        &mut bufs.scratch,
+                        &mut bufs.heads[i * len * c..],
+                    );
                 }
-                (None, Output::Projected(acc)) => {
-                    bufs.query.resize(n * c, 0.0);
-                    self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
-                    unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+                // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
+                // distinct sequences are distinct, and each group owns its sequences.
+                match (seqs.contiguous(group), output) {
+                    (Some(tokens), Output::Projected(acc)) => {
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(out_ptr.get().add(tokens.start * c), tokens.len() * c)
+                        };
+                        self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
+                    }
+                    (None, Output::Projected(acc)) => {
+                        bufs.query.resize(n * c, 0.0);
+                        self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
+                        unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+                    }
+                    (_, Output::Heads) => unsafe {
+                        scatter(seqs, &bufs.heads[..n * c], c, group, out_ptr, Accumulate::Overwrite)
+                    },
                 }
-                (_, Output::Heads) => unsafe { scatter(seqs, &bufs.heads[..n * c], c, group, out_ptr, Accumulate::Overwrite) },
-            }
-        }));
+            })
+        });
     }
 
     /// The masked logits summed over heads, `[L, L]` per sequence, handed to `f(b, logits)` one
@@ -297,17 +343,19 @@ impl MultiheadAttentionRelative {
         let shape = self.shape(len);
         let per_group: Vec<Vec<R>> = Self::groups(seqs)
             .par_iter()
-            .map(|group| with_buffers(|bufs| {
-                self.project_group(seqs, query, kv, group, false, bufs);
-                bufs.summed.resize(len * len, 0.0);
-                let mut results = Vec::with_capacity(group.len());
-                for (i, b) in group.clone().enumerate() {
-                    let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
-                    attention_kernel::summed_logits(shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
-                    results.push(f(b, &bufs.summed));
-                }
-                results
-            }))
+            .map(|group| {
+                with_buffers(|bufs| {
+                    self.project_group(seqs, query, kv, group, false, bufs);
+                    bufs.summed.resize(len * len, 0.0);
+                    let mut results = Vec::with_capacity(group.len());
+                    for (i, b) in group.clone().enumerate() {
+                        let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
+                        attention_kernel::summed_logits(shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
+                        results.push(f(b, &bufs.summed));
+                    }
+                    results
+                })
+            })
             .collect();
         per_group.into_iter().flatten().collect()
     }
@@ -315,7 +363,10 @@ impl MultiheadAttentionRelative {
 
 fn check_buffers(seqs: Sequences, c: usize, query: &[f32], kv: Option<&[f32]>, out_len: usize) {
     let n = seqs.tokens() * c;
-    assert!(query.len() == n && kv.is_none_or(|kv| kv.len() == n) && out_len == n, "attention buffers must hold {n} values");
+    assert!(
+        query.len() == n && kv.is_none_or(|kv| kv.len() == n) && out_len == n,
+        "attention buffers must hold {n} values"
+    );
 }
 
 /// The kernel's view of sequence `i` of a group: rows of `qkv` (`[n, 3C]`) and the projected
@@ -381,7 +432,14 @@ mod tests {
 
     fn attention(dim: usize, heads: usize, seed: u64) -> MultiheadAttentionRelative {
         let scaled = |n: usize, s: u64| noise(n, s).into_iter().map(|v| v * 0.2).collect::<Vec<f32>>();
-        MultiheadAttentionRelative::from_parts(scaled(3 * dim * dim, seed), noise(3 * dim, seed + 1), scaled(dim * dim, seed + 2), noise(dim, seed + 3), dim, heads)
+        MultiheadAttentionRelative::from_parts(
+            scaled(3 * dim * dim, seed),
+            noise(3 * dim, seed + 1),
+            scaled(dim * dim, seed + 2),
+            noise(dim, seed + 3),
+            dim,
+            heads,
+        )
     }
 
     #[test]
@@ -392,7 +450,8 @@ mod tests {
             let (column, mut row) = (attention(dim, heads, 1), attention(dim, heads, 10));
             let x = noise(2 * h * w * dim, 20);
             let (pos_y, pos_x) = (relative_sine_encoding(h, dim), relative_sine_encoding(w, dim));
-            let (columns, rows) = (Sequences { images: 2, h, w, axis: Axis::Columns }, Sequences { images: 2, h, w, axis: Axis::Rows });
+            let (columns, rows) =
+                (Sequences { images: 2, h, w, axis: Axis::Columns }, Sequences { images: 2, h, w, axis: Axis::Rows });
             let mut mid = vec![0f32; x.len()];
             column.forward(columns, &x, None, &pos_y, &mut mid, Accumulate::Overwrite);
             let mut want = x.clone();

@@ -13,7 +13,7 @@
 use std::arch::asm;
 use std::arch::x86_64::*;
 
-use super::matmul_amx::{round16, round_rows, Aligned, TileScope};
+use super::matmul_amx::{Aligned, TileScope, round_rows, round16};
 
 /// Channels per head.
 pub const HEAD_DIM: usize = 32;
@@ -75,7 +75,10 @@ impl PackedHead {
     pub fn pack(&mut self, len: usize, q: &[f32], k: &[f32], stride: usize, q_r: &[f32], k_r: &[f32]) {
         let np = 2 * len - 1;
         assert!(len > 0 && stride >= HEAD_DIM, "attention head shape");
-        assert!(q.len() >= (len - 1) * stride + HEAD_DIM && k.len() >= (len - 1) * stride + HEAD_DIM, "attention head rows");
+        assert!(
+            q.len() >= (len - 1) * stride + HEAD_DIM && k.len() >= (len - 1) * stride + HEAD_DIM,
+            "attention head rows"
+        );
         let padded = len.next_multiple_of(BLOCK);
         self.len = len;
         for (rows, src) in [(&mut self.q, q), (&mut self.k, k)] {
@@ -192,8 +195,12 @@ impl PackedHead {
     #[target_feature(enable = "avx512f")]
     unsafe fn skewed_sums(&self, l: usize, valid: usize, j0: usize, rows: &mut [f32]) {
         let products = self.products.as_slice();
-        let (content, p, r) = (&products[..BLOCK * BLOCK], &products[BLOCK * BLOCK..3 * BLOCK * BLOCK], &products[3 * BLOCK * BLOCK..]);
-        let diagonal = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(2 * BLOCK as i32 + 1));
+        let (content, p, r) =
+            (&products[..BLOCK * BLOCK], &products[BLOCK * BLOCK..3 * BLOCK * BLOCK], &products[3 * BLOCK * BLOCK..]);
+        let diagonal = _mm512_mullo_epi32(
+            _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+            _mm512_set1_epi32(2 * BLOCK as i32 + 1),
+        );
         let keys = (l - j0).min(BLOCK);
         let mask: __mmask16 = if keys == BLOCK { 0xffff } else { ((1u32 << keys) - 1) as u16 };
         for row in 0..valid {
@@ -202,7 +209,10 @@ impl PackedHead {
             // so ≤ 31 < 32); the diagonal gather reads R[c][shift + c] at 33c + shift ≤
             // 33·15 + 15 < 16·32; the store writes keys j0 + c < L of row `row`.
             unsafe {
-                let sum = _mm512_add_ps(_mm512_loadu_ps(content.as_ptr().add(row * BLOCK)), _mm512_loadu_ps(p.as_ptr().add(row * 2 * BLOCK + shift)));
+                let sum = _mm512_add_ps(
+                    _mm512_loadu_ps(content.as_ptr().add(row * BLOCK)),
+                    _mm512_loadu_ps(p.as_ptr().add(row * 2 * BLOCK + shift)),
+                );
                 let diag = _mm512_i32gather_ps::<4>(diagonal, r.as_ptr().add(shift).cast());
                 _mm512_mask_storeu_ps(rows.as_mut_ptr().add(row * l + j0), mask, _mm512_add_ps(sum, diag));
             }

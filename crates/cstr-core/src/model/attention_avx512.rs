@@ -15,12 +15,11 @@
 
 use std::arch::x86_64::*;
 
-use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
 #[cfg(amx)]
 use super::attention_amx;
+use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
 #[cfg(amx)]
 use super::matmul_amx as amx;
-
 
 /// Channels per head this kernel is written for.
 pub const HEAD_DIM: usize = 32;
@@ -106,7 +105,10 @@ unsafe fn transpose_keys(h: &Head, full: usize, keys_t: &mut [f32]) {
     let l = h.len;
     assert!(full <= l && keys_t.len() >= HEAD_DIM * l && full.is_multiple_of(LANES), "key transpose bounds");
     let stride = i32::try_from(h.stride).expect("attention stride fits i32");
-    let offsets = _mm512_mullo_epi32(_mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), _mm512_set1_epi32(stride));
+    let offsets = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(stride),
+    );
     for j0 in (0..full).step_by(LANES) {
         for ch in 0..HEAD_DIM {
             // SAFETY: the gather reads k[(j0 + lane)·stride + ch] for keys < full ≤ L, inside
@@ -219,7 +221,10 @@ fn add_logits_avx512(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
 #[target_feature(enable = "avx512f")]
 fn exp16(x: __m512) -> __m512 {
     let x = _mm512_max_ps(x, _mm512_set1_ps(-104.0));
-    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+        x,
+        _mm512_set1_ps(std::f32::consts::LOG2_E),
+    ));
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_HI), x);
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_LO), r);
     let mut p = _mm512_set1_ps(EXP_POLY[0]);
@@ -308,13 +313,22 @@ fn range_mask(start: isize, end: isize) -> __mmask16 {
 #[target_feature(enable = "avx512f")]
 // The shift s and the row r also place the loads and the accumulators: indices read clearer.
 #[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
-unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: &[f32; HEAD_DIM * QUERIES], i0: usize, valid: usize, j0: isize, rows: &mut [f32]) {
+unsafe fn diagonal_block<const MASKED: bool>(
+    h: &Head,
+    keys_t: &[f32],
+    queries: &[f32; HEAD_DIM * QUERIES],
+    i0: usize,
+    valid: usize,
+    j0: isize,
+    rows: &mut [f32],
+) {
     let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
     // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
     let t0: [isize; GROUPS] = std::array::from_fn(|g| l - 1 - i0 as isize + j0 - (g * SHIFTS) as isize);
     let pos_masks: [__mmask16; GROUPS] = std::array::from_fn(|g| range_mask(t0[g], np));
     let window_masks: [__mmask16; SHIFTS] = std::array::from_fn(|s| range_mask(j0 + s as isize, l));
-    let store_masks: [__mmask16; QUERIES] = std::array::from_fn(|r| if r < valid { window_masks[r % SHIFTS] } else { 0 });
+    let store_masks: [__mmask16; QUERIES] =
+        std::array::from_fn(|r| if r < valid { window_masks[r % SHIFTS] } else { 0 });
     let mut acc = [_mm512_setzero_ps(); QUERIES];
     for ch in 0..HEAD_DIM {
         unsafe {
@@ -331,7 +345,11 @@ unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: 
             let keys = keys_t.as_ptr().wrapping_offset(ch as isize * l + j0);
             let q = queries.as_ptr().add(ch * QUERIES);
             for s in 0..SHIFTS {
-                let key = if MASKED { _mm512_maskz_loadu_ps(window_masks[s], keys.wrapping_add(s)) } else { _mm512_loadu_ps(keys.add(s)) };
+                let key = if MASKED {
+                    _mm512_maskz_loadu_ps(window_masks[s], keys.wrapping_add(s))
+                } else {
+                    _mm512_loadu_ps(keys.add(s))
+                };
                 for (g, &(kr, qr)) in pos.iter().enumerate() {
                     let r = g * SHIFTS + s;
                     let qi = _mm512_set1_ps(*q.add(r));
@@ -360,7 +378,15 @@ unsafe fn diagonal_block<const MASKED: bool>(h: &Head, keys_t: &[f32], queries: 
 #[target_feature(enable = "avx512f")]
 // Row r also offsets the probabilities it reads.
 #[allow(clippy::needless_range_loop)]
-unsafe fn value_block(h: &Head, rows: &[f32], inv: &[f32; VALUE_ROWS], i0: usize, valid: usize, out: &mut [f32], out_stride: usize) {
+unsafe fn value_block(
+    h: &Head,
+    rows: &[f32],
+    inv: &[f32; VALUE_ROWS],
+    i0: usize,
+    valid: usize,
+    out: &mut [f32],
+    out_stride: usize,
+) {
     let l = h.len;
     let mut acc = [[_mm512_setzero_ps(); 2]; VALUE_ROWS];
     for j in 0..l {

@@ -13,7 +13,7 @@
 #[cfg(target_arch = "x86_64")]
 use super::attention_avx512 as avx512;
 use super::fast_math::{multiversion, softmax_numerators};
-use super::matmul::{matmul, Accumulate, Operand};
+use super::matmul::{Accumulate, Operand, matmul};
 use crate::precision::Precision;
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
@@ -273,7 +273,11 @@ pub fn reference(s: Shape, p: &Projections, mask: Mask) -> (Vec<f32>, Vec<f32>) 
             for j in 0..l {
                 let t = l - 1 - i + j;
                 let x: f64 = (0..d)
-                    .map(|ch| tok(p.q, i, ch) * tok(p.k, j, ch) + tok(p.q, i, ch) * enc(p.k_r, t, ch) + tok(p.k, j, ch) * enc(p.q_r, t, ch))
+                    .map(|ch| {
+                        tok(p.q, i, ch) * tok(p.k, j, ch)
+                            + tok(p.q, i, ch) * enc(p.k_r, t, ch)
+                            + tok(p.k, j, ch) * enc(p.q_r, t, ch)
+                    })
                     .sum();
                 logits[i * l + j] = if mask == Mask::FutureKeys && j > i { f64::NEG_INFINITY } else { x };
                 summed[i * l + j] += logits[i * l + j] as f32;
@@ -303,7 +307,20 @@ mod tests {
         // lengths below, at and across the positional block size.
         // Heads of 32 also run the AVX-512 kernel (on CPUs that have it), including lengths
         // that are not multiples of its 8-query and 16-key blocks.
-        let shapes = [(1, 1, 4, 0), (5, 2, 3, 7), (17, 4, 8, 0), (9, 1, 16, 16), (70, 2, 8, 5), (33, 4, 32, 256), (1, 1, 32, 0), (23, 2, 32, 3), (64, 4, 32, 0), (16, 1, 32, 0), (47, 2, 32, 1), (100, 1, 32, 0)];
+        let shapes = [
+            (1, 1, 4, 0),
+            (5, 2, 3, 7),
+            (17, 4, 8, 0),
+            (9, 1, 16, 16),
+            (70, 2, 8, 5),
+            (33, 4, 32, 256),
+            (1, 1, 32, 0),
+            (23, 2, 32, 3),
+            (64, 4, 32, 0),
+            (16, 1, 32, 0),
+            (47, 2, 32, 1),
+            (100, 1, 32, 0),
+        ];
         for (seed, (len, heads, head_dim, extra)) in shapes.into_iter().enumerate() {
             let s = Shape { len, dim: heads * head_dim, heads };
             let stride = s.dim + extra;
@@ -315,7 +332,8 @@ mod tests {
             type Logits = fn(Shape, &Projections, Mask, &mut Scratch, &mut [f32]);
             type Attend = fn(Shape, &Projections, &mut Scratch, &mut [f32]);
             let f32_dispatch: Attend = |s, p, scratch, out| attend(s, p, Precision::F32, scratch, out);
-            let paths: [(&str, Logits, Attend); 2] = [("dispatch", summed_logits, f32_dispatch), ("portable", summed_logits_portable, attend_portable)];
+            let paths: [(&str, Logits, Attend); 2] =
+                [("dispatch", summed_logits, f32_dispatch), ("portable", summed_logits_portable, attend_portable)];
             for (path, logits_fn, attend_fn) in paths {
                 for mask in [Mask::None, Mask::FutureKeys] {
                     let (want_out, want_logits) = reference(s, &p, mask);
@@ -338,8 +356,22 @@ mod tests {
             // outputs, weighted means of values in [−1, 1], are within a few 2^-9.
             #[cfg(amx)]
             if Precision::Bf16.is_supported() {
-                let rounded: Vec<Vec<f32>> = data.iter().map(|d| d.iter().map(|&x| super::super::matmul_amx::from_bf16(super::super::matmul_amx::to_bf16(x))).collect()).collect();
-                let pr = Projections { q: &rounded[0], k: &rounded[1], v: &rounded[2], stride, q_r: &rounded[3], k_r: &rounded[4] };
+                let rounded: Vec<Vec<f32>> = data
+                    .iter()
+                    .map(|d| {
+                        d.iter()
+                            .map(|&x| super::super::matmul_amx::from_bf16(super::super::matmul_amx::to_bf16(x)))
+                            .collect()
+                    })
+                    .collect();
+                let pr = Projections {
+                    q: &rounded[0],
+                    k: &rounded[1],
+                    v: &rounded[2],
+                    stride,
+                    q_r: &rounded[3],
+                    k_r: &rounded[4],
+                };
                 let want_out = reference(s, &pr, Mask::None).0;
                 let mut got_out = vec![0f32; len * s.dim];
                 attend(s, &p, Precision::Bf16, &mut scratch, &mut got_out);

@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use super::blocks::{linear_taps, Conv2d, ConvSpec, FeatureMap};
+use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -30,7 +30,8 @@ impl BasicBlock {
             &format!("{p}.bn1"),
             ConvSpec::new(inp, out, 3).stride(stride),
         )?;
-        let conv2 = Conv2d::load_with_batch_norm(w, &format!("{p}.conv2"), &format!("{p}.bn2"), ConvSpec::new(out, out, 3))?;
+        let conv2 =
+            Conv2d::load_with_batch_norm(w, &format!("{p}.conv2"), &format!("{p}.bn2"), ConvSpec::new(out, out, 3))?;
         let downsample = if stride != 1 || inp != out {
             let spec = ConvSpec::new(inp, out, 1).stride(stride);
             Some(Conv2d::load_with_batch_norm(w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), spec)?)
@@ -143,23 +144,14 @@ impl SppBackbone {
                 Conv2d::load_with_batch_norm(w, &conv, &bn, ConvSpec::new(128, 32, 1))
             })
             .collect::<Result<_>>()?;
-        Ok(Self {
-            in_conv,
-            resblock_1,
-            resblock_2,
-            branches,
-        })
+        Ok(Self { in_conv, resblock_1, resblock_2, branches })
     }
 
     /// `x`: `[N, 3, H, W]` normalised images. H and W must be at least [`super::MIN_INPUT_SIZE`].
     /// Both images, `[3, H, W]` each (normalised).
     pub fn forward(&self, images: [FeatureMap; 2]) -> BackboneFeatures {
         let [left, right] = images.map(|x| self.forward_image(x));
-        BackboneFeatures {
-            quarter: [left.0, right.0],
-            eighth: [left.1, right.1],
-            sixteenth: [left.2, right.2],
-        }
+        BackboneFeatures { quarter: [left.0, right.0], eighth: [left.1, right.1], sixteenth: [left.2, right.2] }
     }
 
     fn forward_image(&self, x: FeatureMap) -> (FeatureMap, FeatureMap, FeatureMap) {

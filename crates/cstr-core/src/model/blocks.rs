@@ -9,15 +9,15 @@ use std::ops::Range;
 use rayon::prelude::*;
 
 use super::buffers;
-use super::conv_kernel::{conv2d_same, conv2d_same_nhwc, conv2d_strided, conv_output_size, ConvShape};
-use super::matmul::{matmul, Accumulate, Operand};
+use super::conv_kernel::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided};
 use super::fast_math::multiversion;
+use super::matmul::{Accumulate, Operand, matmul};
 #[cfg(amx)]
 use super::matmul_amx;
 #[cfg(target_arch = "x86_64")]
 use super::{linear_avx512, winograd, winograd_nhwc};
-use crate::precision::Precision;
 use crate::error::Result;
+use crate::precision::Precision;
 use crate::weights::WeightTaker;
 
 /// `x = max(x, 0)` elementwise, in parallel chunks.
@@ -67,9 +67,7 @@ fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) ->
     let beta = w.take(&format!("{prefix}.bias"), &shape)?;
     let mean = w.take(&format!("{prefix}.running_mean"), &shape)?;
     let var = w.take(&format!("{prefix}.running_var"), &shape)?;
-    let scale: Vec<f64> = (0..channels)
-        .map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt())
-        .collect();
+    let scale: Vec<f64> = (0..channels).map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt()).collect();
     let shift = (0..channels).map(|c| beta[c] as f64 - mean[c] as f64 * scale[c]).collect();
     Ok((scale, shift))
 }
@@ -78,19 +76,18 @@ impl Affine {
     pub fn load_batch_norm(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<Self> {
         let (scale, shift) = batch_norm_scale_shift(w, prefix, channels)?;
         let to = |v: Vec<f64>| v.into_iter().map(|x| x as f32).collect();
-        Ok(Self {
-            scale: to(scale),
-            shift: to(shift),
-        })
+        Ok(Self { scale: to(scale), shift: to(shift) })
     }
 
     /// `relu(x·scale + shift)` of one image `[C, hw]`, planes in parallel.
     pub fn forward_relu(&self, x: &[f32], hw: usize) -> Vec<f32> {
         assert_eq!(x.len(), self.scale.len() * hw, "affine input size");
         let mut out = buffers::zeros(x.len());
-        out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)).for_each(|((o, x), (&a, &b))| {
-            o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
-        });
+        out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)).for_each(
+            |((o, x), (&a, &b))| {
+                o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
+            },
+        );
         out
     }
 }
@@ -126,13 +123,7 @@ pub struct ConvSpec {
 
 impl ConvSpec {
     pub const fn new(in_channels: usize, out_channels: usize, kernel: usize) -> Self {
-        Self {
-            in_channels,
-            out_channels,
-            kernel,
-            stride: 1,
-            padding: kernel / 2,
-        }
+        Self { in_channels, out_channels, kernel, stride: 1, padding: kernel / 2 }
     }
 
     /// Stride 1 and padding k/2: the output keeps the input's size.
@@ -171,8 +162,10 @@ impl Conv2d {
         #[cfg(amx)]
         {
             let s = self.spec;
-            let takes = self.is_same() && s.kernel == 3 && matmul_amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
-            self.bf16 = (precision == Precision::Bf16 && takes).then(|| matmul_amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
+            let takes =
+                self.is_same() && s.kernel == 3 && matmul_amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
+            self.bf16 = (precision == Precision::Bf16 && takes)
+                .then(|| matmul_amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
         }
         #[cfg(not(amx))]
         assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
@@ -193,20 +186,11 @@ impl Conv2d {
     }
 
     /// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one conv.
-    pub fn load_with_batch_norm(
-        w: &mut WeightTaker,
-        prefix: &str,
-        bn_prefix: &str,
-        spec: ConvSpec,
-    ) -> Result<Self> {
+    pub fn load_with_batch_norm(w: &mut WeightTaker, prefix: &str, bn_prefix: &str, spec: ConvSpec) -> Result<Self> {
         let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
         let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
         let per_out = weight.len() / spec.out_channels;
-        let folded = weight
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32)
-            .collect();
+        let folded = weight.iter().enumerate().map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32).collect();
         let bias = shift.into_iter().map(|b| b as f32).collect();
         Ok(Self::from_parts(spec, folded, Some(bias)))
     }
@@ -239,7 +223,10 @@ impl Conv2d {
         if self.is_same() {
             (conv2d_same(x, &self.weight, self.bias.as_deref(), shape), h, w)
         } else {
-            let (oh, ow) = (conv_output_size(h, s.kernel, s.stride, s.padding), conv_output_size(w, s.kernel, s.stride, s.padding));
+            let (oh, ow) = (
+                conv_output_size(h, s.kernel, s.stride, s.padding),
+                conv_output_size(w, s.kernel, s.stride, s.padding),
+            );
             (conv2d_strided(x, &self.weight, self.bias.as_deref(), shape, s.stride, s.padding), oh, ow)
         }
     }
@@ -309,7 +296,9 @@ impl Conv2d {
     pub fn winograd_filters(&self) -> Option<&winograd::Filters> {
         let s = self.spec;
         let takes = self.is_winograd_3x3() && s.out_channels >= WINOGRAD_MIN_OUTPUTS && winograd::available();
-        self.winograd.get_or_init(|| takes.then(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels))).as_ref()
+        self.winograd
+            .get_or_init(|| takes.then(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels)))
+            .as_ref()
     }
 
     /// The Winograd-transformed weight for the channels-last kernel, where it takes this conv.
@@ -317,7 +306,9 @@ impl Conv2d {
     fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
         let s = self.spec;
         let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
-        self.winograd_nhwc.get_or_init(|| takes.then(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels))).as_ref()
+        self.winograd_nhwc
+            .get_or_init(|| takes.then(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels)))
+            .as_ref()
     }
 }
 
@@ -415,7 +406,8 @@ impl Linear {
     pub fn set_precision(&mut self, precision: Precision) {
         #[cfg(amx)]
         {
-            self.bf16 = (precision == Precision::Bf16).then(|| matmul_amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
+            self.bf16 = (precision == Precision::Bf16)
+                .then(|| matmul_amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
         }
         #[cfg(not(amx))]
         assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
@@ -445,7 +437,8 @@ impl Linear {
                 acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
             }
             out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
-            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64) as f32;
+            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64)
+                as f32;
         });
         Linear::from_parts(weight, bias, n, k)
     }
@@ -466,14 +459,27 @@ impl Linear {
 
     #[cfg(target_arch = "x86_64")]
     fn packed_f32(&self) -> Option<&linear_avx512::PackedWeight> {
-        let packed = || linear_avx512::available().then(|| linear_avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim)).flatten();
+        let packed = || {
+            linear_avx512::available()
+                .then(|| linear_avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim))
+                .flatten()
+        };
         self.f32_packed.get_or_init(packed).as_ref()
     }
 
     /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` into
     /// `y` (row stride `y_stride`, `outputs.len()` columns used). Single-threaded.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward_block(&self, outputs: Range<usize>, x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate) {
+    pub fn forward_block(
+        &self,
+        outputs: Range<usize>,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        y: &mut [f32],
+        y_stride: usize,
+        acc: Accumulate,
+    ) {
         let (k, n) = (self.in_dim, outputs.len());
         if rows == 0 {
             return;
@@ -521,9 +527,7 @@ pub fn linear_taps(input: usize, output: usize) -> Vec<(usize, usize, f64)> {
 /// `min(⌊dst · (in/out)⌋, in−1)`, with the scale computed in f32 as PyTorch does.
 pub fn nearest_indices(input: usize, output: usize) -> Vec<usize> {
     let scale = input as f32 / output as f32;
-    (0..output)
-        .map(|o| ((o as f32 * scale).floor() as usize).min(input - 1))
-        .collect()
+    (0..output).map(|o| ((o as f32 * scale).floor() as usize).min(input - 1)).collect()
 }
 
 /// Nearest resize of a row-major `[h, w]` plane.

@@ -44,9 +44,11 @@ pub fn copy(dst: &mut [f32], src: &[f32]) {
 pub fn extend(buf: &mut Vec<f32>, src: &[f32]) {
     let old = buf.len();
     buf.reserve(src.len());
-    buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(|(d, s)| {
-        d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(s));
-    });
+    buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(
+        |(d, s)| {
+            d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(s));
+        },
+    );
     // SAFETY: values old..old + src.len() were all written just above.
     unsafe { buf.set_len(old + src.len()) };
 }

@@ -14,12 +14,12 @@
 
 use rayon::prelude::*;
 
-use super::blocks::{relu_in_place, Conv2d, ConvSpec};
+use super::blocks::{Conv2d, ConvSpec, relu_in_place};
 use super::buffers;
-#[cfg(target_arch = "x86_64")]
-use super::winograd::{conv3x3_pair, with_workspace, Filters, Workspace};
-use super::conv_kernel::{conv_rows, ConvScratch, ConvShape, Planes};
+use super::conv_kernel::{ConvScratch, ConvShape, Planes, conv_rows};
 use super::matmul::SharedMut;
+#[cfg(target_arch = "x86_64")]
+use super::winograd::{Filters, Workspace, conv3x3_pair, with_workspace};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -35,11 +35,7 @@ pub struct CalConfig {
 
 impl Default for CalConfig {
     fn default() -> Self {
-        Self {
-            num_blocks: 8,
-            feature_dim: 16,
-            expansion: 4,
-        }
+        Self { num_blocks: 8, feature_dim: 16, expansion: 4 }
     }
 }
 
@@ -96,7 +92,8 @@ impl ResBlock {
         let out_ptr = SharedMut(out.as_mut_ptr());
         let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
         let planes = Planes::Split(&planes);
-        let tasks: Vec<(usize, usize)> = (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
+        let tasks: Vec<(usize, usize)> =
+            (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
         tasks.par_iter().for_each(|&(y0, x0)| {
             with_workspace(|ws| {
                 let Workspace { rings: [input, act], scratch, pair } = ws;
@@ -121,7 +118,9 @@ impl ResBlock {
                                 row.fill(0.0);
                                 continue;
                             }
-                            row.iter_mut().zip(&pair[(2 * co + k) * stride..]).for_each(|(a, v)| *a = (v + b1[co]).max(0.0));
+                            row.iter_mut()
+                                .zip(&pair[(2 * co + k) * stride..])
+                                .for_each(|(a, v)| *a = (v + b1[co]).max(0.0));
                             // The outer conv's zero padding where the strip meets the image edge.
                             if x0 == 0 {
                                 row[0] = 0.0;
@@ -138,7 +137,9 @@ impl ResBlock {
                                 let at = co * hw + q as usize * w + x0;
                                 // SAFETY: row q, columns x0..x1 of plane co belong to this task only.
                                 let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(at), cols) };
-                                for ((o, &skip), &v) in dst.iter_mut().zip(&x[at..at + cols]).zip(&pair[(2 * co + k) * stride..]) {
+                                for ((o, &skip), &v) in
+                                    dst.iter_mut().zip(&x[at..at + cols]).zip(&pair[(2 * co + k) * stride..])
+                                {
                                     *o = skip + (v + b2[co]);
                                 }
                             }
@@ -172,14 +173,18 @@ impl ResBlock {
                 let s1 = ConvShape { batch: 1, cin, cout: mid, h, w, kernel: 3 };
                 inner_act.resize(mid * (b - a) * w, 0.0);
                 // SAFETY: inner_act holds `mid` planes of (b−a)·w values.
-                unsafe { conv_rows(Planes::Split(&planes), w1, b1, s1, a, b - a, patch, inner_act.as_mut_ptr(), (b - a) * w) };
+                unsafe {
+                    conv_rows(Planes::Split(&planes), w1, b1, s1, a, b - a, patch, inner_act.as_mut_ptr(), (b - a) * w)
+                };
                 inner_act.iter_mut().for_each(|v| *v = v.max(0.0));
                 // The inner rows form an image of b−a rows whose edges are zero-padded exactly
                 // where the real image ends (elsewhere the halo rows are real).
                 let s2 = ConvShape { batch: 1, cin: mid, cout, h: b - a, w, kernel: 3 };
                 update.resize(cout * rows * w, 0.0);
                 // SAFETY: update holds `cout` planes of rows·w values.
-                unsafe { conv_rows(Planes::Image(inner_act), w2, b2, s2, y0 - a, rows, patch, update.as_mut_ptr(), rows * w) };
+                unsafe {
+                    conv_rows(Planes::Image(inner_act), w2, b2, s2, y0 - a, rows, patch, update.as_mut_ptr(), rows * w)
+                };
                 for (c, delta) in update.chunks(rows * w).enumerate() {
                     // SAFETY: rows y0..y0+rows of each plane of `out` belong to this tile only.
                     let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(c * hw + y0 * w), rows * w) };
@@ -233,17 +238,19 @@ impl ContextAdjustmentLayer {
             wn(w, "occ_head.4".into(), ConvSpec::new(f, f, 3))?,
             Conv2d::load(w, &format!("{p}.occ_head.6"), ConvSpec::new(f, 1, 3), true)?,
         ];
-        Ok(Self {
-            in_conv,
-            layers,
-            out_conv,
-            occ_head,
-        })
+        Ok(Self { in_conv, layers, out_conv, occ_head })
     }
 
     /// `disparity`, `occlusion`: full-resolution `[h, w]` planes; `image`: the normalised left
     /// image `[3, h, w]`. Returns the refined (disparity, occlusion probability).
-    pub fn forward(&self, disparity: &[f32], occlusion: &[f32], image: &[f32], h: usize, w: usize) -> (Vec<f32>, Vec<f32>) {
+    pub fn forward(
+        &self,
+        disparity: &[f32],
+        occlusion: &[f32],
+        image: &[f32],
+        h: usize,
+        w: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
         let (mean, std) = mean_std(disparity);
         let std = std + STD_EPS;
         let disp_n: Vec<f32> = disparity.iter().map(|&d| ((d as f64 - mean) / std) as f32).collect();
@@ -288,11 +295,24 @@ mod tests {
 
     #[test]
     fn residual_block_paths_match_the_naive_reference() {
-        let conv = |cin, cout, seed| Conv2d::from_parts(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)));
+        let conv = |cin, cout, seed| {
+            Conv2d::from_parts(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)))
+        };
         // One band and strip, several of each (odd and even row counts, a one-row band, a
         // one-column strip), one-pixel-wide rows; the official 16/64 channels last.
         // Eight channels or more take the Winograd path on AVX-512.
-        for (seed, (f, mid, h, w)) in [(8, 8, 5, 7), (8, 8, 70, 300), (8, 16, 40, 1), (8, 8, 9, 2100), (8, 8, 33, 479), (16, 64, 36, 500), (3, 4, 9, 20)].into_iter().enumerate() {
+        for (seed, (f, mid, h, w)) in [
+            (8, 8, 5, 7),
+            (8, 8, 70, 300),
+            (8, 16, 40, 1),
+            (8, 8, 9, 2100),
+            (8, 8, 33, 479),
+            (16, 64, 36, 500),
+            (3, 4, 9, 20),
+        ]
+        .into_iter()
+        .enumerate()
+        {
             let block = ResBlock { module: [conv(f + 1, mid, 3 * seed as u64), conv(mid, f, 3 * seed as u64 + 2)] };
             let (x, disp) = (noise(f * h * w, 10 + seed as u64), noise(h * w, 20 + seed as u64));
             let want = reference_block(&block, &x, &disp, h, w);

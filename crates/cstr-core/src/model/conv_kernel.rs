@@ -13,10 +13,10 @@
 
 use rayon::prelude::*;
 
+use super::buffers;
 #[cfg(target_arch = "x86_64")]
 use super::conv_avx512;
-use super::buffers;
-use super::matmul::{matmul, Accumulate, Operand, SharedMut};
+use super::matmul::{Accumulate, Operand, SharedMut, matmul};
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
 const TILE_COLUMNS: usize = 1024;
@@ -91,7 +91,17 @@ fn row_patch(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [
 /// `dst` must be valid for writes of `cout` planes of `rows·w` values at `dst_plane` apart,
 /// not touched by anyone else meanwhile.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn conv_rows(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: *mut f32, dst_plane: usize) {
+pub unsafe fn conv_rows(
+    planes: Planes,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    y0: usize,
+    rows: usize,
+    scratch: &mut ConvScratch,
+    dst: *mut f32,
+    dst_plane: usize,
+) {
     // SAFETY: forwarded contract.
     unsafe { conv_rows_using(Method::best(s.kernel), planes, weight, bias, s, y0, rows, scratch, dst, dst_plane) }
 }
@@ -140,9 +150,23 @@ impl Method {
 /// # Safety
 /// As [`conv_rows`].
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: *mut f32, dst_plane: usize) {
+unsafe fn conv_rows_using(
+    method: Method,
+    planes: Planes,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    y0: usize,
+    rows: usize,
+    scratch: &mut ConvScratch,
+    dst: *mut f32,
+    dst_plane: usize,
+) {
     let (w, hw, kk) = (s.w, s.h * s.w, s.cin * s.kernel * s.kernel);
-    assert!(planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h, "conv tile inputs");
+    assert!(
+        planes.count(hw) == s.cin && (0..s.cin).all(|c| planes.plane(c, hw).len() == hw) && y0 + rows <= s.h,
+        "conv tile inputs"
+    );
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     #[cfg(target_arch = "x86_64")]
     if method == Method::Direct && s.kernel == 3 {
@@ -172,7 +196,9 @@ unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: 
             };
             // SAFETY: lhs is the [cout, cin] weight; rhs is the [cin, cols] patch or input rows
             // (inside the image); dst columns r0·w.. of each plane, valid as above.
-            unsafe { matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add) };
+            unsafe {
+                matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add)
+            };
         } else {
             unsafe { conv_rows_shifted(planes, weight, s, y0 + r0, n, patch, dst.add(r0 * w), dst_plane) };
         }
@@ -185,7 +211,16 @@ unsafe fn conv_rows_using(method: Method, planes: Planes, weight: &[f32], bias: 
 /// # Safety
 /// As [`conv_rows`] for `rows` rows.
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_shifted(planes: Planes, weight: &[f32], s: ConvShape, y0: usize, rows: usize, patch: &mut Vec<f32>, dst: *mut f32, dst_plane: usize) {
+unsafe fn conv_rows_shifted(
+    planes: Planes,
+    weight: &[f32],
+    s: ConvShape,
+    y0: usize,
+    rows: usize,
+    patch: &mut Vec<f32>,
+    dst: *mut f32,
+    dst_plane: usize,
+) {
     let (w, k, pad) = (s.w, s.kernel, s.kernel / 2);
     let padded_w = w + 2 * pad;
     let len = rows * padded_w;
@@ -241,7 +276,8 @@ impl PaddedShape {
 
     /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
     fn buffer_len(&self) -> usize {
-        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width()) + conv_avx512::PX_BLOCK
+        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width())
+            + conv_avx512::PX_BLOCK
     }
 
     fn index(&self, c: usize, r: usize, x: usize) -> usize {
@@ -268,7 +304,9 @@ impl PaddedShape {
     /// Scratch length [`conv3x3_padded`] needs for `cout` outputs.
     fn tile_len(&self, cout: usize) -> usize {
         let chunk = (DIRECT_TILE_PIXELS / self.width()).clamp(1, self.rows.max(1));
-        conv_avx512::blocks(cout) * conv_avx512::CO_BLOCK * (chunk * self.width()).next_multiple_of(conv_avx512::PX_BLOCK)
+        conv_avx512::blocks(cout)
+            * conv_avx512::CO_BLOCK
+            * (chunk * self.width()).next_multiple_of(conv_avx512::PX_BLOCK)
     }
 }
 
@@ -309,11 +347,24 @@ fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
 /// gets the `w` values of output row r of channel co, without bias. `tile` is scratch.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: usize, r0: usize, rows: usize, tile: &mut Vec<f32>, mut emit: impl FnMut(usize, usize, &[f32])) {
-    use conv_avx512::{Tile, PX_BLOCK};
+fn conv3x3_padded(
+    input: &[f32],
+    shape: PaddedShape,
+    packed: &[f32],
+    cout: usize,
+    r0: usize,
+    rows: usize,
+    tile: &mut Vec<f32>,
+    mut emit: impl FnMut(usize, usize, &[f32]),
+) {
+    use conv_avx512::{PX_BLOCK, Tile};
     assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
     assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
-    assert_eq!(packed.len(), conv_avx512::blocks(cout) * shape.channels * 9 * conv_avx512::CO_BLOCK, "packed 3x3 weights");
+    assert_eq!(
+        packed.len(),
+        conv_avx512::blocks(cout) * shape.channels * 9 * conv_avx512::CO_BLOCK,
+        "packed 3x3 weights"
+    );
     let (width, w) = (shape.width(), shape.w);
     tile.resize(shape.tile_len(cout), 0.0);
     let chunk = (DIRECT_TILE_PIXELS / width).max(1);
@@ -343,7 +394,17 @@ fn conv3x3_padded(input: &[f32], shape: PaddedShape, packed: &[f32], cout: usize
 /// As [`conv_rows`]; the CPU must support AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_rows_direct(planes: Planes, weight: &[f32], bias: Option<&[f32]>, s: ConvShape, y0: usize, rows: usize, scratch: &mut DirectScratch, dst: *mut f32, dst_plane: usize) {
+unsafe fn conv_rows_direct(
+    planes: Planes,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    y0: usize,
+    rows: usize,
+    scratch: &mut DirectScratch,
+    dst: *mut f32,
+    dst_plane: usize,
+) {
     let w = s.w;
     pack_3x3(weight, s.cin, s.cout, &mut scratch.packed);
     // Chunks of rows keep the padded copy in cache.
@@ -383,13 +444,27 @@ fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     let mut out = buffers::zeros(s.batch * s.cout * hw);
     let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
-    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let tiles: Vec<(usize, usize)> =
+        (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
-        unsafe { conv_rows_using(method, image, weight, bias, s, y0, rows, scratch, out_ptr.get().add(n * s.cout * hw + y0 * s.w), hw) };
+        unsafe {
+            conv_rows_using(
+                method,
+                image,
+                weight,
+                bias,
+                s,
+                y0,
+                rows,
+                scratch,
+                out_ptr.get().add(n * s.cout * hw + y0 * s.w),
+                hw,
+            )
+        };
     });
     out
 }
@@ -417,7 +492,8 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
         taps[(tap * cin + ci) * cout + co] = v;
     }
     let rows_per_tile = (NHWC_TILE_PIXELS / padded_w).clamp(1, s.h);
-    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let tiles: Vec<(usize, usize)> =
+        (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     // The extra 2·pad pixels let the last tap of the last junk column stay inside the buffer.
     let padded_len = ((rows_per_tile + 2 * pad) * padded_w + 2 * pad) * cin;
@@ -443,7 +519,9 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
             }
             for r in 0..rows {
                 // SAFETY: row y0+r of image n belongs to this tile only.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add((n * s.h + y0 + r) * s.w * cout), s.w * cout) };
+                let dst = unsafe {
+                    std::slice::from_raw_parts_mut(out_ptr.get().add((n * s.h + y0 + r) * s.w * cout), s.w * cout)
+                };
                 dst.copy_from_slice(&tile_out[r * padded_w * cout..][..s.w * cout]);
                 if let Some(b) = bias {
                     dst.chunks_mut(cout).for_each(|px| px.iter_mut().zip(b).for_each(|(o, b)| *o += b));
@@ -460,7 +538,16 @@ pub fn conv_output_size(input: usize, kernel: usize, stride: usize, padding: usi
 
 /// Fills `patch` (`[cin·k², rows·ow]`) for output rows `oy0..oy0+rows` of a strided conv.
 #[allow(clippy::too_many_arguments)]
-fn strided_patch(x: &[f32], s: ConvShape, stride: usize, pad: usize, oy0: usize, rows: usize, ow: usize, patch: &mut [f32]) {
+fn strided_patch(
+    x: &[f32],
+    s: ConvShape,
+    stride: usize,
+    pad: usize,
+    oy0: usize,
+    rows: usize,
+    ow: usize,
+    patch: &mut [f32],
+) {
     let (h, w, k) = (s.h as isize, s.w as isize, s.kernel);
     let cols = rows * ow;
     for ci in 0..s.cin {
@@ -487,14 +574,22 @@ fn strided_patch(x: &[f32], s: ConvShape, stride: usize, pad: usize, oy0: usize,
 /// A strided convolution (the backbone's downsampling ones): `x` `[N, cin, h, w]`, weight
 /// `[cout, cin, k, k]`; returns `[N, cout, oh, ow]` with `oh`, `ow` from
 /// [`conv_output_size`]. Tiles of output rows build their own im2col patch and run in parallel.
-pub fn conv2d_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, stride: usize, pad: usize) -> Vec<f32> {
+pub fn conv2d_strided(
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    stride: usize,
+    pad: usize,
+) -> Vec<f32> {
     let (oh, ow) = (conv_output_size(s.h, s.kernel, stride, pad), conv_output_size(s.w, s.kernel, stride, pad));
     let (hw, ohw, kk) = (s.h * s.w, oh * ow, s.cin * s.kernel * s.kernel);
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     let mut out = buffers::zeros(s.batch * s.cout * ohw);
     let rows_per_tile = (TILE_COLUMNS / ow).clamp(1, oh);
-    let tiles: Vec<(usize, usize)> = (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let tiles: Vec<(usize, usize)> =
+        (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(Vec::new, |patch: &mut Vec<f32>, &(n, oy0)| {
         let rows = rows_per_tile.min(oh - oy0);
@@ -508,7 +603,9 @@ pub fn conv2d_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvSh
             plane.fill(bias.map_or(0.0, |b| b[co]));
         }
         // SAFETY: lhs is the [cout, kk] weight, rhs the [kk, cols] patch, dst as above.
-        unsafe { matmul(s.cout, cols, kk, dst, ohw, Operand::rows(weight, kk), Operand::rows(patch, cols), Accumulate::Add) };
+        unsafe {
+            matmul(s.cout, cols, kk, dst, ohw, Operand::rows(weight, kk), Operand::rows(patch, cols), Accumulate::Add)
+        };
     });
     out
 }
@@ -519,7 +616,14 @@ pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) 
 }
 
 /// Naive direct convolution with any stride and zero padding: the twin of [`conv2d_strided`].
-pub fn reference_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, stride: usize, pad: usize) -> Vec<f32> {
+pub fn reference_strided(
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    stride: usize,
+    pad: usize,
+) -> Vec<f32> {
     let (h, w, k) = (s.h as isize, s.w as isize, s.kernel as isize);
     let (oh, ow) = (conv_output_size(s.h, s.kernel, stride, pad), conv_output_size(s.w, s.kernel, stride, pad));
     let mut out = Vec::with_capacity(s.batch * s.cout * oh * ow);
@@ -531,7 +635,8 @@ pub fn reference_strided(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Con
                     for ci in 0..s.cin {
                         for ky in 0..k {
                             for kx in 0..k {
-                                let (sy, sx) = (y * stride as isize + ky - pad as isize, xx * stride as isize + kx - pad as isize);
+                                let (sy, sx) =
+                                    (y * stride as isize + ky - pad as isize, xx * stride as isize + kx - pad as isize);
                                 if sy >= 0 && sy < h && sx >= 0 && sx < w {
                                     let xi = ((n * s.cin + ci) as isize * h + sy) * w + sx;
                                     let wi = ((co * s.cin + ci) as isize * k + ky) * k + kx;
@@ -578,7 +683,12 @@ mod tests {
     fn strided_conv_matches_naive_reference_on_random_shapes() {
         // (batch, cin, cout, h, w, kernel, stride, padding): the backbone's 3×3/2 and 1×1/2,
         // odd sizes, and rows wider than a tile.
-        let shapes = [(2, 3, 4, 9, 11, 3, 2, 1), (1, 5, 6, 8, 1100, 3, 2, 1), (2, 7, 3, 13, 10, 1, 2, 0), (1, 2, 3, 6, 7, 3, 1, 1)];
+        let shapes = [
+            (2, 3, 4, 9, 11, 3, 2, 1),
+            (1, 5, 6, 8, 1100, 3, 2, 1),
+            (2, 7, 3, 13, 10, 1, 2, 0),
+            (1, 2, 3, 6, 7, 3, 1, 1),
+        ];
         for (seed, &(batch, cin, cout, h, w, kernel, stride, pad)) in shapes.iter().enumerate() {
             let s = ConvShape { batch, cin, cout, h, w, kernel };
             let x = noise(batch * cin * h * w, seed as u64);
@@ -601,7 +711,15 @@ mod tests {
     fn same_convs_match_naive_reference_on_random_shapes() {
         // Both layouts (NCHW tiled, channels-last); widths above TILE_COLUMNS (one row per
         // tile), 1-pixel images, both kernels, batch > 1.
-        let shapes = [(1, 3, 5, 7, 9, 3), (2, 4, 2, 1, 1, 3), (1, 5, 6, 3, 1100, 3), (2, 7, 3, 13, 80, 1), (2, 16, 8, 40, 50, 3), (1, 17, 64, 9, 61, 3), (1, 64, 16, 5, 47, 3)];
+        let shapes = [
+            (1, 3, 5, 7, 9, 3),
+            (2, 4, 2, 1, 1, 3),
+            (1, 5, 6, 3, 1100, 3),
+            (2, 7, 3, 13, 80, 1),
+            (2, 16, 8, 40, 50, 3),
+            (1, 17, 64, 9, 61, 3),
+            (1, 64, 16, 5, 47, 3),
+        ];
         for (seed, &(batch, cin, cout, h, w, kernel)) in shapes.iter().enumerate() {
             let s = ConvShape { batch, cin, cout, h, w, kernel };
             let x = noise(batch * cin * h * w, seed as u64);
@@ -614,7 +732,11 @@ mod tests {
                 let want_nhwc = to_channels_last(&want, batch, cout, h * w);
                 let mut results = vec![("nhwc".to_string(), nhwc, want_nhwc)];
                 for method in Method::all(kernel) {
-                    results.push((format!("nchw {method:?}"), conv2d_same_using(method, &x, &weight, b, s), want.clone()));
+                    results.push((
+                        format!("nchw {method:?}"),
+                        conv2d_same_using(method, &x, &weight, b, s),
+                        want.clone(),
+                    ));
                 }
                 for (layout, got, want) in &results {
                     // Relative to the output's size: fp32 sums over cin·k² up to 576 terms.

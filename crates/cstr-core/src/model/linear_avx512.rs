@@ -64,13 +64,29 @@ impl PackedWeight {
 /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus
 /// their `bias`) into `y` (row stride `y_stride`). Single-threaded.
 #[allow(clippy::too_many_arguments)]
-pub fn linear(p: &PackedWeight, outputs: Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate) {
+pub fn linear(
+    p: &PackedWeight,
+    outputs: Range<usize>,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+) {
     let (k, n) = (p.in_dim, outputs.len());
-    assert!(available() && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n, "linear kernel outputs");
+    assert!(
+        available() && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
+        "linear kernel outputs"
+    );
     if rows == 0 || n == 0 {
         return;
     }
-    assert!(x_stride >= k && y_stride >= n && x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear kernel buffers");
+    assert!(
+        x_stride >= k && y_stride >= n && x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n,
+        "linear kernel buffers"
+    );
     let call = Call { k, x: x.as_ptr(), x_stride, y: y.as_mut_ptr(), y_stride, add: acc == Accumulate::Add };
     let first = outputs.start / LANES;
     for v0 in (0..n / LANES).step_by(VECS) {
@@ -168,7 +184,17 @@ mod tests {
 
     /// `y (+)= x·Wᵀ + b` in f64.
     #[allow(clippy::too_many_arguments)]
-    fn naive(weight: &[f32], in_dim: usize, outputs: Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f64], y_stride: usize) {
+    fn naive(
+        weight: &[f32],
+        in_dim: usize,
+        outputs: Range<usize>,
+        bias: &[f32],
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        y: &mut [f64],
+        y_stride: usize,
+    ) {
         for r in 0..rows {
             for (j, o) in outputs.clone().enumerate() {
                 let dot: f64 = (0..in_dim).map(|i| x[r * x_stride + i] as f64 * weight[o * in_dim + i] as f64).sum();
@@ -206,12 +232,19 @@ mod tests {
                 linear(&packed, outputs.clone(), &bias, &x, x_stride, rows, &mut got, y_stride, acc);
                 let mut want: Vec<f64> = match acc {
                     Accumulate::Add => start.iter().map(|&v| v as f64).collect(),
-                    Accumulate::Overwrite => start.iter().enumerate().map(|(i, &v)| if i % y_stride < outputs.len() { 0.0 } else { v as f64 }).collect(),
+                    Accumulate::Overwrite => start
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &v)| if i % y_stride < outputs.len() { 0.0 } else { v as f64 })
+                        .collect(),
                 };
                 naive(&weight, in_dim, outputs.clone(), &bias, &x, x_stride, rows, &mut want, y_stride);
                 for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
                     // in_dim products of |x|, |w| ≤ 1 rounded in f32: ≤ in_dim · 2⁻²³ each
-                    assert!((g as f64 - w).abs() <= 1e-6 * (in_dim as f64 + 2.0), "{out_dim}x{in_dim} {outputs:?} {acc:?}: [{i}] {g} vs {w}");
+                    assert!(
+                        (g as f64 - w).abs() <= 1e-6 * (in_dim as f64 + 2.0),
+                        "{out_dim}x{in_dim} {outputs:?} {acc:?}: [{i}] {g} vs {w}"
+                    );
                 }
             }
         }

@@ -37,7 +37,16 @@ impl Operand {
 /// Every element reached through the strides must lie inside the buffers the pointers come
 /// from, and `dst` must not overlap `lhs` or `rhs` nor be written by another thread meanwhile.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: usize, lhs: Operand, rhs: Operand, acc: Accumulate) {
+pub unsafe fn matmul(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_stride: usize,
+    lhs: Operand,
+    rhs: Operand,
+    acc: Accumulate,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -45,11 +54,25 @@ pub unsafe fn matmul(m: usize, n: usize, k: usize, dst: *mut f32, dst_stride: us
     let read_dst = acc == Accumulate::Add;
     unsafe {
         gemm::gemm(
-            m, n, k,
-            dst, 1, dst_stride as isize, read_dst,
-            lhs.ptr, lhs.col_stride as isize, lhs.row_stride as isize,
-            rhs.ptr, rhs.col_stride as isize, rhs.row_stride as isize,
-            1.0, 1.0, false, false, false, Parallelism::None,
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_stride as isize,
+            read_dst,
+            lhs.ptr,
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.ptr,
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            Parallelism::None,
         );
     }
 }

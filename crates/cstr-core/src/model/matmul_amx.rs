@@ -23,8 +23,8 @@ use std::arch::asm;
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
-pub(crate) use super::matmul::Aligned;
 use super::matmul::Accumulate;
+pub(crate) use super::matmul::Aligned;
 
 /// Rows and outputs per tile; inputs per tile step (16 pairs of bf16).
 const TILE: usize = 16;
@@ -225,7 +225,11 @@ unsafe fn pack_value_pairs(v: &[f32], stride: usize, len: usize, data: &mut [u16
             // 64-byte tile row inside `data` (asserted).
             unsafe {
                 let first = round16(_mm512_loadu_ps(v.as_ptr().add(j * stride + half * TILE)));
-                let second = if j + 1 < len { round16(_mm512_loadu_ps(v.as_ptr().add((j + 1) * stride + half * TILE))) } else { _mm512_setzero_si512() };
+                let second = if j + 1 < len {
+                    round16(_mm512_loadu_ps(v.as_ptr().add((j + 1) * stride + half * TILE)))
+                } else {
+                    _mm512_setzero_si512()
+                };
                 let row = _mm512_or_si512(first, _mm512_slli_epi32::<16>(second));
                 _mm512_storeu_si512(data.as_mut_ptr().add(((step * 2 + half) * TILE + pair) * K_STEP).cast(), row);
             }
@@ -242,7 +246,13 @@ pub struct ValueScratch {
 
 /// `Σ_j probs[r·len + j] · v[j, c]` for the first `valid` of 32 rows of probabilities
 /// (`[32, len]` f32, rounded to bf16 here), returned as `[32, 32]` (rows past `valid` are zero).
-pub fn weighted_values<'a>(_tiles: &TileScope, probs: &[f32], valid: usize, values: &PackedValues, scratch: &'a mut ValueScratch) -> &'a [f32] {
+pub fn weighted_values<'a>(
+    _tiles: &TileScope,
+    probs: &[f32],
+    valid: usize,
+    values: &PackedValues,
+    scratch: &'a mut ValueScratch,
+) -> &'a [f32] {
     let (len, steps) = (values.len, values.steps);
     assert!(valid <= VALUE_ROWS && probs.len() >= valid * len, "probability rows");
     let padded = steps * K_STEP;
@@ -259,7 +269,11 @@ pub fn weighted_values<'a>(_tiles: &TileScope, probs: &[f32], valid: usize, valu
     unsafe {
         asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
         for step in 0..steps {
-            product_step([a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)], a_stride, [values.tile(step, 0), values.tile(step, 1)]);
+            product_step(
+                [a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)],
+                a_stride,
+                [values.tile(step, 0), values.tile(step, 1)],
+            );
         }
         accumulators(acc, Transfer::Store);
     }
@@ -270,12 +284,33 @@ pub fn weighted_values<'a>(_tiles: &TileScope, probs: &[f32], valid: usize, valu
 /// outputs `outputs` of `w` (see [`takes_outputs`]). `x` rows at `x_stride`, `y` rows at
 /// `y_stride`. Single-threaded, on this thread's scratch buffers.
 #[allow(clippy::too_many_arguments)]
-pub fn linear(w: &PackedWeight, outputs: std::ops::Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate) {
+pub fn linear(
+    w: &PackedWeight,
+    outputs: std::ops::Range<usize>,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+) {
     SCRATCH.with(|s| linear_with(w, outputs, bias, x, x_stride, rows, y, y_stride, acc, &mut s.borrow_mut()));
 }
 
 #[allow(clippy::too_many_arguments)]
-fn linear_with(w: &PackedWeight, outputs: std::ops::Range<usize>, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate, scratch: &mut Scratch) {
+fn linear_with(
+    w: &PackedWeight,
+    outputs: std::ops::Range<usize>,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+    scratch: &mut Scratch,
+) {
     let (k, n) = (w.k, outputs.len());
     if rows == 0 || n == 0 {
         return;
@@ -320,7 +355,14 @@ impl Block {
 /// AMX configured as [`TileConfig::sixteen_by_sixty_four`]; `a` holds 32 rows of all steps;
 /// `block + 1` is a packed block; `init` and `out` are 32 × 32 blocks of valid memory.
 #[target_feature(enable = "avx512f")]
-unsafe fn block_product(a: *const u16, a_stride: usize, w: &PackedWeight, block: usize, init: Option<Block>, out: Block) {
+unsafe fn block_product(
+    a: *const u16,
+    a_stride: usize,
+    w: &PackedWeight,
+    block: usize,
+    init: Option<Block>,
+    out: Block,
+) {
     // SAFETY: as documented above; tiles 4, 5 read rows 0..16 and 16..32 of `a` at byte
     // offset 64·step < a_stride, tiles 6, 7 whole packed tiles (16 rows of 64 bytes).
     unsafe {
@@ -329,7 +371,11 @@ unsafe fn block_product(a: *const u16, a_stride: usize, w: &PackedWeight, block:
             Some(c) => accumulators(c, Transfer::Load),
         }
         for step in 0..w.k_steps() {
-            product_step([a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)], a_stride, [w.tile(block, step), w.tile(block + 1, step)]);
+            product_step(
+                [a.byte_add(step * 64), a.byte_add(TILE * a_stride + step * 64)],
+                a_stride,
+                [w.tile(block, step), w.tile(block + 1, step)],
+            );
         }
         accumulators(out, Transfer::Store);
     }
@@ -393,7 +439,19 @@ unsafe fn accumulators(c: Block, transfer: Transfer) {
 
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f32], x: &[f32], x_stride: usize, rows: usize, y: &mut [f32], y_stride: usize, acc: Accumulate, scratch: &mut Scratch) {
+unsafe fn linear_tiles(
+    w: &PackedWeight,
+    first_block: usize,
+    n: usize,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+    scratch: &mut Scratch,
+) {
     let (k, steps) = (w.k, w.k_steps());
     let a_stride = steps * K_STEP * 2; // bytes per bf16 row
     // Tiles go straight to y where its rows are on cache lines.
@@ -404,7 +462,9 @@ unsafe fn linear_tiles(w: &PackedWeight, first_block: usize, n: usize, bias: &[f
     for r0 in (0..rows).step_by(ROWS) {
         let valid = ROWS.min(rows - r0);
         // SAFETY: AVX512-BF16 comes with AMX here (`available`).
-        unsafe { round_rows(&x[r0 * x_stride..], x_stride, valid, k, ROWS, steps * K_STEP, scratch.rows.as_mut_slice()) };
+        unsafe {
+            round_rows(&x[r0 * x_stride..], x_stride, valid, k, ROWS, steps * K_STEP, scratch.rows.as_mut_slice())
+        };
         let a = scratch.rows.as_slice().as_ptr();
         for j0 in (0..n).step_by(OUTS) {
             let block = first_block + j0 / TILE;
@@ -529,19 +589,30 @@ impl ConvOutput {
 /// Output pixels (of the zero-bordered grid) per task of [`conv3x3_channels_last`].
 const CONV_TILE_PIXELS: usize = 2048;
 
-
 /// `out = conv3x3(x) + bias` over `batch` channels-last images `[h, w, cin]` → `[h, w, cout]`
 /// (zero padding): per tile of rows, the rows with a one-pixel zero border rounded to bf16,
 /// then for each block of 32 consecutive grid pixels (columns past w are junk and dropped)
 /// nine shifted views times the tap's weights, accumulated in the tiles. Parallel over tiles.
-pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: usize, h: usize, width: usize, out: &mut [f32]) {
+pub fn conv3x3_channels_last(
+    w: &PackedConv3x3,
+    bias: &[f32],
+    x: &[f32],
+    batch: usize,
+    h: usize,
+    width: usize,
+    out: &mut [f32],
+) {
     use rayon::prelude::*;
     let (cin, cout) = (w.cin, w.cout);
     assert!(available(), "AMX kernel on a CPU or OS without AMX-BF16");
-    assert!(x.len() == batch * h * width * cin && out.len() == batch * h * width * cout && bias.len() == cout, "conv buffers");
+    assert!(
+        x.len() == batch * h * width * cin && out.len() == batch * h * width * cout && bias.len() == cout,
+        "conv buffers"
+    );
     let grid_w = width + 2;
     let rows_per_tile = (CONV_TILE_PIXELS / grid_w).clamp(1, h.max(1));
-    let tiles: Vec<(usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
+    let tiles: Vec<(usize, usize)> =
+        (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = super::matmul::SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(h - y0);
@@ -549,7 +620,8 @@ pub fn conv3x3_channels_last(w: &PackedConv3x3, bias: &[f32], x: &[f32], batch: 
         // SAFETY: AMX checked above; the tile writes output rows y0..y0+rows of image n,
         // which no other tile writes.
         unsafe {
-            let dst = std::slice::from_raw_parts_mut(out_ptr.get().add((n * h + y0) * width * cout), rows * width * cout);
+            let dst =
+                std::slice::from_raw_parts_mut(out_ptr.get().add((n * h + y0) * width * cout), rows * width * cout);
             conv_tile(w, bias, image, h, width, y0, rows, scratch, dst);
         }
     });
@@ -568,7 +640,17 @@ struct ConvScratch {
 /// AMX available.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn conv_tile(w: &PackedConv3x3, bias: &[f32], image: &[f32], h: usize, width: usize, y0: usize, rows: usize, scratch: &mut ConvScratch, dst: &mut [f32]) {
+unsafe fn conv_tile(
+    w: &PackedConv3x3,
+    bias: &[f32],
+    image: &[f32],
+    h: usize,
+    width: usize,
+    y0: usize,
+    rows: usize,
+    scratch: &mut ConvScratch,
+    dst: &mut [f32],
+) {
     let (cin, cout) = (w.cin, w.cout);
     let g = Grid { rows, w: width, channels: cin };
     let grid = zeroed_grid(&mut scratch.grid, g);
@@ -627,7 +709,11 @@ fn conv_grid(w: &PackedConv3x3, bias: &[f32], g: Grid, input: &[u16], out: &mut 
                     let (tap, kb) = (step / steps_per_tap, step % steps_per_tap);
                     let first = block * ROWS + (tap / 3) * g.width() + tap % 3;
                     let a0 = a.byte_add(first * a_stride + kb * 64);
-                    product_step([a0, a0.byte_add(TILE * a_stride)], a_stride, [w.weight.tile(ob / TILE, step), w.weight.tile(ob / TILE + 1, step)]);
+                    product_step(
+                        [a0, a0.byte_add(TILE * a_stride)],
+                        a_stride,
+                        [w.weight.tile(ob / TILE, step), w.weight.tile(ob / TILE + 1, step)],
+                    );
                 }
                 accumulators(c, Transfer::Store);
             }
@@ -656,7 +742,15 @@ fn round16_packed(x: __m512) -> __m256i {
 /// (`[rows, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
 #[target_feature(enable = "avx512f,avx512bf16")]
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, rows: usize, padded_k: usize, dst: &mut [u16]) {
+pub(crate) fn round_rows(
+    x: &[f32],
+    x_stride: usize,
+    valid: usize,
+    k: usize,
+    rows: usize,
+    padded_k: usize,
+    dst: &mut [u16],
+) {
     for r in 0..rows {
         let out = &mut dst[r * padded_k..(r + 1) * padded_k];
         if r >= valid {
@@ -668,7 +762,10 @@ pub(crate) fn round_rows(x: &[f32], x_stride: usize, valid: usize, k: usize, row
         for i in (0..full).step_by(16) {
             // SAFETY: i + 16 ≤ k ≤ row.len() and ≤ out.len().
             unsafe {
-                _mm256_storeu_si256(out.as_mut_ptr().add(i).cast(), round16_packed(_mm512_loadu_ps(row.as_ptr().add(i))));
+                _mm256_storeu_si256(
+                    out.as_mut_ptr().add(i).cast(),
+                    round16_packed(_mm512_loadu_ps(row.as_ptr().add(i))),
+                );
             }
         }
         for i in full..k {
@@ -723,9 +820,12 @@ mod tests {
         let round = |v: f32| from_bf16(to_bf16(v)) as f64;
         // (batch, h, w, cin, cout): the fusion's 128 → 128 on a narrow plane, and edges (one
         // row, outputs of a partial block, several tiles of rows)
-        for (seed, (batch, h, w, cin, cout)) in [(1, 5, 7, 128, 128), (2, 1, 3, 32, 40), (1, 9, 300, 32, 32)].into_iter().enumerate() {
+        for (seed, (batch, h, w, cin, cout)) in
+            [(1, 5, 7, 128, 128), (2, 1, 3, 32, 40), (1, 9, 300, 32, 32)].into_iter().enumerate()
+        {
             let seed = seed as u64;
-            let (x, weight, bias) = (noise(batch * h * w * cin, 70 + seed), noise(cout * cin * 9, 80 + seed), noise(cout, 90 + seed));
+            let (x, weight, bias) =
+                (noise(batch * h * w * cin, 70 + seed), noise(cout * cin * 9, 80 + seed), noise(cout, 90 + seed));
             let packed = PackedConv3x3::new(&weight, cin, cout);
             let mut got = vec![f32::NAN; batch * h * w * cout];
             conv3x3_channels_last(&packed, &bias, &x, batch, h, w, &mut got);
@@ -740,10 +840,15 @@ mod tests {
                                     continue;
                                 }
                                 let at = ((n * h + sy as usize) * w + sx as usize) * cin;
-                                want += (0..cin).map(|ci| round(x[at + ci]) * round(weight[(co * cin + ci) * 9 + tap])).sum::<f64>();
+                                want += (0..cin)
+                                    .map(|ci| round(x[at + ci]) * round(weight[(co * cin + ci) * 9 + tap]))
+                                    .sum::<f64>();
                             }
                             let g = got[((n * h + y) * w + px) * cout + co] as f64;
-                            assert!((g - want).abs() <= 1e-4 * (1.0 + want.abs()), "{batch}x{h}x{w} {cin}->{cout} at ({n},{y},{px},{co}): {g} vs {want}");
+                            assert!(
+                                (g - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                                "{batch}x{h}x{w} {cin}->{cout} at ({n},{y},{px},{co}): {g} vs {want}"
+                            );
                         }
                     }
                 }
@@ -760,7 +865,9 @@ mod tests {
         let round = |v: f32| from_bf16(to_bf16(v)) as f64;
         let (mut values, mut scratch) = (PackedValues::default(), ValueScratch::default());
         // lengths below, at and across the 32-key steps; strided value rows; partial row blocks
-        for (seed, (len, stride, valid)) in [(1, 32, 1), (31, 40, 16), (32, 32, 9), (311, 96, 16), (70, 32, 3)].into_iter().enumerate() {
+        for (seed, (len, stride, valid)) in
+            [(1, 32, 1), (31, 40, 16), (32, 32, 9), (311, 96, 16), (70, 32, 3)].into_iter().enumerate()
+        {
             let seed = seed as u64;
             let v = noise(len * stride, 50 + seed);
             let probs: Vec<f32> = noise(VALUE_ROWS * len, 60 + seed).iter().map(|x| x.abs()).collect();
@@ -770,9 +877,16 @@ mod tests {
             drop(tiles);
             for r in 0..VALUE_ROWS {
                 for c in 0..HEAD_DIM {
-                    let want = if r < valid { (0..len).map(|j| round(probs[r * len + j]) * round(v[j * stride + c])).sum::<f64>() } else { 0.0 };
+                    let want = if r < valid {
+                        (0..len).map(|j| round(probs[r * len + j]) * round(v[j * stride + c])).sum::<f64>()
+                    } else {
+                        0.0
+                    };
                     let g = got[r * HEAD_DIM + c] as f64;
-                    assert!((g - want).abs() <= 1e-4 * (1.0 + want.abs()), "len {len} row {r} channel {c}: {g} vs {want}");
+                    assert!(
+                        (g - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        "len {len} row {r} channel {c}: {g} vs {want}"
+                    );
                 }
             }
         }
@@ -802,7 +916,10 @@ mod tests {
                 linear(&packed, 0..n, &bias, &x, k, rows, &mut storage[at.clone()], n, Accumulate::Overwrite);
                 results.push(storage[at].to_vec());
             }
-            assert!(results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows}x{n}x{k}: placement changed the result");
+            assert!(
+                results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{rows}x{n}x{k}: placement changed the result"
+            );
             for (g, w) in results[0].iter().zip(&want) {
                 assert!(close(*g, *w), "{rows}x{n}x{k}: {g} vs {w}");
             }
@@ -814,10 +931,23 @@ mod tests {
                 let mut results = Vec::new();
                 for offset in [0, 5] {
                     let at = placed(&mut storage, rows * stride, offset, &before);
-                    linear(&packed, start..n, &bias[start..], &x, k, rows, &mut storage[at.clone()], stride, Accumulate::Add);
+                    linear(
+                        &packed,
+                        start..n,
+                        &bias[start..],
+                        &x,
+                        k,
+                        rows,
+                        &mut storage[at.clone()],
+                        stride,
+                        Accumulate::Add,
+                    );
                     results.push(storage[at].to_vec());
                 }
-                assert!(results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()), "{rows}x{n}x{k}: placement changed the sum");
+                assert!(
+                    results[0].iter().zip(&results[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                    "{rows}x{n}x{k}: placement changed the sum"
+                );
                 for r in 0..rows {
                     for j in 0..stride {
                         let (g, b) = (results[0][r * stride + j], before[r * stride + j]);

@@ -9,11 +9,11 @@
 //! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
 
 pub mod attention;
-pub mod attention_kernel;
-#[cfg(target_arch = "x86_64")]
-pub mod attention_avx512;
 #[cfg(amx)]
 pub mod attention_amx;
+#[cfg(target_arch = "x86_64")]
+pub mod attention_avx512;
+pub mod attention_kernel;
 pub mod backbone;
 pub mod blocks;
 pub mod buffers;
@@ -40,10 +40,10 @@ use burn::tensor::Device;
 use rayon::prelude::*;
 
 use self::backbone::SppBackbone;
-use self::blocks::{resize_nearest, FeatureMap};
+use self::blocks::{FeatureMap, resize_nearest};
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{context_encoding_width, relative_sine_encoding};
-use self::regression_head::{assemble, convex_upsample, regress_logits_row, RegressionHead, SCALE};
+use self::regression_head::{RegressionHead, SCALE, assemble, convex_upsample, regress_logits_row};
 use self::tokenizer::Tokenizer;
 use self::transformer::{Encodings, PairFeatures, Transformer};
 use crate::error::Result;
@@ -65,12 +65,7 @@ pub struct CstrConfig {
 
 impl CstrConfig {
     pub fn with_layers(num_attn_layers: usize) -> Self {
-        Self {
-            channel_dim: 128,
-            num_heads: 4,
-            num_attn_layers,
-            cal: CalConfig::default(),
-        }
+        Self { channel_dim: 128, num_heads: 4, num_attn_layers, cal: CalConfig::default() }
     }
 }
 
@@ -214,12 +209,6 @@ impl Cstr {
             t.attn_ot = low.plans.unwrap_or_default();
             t.upsample_mask = mask;
         }
-        RawOutput {
-            disparity,
-            occlusion,
-            disparity_low_res: low.disparity,
-            low_res_h: h4,
-            low_res_w: w4,
-        }
+        RawOutput { disparity, occlusion, disparity_low_res: low.disparity, low_res_h: h4, low_res_w: w4 }
     }
 }

@@ -113,19 +113,11 @@ pub fn regress_row(plan: &[f32], w: usize) -> (Vec<f32>, Vec<f32>) {
     let mut occlusion = Vec::with_capacity(w);
     for i in 0..w {
         let row = &plan[i * n..i * n + w];
-        let best = row
-            .iter()
-            .enumerate()
-            .fold(0, |best, (j, &p)| if p > row[best] { j } else { best });
-        let window: Vec<(usize, f32)> = (best.saturating_sub(1)..=(best + 1).min(w - 1))
-            .map(|j| (j, row[j]))
-            .collect();
+        let best = row.iter().enumerate().fold(0, |best, (j, &p)| if p > row[best] { j } else { best });
+        let window: Vec<(usize, f32)> = (best.saturating_sub(1)..=(best + 1).min(w - 1)).map(|j| (j, row[j])).collect();
         let mass: f32 = window.iter().map(|&(_, p)| p).sum();
         let norm = if mass < MIN_WINDOW_MASS { 1.0 } else { mass };
-        let d: f64 = window
-            .iter()
-            .map(|&(j, p)| (p / norm) as f64 * i.saturating_sub(j) as f64)
-            .sum();
+        let d: f64 = window.iter().map(|&(j, p)| (p / norm) as f64 * i.saturating_sub(j) as f64).sum();
         disparity.push(d as f32);
         occlusion.push(1.0 - norm);
     }

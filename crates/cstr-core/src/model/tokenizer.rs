@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use super::backbone::BackboneFeatures;
 use super::blocks::{Affine, Conv2d, ConvSpec, FeatureMap};
 use super::buffers;
-use super::matmul::{matmul, Accumulate, Operand};
+use super::matmul::{Accumulate, Operand, matmul};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -37,7 +37,12 @@ impl DenseLayer {
     fn load(w: &mut WeightTaker, p: &str, inp: usize) -> Result<Self> {
         Ok(Self {
             norm1: Affine::load_batch_norm(w, &format!("{p}.norm1"), inp)?,
-            conv1: Conv2d::load_with_batch_norm(w, &format!("{p}.conv1"), &format!("{p}.norm2"), ConvSpec::new(inp, BOTTLENECK, 1))?,
+            conv1: Conv2d::load_with_batch_norm(
+                w,
+                &format!("{p}.conv1"),
+                &format!("{p}.norm2"),
+                ConvSpec::new(inp, BOTTLENECK, 1),
+            )?,
             conv2: Conv2d::load(w, &format!("{p}.conv2"), ConvSpec::new(BOTTLENECK, GROWTH, 3), false)?,
         })
     }
@@ -215,25 +220,20 @@ pub struct Tokenizer {
 impl Tokenizer {
     pub fn load(w: &mut WeightTaker, hidden_dim: usize) -> Result<Self> {
         let bottle_neck = DenseBlock::load(w, "tokenizer.bottle_neck", 128)?;
-        let up = (0..2)
-            .map(|i| TransitionUp::load(w, &format!("tokenizer.up.{i}"), NEW_CHANNELS))
-            .collect::<Result<_>>()?;
+        let up =
+            (0..2).map(|i| TransitionUp::load(w, &format!("tokenizer.up.{i}"), NEW_CHANNELS)).collect::<Result<_>>()?;
         // Inputs: upsampled 64 + skip (128 at 1/8, 64 at 1/4).
         let dense_block = [NEW_CHANNELS + 128, NEW_CHANNELS + 64]
             .iter()
             .enumerate()
             .map(|(i, &inp)| DenseBlock::load(w, &format!("tokenizer.dense_block.{i}"), inp))
             .collect::<Result<_>>()?;
-        Ok(Self {
-            bottle_neck,
-            up,
-            dense_block,
-            hidden_dim,
-        })
+        Ok(Self { bottle_neck, up, dense_block, hidden_dim })
     }
 
     pub fn forward(&self, features: &BackboneFeatures) -> Tokens {
-        let per_image = |f: [FeatureMap; 2], block: &DenseBlock, keep: usize| f.map(|x| block.forward(x).last_channels(keep));
+        let per_image =
+            |f: [FeatureMap; 2], block: &DenseBlock, keep: usize| f.map(|x| block.forward(x).last_channels(keep));
         let x = per_image(features.sixteenth.clone(), &self.bottle_neck, NEW_CHANNELS);
         let x = self.up[0].forward(x, features.eighth.clone());
         let x = per_image(x, &self.dense_block[0], NEW_CHANNELS);
@@ -260,7 +260,8 @@ mod tests {
                     for xx in 0..w {
                         for ky in 0..3 {
                             for kx in 0..3 {
-                                let v = x[(ci * h + y) * w + xx] as f64 * weight[((ci * c + co) * 3 + ky) * 3 + kx] as f64;
+                                let v =
+                                    x[(ci * h + y) * w + xx] as f64 * weight[((ci * c + co) * 3 + ky) * 3 + kx] as f64;
                                 out[(co * oh + 2 * y + ky) * ow + 2 * xx + kx] += v;
                             }
                         }
@@ -291,7 +292,10 @@ mod tests {
                 for y in 0..sh {
                     for xx in 0..sw {
                         let (g, r) = (got.data[(co * sh + y) * sw + xx], full[(co * oh + top + y) * ow + left + xx]);
-                        assert!((g - r).abs() <= 1e-5 * (1.0 + r.abs()), "c={c} {h}x{w}→{sh}x{sw} at ({co},{y},{xx}): {g} vs {r}");
+                        assert!(
+                            (g - r).abs() <= 1e-5 * (1.0 + r.abs()),
+                            "c={c} {h}x{w}→{sh}x{sw} at ({co},{y},{xx}): {g} vs {r}"
+                        );
                     }
                 }
             }

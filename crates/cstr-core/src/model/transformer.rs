@@ -19,7 +19,7 @@
 //!   and an attention output there, and drops them).
 
 use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
-use super::blocks::{linear_taps, Conv2d, ConvSpec, LayerNorm, Linear};
+use super::blocks::{Conv2d, ConvSpec, LayerNorm, Linear, linear_taps};
 use super::buffers;
 use super::matmul::Accumulate;
 use crate::error::Result;
@@ -168,7 +168,8 @@ impl MergeProjection {
         let weight = w.take(&format!("{p}.weight"), &[dim, 2 * dim, 1, 1])?;
         let bias = w.take(&format!("{p}.bias"), &[dim])?;
         // weight[o] is [2C]: the context block, then the main one.
-        let block = |half: usize| weight.chunks(2 * dim).flat_map(|row| &row[half * dim..(half + 1) * dim]).copied().collect();
+        let block =
+            |half: usize| weight.chunks(2 * dim).flat_map(|row| &row[half * dim..(half + 1) * dim]).copied().collect();
         Ok(Self {
             context: Linear::from_parts(block(0), bias, dim, dim),
             main: Linear::from_parts(block(1), vec![0.0; dim], dim, dim),
@@ -177,7 +178,14 @@ impl MergeProjection {
 }
 
 /// `target += attn(query, kv)` along the rows `rows` of one image.
-fn cross_update(attn: &MultiheadAttentionRelative, rows: Sequences, query: &[f32], kv: &[f32], pos: &[f32], target: &mut [f32]) {
+fn cross_update(
+    attn: &MultiheadAttentionRelative,
+    rows: Sequences,
+    query: &[f32],
+    kv: &[f32],
+    pos: &[f32],
+    target: &mut [f32],
+) {
     attn.forward(rows, query, Some(kv), pos, target, Accumulate::Add);
 }
 
@@ -248,10 +256,9 @@ impl TransformerCrossAttnLayer {
     fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize, out: &mut [f32]) {
         let (w, c) = (main.w, main.c);
         let taps = linear_taps(ctx_w, w);
-        out.par_chunks_mut(w * c)
-            .zip(main.data.par_chunks(w * c))
-            .zip(ctx.par_chunks(ctx_w * c))
-            .for_each_init(Vec::new, |projected: &mut Vec<f32>, ((out_row, main_row), ctx_row)| {
+        out.par_chunks_mut(w * c).zip(main.data.par_chunks(w * c)).zip(ctx.par_chunks(ctx_w * c)).for_each_init(
+            Vec::new,
+            |projected: &mut Vec<f32>, ((out_row, main_row), ctx_row)| {
                 projected.resize(ctx_w * c, 0.0);
                 self.merge0.context.forward_block(0..c, ctx_row, c, ctx_w, projected, c, Accumulate::Overwrite);
                 for (px, &(i0, i1, lambda)) in out_row.chunks_mut(c).zip(&taps) {
@@ -260,16 +267,30 @@ impl TransformerCrossAttnLayer {
                     px.iter_mut().zip(a).zip(b).for_each(|((o, &a), &b)| *o = (1.0 - lambda) * a + lambda * b);
                 }
                 self.merge0.main.forward_block(0..c, main_row, c, w, out_row, c, Accumulate::Add);
-            });
+            },
+        );
     }
 
     /// The masked left-update logits of the last layer, summed over heads, `[w, w]` per image
     /// row, handed to `per_row(row, logits)`.
-    fn forward_last<R: Send>(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
+    fn forward_last<R: Send>(
+        &self,
+        feat: &mut PairFeatures,
+        enc: &Encodings,
+        ws: &mut Workspace,
+        per_row: impl Fn(usize, &[f32]) -> R + Sync,
+    ) -> Vec<R> {
         let half = feat.image_len();
         self.update_right(feat, enc, ws);
         let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
-        self.cross_attn.map_raw_logits(feat.sequences(1, Axis::Rows), left_n, Some(right_n), &enc.x, Mask::FutureKeys, per_row)
+        self.cross_attn.map_raw_logits(
+            feat.sequences(1, Axis::Rows),
+            left_n,
+            Some(right_n),
+            &enc.x,
+            Mask::FutureKeys,
+            per_row,
+        )
     }
 }
 
@@ -287,10 +308,7 @@ impl Transformer {
         let cross_attn_layers = (0..layers)
             .map(|i| TransformerCrossAttnLayer::load(w, &format!("transformer.cross_attn_layers.{i}"), dim, heads))
             .collect::<Result<_>>()?;
-        Ok(Self {
-            self_attn_layers,
-            cross_attn_layers,
-        })
+        Ok(Self { self_attn_layers, cross_attn_layers })
     }
 
     pub fn num_layers(&self) -> usize {
@@ -307,7 +325,13 @@ impl Transformer {
     /// `main`, `context`: the tokenizer's features of both images. The last layer's masked
     /// cross-attention logits summed over heads (`[w, w]`, left × right, per image row) go to
     /// `per_row(row, logits)` one row at a time; returns its results in row order.
-    pub fn forward<R: Send>(&self, mut feat: PairFeatures, mut ctx: PairFeatures, enc: &Encodings, per_row: impl Fn(usize, &[f32]) -> R + Sync) -> Vec<R> {
+    pub fn forward<R: Send>(
+        &self,
+        mut feat: PairFeatures,
+        mut ctx: PairFeatures,
+        enc: &Encodings,
+        per_row: impl Fn(usize, &[f32]) -> R + Sync,
+    ) -> Vec<R> {
         let mut ws = Workspace::default();
         let last = self.num_layers() - 1;
         for (i, (self_layer, cross_layer)) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate() {

@@ -46,7 +46,13 @@ const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
 
 /// `G g Gᵀ` of every filter of PyTorch `[cout, cin, 3, 3]` weights into a buffer of `len`
 /// values (zero elsewhere): frequency ξ of filter (co, ci) at `index(ξ, co, ci)`.
-pub(crate) fn transform_filters(weight: &[f32], cin: usize, cout: usize, len: usize, index: impl Fn(usize, usize, usize) -> usize) -> Vec<f32> {
+pub(crate) fn transform_filters(
+    weight: &[f32],
+    cin: usize,
+    cout: usize,
+    len: usize,
+    index: impl Fn(usize, usize, usize) -> usize,
+) -> Vec<f32> {
     assert_eq!(weight.len(), cout * cin * 9, "3x3 weight size");
     let mut u = vec![0f32; len];
     for (co, ci) in (0..cout).flat_map(|co| (0..cin).map(move |ci| (co, ci))) {
@@ -62,7 +68,8 @@ fn transform_filter(g: &[f32]) -> [f32; XI] {
     const G: [[f64; 3]; 4] = [[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]];
     // G g (4×3), then (G g) Gᵀ (4×4). G's entries are 0, ±½ and 1, so these f64 sums of at
     // most three f32 terms are exact and any order gives the same f32.
-    let gg: [[f64; 3]; 4] = std::array::from_fn(|i| std::array::from_fn(|b| (0..3).map(|a| G[i][a] * g[a * 3 + b] as f64).sum()));
+    let gg: [[f64; 3]; 4] =
+        std::array::from_fn(|i| std::array::from_fn(|b| (0..3).map(|a| G[i][a] * g[a * 3 + b] as f64).sum()));
     std::array::from_fn(|xi| (0..3).map(|b| gg[xi / 4][b] * G[xi % 4][b]).sum::<f64>() as f32)
 }
 
@@ -79,7 +86,9 @@ impl Filters {
     /// From PyTorch `[cout, cin, 3, 3]` weights.
     pub fn new(weight: &[f32], cin: usize, cout: usize) -> Self {
         let blocks = cout.div_ceil(CO_BLOCK);
-        let u = transform_filters(weight, cin, cout, XI * blocks * cin * CO_BLOCK, |xi, co, ci| (xi * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK);
+        let u = transform_filters(weight, cin, cout, XI * blocks * cin * CO_BLOCK, |xi, co, ci| {
+            (xi * blocks + co / CO_BLOCK) * cin * CO_BLOCK + ci * CO_BLOCK + co % CO_BLOCK
+        });
         Self { cin, cout, u }
     }
 
@@ -212,7 +221,15 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
             for co in b * CO_BLOCK..(b + 1) * CO_BLOCK {
                 let (row0, row1) = out[2 * co * stride..][..2 * stride].split_at_mut(stride);
                 // SAFETY: as above; m holds n tiles of (ξ, co), the rows 2·(t0 + n) ≤ stride.
-                unsafe { transform_output(&scratch.m[(co % CO_BLOCK) * TILE_BLOCK..], M_XI_STRIDE, n, &mut row0[2 * t0..], &mut row1[2 * t0..]) };
+                unsafe {
+                    transform_output(
+                        &scratch.m[(co % CO_BLOCK) * TILE_BLOCK..],
+                        M_XI_STRIDE,
+                        n,
+                        &mut row0[2 * t0..],
+                        &mut row1[2 * t0..],
+                    )
+                };
             }
         }
     }
@@ -240,7 +257,9 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
     let out_ptr = SharedMut(out.as_mut_ptr());
     let strips = w.div_ceil(STRIP_COLUMNS);
     let band = (batch * strips * h).div_ceil(8 * rayon::current_num_threads()).clamp(2, 32).next_multiple_of(2);
-    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0)))).collect();
+    let tasks: Vec<(usize, usize, usize)> = (0..batch)
+        .flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0))))
+        .collect();
     tasks.par_iter().for_each(|&(n, y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [ring, _], scratch, pair } = ws;
@@ -304,11 +323,7 @@ pub(crate) fn output_transform(f: &[__m512; XI]) -> [[__m512; 2]; 2] {
     std::array::from_fn(|r| {
         let [s0, s1, s2, s3]: [__m512; 4] = std::array::from_fn(|j| {
             let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-            if r == 0 {
-                _mm512_add_ps(_mm512_add_ps(m0, m1), m2)
-            } else {
-                _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3)
-            }
+            if r == 0 { _mm512_add_ps(_mm512_add_ps(m0, m1), m2) } else { _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3) }
         });
         [_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3)]
     })
@@ -328,15 +343,30 @@ fn deinterleave_indices() -> (__m512i, __m512i) {
 /// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
 #[target_feature(enable = "avx512f")]
 unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
-    assert!(rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n, "Winograd input transform bounds");
+    assert!(
+        rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n,
+        "Winograd input transform bounds"
+    );
     let (even, odd) = deinterleave_indices();
     for t in (0..n).step_by(LANES) {
         // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
         let cols = rows.map(|r| {
             let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
             // SAFETY: p + 34 ≤ the row's end (checked above).
-            let (a, b, a2, b2) = unsafe { (_mm512_loadu_ps(p), _mm512_loadu_ps(p.add(LANES)), _mm512_loadu_ps(p.add(2)), _mm512_loadu_ps(p.add(2 + LANES))) };
-            [_mm512_permutex2var_ps(a, even, b), _mm512_permutex2var_ps(a, odd, b), _mm512_permutex2var_ps(a2, even, b2), _mm512_permutex2var_ps(a2, odd, b2)]
+            let (a, b, a2, b2) = unsafe {
+                (
+                    _mm512_loadu_ps(p),
+                    _mm512_loadu_ps(p.add(LANES)),
+                    _mm512_loadu_ps(p.add(2)),
+                    _mm512_loadu_ps(p.add(2 + LANES)),
+                )
+            };
+            [
+                _mm512_permutex2var_ps(a, even, b),
+                _mm512_permutex2var_ps(a, odd, b),
+                _mm512_permutex2var_ps(a2, even, b2),
+                _mm512_permutex2var_ps(a2, odd, b2),
+            ]
         });
         for (xi, value) in input_transform(cols).into_iter().enumerate() {
             // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
@@ -354,7 +384,10 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
 #[target_feature(enable = "avx512f")]
 unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
     let (cin, blocks) = (filters.cin, filters.blocks());
-    assert!(v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks, "Winograd product bounds");
+    assert!(
+        v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks,
+        "Winograd product bounds"
+    );
     for xi in 0..XI {
         let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
         let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
@@ -379,7 +412,8 @@ unsafe fn register_block<const VECS: usize>(u: &[f32], v: *const f32, cin: usize
     let mut acc = [[_mm512_setzero_ps(); VECS]; CO_BLOCK];
     for (ci, u) in u.chunks_exact(CO_BLOCK).take(cin).enumerate() {
         // SAFETY: row ci of v, 16·VECS values (the caller's contract).
-        let x: [__m512; VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(v.add(ci * CHUNK_TILES + k * LANES)) });
+        let x: [__m512; VECS] =
+            std::array::from_fn(|k| unsafe { _mm512_loadu_ps(v.add(ci * CHUNK_TILES + k * LANES)) });
         for (acc, &w) in acc.iter_mut().zip(u) {
             let w = _mm512_set1_ps(w);
             for (a, &x) in acc.iter_mut().zip(&x) {
@@ -402,7 +436,10 @@ unsafe fn register_block<const VECS: usize>(u: &[f32], v: *const f32, cin: usize
 /// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
 #[target_feature(enable = "avx512f")]
 unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
-    assert!(m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n, "Winograd output transform bounds");
+    assert!(
+        m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n,
+        "Winograd output transform bounds"
+    );
     let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
     let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
     for t in (0..n).step_by(LANES) {
@@ -422,7 +459,7 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::{reference, ConvShape, Planes};
+    use crate::model::conv_kernel::{ConvShape, Planes, reference};
     use crate::testing::noise;
 
     #[test]
@@ -432,9 +469,14 @@ mod tests {
         }
         // Batch > 1, odd and even heights, one-pixel and one-row images, widths past a strip
         // and past a strip plus one column.
-        for (seed, (batch, cin, cout, h, w)) in [(2, 4, 8, 5, 7), (1, 16, 16, 33, 479), (1, 3, 9, 1, 1), (3, 8, 24, 2, 957), (1, 64, 64, 12, 40)].into_iter().enumerate() {
+        for (seed, (batch, cin, cout, h, w)) in
+            [(2, 4, 8, 5, 7), (1, 16, 16, 33, 479), (1, 3, 9, 1, 1), (3, 8, 24, 2, 957), (1, 64, 64, 12, 40)]
+                .into_iter()
+                .enumerate()
+        {
             let seed = 7 + seed as u64 * 10;
-            let (x, weight, bias) = (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
+            let (x, weight, bias) =
+                (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
             let want = reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 });
             let got = conv2d_same(&x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
             let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
@@ -449,7 +491,9 @@ mod tests {
             return;
         }
         // Widths below, at and past one chunk of tiles, odd and even; channels past a block.
-        for (seed, (cin, cout, h, w)) in [(3, 5, 4, 7), (17, 64, 6, 96), (64, 16, 5, 193), (2, 9, 3, 1), (5, 3, 4, 250)].into_iter().enumerate() {
+        for (seed, (cin, cout, h, w)) in
+            [(3, 5, 4, 7), (17, 64, 6, 96), (64, 16, 5, 193), (2, 9, 3, 1), (5, 3, 4, 250)].into_iter().enumerate()
+        {
             let seed = seed as u64 * 10;
             let (x, weight) = (noise(cin * h * w, seed), noise(cout * cin * 9, seed + 1));
             let want = reference(&x, &weight, None, ConvShape { batch: 1, cin, cout, h, w, kernel: 3 });

@@ -13,7 +13,7 @@ use std::arch::x86_64::*;
 use rayon::prelude::*;
 
 use super::matmul::SharedMut;
-use super::winograd::{input_transform, output_transform, transform_filters, XI, XI_PAD};
+use super::winograd::{XI, XI_PAD, input_transform, output_transform, transform_filters};
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
@@ -57,7 +57,9 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: 
     assert!(takes(cin, cout), "channels-last Winograd on unsupported channels or CPU");
     assert!(x.len() == batch * h * w * cin && out.len() == batch * h * w * cout && bias.len() == cout, "conv buffers");
     let tiles = w.div_ceil(2);
-    let tasks: Vec<(usize, usize, usize)> = (0..batch).flat_map(|n| (0..h).step_by(2).flat_map(move |r| (0..tiles).step_by(CHUNK_TILES).map(move |t| (n, r, t)))).collect();
+    let tasks: Vec<(usize, usize, usize)> = (0..batch)
+        .flat_map(|n| (0..h).step_by(2).flat_map(move |r| (0..tiles).step_by(CHUNK_TILES).map(move |t| (n, r, t))))
+        .collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     let (v_stride, m_stride) = (CHUNK_TILES * cin + XI_PAD, CHUNK_TILES * cout + XI_PAD);
     tasks.par_iter().for_each(|&(n, r0, t0)| {
@@ -96,13 +98,23 @@ struct Shape {
 /// AVX-512F; `v` must hold `XI·v_stride` values with `v_stride ≥ count·cin`.
 #[target_feature(enable = "avx512f")]
 unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usize, v: &mut [f32], v_stride: usize) {
-    assert!(v.len() >= XI * v_stride && v_stride >= count * s.cin && x.len() == s.h * s.w * s.cin, "Winograd input transform bounds");
-    let pixel = |row: isize, col: isize| -> Option<usize> { (row >= 0 && col >= 0 && (row as usize) < s.h && (col as usize) < s.w).then(|| (row as usize * s.w + col as usize) * s.cin) };
+    assert!(
+        v.len() >= XI * v_stride && v_stride >= count * s.cin && x.len() == s.h * s.w * s.cin,
+        "Winograd input transform bounds"
+    );
+    let pixel = |row: isize, col: isize| -> Option<usize> {
+        (row >= 0 && col >= 0 && (row as usize) < s.h && (col as usize) < s.w)
+            .then(|| (row as usize * s.w + col as usize) * s.cin)
+    };
     for t in 0..count {
-        let offsets: [[Option<usize>; 4]; 4] = std::array::from_fn(|a| std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize)));
+        let offsets: [[Option<usize>; 4]; 4] = std::array::from_fn(|a| {
+            std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize))
+        });
         for c in (0..s.cin).step_by(LANES) {
             // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
-            let d: [[__m512; 4]; 4] = offsets.map(|row| row.map(|at| at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) })));
+            let d: [[__m512; 4]; 4] = offsets.map(|row| {
+                row.map(|at| at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) }))
+            });
             for (xi, value) in input_transform(d).into_iter().enumerate() {
                 // SAFETY: ξ·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
                 unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * v_stride + t * s.cin + c), value) };
@@ -118,7 +130,14 @@ unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usiz
 #[target_feature(enable = "avx512f")]
 unsafe fn products(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
     let (cin, cout) = (f.cin, f.cout);
-    assert!(count.is_multiple_of(TILE_ROWS) && v.len() >= XI * v_stride && v_stride >= count * cin && m.len() >= XI * m_stride && m_stride >= count * cout, "Winograd product bounds");
+    assert!(
+        count.is_multiple_of(TILE_ROWS)
+            && v.len() >= XI * v_stride
+            && v_stride >= count * cin
+            && m.len() >= XI * m_stride
+            && m_stride >= count * cout,
+        "Winograd product bounds"
+    );
     for xi in 0..XI {
         for co in (0..cout).step_by(CO_BLOCK) {
             for t in (0..count).step_by(TILE_ROWS) {
@@ -169,8 +188,23 @@ unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, 
 /// AVX-512F; `m` as in [`conv2d_same`]; `out` is the image's `[h, w, cout]`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn transform_output(m: &[f32], m_stride: usize, s: Shape, r0: usize, t0: usize, count: usize, bias: &[f32], out: &mut [f32]) {
-    assert!(m.len() >= XI * m_stride && m_stride >= count * s.cout && out.len() == s.h * s.w * s.cout && bias.len() == s.cout, "Winograd output transform bounds");
+unsafe fn transform_output(
+    m: &[f32],
+    m_stride: usize,
+    s: Shape,
+    r0: usize,
+    t0: usize,
+    count: usize,
+    bias: &[f32],
+    out: &mut [f32],
+) {
+    assert!(
+        m.len() >= XI * m_stride
+            && m_stride >= count * s.cout
+            && out.len() == s.h * s.w * s.cout
+            && bias.len() == s.cout,
+        "Winograd output transform bounds"
+    );
     for t in 0..count {
         let col = 2 * (t0 + t);
         if col >= s.w {
@@ -178,13 +212,19 @@ unsafe fn transform_output(m: &[f32], m_stride: usize, s: Shape, r0: usize, t0: 
         }
         for c in (0..s.cout).step_by(LANES) {
             // SAFETY: ξ·m_stride + t·cout + c + 16 ≤ XI·m_stride (checked above).
-            let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
+            let f: [__m512; XI] =
+                std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
             // SAFETY: c + 16 ≤ cout = bias.len().
             let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(c)) };
             for (r, y) in output_transform(&f).into_iter().enumerate().filter(|&(r, _)| r0 + r < s.h) {
                 for (k, y) in y.into_iter().enumerate().filter(|&(k, _)| col + k < s.w) {
                     // SAFETY: pixel (r0 + r, col + k) is inside the image, c + 16 ≤ cout.
-                    unsafe { _mm512_storeu_ps(out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c), _mm512_add_ps(y, b)) };
+                    unsafe {
+                        _mm512_storeu_ps(
+                            out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c),
+                            _mm512_add_ps(y, b),
+                        )
+                    };
                 }
             }
         }
@@ -194,7 +234,7 @@ unsafe fn transform_output(m: &[f32], m_stride: usize, s: Shape, r0: usize, t0: 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::{reference, ConvShape};
+    use crate::model::conv_kernel::{ConvShape, reference};
     use crate::testing::noise;
 
     fn channels_last(x: &[f32], batch: usize, c: usize, hw: usize) -> Vec<f32> {
@@ -204,15 +244,31 @@ mod tests {
     #[test]
     fn matches_the_naive_convolution_on_random_shapes() {
         // Batch > 1, odd heights and widths, a width past one chunk, one-pixel images.
-        for (seed, (batch, cin, cout, h, w)) in [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50)].into_iter().enumerate() {
+        for (seed, (batch, cin, cout, h, w)) in
+            [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50)].into_iter().enumerate()
+        {
             if !takes(cin, cout) {
                 return;
             }
             let seed = 3 + seed as u64 * 10;
-            let (x, weight, bias) = (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
-            let want = channels_last(&reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 }), batch, cout, h * w);
+            let (x, weight, bias) =
+                (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
+            let want = channels_last(
+                &reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 }),
+                batch,
+                cout,
+                h * w,
+            );
             let mut got = vec![f32::NAN; want.len()];
-            conv2d_same(&channels_last(&x, batch, cin, h * w), &Filters::new(&weight, cin, cout), &bias, batch, h, w, &mut got);
+            conv2d_same(
+                &channels_last(&x, batch, cin, h * w),
+                &Filters::new(&weight, cin, cout),
+                &bias,
+                batch,
+                h,
+                w,
+                &mut got,
+            );
             // The output starts as NaN: a pixel left unwritten fails.
             assert!(got.iter().all(|v| v.is_finite()), "{batch}x{cin}->{cout} {h}x{w}: unwritten outputs");
             let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
