@@ -10,3 +10,5 @@ cargo bench --locked --no-run
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
 fi
+# The CLI, the tests, the benches and the wheel must have shared one compiled burn.
+bash scripts/check-one-build.sh
