@@ -4,12 +4,8 @@
 //! Exit codes: 0 success, 2 bad input or usage (the one line on stderr names the file and the
 //! problem), 1 internal error.
 
-mod colormap;
 mod commands;
 mod failure;
-mod outputs;
-mod pairs;
-mod pointcloud;
 mod progress;
 
 use std::process::ExitCode;

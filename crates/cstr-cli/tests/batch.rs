@@ -163,10 +163,85 @@ fn batch_mistakes_exit_2_before_any_work() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("--output-dir"), "{}", stderr(&out));
 
+    // With --fail-fast, a missing input stops the run before any work.
     let list = root.join("list.txt");
     std::fs::write(&list, "L/a.png R/a.png\nL/b.png R/gone.png\n").unwrap();
-    let out = cli(&["predict", "--weights", &weights(), "--list", path(&list), "--output-dir", path(&out_dir)]);
+    let w = weights();
+    let list_run = |extra: &[&str]| {
+        let mut args = vec!["predict", "--weights", &w, "--list", path(&list), "--output-dir", path(&out_dir)];
+        args.extend_from_slice(extra);
+        cli(&args)
+    };
+    let out = list_run(&["--fail-fast"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("gone.png"), "{}", stderr(&out));
     assert!(!out_dir.exists(), "nothing was written");
+    // Without it, the missing pair is reported and the other one runs.
+    let out = list_run(&[]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("failed: pair `b`") && stderr(&out).contains("gone.png"), "{}", stderr(&out));
+    assert_eq!(files_in(&out_dir), ["a.pfm"]);
+}
+
+/// Three pairs `a`, `b`, `c` in two folders, `b`'s right image corrupt.
+fn folders_with_a_corrupt_pair(root: &Path) -> (String, String) {
+    for name in ["a", "b", "c"] {
+        copy_pair(&root.join(format!("L/{name}.png")), &root.join(format!("R/{name}.png")));
+    }
+    std::fs::write(root.join("R/b.png"), b"not a png").unwrap();
+    (path(&root.join("L")).to_string(), path(&root.join("R")).to_string())
+}
+
+#[test]
+fn a_corrupt_pair_is_reported_and_the_others_go_on() {
+    let root = scratch("batch-corrupt");
+    let (l, r) = folders_with_a_corrupt_pair(&root);
+    let out_dir = root.join("out");
+    let out = cli(&["predict", "--weights", &weights(), &l, &r, "--output-dir", path(&out_dir)]);
+    assert_eq!(out.status.code(), Some(2));
+    let message = stderr(&out);
+    assert!(message.contains("failed: pair `b`: ") && message.contains("b.png: cannot decode image"), "{message}");
+    assert!(message.contains("2 pair(s) in") && message.contains("1 failed"), "summary: {message}");
+    assert!(message.contains("error: 1 of 3 pair(s) failed: b"), "{message}");
+    assert_eq!(files_in(&out_dir), ["a.pfm", "c.pfm"], "no half-written or temporary file of b");
+    let want = reference(&fixture()).0;
+    assert_disparity_close(&pfm::read(&out_dir.join("c.pfm")).unwrap().data, &want);
+
+    // --fail-fast keeps the old behaviour: stop at b, never run c.
+    let fast_dir = root.join("fast");
+    let out = cli(&["predict", "--weights", &weights(), &l, &r, "--output-dir", path(&fast_dir), "--fail-fast"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("pair `b`"), "{}", stderr(&out));
+    assert_eq!(files_in(&fast_dir), ["a.pfm"]);
+}
+
+#[test]
+fn skip_existing_resumes_a_run_without_redoing_finished_pairs() {
+    let root = scratch("batch-resume");
+    let (l, r) = folders_with_a_corrupt_pair(&root);
+    let out_dir = root.join("out");
+    let w = weights();
+    let run = |extra: &[&str]| {
+        let mut args = vec!["predict", "--weights", &w, &l, &r, "--output-dir", path(&out_dir)];
+        args.extend_from_slice(&["--disparity", "{name}.pfm", "--occlusion", "{name}_occ.png"]);
+        args.extend_from_slice(extra);
+        cli(&args)
+    };
+    assert_eq!(run(&[]).status.code(), Some(2));
+    assert_eq!(files_in(&out_dir), ["a.pfm", "a_occ.png", "c.pfm", "c_occ.png"]);
+    // A marker in a's disparity shows whether a resumed run writes it again; c lost one output.
+    std::fs::write(out_dir.join("a.pfm"), b"marker").unwrap();
+    std::fs::remove_file(out_dir.join("c_occ.png")).unwrap();
+    copy_pair(&root.join("L/b.png"), &root.join("R/b.png")); // b repaired
+
+    let out = run(&["--skip-existing"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("2 pair(s) in") && stderr(&out).contains("1 skipped"), "{}", stderr(&out));
+    assert_eq!(std::fs::read(out_dir.join("a.pfm")).unwrap(), b"marker", "a was skipped");
+    assert_eq!(files_in(&out_dir), ["a.pfm", "a_occ.png", "b.pfm", "b_occ.png", "c.pfm", "c_occ.png"]);
+    assert_disparity_close(&pfm::read(&out_dir.join("b.pfm")).unwrap().data, &reference(&fixture()).0);
+
+    let again = run(&["--skip-existing"]);
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert!(stderr(&again).contains("0 pair(s) in") && stderr(&again).contains("3 skipped"), "{}", stderr(&again));
 }

@@ -73,15 +73,17 @@ fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
     assert_occlusion_close(&cstr_core::formats::pfm::read(&occ).unwrap().data, &want_occ);
 }
 
-/// `predict` without `--weights`, run in `cwd` with the given environment.
+/// `predict` without `--weights`, run in `cwd` with a home folder of the test's own (never the
+/// real one) and, when given, `$CSTR_WEIGHTS`.
 fn predict_without_weights(
     cwd: &std::path::Path,
+    home: &std::path::Path,
     env: Option<&std::path::Path>,
     disp: &std::path::Path,
 ) -> std::process::Output {
     let dir = fixture();
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"));
-    cmd.current_dir(cwd).env_remove("CSTR_WEIGHTS");
+    cmd.current_dir(cwd).env_remove("CSTR_WEIGHTS").env_remove("XDG_DATA_HOME").env("HOME", home);
     if let Some(weights) = env {
         cmd.env("CSTR_WEIGHTS", weights);
     }
@@ -90,27 +92,33 @@ fn predict_without_weights(
 }
 
 #[test]
-fn weights_default_to_cstr_weights_then_shared_weights() {
+fn weights_default_to_cstr_weights_then_the_user_data_folder() {
     let root = scratch("default-weights");
-    let work = root.join("work");
+    let (work, home) = (root.join("work"), root.join("home"));
     std::fs::create_dir_all(&work).unwrap();
     let disp = root.join("d.pfm");
+    // The repository's development layout is not a place a user's run looks.
+    let shared = root.join("shared/weights");
+    std::fs::create_dir_all(&shared).unwrap();
+    std::fs::copy(fixture().join("weights.safetensors"), shared.join("cstr.safetensors")).unwrap();
 
-    let none = predict_without_weights(&work, None, &disp);
+    let none = predict_without_weights(&work, &home, None, &disp);
     assert_eq!(none.status.code(), Some(2));
-    assert!(stderr(&none).contains("no weights"), "{}", stderr(&none));
+    let message = stderr(&none);
+    assert!(message.contains("no weights found"), "{message}");
+    assert!(message.contains("CSTR_WEIGHTS (not set)"), "{message}");
+    assert!(message.contains(path(&home.join(".local/share/cstr-rs"))), "the data folder is named: {message}");
     assert!(!disp.exists());
 
-    let from_env = predict_without_weights(&work, Some(&fixture().join("weights.safetensors")), &disp);
+    let from_env = predict_without_weights(&work, &home, Some(&fixture().join("weights.safetensors")), &disp);
     assert!(from_env.status.success(), "{}", stderr(&from_env));
     assert_disparity_close(&cstr_core::formats::pfm::read(&disp).unwrap().data, &reference(&fixture()).0);
     std::fs::remove_file(&disp).unwrap();
 
-    // Trained weights dropped into ../shared/weights become the default.
-    let shared = root.join("shared/weights");
-    std::fs::create_dir_all(&shared).unwrap();
-    std::fs::copy(fixture().join("weights.safetensors"), shared.join("cstr.safetensors")).unwrap();
-    let from_shared = predict_without_weights(&work, None, &disp);
-    assert!(from_shared.status.success(), "{}", stderr(&from_shared));
+    let data = home.join(".local/share/cstr-rs");
+    std::fs::create_dir_all(&data).unwrap();
+    std::fs::copy(fixture().join("weights.safetensors"), data.join("cstr.safetensors")).unwrap();
+    let from_data = predict_without_weights(&work, &home, None, &disp);
+    assert!(from_data.status.success(), "{}", stderr(&from_data));
     assert!(disp.exists());
 }

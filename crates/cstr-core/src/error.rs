@@ -33,6 +33,10 @@ pub enum Error {
     BadImage { path: PathBuf, reason: String },
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// A request that cannot be carried out as given: an unsupported output extension, a
+    /// missing option, a folder with no pairs in it.
+    #[error("{0}")]
+    BadRequest(String),
     #[error("{path}: invalid {format} file: {reason}")]
     BadFormat { path: PathBuf, format: &'static str, reason: String },
     #[error("{precision} precision is not supported on this machine: it needs {needs} (use f32)")]
@@ -41,6 +45,12 @@ pub enum Error {
         "a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)"
     )]
     OverMemoryLimit { width: usize, height: usize, needed_mb: u64, limit_mb: u64 },
+    #[error(
+        "no weights found (looked at: {}); name a .safetensors file, set CSTR_WEIGHTS, or put one in the data folder \
+         above (`cstr-cli convert` makes one from the official checkpoint)",
+        .tried.join("; ")
+    )]
+    NoWeights { tried: Vec<String> },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -12,7 +12,9 @@
 //! ```
 
 pub mod backend;
+pub mod batch;
 pub mod convert;
+pub mod default_weights;
 pub mod error;
 pub mod formats;
 pub mod input;
@@ -26,6 +28,7 @@ pub mod weights;
 
 pub use backend::{Backend, set_num_threads};
 pub use convert::{ConvertReport, convert_checkpoint};
+pub use default_weights::find_weights;
 pub use error::{Error, Result};
 pub use input::{NormalizedImage, load_image};
 pub use precision::Precision;

@@ -12,8 +12,8 @@ use serde_json::json;
 
 use super::ModelArgs;
 use crate::failure::bad_input;
-use crate::pairs::{self, Pair};
 use crate::progress;
+use cstr_core::batch::pairs::{self, Pair};
 
 const EXAMPLES: &str = "\
 Examples:

@@ -4,19 +4,18 @@ pub mod eval;
 pub mod predict;
 pub mod weights;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use cstr_core::{Backend, Model, Precision};
 
-use crate::failure::bad_input;
-
 /// How to load and run the model.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// CSTR weights (.safetensors; make one from a checkpoint with `cstr-cli convert`).
-    /// Default: $CSTR_WEIGHTS, else the first .safetensors in ../shared/weights or shared/weights
+    /// Default: $CSTR_WEIGHTS, else the first .safetensors in the data folder ($XDG_DATA_HOME/cstr-rs or
+    /// ~/.local/share/cstr-rs on Linux)
     #[arg(long, value_name = "W.safetensors")]
     pub weights: Option<PathBuf>,
     /// Engine: native (the host kernels), flex or ndarray
@@ -91,35 +90,13 @@ impl ModelArgs {
         Ok(model.with_precision(self.precision)?.with_max_memory(limit))
     }
 
-    /// `--weights`, else `$CSTR_WEIGHTS`, else trained weights dropped into `shared/weights`.
+    /// `--weights`, else `$CSTR_WEIGHTS`, else the user's data folder (`cstr_core::find_weights`).
     pub fn weights_path(&self) -> Result<PathBuf> {
-        if let Some(path) = &self.weights {
-            return Ok(path.clone());
-        }
-        if let Some(path) = std::env::var_os("CSTR_WEIGHTS").filter(|p| !p.is_empty()) {
-            return Ok(PathBuf::from(path));
-        }
-        match DEFAULT_WEIGHT_DIRS.iter().find_map(|dir| first_safetensors(Path::new(dir))) {
-            Some(path) => Ok(path),
-            None => bad_input!(
-                "no weights: pass --weights W.safetensors, set CSTR_WEIGHTS, or put trained weights in ../shared/weights \
-                 (`cstr-cli convert` makes them from the official checkpoint)"
-            ),
+        match &self.weights {
+            Some(path) => Ok(path.clone()),
+            None => Ok(cstr_core::find_weights()?),
         }
     }
-}
-
-/// Where trained weights are looked for when none are named (relative to the working folder).
-const DEFAULT_WEIGHT_DIRS: [&str; 2] = ["../shared/weights", "shared/weights"];
-
-fn first_safetensors(dir: &Path) -> Option<PathBuf> {
-    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
-        .collect();
-    found.sort();
-    found.into_iter().next()
 }
 
 #[cfg(test)]

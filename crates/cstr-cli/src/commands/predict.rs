@@ -1,19 +1,17 @@
 //! `cstr-cli predict`: disparity (and occlusion, colour, depth, point cloud) for one pair or
 //! for many (two folders, a benchmark folder, or a list file).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use cstr_core::formats::{middlebury, png};
+use cstr_core::batch::{Camera, NAME_PLACEHOLDER, OutputRequest, Pair, pairs, write_all};
+use cstr_core::formats::png;
 use cstr_core::{Model, load_image};
 
 use super::ModelArgs;
-use crate::failure::bad_input;
-use crate::outputs::{NAME_PLACEHOLDER, OutputRequest, write_all};
-use crate::pairs::{self, Pair};
-use crate::pointcloud::Camera;
+use crate::failure::{bad_input, one_line};
 use crate::progress;
 
 const EXAMPLES: &str = "\
@@ -25,10 +23,13 @@ Examples:
       --output-dir out --disparity '{name}.pfm' --depth '{name}_depth.pfm' --ply '{name}.ply'
   cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --disparity '{name}.png'
   cstr-cli predict --weights cstr.safetensors --list pairs.txt --output-dir out
+  cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --skip-existing   # resume
 
 Formats by extension: disparity .pfm | .png (KITTI uint16, d*256) | .npy; occlusion .png | .pfm | .npy;
 colour .png; depth .pfm | .npy; point cloud .ply. With several pairs, output paths are templates
-under --output-dir in which {name} is the pair's name (default: --disparity '{name}.pfm').";
+under --output-dir in which {name} is the pair's name (default: --disparity '{name}.pfm').
+A pair that fails (unreadable image, mismatched sizes) is reported and the others go on; the run
+then lists the failures and exits with 2. --fail-fast stops at the first one instead.";
 
 #[derive(Args, Debug)]
 #[command(about = "Predict disparity and occlusion for stereo pairs", after_help = EXAMPLES)]
@@ -78,6 +79,13 @@ pub struct PredictArgs {
     /// x-difference of the two principal points, in pixels
     #[arg(long, default_value_t = 0.0)]
     pub doffs: f64,
+    /// Skip pairs whose outputs all exist already, so that a stopped run resumes where it was
+    #[arg(long)]
+    pub skip_existing: bool,
+    /// With many pairs, stop at the first pair that fails (and check that every input exists
+    /// before starting), instead of reporting it and going on with the others
+    #[arg(long)]
+    pub fail_fast: bool,
 }
 
 /// Where the pairs come from, and whether outputs are plain paths or templates.
@@ -88,18 +96,7 @@ enum Job {
 
 impl PredictArgs {
     fn camera(&self) -> Result<Option<Camera>> {
-        if let Some(calib) = &self.calib {
-            return Ok(Some(Camera::from_calib(&middlebury::read_calib(calib)?)));
-        }
-        Ok(match (self.focal, self.baseline) {
-            (Some(focal), Some(baseline)) => {
-                if !(focal > 0.0 && baseline > 0.0) {
-                    bad_input!("--focal and --baseline must be positive");
-                }
-                Some(Camera { focal, baseline, doffs: self.doffs, principal_point: None })
-            }
-            _ => None,
-        })
+        Ok(Camera::from_options(self.calib.as_deref(), self.focal, self.baseline, self.doffs)?)
     }
 
     fn request(&self, camera: Option<Camera>) -> OutputRequest {
@@ -121,20 +118,20 @@ impl PredictArgs {
                 bad_input!("several pairs need --output-dir");
             };
             pairs::check_unique_names(&pairs)?;
-            pairs::check_files_exist(&pairs)?;
+            if self.fail_fast {
+                pairs::check_files_exist(&pairs)?;
+            }
             Ok(Job::Many(pairs, dir.clone()))
         };
         if let Some(list) = &self.list {
             return many(pairs::from_list(list)?);
         }
         match self.inputs.as_slice() {
-            [left, right] if left.is_dir() && right.is_dir() => many(pairs::match_folders(left, right)?),
-            [left, right] if self.output_dir.is_some() => {
-                let name = left.file_stem().unwrap_or_default().to_string_lossy().into_owned();
-                many(vec![Pair { name, left: left.clone(), right: right.clone() }])
+            [left, right] if self.output_dir.is_none() && !(left.is_dir() && right.is_dir()) => {
+                Ok(Job::Single(Pair { name: String::new(), left: left.clone(), right: right.clone() }))
             }
-            [left, right] => Ok(Job::Single(Pair { name: String::new(), left: left.clone(), right: right.clone() })),
-            [dir] if dir.is_dir() => many(pairs::from_layout(dir)?),
+            [_, _] => many(pairs::find(&self.inputs)?),
+            [dir] if dir.is_dir() => many(pairs::find(&self.inputs)?),
             [other] => {
                 bad_input!("{}: not a folder (give LEFT RIGHT images, or one benchmark folder)", other.display())
             }
@@ -150,16 +147,78 @@ fn predict_pair(model: &Model, pair: &Pair, request: &OutputRequest) -> Result<(
     let prediction = model.predict_normalized(&left, &right)?;
     let left_rgb =
         if request.needs_left_colors() { Some(png::open(&pair.left, "image")?.to_rgb8().into_raw()) } else { None };
-    write_all(&request.render(&prediction, left_rgb.as_deref())?)
+    Ok(write_all(&request.render(&prediction, left_rgb.as_deref())?)?)
 }
 
-fn summary(count: usize, load: Duration, run: Duration) -> String {
-    let per_pair = if count == 0 { 0.0 } else { run.as_secs_f64() / count as f64 };
-    format!(
-        "{count} pair(s) in {:.2} s ({per_pair:.2} s/pair; loading the weights took {:.2} s)",
-        run.as_secs_f64(),
-        load.as_secs_f64()
-    )
+/// What became of the pairs of a batch.
+#[derive(Default)]
+struct BatchReport {
+    done: usize,
+    skipped: usize,
+    /// The names of the pairs that failed (each reason is reported as it happens).
+    failed: Vec<String>,
+}
+
+impl BatchReport {
+    fn summary(&self, load: Duration, run: Duration) -> String {
+        let per_pair = if self.done == 0 { 0.0 } else { run.as_secs_f64() / self.done as f64 };
+        let mut line = format!(
+            "{} pair(s) in {:.2} s ({per_pair:.2} s/pair; loading the weights took {:.2} s)",
+            self.done,
+            run.as_secs_f64(),
+            load.as_secs_f64()
+        );
+        if self.skipped > 0 {
+            line += &format!("; {} skipped (outputs already there)", self.skipped);
+        }
+        if !self.failed.is_empty() {
+            line += &format!("; {} failed", self.failed.len());
+        }
+        line
+    }
+}
+
+/// Runs every pair; a pair that fails is recorded and the others go on, unless `fail_fast`.
+fn run_many(
+    model: &Model,
+    pairs: &[Pair],
+    dir: &Path,
+    request: &OutputRequest,
+    args: &PredictArgs,
+) -> Result<BatchReport> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
+    let bar = progress::bar(pairs.len(), "predict");
+    let mut report = BatchReport::default();
+    for pair in pairs {
+        bar.set_message(pair.name.clone());
+        let outputs = request.for_pair(dir, &pair.name);
+        if args.skip_existing && outputs.all_exist() {
+            report.skipped += 1;
+        } else {
+            match predict_pair(model, pair, &outputs).with_context(|| format!("pair `{}`", pair.name)) {
+                Ok(()) => report.done += 1,
+                Err(err) if args.fail_fast => return Err(err),
+                Err(err) => {
+                    bar.suspend(|| eprintln!("failed: {}", one_line(&err)));
+                    report.failed.push(pair.name.clone());
+                }
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(report)
+}
+
+/// How many failed pairs the last line names; every failure was reported as it happened.
+const FAILED_NAMES_SHOWN: usize = 20;
+
+fn listed(names: &[String]) -> String {
+    let mut text = names[..names.len().min(FAILED_NAMES_SHOWN)].join(", ");
+    if names.len() > FAILED_NAMES_SHOWN {
+        text += ", …";
+    }
+    text
 }
 
 pub fn run(args: PredictArgs) -> Result<()> {
@@ -183,19 +242,20 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let model = args.model.load()?;
     let load_time = started.elapsed();
     match job {
-        Job::Single(pair) => predict_pair(&model, &pair, &request),
-        Job::Many(pairs, dir) => {
-            std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
-            let bar = progress::bar(pairs.len(), "predict");
-            let run_started = Instant::now();
-            for pair in &pairs {
-                bar.set_message(pair.name.clone());
-                predict_pair(&model, pair, &request.for_pair(&dir, &pair.name))
-                    .with_context(|| format!("pair `{}`", pair.name))?;
-                bar.inc(1);
+        Job::Single(pair) => {
+            if args.skip_existing && request.all_exist() {
+                eprintln!("skipped: the outputs are already there");
+                return Ok(());
             }
-            bar.finish_and_clear();
-            eprintln!("{}", summary(pairs.len(), load_time, run_started.elapsed()));
+            predict_pair(&model, &pair, &request)
+        }
+        Job::Many(pairs, dir) => {
+            let run_started = Instant::now();
+            let report = run_many(&model, &pairs, &dir, &request, &args)?;
+            eprintln!("{}", report.summary(load_time, run_started.elapsed()));
+            if !report.failed.is_empty() {
+                bad_input!("{} of {} pair(s) failed: {}", report.failed.len(), pairs.len(), listed(&report.failed));
+            }
             Ok(())
         }
     }

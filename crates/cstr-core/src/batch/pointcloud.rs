@@ -1,6 +1,10 @@
 //! Depth from disparity and coloured point clouds (binary little-endian PLY).
 
-use cstr_core::formats::middlebury::{Calib, depth_from_disparity};
+use std::path::Path;
+
+use super::bad_request;
+use crate::Result;
+use crate::formats::middlebury::{Calib, depth_from_disparity, read_calib};
 
 /// Pinhole stereo camera: focal length and principal point in pixels, baseline in the unit depth
 /// comes out in (Middlebury: mm), `doffs` = x-difference of the principal points.
@@ -14,6 +18,29 @@ pub struct Camera {
 }
 
 impl Camera {
+    /// The camera given as a Middlebury `calib.txt`, or as focal length and baseline; `None`
+    /// when neither is given.
+    pub fn from_options(
+        calib: Option<&Path>,
+        focal: Option<f64>,
+        baseline: Option<f64>,
+        doffs: f64,
+    ) -> Result<Option<Self>> {
+        if let Some(calib) = calib {
+            return Ok(Some(Self::from_calib(&read_calib(calib)?)));
+        }
+        Ok(match (focal, baseline) {
+            (Some(focal), Some(baseline)) => {
+                if !(focal > 0.0 && baseline > 0.0) {
+                    bad_request!("the focal length and the baseline must be positive");
+                }
+                Some(Camera { focal, baseline, doffs, principal_point: None })
+            }
+            (None, None) => None,
+            _ => bad_request!("the camera needs both the focal length and the baseline"),
+        })
+    }
+
     pub fn from_calib(calib: &Calib) -> Self {
         Self {
             focal: calib.focal,

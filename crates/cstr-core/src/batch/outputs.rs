@@ -3,13 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use cstr_core::Prediction;
-use cstr_core::formats::{kitti, npy, pfm, png, write_atomic};
-
-use crate::colormap;
-use crate::failure::bad_input;
-use crate::pointcloud::{self, Camera};
+use super::bad_request;
+use super::colormap;
+use super::pointcloud::{self, Camera};
+use crate::formats::{kitti, npy, pfm, png, write_atomic};
+use crate::{Error, Prediction, Result};
 
 /// Occlusion probability above which a pixel counts as occluded.
 const OCCLUDED_ABOVE: f32 = 0.5;
@@ -47,7 +45,7 @@ fn plane_format(path: &Path, what: &str, allowed: &[PlaneFormat]) -> Result<Plan
                     PlaneFormat::Png => ".png",
                 })
                 .collect();
-            bad_input!("{}: unsupported {what} format (use {})", path.display(), names.join(", "))
+            bad_request!("{}: unsupported {what} format (use {})", path.display(), names.join(", "))
         }
     }
 }
@@ -75,8 +73,27 @@ pub struct OutputRequest {
 }
 
 impl OutputRequest {
+    /// The requested outputs by kind (`disparity`, `occlusion`, `color`, `depth`, `ply`).
+    pub fn named_paths(&self) -> impl Iterator<Item = (&'static str, &PathBuf)> {
+        [
+            ("disparity", &self.disparity),
+            ("occlusion", &self.occlusion),
+            ("color", &self.color),
+            ("depth", &self.depth),
+            ("ply", &self.ply),
+        ]
+        .into_iter()
+        .filter_map(|(kind, path)| path.as_ref().map(|p| (kind, p)))
+    }
+
     fn paths(&self) -> impl Iterator<Item = &PathBuf> {
-        [&self.disparity, &self.occlusion, &self.color, &self.depth, &self.ply].into_iter().flatten()
+        self.named_paths().map(|(_, path)| path)
+    }
+
+    /// Every requested output is there already (outputs are renamed into place whole, so one
+    /// that exists is complete): a resumed run can skip the pair.
+    pub fn all_exist(&self) -> bool {
+        !self.is_empty() && self.paths().all(|p| p.is_file())
     }
 
     pub fn is_empty(&self) -> bool {
@@ -103,15 +120,15 @@ impl OutputRequest {
         if let Some(p) = &self.ply
             && !p.extension().is_some_and(|e| e.eq_ignore_ascii_case("ply"))
         {
-            bad_input!("{}: a point cloud must be written as .ply", p.display());
+            bad_request!("{}: a point cloud must be written as .ply", p.display());
         }
         if (self.depth.is_some() || self.ply.is_some()) && self.camera.is_none() {
-            bad_input!("--depth and --ply need the camera: --calib calib.txt, or --focal and --baseline");
+            bad_request!("--depth and --ply need the camera: --calib calib.txt, or --focal and --baseline");
         }
         if let Some(max) = self.max_disparity
             && !(max > 0.0 && max.is_finite())
         {
-            bad_input!("--max-disparity must be a positive number, got {max}");
+            bad_request!("--max-disparity must be a positive number, got {max}");
         }
         Ok(())
     }
@@ -133,7 +150,7 @@ impl OutputRequest {
     /// For many pairs, every template must hold `{name}`, or the pairs overwrite each other.
     pub fn check_templates(&self) -> Result<()> {
         if let Some(p) = self.paths().find(|p| !p.to_string_lossy().contains(NAME_PLACEHOLDER)) {
-            bad_input!(
+            bad_request!(
                 "{}: with several pairs every output must contain {NAME_PLACEHOLDER} (for example {NAME_PLACEHOLDER}.pfm)",
                 p.display()
             );
@@ -186,7 +203,8 @@ impl OutputRequest {
             files.push((path.clone(), encode_float(format, w, h, &camera.depth_map(&pred.disparity))?));
         }
         if let (Some(path), Some(camera)) = (&self.ply, &self.camera) {
-            let rgb = left_rgb.context("internal: point cloud without the left image's colours")?;
+            let rgb =
+                left_rgb.ok_or_else(|| Error::BadRequest("a point cloud needs the left image's colours".into()))?;
             files.push((path.clone(), pointcloud::encode_ply(camera, w, &pred.disparity, &occluded, rgb)));
         }
         Ok(files)
@@ -201,7 +219,7 @@ pub fn write_all(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
             for (written, _) in &files[..done] {
                 let _ = std::fs::remove_file(written);
             }
-            return Err(err.into());
+            return Err(err);
         }
     }
     Ok(())

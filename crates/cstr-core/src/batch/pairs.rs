@@ -5,9 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-
-use crate::failure::bad_input;
+use super::bad_request;
+use crate::{Error, Result};
 
 /// One pair to run, with the name its outputs are called by.
 #[derive(Debug, Clone, PartialEq)]
@@ -34,10 +33,10 @@ fn stem(path: &Path) -> String {
 
 /// Image files of a folder by file name, sorted.
 fn images_by_name(dir: &Path) -> Result<BTreeMap<String, PathBuf>> {
-    let entries = std::fs::read_dir(dir).with_context(|| format!("{}: cannot list folder", dir.display()))?;
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
     let mut images = BTreeMap::new();
     for entry in entries {
-        let path = entry.with_context(|| format!("{}: cannot list folder", dir.display()))?.path();
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
         if is_image(&path) {
             images.insert(path.file_name().unwrap_or_default().to_string_lossy().into_owned(), path);
         }
@@ -53,7 +52,7 @@ pub fn match_folders(left_dir: &Path, right_dir: &Path) -> Result<Vec<Pair>> {
         .filter_map(|(name, l)| right.get(name).map(|r| Pair { name: stem(l), left: l.clone(), right: r.clone() }))
         .collect();
     if pairs.is_empty() {
-        bad_input!(
+        bad_request!(
             "{} and {}: no images with the same file name in both folders",
             left_dir.display(),
             right_dir.display()
@@ -83,14 +82,14 @@ pub fn from_layout(dir: &Path) -> Result<Vec<Pair>> {
         return Ok(vec![pair]);
     }
     let mut scenes: Vec<Pair> = std::fs::read_dir(dir)
-        .with_context(|| format!("{}: cannot list folder", dir.display()))?
+        .map_err(|e| Error::io(dir, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.is_dir())
         .filter_map(|p| middlebury_scene(&p))
         .collect();
     scenes.sort_by(|a, b| a.name.cmp(&b.name));
     if scenes.is_empty() {
-        bad_input!(
+        bad_request!(
             "{}: no stereo layout recognised (expected image_2/ and image_3/, left/ and right/, or im0.png and im1.png scenes)",
             dir.display()
         );
@@ -101,7 +100,7 @@ pub fn from_layout(dir: &Path) -> Result<Vec<Pair>> {
 /// Reads a list file: one pair per line, `LEFT RIGHT` separated by whitespace; relative paths
 /// are relative to the list's folder; blank lines and `#` comments are skipped.
 pub fn from_list(list: &Path) -> Result<Vec<Pair>> {
-    let text = std::fs::read_to_string(list).with_context(|| format!("{}: cannot read list", list.display()))?;
+    let text = std::fs::read_to_string(list).map_err(|e| Error::io(list, e))?;
     let base = list.parent().unwrap_or(Path::new("."));
     let mut pairs = Vec::new();
     for (number, line) in text.lines().enumerate() {
@@ -111,22 +110,41 @@ pub fn from_list(list: &Path) -> Result<Vec<Pair>> {
         }
         let fields: Vec<&str> = line.split_whitespace().collect();
         let [left, right] = fields.as_slice() else {
-            bad_input!("{}:{}: expected `LEFT RIGHT`, got `{line}`", list.display(), number + 1);
+            bad_request!("{}:{}: expected `LEFT RIGHT`, got `{line}`", list.display(), number + 1);
         };
         let left = base.join(left);
         pairs.push(Pair { name: stem(&left), right: base.join(right), left });
     }
     if pairs.is_empty() {
-        bad_input!("{}: the list holds no pairs", list.display());
+        bad_request!("{}: the list holds no pairs", list.display());
     }
     Ok(pairs)
+}
+
+/// The pairs of the inputs `predict` and `cstr_rs.ray` take: one folder in a benchmark layout
+/// ([`from_layout`]), a list file ([`from_list`]), two folders matched by file name
+/// ([`match_folders`]), or two images (one pair, named by the left image).
+pub fn find(inputs: &[PathBuf]) -> Result<Vec<Pair>> {
+    match inputs {
+        [dir] if dir.is_dir() => from_layout(dir),
+        [list] if list.is_file() => from_list(list),
+        [missing] => Err(Error::io(missing, std::io::ErrorKind::NotFound.into())),
+        [left, right] if left.is_dir() && right.is_dir() => match_folders(left, right),
+        [left, right] => Ok(from_paths([(left.clone(), right.clone())])),
+        _ => bad_request!("expected a folder, a list file, two folders or two images, got {} paths", inputs.len()),
+    }
+}
+
+/// Pairs given as `(left, right)` paths, each named by its left image.
+pub fn from_paths(paths: impl IntoIterator<Item = (PathBuf, PathBuf)>) -> Vec<Pair> {
+    paths.into_iter().map(|(left, right)| Pair { name: stem(&left), left, right }).collect()
 }
 
 /// Refuses a run whose inputs are not all there, before any time is spent on the others.
 pub fn check_files_exist(pairs: &[Pair]) -> Result<()> {
     for path in pairs.iter().flat_map(|p| [&p.left, &p.right]) {
         if !path.is_file() {
-            bad_input!("{}: no such image", path.display());
+            bad_request!("{}: no such image", path.display());
         }
     }
     Ok(())
@@ -137,7 +155,7 @@ pub fn check_unique_names(pairs: &[Pair]) -> Result<()> {
     let mut seen = BTreeMap::new();
     for pair in pairs {
         if let Some(first) = seen.insert(pair.name.as_str(), &pair.left) {
-            bad_input!("{} and {} both give outputs named `{}`", first.display(), pair.left.display(), pair.name);
+            bad_request!("{} and {} both give outputs named `{}`", first.display(), pair.left.display(), pair.name);
         }
     }
     Ok(())
@@ -199,6 +217,23 @@ mod tests {
         std::fs::write(&list, "only-one.png\n").unwrap();
         let err = format!("{:#}", from_list(&list).unwrap_err());
         assert!(err.contains("pairs.txt:1"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn find_takes_a_folder_a_list_two_folders_or_two_images() {
+        let dir = temp_dir("find");
+        for side in ["image_2", "image_3"] {
+            touch(&dir.join("kitti").join(side).join("000003_10.png"));
+        }
+        std::fs::write(dir.join("pairs.txt"), "kitti/image_2/000003_10.png kitti/image_3/000003_10.png\n").unwrap();
+        let kitti = find(&[dir.join("kitti")]).unwrap();
+        assert_eq!(find(&[dir.join("pairs.txt")]).unwrap(), kitti);
+        assert_eq!(find(&[dir.join("kitti/image_2"), dir.join("kitti/image_3")]).unwrap(), kitti);
+        let one = find(&[kitti[0].left.clone(), kitti[0].right.clone()]).unwrap();
+        assert_eq!(one, kitti);
+        assert!(matches!(find(&[dir.join("gone")]), Err(Error::Io { .. })));
+        assert!(matches!(find(&[]), Err(Error::BadRequest(_))));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

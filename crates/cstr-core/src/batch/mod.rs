@@ -1,0 +1,19 @@
+//! Running many pairs, shared by the CLI and the Python wheel: finding the pairs of a folder
+//! or list ([`pairs`]), and what is written for each pair, in which format ([`outputs`]).
+
+pub mod colormap;
+pub mod outputs;
+pub mod pairs;
+pub mod pointcloud;
+
+pub use outputs::{NAME_PLACEHOLDER, OutputRequest, write_all};
+pub use pairs::Pair;
+pub use pointcloud::Camera;
+
+/// Returns early with an [`Error::BadRequest`](crate::Error::BadRequest).
+macro_rules! bad_request {
+    ($($arg:tt)*) => {
+        return Err($crate::Error::BadRequest(format!($($arg)*)))
+    };
+}
+pub(crate) use bad_request;
