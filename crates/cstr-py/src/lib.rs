@@ -6,6 +6,7 @@
 use pyo3::prelude::*;
 
 mod arrays;
+mod batch;
 mod errors;
 mod ext;
 mod formats;
@@ -18,6 +19,8 @@ fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("CstrError", m.py().get_type::<errors::CstrError>())?;
     m.add_class::<model::PyModel>()?;
     m.add_class::<model::PyPrediction>()?;
+    m.add_class::<batch::PyOutputSpec>()?;
+    m.add_function(wrap_pyfunction!(batch::find_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(formats::read_image, m)?)?;
     m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;

@@ -21,7 +21,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 /// A CSTR model loaded from a `.safetensors` file with the official parameter names.
 ///
 /// Args:
-///     path: the weights file (``str`` or ``os.PathLike``).
+///     path: the weights file (``str`` or ``os.PathLike``). ``None`` (default) looks where the
+///         CLI does: ``$CSTR_WEIGHTS``, then the user's data folder (``$XDG_DATA_HOME/cstr-rs``
+///         or ``~/.local/share/cstr-rs`` on Linux); ``FileNotFoundError`` names the places tried.
 ///     backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
 ///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
 ///         transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
@@ -47,15 +49,16 @@ pub struct PyModel {
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (path, backend = "native", threads = None, max_memory = None, precision = "f32"))]
+    #[pyo3(signature = (path = None, backend = "native", threads = None, max_memory = None, precision = "f32"))]
     fn new(
         py: Python<'_>,
-        path: PathBuf,
+        path: Option<PathBuf>,
         backend: &str,
         threads: Option<usize>,
         max_memory: Option<u64>,
         precision: &str,
     ) -> PyResult<Self> {
+        let path = path.map_or_else(cstr_core::find_weights, Ok).map_err(to_py)?;
         let backend: Backend = backend.parse().map_err(to_py)?;
         let precision: Precision = precision.parse().map_err(to_py)?;
         if let Some(threads) = threads {

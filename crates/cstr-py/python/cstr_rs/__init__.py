@@ -7,14 +7,18 @@ Example:
     >>> pred.disparity.shape, pred.occlusion.dtype
     ((375, 1242), dtype('float32'))
     >>> cstr_rs.write_pfm("disp.pfm", pred.disparity)
+
+Whole datasets on a Ray cluster: ``cstr_rs.ray`` (``pip install "cstr_rs[ray]"``).
 """
 
 from ._native import (
     CstrError,
     Model,
+    OutputSpec,
     Prediction,
     __version__,
     convert_checkpoint,
+    find_pairs,
     metrics,
     read_image,
     read_kitti_disparity,
@@ -26,9 +30,11 @@ from ._native import (
 __all__ = [
     "CstrError",
     "Model",
+    "OutputSpec",
     "Prediction",
     "__version__",
     "convert_checkpoint",
+    "find_pairs",
     "metrics",
     "read_image",
     "read_kitti_disparity",

@@ -50,7 +50,8 @@ class Model:
     """A CSTR model loaded from a ``.safetensors`` file with the official parameter names.
 
     Args:
-        path: the weights file.
+        path: the weights file; ``None`` looks at ``$CSTR_WEIGHTS``, then the user's data
+            folder (``$XDG_DATA_HOME/cstr-rs`` or ``~/.local/share/cstr-rs`` on Linux).
         backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
             transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
@@ -59,7 +60,8 @@ class Model:
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 
     Raises:
-        FileNotFoundError: ``path`` does not exist.
+        FileNotFoundError: ``path`` does not exist, or none was given and none was found
+            (the message names the places tried).
         CstrError: the file is not CSTR weights.
         ValueError: unknown backend or precision, bf16 on a CPU without AMX-BF16, or bad
             thread count.
@@ -74,7 +76,7 @@ class Model:
 
     def __init__(
         self,
-        path: _Path,
+        path: Optional[_Path] = None,
         backend: Literal["native", "flex", "ndarray"] = "native",
         threads: Optional[int] = None,
         max_memory: Optional[int] = None,
@@ -172,3 +174,59 @@ def metrics(
     Example:
         >>> cstr_rs.metrics(pred.disparity, gt, valid=gt > 0)["epe"]
     """
+
+def find_pairs(
+    inputs: Union[Sequence[_Path], Sequence[Tuple[_Path, _Path]]],
+) -> List[Tuple[str, "os.PathLike[str]", "os.PathLike[str]"]]:
+    """The stereo pairs of a folder or list, found as ``cstr-cli predict`` finds them:
+    ``[folder]`` (KITTI, Middlebury or left/right layout), ``[list_file]``, ``[left_dir,
+    right_dir]`` (matched by file name), ``[left, right]`` images, or ``(left, right)`` tuples.
+    Returns ``(name, left, right)`` tuples with unique names (else ``ValueError``).
+
+    Example:
+        >>> name, left, right = cstr_rs.find_pairs(["KITTI_2015/training"])[0]
+    """
+
+class OutputSpec:
+    """The files ``cstr-cli predict --output-dir`` writes per pair: ``{name}`` templates whose
+    extension picks the format (disparity .pfm/.png/.npy, occlusion .png/.pfm/.npy, color
+    .png, depth .pfm/.npy, ply .ply; depth and ply need ``calib`` or ``focal`` + ``baseline``).
+    With no output named, the disparity goes to ``{name}.pfm``.
+
+    Raises:
+        ValueError: unsupported extension, a template without ``{name}``, depth without camera.
+
+    Example:
+        >>> spec = cstr_rs.OutputSpec(disparity="{name}.png", occlusion="{name}_occ.png")
+        >>> spec.write("out", "000000_10", pred.disparity, pred.occlusion)
+    """
+
+    def __init__(
+        self,
+        disparity: Optional[_Path] = None,
+        occlusion: Optional[_Path] = None,
+        color: Optional[_Path] = None,
+        depth: Optional[_Path] = None,
+        ply: Optional[_Path] = None,
+        *,
+        occlusion_prob: bool = False,
+        max_disparity: Optional[float] = None,
+        calib: Optional[_Path] = None,
+        focal: Optional[float] = None,
+        baseline: Optional[float] = None,
+        doffs: float = 0.0,
+    ) -> None: ...
+    def paths(self, directory: _Path, name: str) -> Dict[str, "os.PathLike[str]"]:
+        """The output paths of pair ``name`` under ``directory``, by kind."""
+    def all_exist(self, directory: _Path, name: str) -> bool:
+        """Whether every output of pair ``name`` exists (a resumed run skips the pair)."""
+    def write(
+        self,
+        directory: _Path,
+        name: str,
+        disparity: npt.NDArray[np.float32],
+        occlusion: npt.NDArray[np.float32],
+        left: Optional[_Path] = None,
+    ) -> Dict[str, "os.PathLike[str]"]:
+        """Writes every output atomically (``left``: the left image, for the point cloud's
+        colours) and returns the paths by kind."""
