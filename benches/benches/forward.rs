@@ -1,5 +1,6 @@
 //! The whole forward pass (6 layers, as the released checkpoint) at KITTI half and full size,
-//! in f32 and, where the CPU has AMX-BF16, in bf16 precision (`_bf16`).
+//! in f32 and, where the CPU has AMX-BF16, in bf16 precision (`_bf16`), on the native engine;
+//! and the burn engine on flex at half size (`_flex`).
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -24,6 +25,12 @@ fn bench_forward(c: &mut Criterion) {
             });
         }
     }
+    // The burn engine on flex: at half size only (a KITTI run takes tens of seconds).
+    let flex_model = Model::from_state_dict(&six_layer_weights(), Backend::Flex).expect("model");
+    let (left, right) = synthetic_pair(188, 621, 9);
+    group.bench_function("kitti_half_188x621_flex", |b| {
+        b.iter(|| black_box(flex_model.predict_normalized(&left, &right).expect("forward")))
+    });
     group.finish();
 }
 

@@ -57,6 +57,23 @@ fn bf16_precision_runs_where_supported_and_is_refused_elsewhere() {
 }
 
 #[test]
+#[cfg(not(feature = "wgpu"))]
+fn wgpu_backend_without_the_feature_is_refused() {
+    let out_dir = scratch("wgpu-missing");
+    let out = predict(&["--backend", "wgpu", "--disparity", path(&out_dir.join("d.pfm"))]);
+    assert_bad_input(&out, "rebuild with the `wgpu` cargo feature");
+    assert!(files_in(&out_dir).is_empty());
+}
+
+#[test]
+fn bf16_on_a_burn_backend_is_refused() {
+    let out_dir = scratch("bf16-flex");
+    let out = predict(&["--backend", "flex", "--precision", "bf16", "--disparity", path(&out_dir.join("d.pfm"))]);
+    assert_bad_input(&out, "bf16 precision runs on the native engine only");
+    assert!(files_in(&out_dir).is_empty());
+}
+
+#[test]
 fn kitti_png_and_occlusion_png_encodings() {
     let out_dir = scratch("png");
     let (disp, occ, prob, color) =
@@ -212,9 +229,9 @@ fn every_subcommand_has_help_with_an_example() {
 }
 
 /// `predict` on every golden set's PNGs with its weights reproduces the float64 outputs, on
-/// both backends (the committed set always; the others when `../shared/golden` is present).
+/// every CPU engine (the committed set always; the others when `../shared/golden` is present).
 #[test]
-fn every_golden_set_reproduces_the_float64_outputs_on_both_backends() {
+fn every_golden_set_reproduces_the_float64_outputs_on_every_cpu_engine() {
     let mut sets = vec![fixture()];
     if let Some(shared) = shared() {
         let mut extra: Vec<_> = std::fs::read_dir(shared.join("golden"))

@@ -13,20 +13,47 @@ pub enum Backend {
     /// The host kernels (AVX-512, AMX, portable GEMM): the fastest and the default.
     #[default]
     Native,
-    /// burn-flex: im2col + gemm, the maintained and faster CPU backend.
+    /// The burn engine (`cstr_core::burn_engine`) on burn-flex, burn's maintained CPU backend.
     Flex,
-    /// burn-ndarray: deprecated upstream, kept selectable and tested.
+    /// The burn engine on burn-ndarray: deprecated upstream, kept selectable and tested.
     NdArray,
+    /// The burn engine on burn's wgpu device (Vulkan, Metal, DX12; the default adapter). Only in
+    /// builds with the `wgpu` cargo feature; elsewhere selecting it is an error.
+    Wgpu,
 }
 
 impl Backend {
-    pub const ALL: [Backend; 3] = [Backend::Native, Backend::Flex, Backend::NdArray];
+    pub const ALL: [Backend; 4] = [Backend::Native, Backend::Flex, Backend::NdArray, Backend::Wgpu];
 
-    pub fn device(self) -> Device {
-        match self {
-            Backend::Native | Backend::Flex => Device::flex(),
+    /// Whether this build can run the backend (wgpu needs the `wgpu` cargo feature).
+    pub fn is_built(self) -> bool {
+        self != Backend::Wgpu || cfg!(feature = "wgpu")
+    }
+
+    /// Whether the backend runs the burn engine (the others run the host kernels).
+    pub fn is_burn(self) -> bool {
+        self != Backend::Native
+    }
+
+    /// The burn device of a burn backend; `None` for the native engine. An error for wgpu in a
+    /// build without the `wgpu` feature.
+    pub fn burn_device(self) -> Result<Option<Device>> {
+        Ok(match self {
+            Backend::Native => None,
+            Backend::Flex => Some(Device::flex()),
             #[allow(deprecated)]
-            Backend::NdArray => Device::ndarray(),
+            Backend::NdArray => Some(Device::ndarray()),
+            Backend::Wgpu => Some(wgpu_device()?),
+        })
+    }
+
+    /// What the backend runs on, for `cstr-cli info`.
+    pub fn description(self) -> &'static str {
+        match self {
+            Backend::Native => "native engine: host kernels (AVX-512, AMX for bf16, portable GEMM)",
+            Backend::Flex => "burn engine on burn-flex (CPU)",
+            Backend::NdArray => "burn engine on burn-ndarray (CPU)",
+            Backend::Wgpu => "burn engine on burn-wgpu (Vulkan/Metal/DX12, default adapter)",
         }
     }
 
@@ -35,6 +62,7 @@ impl Backend {
             Backend::Native => "native",
             Backend::Flex => "flex",
             Backend::NdArray => "ndarray",
+            Backend::Wgpu => "wgpu",
         }
     }
 }
@@ -53,9 +81,26 @@ impl FromStr for Backend {
             "native" => Ok(Backend::Native),
             "flex" => Ok(Backend::Flex),
             "ndarray" => Ok(Backend::NdArray),
-            other => Err(Error::InvalidInput(format!("unknown backend `{other}` (expected native, flex or ndarray)"))),
+            "wgpu" => Ok(Backend::Wgpu),
+            other => {
+                Err(Error::InvalidInput(format!("unknown backend `{other}` (expected native, flex, ndarray or wgpu)")))
+            }
         }
     }
+}
+
+#[cfg(feature = "wgpu")]
+fn wgpu_device() -> Result<Device> {
+    Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
+}
+
+#[cfg(not(feature = "wgpu"))]
+fn wgpu_device() -> Result<Device> {
+    Err(Error::InvalidInput(
+        "the wgpu backend is not in this build: rebuild with the `wgpu` cargo feature \
+         (cargo build --release --features wgpu)"
+            .into(),
+    ))
 }
 
 /// Sizes the process-wide rayon pool that both backends and the host-side kernels use.

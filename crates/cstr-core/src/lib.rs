@@ -12,6 +12,7 @@
 //! ```
 
 pub mod backend;
+pub mod burn_engine;
 pub mod convert;
 pub mod error;
 pub mod formats;

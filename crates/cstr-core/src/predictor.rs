@@ -2,9 +2,11 @@
 
 use std::path::Path;
 
+use burn::tensor::Device;
 use image::DynamicImage;
 
 use crate::backend::Backend;
+use crate::burn_engine;
 use crate::error::{Error, Result};
 use crate::input::{NormalizedImage, check_pair, crop, padded_size};
 use crate::model::{Cstr, RawOutput, Trace};
@@ -24,12 +26,22 @@ pub struct Prediction {
     pub disparity_low_res: Vec<f32>,
     pub low_res_width: usize,
     pub low_res_height: usize,
+    /// The engine that computed it: [`Backend::Native`] for the host kernels, else the burn
+    /// backend whose device ran the burn engine.
+    pub engine: Backend,
+}
+
+/// The network a [`Model`] runs: the native engine's or the burn engine's on a burn device.
+#[derive(Debug, Clone)]
+enum Engine {
+    Native(Cstr),
+    Burn(Box<burn_engine::Cstr>, Device),
 }
 
 /// A loaded CSTR model on one backend.
 #[derive(Debug, Clone)]
 pub struct Model {
-    net: Cstr,
+    engine: Engine,
     backend: Backend,
     precision: Precision,
     max_memory: Option<u64>,
@@ -54,29 +66,40 @@ pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
 impl Model {
     /// Loads a `.safetensors` file with the official state-dict names.
     pub fn load(path: impl AsRef<Path>, backend: Backend) -> Result<Self> {
-        let dict = StateDict::from_safetensors_file(path.as_ref())?;
+        let dict = match backend.is_burn() {
+            // The burn engine reads weights through burn-store.
+            true => burn_engine::load::read_safetensors(path.as_ref())?,
+            false => StateDict::from_safetensors_file(path.as_ref())?,
+        };
         Self::from_state_dict(&dict, backend)
     }
 
     pub fn from_state_dict(dict: &StateDict, backend: Backend) -> Result<Self> {
-        Ok(Self {
-            net: Cstr::from_state_dict(dict, &backend.device())?,
-            backend,
-            precision: Precision::F32,
-            max_memory: None,
-        })
+        let engine = match backend.burn_device()? {
+            None => Engine::Native(Cstr::from_state_dict(dict, &Device::flex())?),
+            Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
+        };
+        Ok(Self { engine, backend, precision: Precision::F32, max_memory: None })
     }
 
     /// Runs the forward pass in `precision` (f32 on loading). An error, and no change, where
     /// this machine cannot run it.
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
+        if precision != Precision::F32 && self.backend.is_burn() {
+            return Err(Error::InvalidInput(format!(
+                "{precision} precision runs on the native engine only (AMX kernels); the {} backend runs f32",
+                self.backend
+            )));
+        }
         if !precision.is_supported() {
             return Err(Error::UnsupportedPrecision {
                 precision: precision.name(),
                 needs: "a CPU with AMX-BF16 (Intel Sapphire Rapids or later) and Linux",
             });
         }
-        self.net.set_precision(precision);
+        if let Engine::Native(net) = &mut self.engine {
+            net.set_precision(precision);
+        }
         self.precision = precision;
         Ok(self)
     }
@@ -87,8 +110,14 @@ impl Model {
 
     /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,
     /// before any work starts. `None` removes the limit.
+    /// On the burn engine the limit also sizes the chunks of rows and bands it computes at once
+    /// ([`burn_engine::chunk_budget_for_limit`]).
     pub fn with_max_memory(mut self, bytes: Option<u64>) -> Self {
         self.max_memory = bytes;
+        if let Engine::Burn(net, device) = self.engine {
+            let net = net.with_chunk_budget(burn_engine::chunk_budget_for_limit(bytes));
+            self.engine = Engine::Burn(Box::new(net), device);
+        }
         self
     }
 
@@ -96,8 +125,19 @@ impl Model {
         self.max_memory
     }
 
+    /// Estimated peak memory of one forward pass on an `h × w` pair on this model's engine.
+    pub fn estimate_peak_bytes(&self, h: usize, w: usize) -> u64 {
+        match &self.engine {
+            Engine::Native(_) => estimate_peak_bytes(h, w),
+            Engine::Burn(net, _) => {
+                let (ph, pw) = padded_size(h, w);
+                burn_engine::estimate_peak_bytes(ph, pw, net.chunk_budget())
+            }
+        }
+    }
+
     fn check_memory(&self, h: usize, w: usize) -> Result<()> {
-        let needed = estimate_peak_bytes(h, w);
+        let needed = self.estimate_peak_bytes(h, w);
         match self.max_memory {
             Some(limit) if needed > limit => Err(Error::OverMemoryLimit {
                 width: w,
@@ -114,7 +154,10 @@ impl Model {
     }
 
     pub fn num_layers(&self) -> usize {
-        self.net.config().num_attn_layers
+        match &self.engine {
+            Engine::Native(net) => net.config().num_attn_layers,
+            Engine::Burn(net, _) => net.num_layers(),
+        }
     }
 
     /// Predicts one pair of decoded images (any colour type or depth; see
@@ -151,12 +194,30 @@ impl Model {
         self.check_memory(h, w)?;
         let (ph, pw) = padded_size(h, w);
         let (left_p, right_p) = (left.pad_to(ph, pw), right.pad_to(ph, pw));
-        let out = self.net.forward(&left_p.data, &right_p.data, ph, pw, trace);
-        Ok(crop_prediction(out, ph, pw, h, w))
+        let out = match &self.engine {
+            Engine::Native(net) => net.forward(&left_p.data, &right_p.data, ph, pw, trace),
+            Engine::Burn(net, device) => {
+                let image = |img: NormalizedImage| burn_engine::load::tensor(img.data, [1, 3, ph, pw], device);
+                let out = net.forward_pair(image(left_p), image(right_p), trace);
+                let [_, low_res_h, low_res_w] = out.disparity_low_res.dims();
+                RawOutput {
+                    disparity: burn_engine::load::to_vec(out.disparity),
+                    occlusion: burn_engine::load::to_vec(out.occlusion),
+                    disparity_low_res: burn_engine::load::to_vec(out.disparity_low_res),
+                    low_res_h,
+                    low_res_w,
+                }
+            }
+        };
+        let engine = match self.engine {
+            Engine::Native(_) => Backend::Native,
+            Engine::Burn(..) => self.backend,
+        };
+        Ok(crop_prediction(out, ph, pw, h, w, engine))
     }
 }
 
-fn crop_prediction(out: RawOutput, ph: usize, pw: usize, h: usize, w: usize) -> Prediction {
+fn crop_prediction(out: RawOutput, ph: usize, pw: usize, h: usize, w: usize, engine: Backend) -> Prediction {
     let (lh, lw) = (h.div_ceil(4), w.div_ceil(4));
     let cropped = (ph, pw) != (h, w);
     let full = |v: Vec<f32>| if cropped { crop(&v, pw, h, w) } else { v };
@@ -172,5 +233,6 @@ fn crop_prediction(out: RawOutput, ph: usize, pw: usize, h: usize, w: usize) -> 
         },
         low_res_width: lw,
         low_res_height: lh,
+        engine,
     }
 }

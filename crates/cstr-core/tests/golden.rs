@@ -136,6 +136,8 @@ fn check_set(dir: &Path, backend: Backend) {
     assert_abs(&set, "right", &right_png.data, g.get("right"), 1e-6);
 
     let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
+    // The engine that ran is the one asked for: flex and ndarray run the burn engine.
+    assert_eq!(pred.engine, backend, "{set}: computed by the wrong engine");
     check_stages(&set, &g, &trace);
     assert_rel(&set, "disp_pred_low_res", &pred.disparity_low_res, g.get("disp_pred_low_res_f64"), OUTPUT_REL_TOL);
     assert_rel(&set, "disp_pred", &pred.disparity, g.get("disp_pred_f64"), OUTPUT_REL_TOL);
@@ -211,4 +213,33 @@ fn bf16_precision_stays_close_to_official_outputs() {
         );
         assert!(o_mean < BF16_OCCLUSION_MEAN, "{set}: occlusion mean |Δ| {o_mean}");
     }
+}
+
+/// The burn engine as a burn user calls it (`[B, 3, H, W]` tensors in, tensors out), with a
+/// budget so small that every row of the last layer is its own OT chunk and the context
+/// adjustment runs in bands of 18 rows: the same outputs, held to the same bars.
+#[test]
+fn burn_engine_on_its_own_in_the_smallest_chunks_matches_official() {
+    use burn::tensor::{Device, Tensor, TensorData};
+    use cstr_core::burn_engine::Cstr;
+
+    let dir = fixture_sets().remove(0);
+    let g = Golden::load(&dir);
+    let device = Device::flex();
+    let model = Cstr::load(dir.join("weights.safetensors"), &device).unwrap().with_chunk_budget(1);
+    let image = |key: &str| {
+        let s = g.shape(key);
+        Tensor::<4>::from_data(TensorData::new(g.get(key).to_vec(), [s[0], s[1], s[2], s[3]]), &device)
+    };
+    let out = model.forward(image("left"), image("right")).unwrap();
+    let (h, w) = (g.shape("left")[2], g.shape("left")[3]);
+    assert_eq!(out.disparity.dims(), [1, h, w]);
+    assert_eq!(out.occlusion.dims(), [1, h, w]);
+    assert_eq!(out.disparity_low_res.dims(), [1, h.div_ceil(4), w.div_ceil(4)]);
+    let host = |t: Tensor<3>| t.into_data().try_into_vec::<f32>().unwrap();
+    let set = "syn-136x212-L2[burn, 1-byte budget]";
+    let low = host(out.disparity_low_res);
+    assert_rel(set, "disp_pred_low_res", &low, g.get("disp_pred_low_res_f64"), OUTPUT_REL_TOL);
+    assert_rel(set, "disp_pred", &host(out.disparity), g.get("disp_pred_f64"), OUTPUT_REL_TOL);
+    assert_abs(set, "occ_pred", &host(out.occlusion), g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 }

@@ -22,7 +22,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///
 /// Args:
 ///     path: the weights file (``str`` or ``os.PathLike``).
-///     backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
+///     backend: ``"native"`` (default, the host kernels), or the burn engine on ``"flex"``,
+///         ``"ndarray"`` or ``"wgpu"`` (wgpu only in a wheel built with the ``wgpu`` feature,
+///         else ``ValueError``).
 ///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
 ///         transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
 ///         with AMX-BF16, else ``ValueError``).
@@ -121,7 +123,7 @@ impl PyModel {
         self.inner.num_layers()
     }
 
-    /// The compute backend, ``"flex"`` or ``"ndarray"``.
+    /// The engine, ``"native"``, ``"flex"``, ``"ndarray"`` or ``"wgpu"``.
     #[getter]
     fn backend(&self) -> &'static str {
         self.inner.backend().name()
@@ -170,6 +172,9 @@ pub struct PyPrediction {
     /// Input height.
     #[pyo3(get)]
     height: usize,
+    /// The engine that computed it: ``"native"``, or the burn backend that ran the burn engine.
+    #[pyo3(get)]
+    engine: &'static str,
 }
 
 impl PyPrediction {
@@ -180,6 +185,7 @@ impl PyPrediction {
             disparity_low_res: to_numpy(py, p.disparity_low_res, p.low_res_height, p.low_res_width)?.unbind(),
             width: p.width,
             height: p.height,
+            engine: p.engine.name(),
         })
     }
 

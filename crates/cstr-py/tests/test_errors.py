@@ -49,6 +49,15 @@ def test_unknown_backend_is_value_error():
         cstr_rs.Model(WEIGHTS, backend="cuda")
 
 
+def test_wgpu_without_the_feature_or_bf16_on_burn_is_value_error():
+    try:
+        cstr_rs.Model(WEIGHTS, backend="wgpu")
+    except ValueError as err:
+        assert "wgpu" in str(err) and "feature" in str(err)
+    with pytest.raises(ValueError, match="native engine only"):
+        cstr_rs.Model(WEIGHTS, backend="flex", precision="bf16")
+
+
 def test_unknown_precision_is_value_error():
     with pytest.raises(ValueError, match="unknown precision `fp16`"):
         cstr_rs.Model(WEIGHTS, precision="fp16")

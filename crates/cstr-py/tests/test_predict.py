@@ -15,10 +15,21 @@ def test_matches_official_outputs(baseline, reference):
     assert_matches_reference(baseline, reference)
 
 
-def test_ndarray_backend_matches_official_outputs(pair, reference):
-    model = cstr_rs.Model(str(WEIGHTS), backend="ndarray")
-    assert model.backend == "ndarray"
-    assert_matches_reference(model.predict(*pair), reference)
+@pytest.mark.parametrize("backend", ["native", "flex", "ndarray"])
+def test_each_engine_matches_official_outputs(pair, reference, backend):
+    model = cstr_rs.Model(str(WEIGHTS), backend=backend)
+    assert model.backend == backend
+    pred = model.predict(*pair)
+    # Reported by the code path that ran: flex and ndarray run the burn engine.
+    assert pred.engine == backend
+    assert_matches_reference(pred, reference)
+
+
+def test_burn_and_native_engines_compute_differently(pair):
+    # Same result within the parity bar, but not bit for bit: different kernels ran.
+    native = cstr_rs.Model(str(WEIGHTS), backend="native").predict(*pair)
+    flex = cstr_rs.Model(str(WEIGHTS), backend="flex").predict(*pair)
+    assert not np.array_equal(native.disparity, flex.disparity)
 
 
 def test_bf16_precision_is_close_to_official_outputs_or_refused(pair, reference):

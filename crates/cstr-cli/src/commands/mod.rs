@@ -19,7 +19,8 @@ pub struct ModelArgs {
     /// Default: $CSTR_WEIGHTS, else the first .safetensors in ../shared/weights or shared/weights
     #[arg(long, value_name = "W.safetensors")]
     pub weights: Option<PathBuf>,
-    /// Engine: native (the host kernels), flex or ndarray
+    /// Engine: native (the host kernels), or the burn engine on flex, ndarray or wgpu (wgpu only
+    /// in builds with the `wgpu` feature)
     #[arg(long, default_value_t = Backend::Native, value_parser = parse_backend)]
     pub backend: Backend,
     /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's products on

@@ -83,5 +83,15 @@ pub fn info(args: InfoArgs) -> Result<()> {
     println!("parameters:       {}", dict.num_parameters());
     println!("tensors:          {}", dict.len());
     println!("dtype:            {}", dtype_text.join(", "));
+    print_engines();
     Ok(())
+}
+
+/// The engines (`--backend` values) and burn devices of this build.
+fn print_engines() {
+    println!("engines (--backend):");
+    for backend in Backend::ALL {
+        let built = if backend.is_built() { "" } else { " — not in this build (rebuild with --features wgpu)" };
+        println!("  {:<8} {}{built}", backend.name(), backend.description());
+    }
 }

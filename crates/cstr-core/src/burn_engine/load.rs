@@ -1,0 +1,183 @@
+//! Weights into burn-nn modules: the official tensors read through burn-store, checked by the
+//! strict taker the native engine uses, and folded at load time (BatchNorm into the convolution
+//! before it, weight norm into its weight), in f64.
+
+use std::path::Path;
+
+use burn::module::Param;
+use burn::nn::conv::{Conv2d, ConvTranspose2d};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, PaddingConfig2d};
+use burn::tensor::{Device, Tensor, TensorData};
+use burn_store::{ModuleStore, SafetensorsStore, bridge};
+
+use crate::error::{Error, Result};
+use crate::weights::{HostTensor, StateDict, WeightTaker};
+
+/// BatchNorm and LayerNorm epsilon of every norm in the official model.
+pub const NORM_EPS: f64 = 1e-5;
+
+pub fn tensor<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+/// Copies a tensor to the host as a row-major `Vec<f32>`.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("a float tensor converts to f32")
+}
+
+/// Reads a `.safetensors` file with burn-store into a state dict (names as in the file, every
+/// float dtype widened to f32; other dtypes kept aside so the taker can name them).
+pub fn read_safetensors(path: &Path) -> Result<StateDict> {
+    if !path.is_file() {
+        let source = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        return Err(Error::Io { path: path.to_path_buf(), source });
+    }
+    let mut store = SafetensorsStore::from_file(path);
+    let tensors = store
+        .get_all_tensors()
+        .map_err(|e| Error::NotSafetensors { path: path.to_path_buf(), reason: e.to_string() })?;
+    let mut dict = StateDict::new();
+    for (name, packed) in tensors {
+        let shape = packed.shape.to_vec();
+        if !packed.dtype.is_float() {
+            dict.insert_non_float(name.clone(), format!("{:?}", packed.dtype), shape);
+            continue;
+        }
+        let data = bridge::to_data(packed)
+            .map_err(|e| Error::NotSafetensors { path: path.to_path_buf(), reason: format!("`{name}`: {e}") })?
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| Error::NotSafetensors { path: path.to_path_buf(), reason: format!("`{name}`: {e:?}") })?;
+        dict.insert(name.clone(), HostTensor::new(shape, data));
+    }
+    Ok(dict)
+}
+
+pub use crate::model::blocks::ConvSpec;
+
+/// PyTorch's `[out, in, k, k]` convolution weight shape.
+fn weight_shape(spec: &ConvSpec) -> [usize; 4] {
+    [spec.out_channels, spec.in_channels, spec.kernel, spec.kernel]
+}
+
+fn conv2d(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Conv2d {
+    let p = spec.padding;
+    Conv2d {
+        weight: Param::from_tensor(tensor(weight, weight_shape(&spec), device)),
+        bias: bias.map(|b| Param::from_tensor(tensor(b, [spec.out_channels], device))),
+        stride: [spec.stride; 2],
+        kernel_size: [spec.kernel; 2],
+        dilation: [1, 1],
+        groups: 1,
+        padding: PaddingConfig2d::Explicit(p, p, p, p),
+    }
+}
+
+/// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
+pub fn conv(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool, device: &Device) -> Result<Conv2d> {
+    let weight = w.take(&format!("{prefix}.weight"), &weight_shape(&spec))?;
+    let bias = match bias {
+        true => Some(w.take(&format!("{prefix}.bias"), &[spec.out_channels])?),
+        false => None,
+    };
+    Ok(conv2d(spec, weight, bias, device))
+}
+
+/// BatchNorm (running statistics) as a per-channel (scale, shift), in f64.
+fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    let shape = [channels];
+    let gamma = w.take(&format!("{prefix}.weight"), &shape)?;
+    let beta = w.take(&format!("{prefix}.bias"), &shape)?;
+    let mean = w.take(&format!("{prefix}.running_mean"), &shape)?;
+    let var = w.take(&format!("{prefix}.running_var"), &shape)?;
+    let scale: Vec<f64> = (0..channels).map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt()).collect();
+    let shift = (0..channels).map(|c| beta[c] as f64 - mean[c] as f64 * scale[c]).collect();
+    Ok((scale, shift))
+}
+
+/// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one convolution.
+pub fn conv_batch_norm(
+    w: &mut WeightTaker,
+    prefix: &str,
+    bn_prefix: &str,
+    spec: ConvSpec,
+    device: &Device,
+) -> Result<Conv2d> {
+    let weight = w.take(&format!("{prefix}.weight"), &weight_shape(&spec))?;
+    let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
+    let per_out = weight.len() / spec.out_channels;
+    let folded = weight.iter().enumerate().map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32).collect();
+    let bias = shift.into_iter().map(|b| b as f32).collect();
+    Ok(conv2d(spec, folded, Some(bias), device))
+}
+
+/// A weight-normalised convolution (`weight_g`, `weight_v`, `bias`): `w = g·v/‖v‖`, the norm per
+/// output channel over the other three axes.
+pub fn conv_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, device: &Device) -> Result<Conv2d> {
+    let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
+    let v = w.take(&format!("{prefix}.weight_v"), &weight_shape(&spec))?;
+    let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
+    let per_out = v.len() / spec.out_channels;
+    let mut weight = Vec::with_capacity(v.len());
+    for (o, chunk) in v.chunks(per_out).enumerate() {
+        let norm = chunk.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+        let factor = g[o] as f64 / norm;
+        weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
+    }
+    Ok(conv2d(spec, weight, Some(bias), device))
+}
+
+/// A BatchNorm that cannot be folded into a neighbour (it follows a concatenation and precedes
+/// a ReLU): its per-channel scale and shift, `[1, C, 1, 1]` each.
+pub fn batch_norm_affine(
+    w: &mut WeightTaker,
+    prefix: &str,
+    channels: usize,
+    device: &Device,
+) -> Result<(Param<Tensor<4>>, Param<Tensor<4>>)> {
+    let (scale, shift) = batch_norm_scale_shift(w, prefix, channels)?;
+    let to = |v: Vec<f64>| {
+        Param::from_tensor(tensor(v.into_iter().map(|x| x as f32).collect(), [1, channels, 1, 1], device))
+    };
+    Ok((to(scale), to(shift)))
+}
+
+/// `ConvTranspose2d` with PyTorch's `[in, out, k, k]` weight (burn keeps the same layout).
+pub fn conv_transpose(
+    w: &mut WeightTaker,
+    prefix: &str,
+    channels: usize,
+    kernel: usize,
+    stride: usize,
+    device: &Device,
+) -> Result<ConvTranspose2d> {
+    let weight = w.take(&format!("{prefix}.weight"), &[channels, channels, kernel, kernel])?;
+    let bias = w.take(&format!("{prefix}.bias"), &[channels])?;
+    Ok(ConvTranspose2d {
+        weight: Param::from_tensor(tensor(weight, [channels, channels, kernel, kernel], device)),
+        bias: Some(Param::from_tensor(tensor(bias, [channels], device))),
+        stride: [stride; 2],
+        kernel_size: [kernel; 2],
+        dilation: [1, 1],
+        groups: 1,
+        padding: [0, 0],
+        padding_out: [0, 0],
+        channels: [channels, channels],
+    })
+}
+
+/// `y = x·Wᵀ + b` from PyTorch's `[out, in]` weight rows (burn's `Linear` holds `[in, out]`).
+pub fn linear(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize, device: &Device) -> Linear {
+    Linear {
+        weight: Param::from_tensor(tensor(weight, [out_dim, in_dim], device).transpose()),
+        bias: Some(Param::from_tensor(tensor(bias, [out_dim], device))),
+    }
+}
+
+/// `{prefix}.weight` and `{prefix}.bias` of a LayerNorm over `dim` channels.
+pub fn layer_norm(w: &mut WeightTaker, prefix: &str, dim: usize, device: &Device) -> Result<LayerNorm> {
+    let mut norm = LayerNormConfig::new(dim).with_epsilon(NORM_EPS).init(device);
+    norm.gamma = Param::from_tensor(tensor(w.take(&format!("{prefix}.weight"), &[dim])?, [dim], device));
+    norm.beta = Some(Param::from_tensor(tensor(w.take(&format!("{prefix}.bias"), &[dim])?, [dim], device)));
+    Ok(norm)
+}
