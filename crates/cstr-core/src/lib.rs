@@ -13,6 +13,7 @@
 
 pub mod backend;
 pub mod batch;
+pub mod burn_engine;
 pub mod convert;
 pub mod default_weights;
 pub mod error;

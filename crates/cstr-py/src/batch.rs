@@ -141,6 +141,8 @@ impl PyOutputSpec {
             disparity_low_res: Vec::new(), // no output is made from it
             low_res_width: 0,
             low_res_height: 0,
+            // Not known for arrays handed in from Python; rendering reads only the maps.
+            engine: cstr_core::Backend::default(),
         };
         py.detach(|| -> cstr_core::Result<()> {
             std::fs::create_dir_all(&directory)
