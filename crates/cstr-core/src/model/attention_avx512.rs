@@ -35,7 +35,7 @@ const LANES: usize = 16;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
 }
 
 /// Per-thread buffers: the transposed keys of one head and the rows of one query block.

@@ -23,7 +23,7 @@ const TAPS: usize = 9;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
 }
 
 /// Output-channel blocks of a convolution with `cout` outputs.

@@ -32,7 +32,7 @@ pub fn exp(x: f32) -> f32 {
 }
 
 /// Defines `pub fn $name(args) -> ret` that runs `$body` compiled with AVX-512 where the CPU
-/// supports it, and the baseline build elsewhere. Helpers the body calls should be
+/// supports it, with AVX2+FMA where it has those, and the baseline build elsewhere. Helpers the body calls should be
 /// `#[inline(always)]` so that they are compiled into each copy.
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
@@ -46,13 +46,22 @@ macro_rules! multiversion {
                 fn avx512($($arg: $ty),*) $(-> $ret)? {
                     body($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f")
+                if $crate::model::isa_cap::avx512_allowed()
+                    && std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512vl")
                     && std::arch::is_x86_feature_detected!("avx512dq")
                     && std::arch::is_x86_feature_detected!("avx512bw")
                 {
                     // SAFETY: the features `avx512` is compiled with were detected just above.
                     return unsafe { avx512($($arg),*) };
+                }
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2($($arg: $ty),*) $(-> $ret)? {
+                    body($($arg),*)
+                }
+                if $crate::model::isa_cap::avx2_available() {
+                    // SAFETY: AVX2 and FMA, the features `avx2` is compiled with, were detected.
+                    return unsafe { avx2($($arg),*) };
                 }
             }
             body($($arg),*)

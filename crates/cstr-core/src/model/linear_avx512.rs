@@ -25,7 +25,7 @@ const VECS: usize = 4;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
 }
 
 /// Whether a call may use the kernel for `outputs` (whole vectors of outputs).

@@ -39,7 +39,8 @@ const OUTS: usize = 2 * TILE;
 pub fn available() -> bool {
     static GRANTED: OnceLock<bool> = OnceLock::new();
     let vector = || std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bf16");
-    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && vector() && request_tile_permission())
+    super::isa_cap::avx512_allowed()
+        && *GRANTED.get_or_init(|| cpu_has_amx_bf16() && vector() && request_tile_permission())
 }
 
 fn cpu_has_amx_bf16() -> bool {

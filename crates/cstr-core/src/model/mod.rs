@@ -23,6 +23,8 @@ pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
 #[cfg(target_arch = "x86_64")]
+pub mod isa_cap;
+#[cfg(target_arch = "x86_64")]
 pub mod linear_avx512;
 pub mod matmul;
 #[cfg(amx)]
