@@ -11,6 +11,8 @@
 //! compare against.
 
 #[cfg(target_arch = "x86_64")]
+use super::attention_avx2 as avx2;
+#[cfg(target_arch = "x86_64")]
 use super::attention_avx512 as avx512;
 use super::fast_math::{multiversion, softmax_numerators};
 use super::matmul::{Accumulate, Operand, matmul};
@@ -83,6 +85,8 @@ pub struct Scratch {
     inv_sums: Vec<f32>,
     #[cfg(target_arch = "x86_64")]
     avx512: avx512::Buffers,
+    #[cfg(target_arch = "x86_64")]
+    avx2: avx2::Buffers,
 }
 
 impl Scratch {
@@ -162,7 +166,14 @@ fn use_avx512(s: Shape) -> bool {
     }
 }
 
-/// Head `e` of one sequence as the AVX-512 kernel takes it.
+/// Whether the AVX2 kernel runs: heads of its size on a CPU with AVX2+FMA where the AVX-512
+/// kernel does not run.
+#[cfg(target_arch = "x86_64")]
+fn use_avx2(s: Shape) -> bool {
+    s.head_dim() == avx2::HEAD_DIM && !use_avx512(s) && avx2::available()
+}
+
+/// Head `e` of one sequence as the AVX-512 and AVX2 kernels take it.
 #[cfg(target_arch = "x86_64")]
 fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
     let (d, np) = (s.head_dim(), s.positions());
@@ -188,6 +199,15 @@ pub fn attend(s: Shape, p: &Projections, precision: Precision, scratch: &mut Scr
         let bf16 = precision == Precision::Bf16 && precision.is_supported();
         for e in 0..s.heads {
             avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16);
+        }
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2(s) {
+        p.check(s);
+        let d = s.head_dim();
+        for e in 0..s.heads {
+            avx2::attend_head(&head(s, p, e), &mut scratch.avx2, &mut out[e * d..], s.dim, false);
         }
         return;
     }
@@ -220,13 +240,17 @@ pub fn attend_portable(s: Shape, p: &Projections, scratch: &mut Scratch, out: &m
 /// The masked logits of one sequence summed over heads, `[L, L]`, into `summed`.
 pub fn summed_logits(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if use_avx512(s) {
+    if use_avx512(s) || use_avx2(s) {
         let l = s.len;
         p.check(s);
         let summed = &mut summed[..l * l];
         summed.fill(0.0);
         for e in 0..s.heads {
-            avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed);
+            if use_avx512(s) {
+                avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed);
+            } else {
+                avx2::add_head_logits(&head(s, p, e), &mut scratch.avx2, summed);
+            }
         }
         if mask == Mask::FutureKeys {
             mask_future_keys(summed, l);

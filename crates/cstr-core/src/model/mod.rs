@@ -12,6 +12,8 @@ pub mod attention;
 #[cfg(amx)]
 pub mod attention_amx;
 #[cfg(target_arch = "x86_64")]
+pub mod attention_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod attention_avx512;
 pub mod attention_kernel;
 pub mod backbone;
@@ -22,6 +24,8 @@ pub mod context_adjustment;
 pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
+#[cfg(target_arch = "x86_64")]
+pub mod isa_cap;
 #[cfg(target_arch = "x86_64")]
 pub mod isa_cap;
 #[cfg(target_arch = "x86_64")]
