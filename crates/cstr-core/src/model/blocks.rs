@@ -15,7 +15,7 @@ use super::matmul::{Accumulate, Operand, matmul};
 #[cfg(amx)]
 use super::matmul_amx;
 #[cfg(target_arch = "x86_64")]
-use super::{linear_avx512, winograd, winograd_nhwc};
+use super::{linear_avx2, linear_avx512, winograd, winograd_nhwc};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -460,7 +460,7 @@ impl Linear {
     #[cfg(target_arch = "x86_64")]
     fn packed_f32(&self) -> Option<&linear_avx512::PackedWeight> {
         let packed = || {
-            linear_avx512::available()
+            (linear_avx512::available() || linear_avx2::available())
                 .then(|| linear_avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim))
                 .flatten()
         };
@@ -494,7 +494,11 @@ impl Linear {
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(packed) = self.packed_f32().filter(|_| linear_avx512::takes_outputs(&outputs)) {
-            linear_avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            if linear_avx512::available() {
+                linear_avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            } else {
+                linear_avx2::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            }
             return;
         }
         for row in y.chunks_mut(y_stride).take(rows) {

@@ -59,6 +59,19 @@ impl PackedWeight {
         }
         Some(Self { data, in_dim, out_dim })
     }
+
+    /// The packed blocks, `[out/16][in][16]`.
+    pub(super) fn blocks(&self) -> &[f32] {
+        &self.data
+    }
+
+    pub(super) fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    pub(super) fn out_dim(&self) -> usize {
+        self.out_dim
+    }
 }
 
 /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus

@@ -14,6 +14,8 @@ pub mod attention_amx;
 #[cfg(target_arch = "x86_64")]
 pub mod attention_avx2;
 #[cfg(target_arch = "x86_64")]
+pub mod attention_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod attention_avx512;
 pub mod attention_kernel;
 pub mod backbone;
@@ -28,6 +30,10 @@ pub mod fast_math;
 pub mod isa_cap;
 #[cfg(target_arch = "x86_64")]
 pub mod isa_cap;
+#[cfg(target_arch = "x86_64")]
+pub mod isa_cap;
+#[cfg(target_arch = "x86_64")]
+pub mod linear_avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod linear_avx512;
 pub mod matmul;
