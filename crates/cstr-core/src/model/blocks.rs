@@ -15,7 +15,7 @@ use super::matmul::{Accumulate, Operand, matmul};
 #[cfg(amx)]
 use super::matmul_amx;
 #[cfg(target_arch = "x86_64")]
-use super::{linear_avx2, linear_avx512, winograd, winograd_nhwc};
+use super::{linear_avx2, linear_avx512, winograd, winograd_nhwc, winograd_nhwc_avx2};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -265,7 +265,11 @@ impl Conv2d {
         #[cfg(target_arch = "x86_64")]
         if let Some(filters) = self.winograd_nhwc_filters() {
             let zeros = vec![0.0; s.out_channels];
-            return winograd_nhwc::conv2d_same(x, filters, self.bias.as_deref().unwrap_or(&zeros), batch, h, w, out);
+            let bias = self.bias.as_deref().unwrap_or(&zeros);
+            if winograd_nhwc::takes(s.in_channels, s.out_channels) {
+                return winograd_nhwc::conv2d_same(x, filters, bias, batch, h, w, out);
+            }
+            return winograd_nhwc_avx2::conv2d_same(x, filters, bias, batch, h, w, out);
         }
         conv2d_same_nhwc(x, &self.weight, self.bias.as_deref(), shape, out);
     }
@@ -305,7 +309,9 @@ impl Conv2d {
     #[cfg(target_arch = "x86_64")]
     fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
         let s = self.spec;
-        let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
+        let takes = self.is_winograd_3x3()
+            && (winograd_nhwc::takes(s.in_channels, s.out_channels)
+                || winograd_nhwc_avx2::takes(s.in_channels, s.out_channels));
         self.winograd_nhwc
             .get_or_init(|| takes.then(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels)))
             .as_ref()

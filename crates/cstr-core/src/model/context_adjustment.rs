@@ -19,7 +19,7 @@ use super::buffers;
 use super::conv_kernel::{ConvScratch, ConvShape, Planes, conv_rows};
 use super::matmul::SharedMut;
 #[cfg(target_arch = "x86_64")]
-use super::winograd::{Filters, Workspace, conv3x3_pair, with_workspace};
+use super::winograd::{Filters, Workspace, conv3x3_pair_any, with_workspace};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -110,7 +110,7 @@ impl ResBlock {
                 for a in (y0 - 1..y0 + (y1 - y0 + 1) / 2 * 2).step_by(2) {
                     input.fill_row(planes, h, w, a + 1, first);
                     input.fill_row(planes, h, w, a + 2, first);
-                    let stride = conv3x3_pair(input, a - 1, f1, scratch, pair);
+                    let stride = conv3x3_pair_any(input, a - 1, f1, scratch, pair);
                     for (k, r) in [a, a + 1].into_iter().enumerate() {
                         for co in 0..mid {
                             let row = act.row_mut(co, r);
@@ -131,7 +131,7 @@ impl ResBlock {
                         }
                     }
                     if a > y0 {
-                        let stride = conv3x3_pair(act, a - 2, f2, scratch, pair);
+                        let stride = conv3x3_pair_any(act, a - 2, f2, scratch, pair);
                         for (k, q) in [a - 1, a].into_iter().enumerate().filter(|&(_, q)| q < y1) {
                             for co in 0..cout {
                                 let at = co * hw + q as usize * w + x0;

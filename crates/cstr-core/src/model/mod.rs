@@ -16,6 +16,8 @@ pub mod attention_avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod attention_avx2;
 #[cfg(target_arch = "x86_64")]
+pub mod attention_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod attention_avx512;
 pub mod attention_kernel;
 pub mod backbone;
@@ -33,6 +35,10 @@ pub mod isa_cap;
 #[cfg(target_arch = "x86_64")]
 pub mod isa_cap;
 #[cfg(target_arch = "x86_64")]
+pub mod isa_cap;
+#[cfg(target_arch = "x86_64")]
+pub mod linear_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod linear_avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod linear_avx512;
@@ -46,7 +52,11 @@ pub mod transformer;
 #[cfg(target_arch = "x86_64")]
 pub mod winograd;
 #[cfg(target_arch = "x86_64")]
+pub mod winograd_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod winograd_nhwc;
+#[cfg(target_arch = "x86_64")]
+pub mod winograd_nhwc_avx2;
 
 use burn::tensor::Device;
 use rayon::prelude::*;

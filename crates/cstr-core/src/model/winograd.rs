@@ -27,14 +27,14 @@ use super::conv_kernel::Planes;
 use super::matmul::SharedMut;
 
 const LANES: usize = 16;
-const CO_BLOCK: usize = 8;
+pub(super) const CO_BLOCK: usize = 8;
 /// Vectors of tiles per full register block (24 accumulators, as in the direct kernel).
 const TILE_VECS: usize = 3;
-const TILE_BLOCK: usize = TILE_VECS * LANES;
+pub(super) const TILE_BLOCK: usize = TILE_VECS * LANES;
 /// Column tiles per pass through transform, products and inverse transform: one register
 /// block, so that the transformed input of 17 channels (52 KiB) stays about in L1; with more,
 /// its stores missed L1 and cost as much as the products.
-const CHUNK_TILES: usize = TILE_BLOCK;
+pub(super) const CHUNK_TILES: usize = TILE_BLOCK;
 /// Frequencies of a 4×4 transformed patch.
 pub(crate) const XI: usize = 16;
 /// Extra floats between the frequencies' slices of the scratch buffers: unpadded, their
@@ -42,7 +42,7 @@ pub(crate) const XI: usize = 16;
 /// sixteen loads of an inverse transform) all hit one L1 set.
 pub(crate) const XI_PAD: usize = 16;
 /// Frequency stride of a register block's products: 8 × 48 values, 24 KiB in all.
-const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
+pub(super) const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
 
 /// `G g Gᵀ` of every filter of PyTorch `[cout, cin, 3, 3]` weights into a buffer of `len`
 /// values (zero elsewhere): frequency ξ of filter (co, ci) at `index(ξ, co, ci)`.
@@ -92,8 +92,17 @@ impl Filters {
         Self { cin, cout, u }
     }
 
-    fn blocks(&self) -> usize {
+    pub(super) fn blocks(&self) -> usize {
         self.cout.div_ceil(CO_BLOCK)
+    }
+
+    pub(super) fn cin(&self) -> usize {
+        self.cin
+    }
+
+    /// The transformed filters, `[ξ][cout / 8][cin][8]`.
+    pub(super) fn u(&self) -> &[f32] {
+        &self.u
     }
 }
 
@@ -125,6 +134,15 @@ impl RowRing {
         self.data.resize(channels * RING_SLOTS * stride, 0.0);
     }
 
+    pub(super) fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Values per row: the convolution's columns and a column of padding on either side.
+    pub(super) fn len(&self) -> usize {
+        self.len
+    }
+
     fn offset(&self, c: usize, row: isize) -> usize {
         (c * RING_SLOTS + row.rem_euclid(RING_SLOTS as isize) as usize) * self.stride
     }
@@ -136,7 +154,7 @@ impl RowRing {
     }
 
     /// Row `row` of channel `c` with its slack: `len + 96` values or more.
-    fn row(&self, c: usize, row: isize) -> &[f32] {
+    pub(super) fn row(&self, c: usize, row: isize) -> &[f32] {
         let at = self.offset(c, row);
         &self.data[at..at + self.stride]
     }
@@ -166,8 +184,8 @@ impl RowRing {
 /// `XI_PAD` longer) and one register block's products `[ξ][8][48]`.
 #[derive(Debug, Default)]
 pub struct Scratch {
-    v: Vec<f32>,
-    m: Vec<f32>,
+    pub(super) v: Vec<f32>,
+    pub(super) m: Vec<f32>,
 }
 
 /// One thread's buffers for a band walk: two input rings (a residual block chains two
@@ -236,9 +254,24 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
     stride
 }
 
-/// Whether [`conv2d_same`] runs on this CPU.
+/// Whether [`conv2d_same`] runs on this CPU (with the AVX-512 kernel or its AVX2 twin).
 pub fn available() -> bool {
-    super::conv_avx512::available()
+    super::conv_avx512::available() || super::winograd_avx2::available()
+}
+
+/// [`conv3x3_pair`] where the CPU has AVX-512, its AVX2 twin elsewhere (check [`available`]).
+pub fn conv3x3_pair_any(
+    ring: &RowRing,
+    top: isize,
+    filters: &Filters,
+    scratch: &mut Scratch,
+    out: &mut Vec<f32>,
+) -> usize {
+    if super::conv_avx512::available() {
+        conv3x3_pair(ring, top, filters, scratch, out)
+    } else {
+        super::winograd_avx2::conv3x3_pair(ring, top, filters, scratch, out)
+    }
 }
 
 /// Columns per strip of [`conv2d_same`]: 2·48·5 − 2, whole register blocks of column pairs
@@ -277,7 +310,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
                 for r in [q as isize + 1, q as isize + 2] {
                     ring.fill_row(planes, h, w, r, first);
                 }
-                let stride = conv3x3_pair(ring, q as isize - 1, filters, scratch, pair);
+                let stride = conv3x3_pair_any(ring, q as isize - 1, filters, scratch, pair);
                 for (k, row) in [q, q + 1].into_iter().enumerate().filter(|&(_, row)| row < y1) {
                     for co in 0..cout {
                         let at = (n * cout + co) * hw + row * w + x0;

@@ -43,6 +43,19 @@ impl Filters {
         let u = transform_filters(weight, cin, cout, XI * cin * cout, |xi, co, ci| (xi * cin + ci) * cout + co);
         Self { cin, cout, u }
     }
+
+    pub(super) fn cin(&self) -> usize {
+        self.cin
+    }
+
+    pub(super) fn cout(&self) -> usize {
+        self.cout
+    }
+
+    /// The transformed filters, `[ξ][cin][cout]`.
+    pub(super) fn u(&self) -> &[f32] {
+        &self.u
+    }
 }
 
 thread_local! {
