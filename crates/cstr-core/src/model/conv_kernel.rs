@@ -1,22 +1,22 @@
 //! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3): the 1×1s,
 //! the 3×3s that the Winograd kernels (`winograd.rs`, `winograd_nhwc.rs`) do not take (fewer
-//! than 8 outputs, or no AVX-512), and the portable context adjustment path.
+//! than 8 outputs, or neither AVX-512 nor AVX2), and the portable context adjustment path.
 //!
 //! Output rows are cut into tiles of about `TILE_COLUMNS` pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
 //! with the `gemm` crate straight into the output planes. Tiles run in parallel. On AVX-512
 //! CPUs the 3×3 tiles instead copy their rows into zero-bordered planes (`PaddedShape`) and
-//! run the direct kernel of `conv_avx512.rs`. The strided and channels-last variants live here
+//! run the direct kernel of `conv_avx512.rs` (on AVX2+FMA CPUs its twin, `conv_avx2.rs`). The strided and channels-last variants live here
 //! too.
 //! `reference` is the naive twin the tests compare against.
 
 use rayon::prelude::*;
 
 use super::buffers;
-#[cfg(target_arch = "x86_64")]
-use super::conv_avx512;
 use super::matmul::{Accumulate, Operand, SharedMut, matmul};
+#[cfg(target_arch = "x86_64")]
+use super::{conv_avx2, conv_avx512};
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
 const TILE_COLUMNS: usize = 1024;
@@ -127,7 +127,7 @@ enum Method {
 impl Method {
     fn best(kernel: usize) -> Self {
         #[cfg(target_arch = "x86_64")]
-        if kernel == 3 && conv_avx512::available() {
+        if kernel == 3 && direct_3x3_available() {
             return Method::Direct;
         }
         let _ = kernel;
@@ -332,7 +332,7 @@ fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: 
 /// Whether [`conv3x3_padded`] runs on this CPU.
 #[cfg(target_arch = "x86_64")]
 fn direct_3x3_available() -> bool {
-    conv_avx512::available()
+    conv_avx512::available() || conv_avx2::available()
 }
 
 /// PyTorch `[cout, cin, 3, 3]` weights in the direct kernel's packed layout, into `packed`.
@@ -358,7 +358,7 @@ fn conv3x3_padded(
     mut emit: impl FnMut(usize, usize, &[f32]),
 ) {
     use conv_avx512::{PX_BLOCK, Tile};
-    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
+    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512 or AVX2");
     assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
     assert_eq!(
         packed.len(),
@@ -375,10 +375,16 @@ fn conv3x3_padded(
         let pixels = n * width;
         let out_stride = pixels.next_multiple_of(PX_BLOCK);
         let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
-        // SAFETY: AVX-512F checked above; the input slice holds required_len values (the slack
-        // in `shape.buffer_len()` covers the rounding of this chunk), and `tile` holds blocks·8 rows
-        // of out_stride values (tile_len).
-        unsafe { conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride) };
+        // SAFETY: AVX-512F or AVX2+FMA checked above, the kernel picked accordingly; the input
+        // slice holds required_len values (the slack in `shape.buffer_len()` covers the rounding
+        // of this chunk), and `tile` holds blocks·8 rows of out_stride values (tile_len).
+        unsafe {
+            if conv_avx512::available() {
+                conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride)
+            } else {
+                conv_avx2::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride)
+            }
+        };
         for co in 0..cout {
             for r in 0..n {
                 emit(co, c0 + r, &tile[co * out_stride + r * width..][..w]);
