@@ -133,73 +133,13 @@ mod tests {
     use super::*;
     use crate::testing::noise;
 
-    /// `y (+)= x·Wᵀ + b` in f64.
-    #[allow(clippy::too_many_arguments)]
-    fn naive(
-        weight: &[f32],
-        in_dim: usize,
-        outputs: Range<usize>,
-        bias: &[f32],
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        y: &mut [f64],
-        y_stride: usize,
-    ) {
-        for r in 0..rows {
-            for (j, o) in outputs.clone().enumerate() {
-                let dot: f64 = (0..in_dim).map(|i| x[r * x_stride + i] as f64 * weight[o * in_dim + i] as f64).sum();
-                y[r * y_stride + j] += dot + bias[j] as f64;
-            }
-        }
-    }
-
     #[test]
     fn matches_naive_sums_on_random_shapes() {
         if !available() {
             eprintln!("skipped: no AVX2+FMA");
             return;
         }
-        // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks
-        // of rows, strided rows, output ranges not at 0, one input.
-        let cases = [
-            (384, 128, 0..384, 640, 0, 0),
-            (384, 128, 128..384, 13, 128, 128),
-            (128, 128, 0..128, 157, 0, 5),
-            (48, 7, 16..48, 5, 3, 0),
-            (16, 1, 0..16, 1, 0, 0),
-            (80, 33, 0..80, 7, 2, 16),
-            (32, 3, 16..32, 11, 1, 1),
-        ];
-        for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
-            let seed = seed as u64 * 10 + 3;
-            let weight = noise(out_dim * in_dim, seed);
-            let bias = noise(outputs.len(), seed + 1);
-            let (x_stride, y_stride) = (in_dim + x_pad, outputs.len() + y_pad);
-            let x = noise(rows * x_stride, seed + 2);
-            let start = noise(rows * y_stride, seed + 3);
-            let packed = PackedWeight::new(&weight, out_dim, in_dim).expect("whole vectors");
-            for acc in [Accumulate::Overwrite, Accumulate::Add] {
-                let mut got = start.clone();
-                linear(&packed, outputs.clone(), &bias, &x, x_stride, rows, &mut got, y_stride, acc);
-                let mut want: Vec<f64> = match acc {
-                    Accumulate::Add => start.iter().map(|&v| v as f64).collect(),
-                    Accumulate::Overwrite => start
-                        .iter()
-                        .enumerate()
-                        .map(|(i, &v)| if i % y_stride < outputs.len() { 0.0 } else { v as f64 })
-                        .collect(),
-                };
-                naive(&weight, in_dim, outputs.clone(), &bias, &x, x_stride, rows, &mut want, y_stride);
-                for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
-                    // in_dim products of |x|, |w| ≤ 1 rounded in f32: ≤ in_dim · 2⁻²³ each
-                    assert!(
-                        (g as f64 - w).abs() <= 1e-6 * (in_dim as f64 + 2.0),
-                        "{out_dim}x{in_dim} {outputs:?} {acc:?}: [{i}] {g} vs {w}"
-                    );
-                }
-            }
-        }
+        super::super::linear_avx512::tests::check_against_naive(linear);
     }
 
     #[test]

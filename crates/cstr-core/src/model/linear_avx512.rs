@@ -191,7 +191,7 @@ impl Call {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::testing::noise;
 
@@ -222,6 +222,15 @@ mod tests {
             eprintln!("skipped: no AVX-512");
             return;
         }
+        check_against_naive(linear);
+    }
+
+    /// The signature of [`linear`] and its twins.
+    pub(in crate::model) type LinearFn =
+        fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
+
+    /// `linear` against the f64 naive sums on random shapes, both accumulation modes.
+    pub(in crate::model) fn check_against_naive(linear: LinearFn) {
         // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks
         // of rows and of output vectors, strided rows, output ranges not at 0.
         let cases = [
@@ -231,6 +240,7 @@ mod tests {
             (48, 7, 16..48, 5, 3, 0),
             (16, 1, 0..16, 1, 0, 0),
             (80, 33, 0..80, 7, 2, 16),
+            (32, 3, 16..32, 11, 1, 1),
         ];
         for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
             let seed = seed as u64 * 10;

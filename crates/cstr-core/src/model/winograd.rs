@@ -490,7 +490,7 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::model::conv_kernel::{ConvShape, Planes, reference};
     use crate::testing::noise;
@@ -517,15 +517,32 @@ mod tests {
         }
     }
 
-    /// Every output row pair of random images against the naive direct convolution.
     #[test]
     fn pairs_match_the_naive_convolution_on_random_shapes() {
         if !super::super::conv_avx512::available() {
             return;
         }
-        // Widths below, at and past one chunk of tiles, odd and even; channels past a block.
-        for (seed, (cin, cout, h, w)) in
-            [(3, 5, 4, 7), (17, 64, 6, 96), (64, 16, 5, 193), (2, 9, 3, 1), (5, 3, 4, 250)].into_iter().enumerate()
+        check_pairs(conv3x3_pair);
+    }
+
+    /// The signature of [`conv3x3_pair`] and its twins.
+    pub(in crate::model) type PairFn = fn(&RowRing, isize, &Filters, &mut Scratch, &mut Vec<f32>) -> usize;
+
+    /// Every output row pair of random images against the naive direct convolution.
+    pub(in crate::model) fn check_pairs(conv3x3_pair: PairFn) {
+        // Widths below, at and past one chunk of tiles and its register blocks, odd and even,
+        // one column; channels past a block and below half a block.
+        for (seed, (cin, cout, h, w)) in [
+            (3, 5, 4, 7),
+            (17, 64, 6, 96),
+            (64, 16, 5, 193),
+            (2, 9, 3, 1),
+            (5, 3, 4, 250),
+            (1, 8, 2, 63),
+            (8, 12, 7, 130),
+        ]
+        .into_iter()
+        .enumerate()
         {
             let seed = seed as u64 * 10;
             let (x, weight) = (noise(cin * h * w, seed), noise(cout * cin * 9, seed + 1));

@@ -239,56 +239,16 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::{ConvShape, Planes, reference};
+    use crate::model::conv_kernel::Planes;
     use crate::testing::noise;
 
-    /// Every output row pair of random images against the naive direct convolution.
     #[test]
     fn pairs_match_the_naive_convolution_on_random_shapes() {
         if !available() {
             eprintln!("skipped: no AVX2+FMA");
             return;
         }
-        // Widths below, at and past one chunk of tiles and its register blocks, odd and even,
-        // one column; channels past a block and below half a block.
-        for (seed, (cin, cout, h, w)) in [
-            (3, 5, 4, 7),
-            (17, 64, 6, 96),
-            (64, 16, 5, 193),
-            (2, 9, 3, 1),
-            (5, 3, 4, 250),
-            (1, 8, 2, 63),
-            (8, 12, 7, 130),
-        ]
-        .into_iter()
-        .enumerate()
-        {
-            let seed = seed as u64 * 10 + 1;
-            let (x, weight) = (noise(cin * h * w, seed), noise(cout * cin * 9, seed + 1));
-            let want = reference(&x, &weight, None, ConvShape { batch: 1, cin, cout, h, w, kernel: 3 });
-            let filters = Filters::new(&weight, cin, cout);
-            let (mut ring, mut scratch, mut out) = (RowRing::default(), Scratch::default(), Vec::new());
-            ring.reset(cin, w + 2);
-            let mut worst = 0f32;
-            for top in (-1..h as isize - 1).step_by(2) {
-                for r in top..top + 4 {
-                    ring.fill_row(Planes::Image(&x), h, w, r, -1);
-                }
-                let stride = conv3x3_pair(&ring, top, &filters, &mut scratch, &mut out);
-                for (co, r) in (0..cout).flat_map(|co| (0..2).map(move |r| (co, r))) {
-                    let y = (top + 1 + r as isize) as usize;
-                    if y >= h {
-                        continue;
-                    }
-                    let got = &out[(2 * co + r) * stride..][..w];
-                    for (g, e) in got.iter().zip(&want[(co * h + y) * w..][..w]) {
-                        worst = worst.max((g - e).abs() / (1.0 + e.abs()));
-                    }
-                }
-            }
-            // Reassociated f32 sums of up to 64·9 products of unit-scale values.
-            assert!(worst < 2e-5, "{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
-        }
+        super::super::winograd::tests::check_pairs(conv3x3_pair);
     }
 
     /// The same sums in the same order as the AVX-512 kernel: the same outputs.
