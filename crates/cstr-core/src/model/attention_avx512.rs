@@ -35,7 +35,7 @@ const LANES: usize = 16;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
 }
 
 /// Per-thread buffers: the transposed keys of one head and the rows of one query block.
@@ -68,7 +68,7 @@ pub struct Head<'a> {
 }
 
 impl Head<'_> {
-    fn check(&self) {
+    pub(super) fn check(&self) {
         let (l, np) = (self.len, 2 * self.len - 1);
         let tokens = (l - 1) * self.stride + HEAD_DIM;
         assert!(l > 0 && self.stride >= HEAD_DIM, "attention head shape");

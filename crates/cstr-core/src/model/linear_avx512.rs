@@ -25,7 +25,7 @@ const VECS: usize = 4;
 
 /// Whether the CPU runs this kernel.
 pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
+    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
 }
 
 /// Whether a call may use the kernel for `outputs` (whole vectors of outputs).
@@ -58,6 +58,19 @@ impl PackedWeight {
             }
         }
         Some(Self { data, in_dim, out_dim })
+    }
+
+    /// The packed blocks, `[out/16][in][16]`.
+    pub(super) fn blocks(&self) -> &[f32] {
+        &self.data
+    }
+
+    pub(super) fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    pub(super) fn out_dim(&self) -> usize {
+        self.out_dim
     }
 }
 
@@ -178,7 +191,7 @@ impl Call {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::testing::noise;
 
@@ -209,6 +222,15 @@ mod tests {
             eprintln!("skipped: no AVX-512");
             return;
         }
+        check_against_naive(linear);
+    }
+
+    /// The signature of [`linear`] and its twins.
+    pub(in crate::model) type LinearFn =
+        fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
+
+    /// `linear` against the f64 naive sums on random shapes, both accumulation modes.
+    pub(in crate::model) fn check_against_naive(linear: LinearFn) {
         // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks
         // of rows and of output vectors, strided rows, output ranges not at 0.
         let cases = [
@@ -218,6 +240,7 @@ mod tests {
             (48, 7, 16..48, 5, 3, 0),
             (16, 1, 0..16, 1, 0, 0),
             (80, 33, 0..80, 7, 2, 16),
+            (32, 3, 16..32, 11, 1, 1),
         ];
         for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
             let seed = seed as u64 * 10;

@@ -12,6 +12,8 @@ pub mod attention;
 #[cfg(amx)]
 pub mod attention_amx;
 #[cfg(target_arch = "x86_64")]
+pub mod attention_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod attention_avx512;
 pub mod attention_kernel;
 pub mod backbone;
@@ -19,9 +21,15 @@ pub mod blocks;
 pub mod buffers;
 pub mod context_adjustment;
 #[cfg(target_arch = "x86_64")]
+pub mod conv_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod conv_avx512;
 pub mod conv_kernel;
 pub mod fast_math;
+#[cfg(target_arch = "x86_64")]
+pub mod isa_cap;
+#[cfg(target_arch = "x86_64")]
+pub mod linear_avx2;
 #[cfg(target_arch = "x86_64")]
 pub mod linear_avx512;
 pub mod matmul;
@@ -34,7 +42,11 @@ pub mod transformer;
 #[cfg(target_arch = "x86_64")]
 pub mod winograd;
 #[cfg(target_arch = "x86_64")]
+pub mod winograd_avx2;
+#[cfg(target_arch = "x86_64")]
 pub mod winograd_nhwc;
+#[cfg(target_arch = "x86_64")]
+pub mod winograd_nhwc_avx2;
 
 use burn::tensor::Device;
 use rayon::prelude::*;
