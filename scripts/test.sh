@@ -1,14 +1,27 @@
 #!/usr/bin/env bash
-# The whole test suite: Rust crates (golden parity on both backends, formats, CLI), the
-# benchmarks' build, and the Python wheel in a fresh venv. Run from anywhere.
+# The whole test suite: formatting, the Rust crates (golden parity on every engine and at the
+# instruction-set levels this CPU has, formats, CLI), the benchmarks' build, the Python wheel
+# with its ray extra in a fresh venv (Ray tests on a local cluster), one compiled burn, clippy.
+# Run from anywhere.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# Formatting first: it costs nothing.
+cargo fmt --all --check
 # Release mode: the model's forward pass is far too slow unoptimised.
 cargo test --release --locked
+# The native engine's golden sets again at the levels below this CPU's best (CSTR_ISA is read once
+# a process): the portable path always; the AVX2 kernels where AVX-512 would otherwise run.
+CSTR_ISA=portable cargo test --release --locked --test golden -- golden_sets_match_official_on_native
+if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then
+    CSTR_ISA=avx2 cargo test --release --locked --test golden -- golden_sets_match_official_on_native
+fi
 cargo bench --locked --no-run
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
 fi
 # The CLI, the tests, the benches and the wheel must have shared one compiled burn.
 bash scripts/check-one-build.sh
+# Clippy with warnings as errors, in the release profile so that it reuses the build scripts and
+# proc-macros the tests compiled.
+cargo clippy --release --locked --workspace --all-targets -- -D warnings

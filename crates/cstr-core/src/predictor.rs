@@ -34,7 +34,7 @@ pub struct Prediction {
 /// The network a [`Model`] runs: the native engine's or the burn engine's on a burn device.
 #[derive(Debug, Clone)]
 enum Engine {
-    Native(Cstr),
+    Native(Box<Cstr>),
     Burn(Box<burn_engine::Cstr>, Device),
 }
 
@@ -76,7 +76,7 @@ impl Model {
 
     pub fn from_state_dict(dict: &StateDict, backend: Backend) -> Result<Self> {
         let engine = match backend.burn_device()? {
-            None => Engine::Native(Cstr::from_state_dict(dict, &Device::flex())?),
+            None => Engine::Native(Box::new(Cstr::from_state_dict(dict, &Device::flex())?)),
             Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
         };
         Ok(Self { engine, backend, precision: Precision::F32, max_memory: None })
