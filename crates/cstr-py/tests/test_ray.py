@@ -23,8 +23,9 @@ from ray_predictors import EXIT_MARKER_ENV, ExitOnce  # noqa: E402
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parents[2]
 SHARED = REPO.parent / "shared"
-# Generous bounds: a 2-core CI machine starts Ray and its actors in seconds, not minutes.
-RUN_TIMEOUT_S = 120
+# A hang guard, not a speed check: speed is measured by scripts/ray-throughput.py. On a 2-core
+# machine busy with other builds one predict_dataset call took up to 186 s; a hang takes forever.
+RUN_TIMEOUT_S = 900
 
 
 @pytest.fixture(scope="module")
