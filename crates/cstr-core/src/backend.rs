@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 /// The engine (and, for burn, the device) the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// The host kernels (AVX-512, AMX, portable GEMM): the fastest and the default.
+    /// The host kernels (AVX-512, AVX2+FMA, AMX, portable GEMM): the fastest and the default.
     #[default]
     Native,
     /// The burn engine (`cstr_core::burn_engine`) on burn-flex, burn's maintained CPU backend.
@@ -50,7 +50,7 @@ impl Backend {
     /// What the backend runs on, for `cstr-cli info`.
     pub fn description(self) -> &'static str {
         match self {
-            Backend::Native => "native engine: host kernels (AVX-512, AMX for bf16, portable GEMM)",
+            Backend::Native => "native engine: host kernels (AVX-512, AVX2+FMA, AMX for bf16, portable GEMM)",
             Backend::Flex => "burn engine on burn-flex (CPU)",
             Backend::NdArray => "burn engine on burn-ndarray (CPU)",
             Backend::Wgpu => "burn engine on burn-wgpu (Vulkan/Metal/DX12, default adapter)",
