@@ -2,7 +2,9 @@
 //! KITTI 375×1242 shapes: the main path's row attention (188 sequences of 311: 94 rows of each
 //! image) and the context path's (188 sequences of 155); in f32 and, where the CPU has
 //! AMX-BF16, with the projections in bf16 (`_bf16`). Also the q|k|v projection alone
-//! (`projection/…`: one task's 640 tokens, 128 → 384) in both precisions.
+//! (`projection/…`: one task's 640 tokens, 128 → 384) in both precisions. The f32 benches
+//! also run at each instruction-set level below the detected one (suffix `_<level>`, e.g.
+//! `_avx2`); `CSTR_ISA` caps them all.
 //!
 //! Throughput is reported as elements/s where one element is one FLOP of the attention
 //! formula (see `attention_flops`), so "Gelem/s" reads as GFLOP/s.
@@ -11,15 +13,23 @@ use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use cstr_benches::noise;
-use cstr_core::Precision;
-use cstr_core::model::attention::{Axis, MultiheadAttentionRelative, Sequences};
+use cstr_core::model::attention::{Accumulate, Axis, MultiheadAttentionRelative, Sequences};
 use cstr_core::model::blocks::Linear;
-use cstr_core::model::matmul::Accumulate;
 use cstr_core::model::position_encoding::relative_sine_encoding;
+use cstr_core::{Isa, Precision};
 
-/// The precisions this CPU runs, with their bench-name suffixes.
-fn precisions() -> Vec<(Precision, &'static str)> {
-    [(Precision::F32, ""), (Precision::Bf16, "_bf16")].into_iter().filter(|(p, _)| p.is_supported()).collect()
+/// The (level, precision) pairs this CPU runs, with their bench-name suffixes: f32 at every
+/// level (no suffix at the level in use), bf16 at `amx`.
+fn variants() -> Vec<(Isa, Precision, String)> {
+    let top = Isa::from_env().expect("CSTR_ISA");
+    let mut all: Vec<_> = Isa::available()
+        .into_iter()
+        .map(|isa| (isa, Precision::F32, if isa == top { String::new() } else { format!("_{isa}") }))
+        .collect();
+    if Precision::Bf16.runs_at(top) {
+        all.push((top, Precision::Bf16, "_bf16".to_string()));
+    }
+    all
 }
 
 const DIM: usize = 128;
@@ -44,7 +54,9 @@ fn bench_attention(c: &mut Criterion) {
         MultiheadAttentionRelative::from_parts(scale(weights.0), weights.1, scale(weights.2), weights.3, DIM, HEADS);
     let mut group = c.benchmark_group("attention");
     group.sample_size(10);
-    for (precision, suffix) in precisions() {
+    for (isa, precision, suffix) in variants() {
+        attn.set_precision(Precision::F32);
+        attn.set_isa(isa);
         attn.set_precision(precision);
         for (name, batch, len) in [("kitti_main_311x188", 188, 311), ("kitti_context_155x188", 188, 155)] {
             // one image of `batch` rows of `len` tokens, attended along its rows
@@ -68,8 +80,10 @@ fn bench_projection(c: &mut Criterion) {
     let mut y = vec![0f32; TOKENS * 3 * DIM];
     let mut group = c.benchmark_group("projection");
     group.throughput(Throughput::Elements((2 * TOKENS * DIM * 3 * DIM) as u64));
-    for (precision, suffix) in precisions() {
-        linear.set_precision(precision);
+    for (isa, precision, suffix) in variants() {
+        linear.set_bf16(false);
+        linear.set_isa(isa);
+        linear.set_bf16(precision == Precision::Bf16);
         group.bench_function(format!("qkv_640x128x384{suffix}"), |b| {
             b.iter(|| {
                 linear.forward_block(

@@ -5,6 +5,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use cstr_benches::noise;
+use cstr_core::Isa;
 use cstr_core::model::regression_head::regress;
 
 fn bench_sinkhorn(c: &mut Criterion) {
@@ -20,7 +21,11 @@ fn bench_sinkhorn(c: &mut Criterion) {
     group.sample_size(10);
     // elements: entries of the bordered [w+1, w+1] matrix, per row
     group.throughput(Throughput::Elements((h * (w + 1) * (w + 1)) as u64));
-    group.bench_function("kitti_94x311", |b| b.iter(|| black_box(regress(&logits, h, w, 0.37, false))));
+    let top = Isa::from_env().expect("CSTR_ISA");
+    for isa in Isa::available() {
+        let name = if isa == top { "kitti_94x311".to_string() } else { format!("kitti_94x311_{isa}") };
+        group.bench_function(name, |b| b.iter(|| black_box(regress(isa, &logits, h, w, 0.37, false))));
+    }
     group.finish();
 }
 

@@ -37,6 +37,9 @@ pub enum Error {
     BadFormat { path: PathBuf, format: &'static str, reason: String },
     #[error("{precision} precision is not supported on this machine: it needs {needs} (use f32)")]
     UnsupportedPrecision { precision: &'static str, needs: &'static str },
+    /// A misspelt instruction-set level, or one this CPU lacks (`--isa`, `isa=`, `CSTR_ISA`).
+    #[error("{0}")]
+    Isa(#[from] cstr_kernels::IsaError),
     #[error(
         "a {width}x{height} pair needs about {needed_mb} MB, over the memory limit of {limit_mb} MB (raise it with --max-memory)"
     )]

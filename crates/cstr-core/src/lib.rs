@@ -20,12 +20,14 @@ pub mod metrics;
 pub mod model;
 pub mod precision;
 pub mod predictor;
+/// Deterministic test inputs (the kernel crate's), for the tests and benchmarks.
 #[doc(hidden)]
-pub mod testing;
+pub use cstr_kernels::testing;
 pub mod weights;
 
 pub use backend::{Backend, set_num_threads};
 pub use convert::{ConvertReport, convert_checkpoint};
+pub use cstr_kernels::{Isa, IsaError, Level};
 pub use error::{Error, Result};
 pub use input::{NormalizedImage, load_image};
 pub use precision::Precision;

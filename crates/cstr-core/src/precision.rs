@@ -3,6 +3,8 @@
 use std::fmt;
 use std::str::FromStr;
 
+use cstr_kernels::{Isa, Level};
+
 use crate::error::{Error, Result};
 
 /// How the heavy products are computed.
@@ -30,23 +32,18 @@ impl Precision {
         }
     }
 
-    /// Whether this CPU (and OS) can run the precision.
+    /// Whether this CPU (and OS) can run the precision at some level.
     pub fn is_supported(self) -> bool {
+        self.runs_at(Isa::detected())
+    }
+
+    /// Whether kernels at `isa` run the precision: bf16 is tied to the `amx` level.
+    pub fn runs_at(self, isa: Isa) -> bool {
         match self {
             Precision::F32 => true,
-            Precision::Bf16 => bf16_supported(),
+            Precision::Bf16 => isa.level() == Level::Amx,
         }
     }
-}
-
-#[cfg(amx)]
-fn bf16_supported() -> bool {
-    crate::model::matmul_amx::available()
-}
-
-#[cfg(not(amx))]
-fn bf16_supported() -> bool {
-    false
 }
 
 impl fmt::Display for Precision {

@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use cstr_kernels::{Isa, Level};
 use image::DynamicImage;
 
 use crate::backend::Backend;
@@ -52,7 +53,8 @@ pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
 }
 
 impl Model {
-    /// Loads a `.safetensors` file with the official state-dict names.
+    /// Loads a `.safetensors` file with the official state-dict names. The kernels run at the
+    /// highest instruction-set level this CPU has, capped by `CSTR_ISA` (see [`Model::with_isa`]).
     pub fn load(path: impl AsRef<Path>, backend: Backend) -> Result<Self> {
         let dict = StateDict::from_safetensors_file(path.as_ref())?;
         Self::from_state_dict(&dict, backend)
@@ -60,7 +62,7 @@ impl Model {
 
     pub fn from_state_dict(dict: &StateDict, backend: Backend) -> Result<Self> {
         Ok(Self {
-            net: Cstr::from_state_dict(dict, &backend.device())?,
+            net: Cstr::from_state_dict(dict, &backend.device(), Isa::from_env()?)?,
             backend,
             precision: Precision::F32,
             max_memory: None,
@@ -76,6 +78,12 @@ impl Model {
                 needs: "a CPU with AMX-BF16 (Intel Sapphire Rapids or later) and Linux",
             });
         }
+        if !precision.runs_at(self.isa()) {
+            return Err(Error::UnsupportedPrecision {
+                precision: precision.name(),
+                needs: "the amx instruction-set level, not the one in use (see --isa / CSTR_ISA)",
+            });
+        }
         self.net.set_precision(precision);
         self.precision = precision;
         Ok(self)
@@ -83,6 +91,23 @@ impl Model {
 
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// Runs the kernels at instruction-set `level` (the same level for this model only, as
+    /// `CSTR_ISA` caps it for all). An error, and no change, where this CPU lacks the level
+    /// (naming what is missing), or where bf16 precision is set and `level` is not `amx`.
+    pub fn with_isa(mut self, level: Level) -> Result<Self> {
+        let isa = Isa::new(level)?;
+        if !self.precision.runs_at(isa) {
+            return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
+        }
+        self.net.set_isa(isa);
+        Ok(self)
+    }
+
+    /// The instruction-set level the kernels run at.
+    pub fn isa(&self) -> Isa {
+        self.net.isa()
     }
 
     /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,

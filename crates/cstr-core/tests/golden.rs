@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use cstr_core::model::Trace;
-use cstr_core::{Backend, Model, NormalizedImage, Precision, StateDict};
+use cstr_core::{Backend, Isa, Model, NormalizedImage, Precision, StateDict};
 
 const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
@@ -124,10 +124,16 @@ fn check_stages(set: &str, g: &Golden, t: &Trace) {
     assert_rel(set, "upsample_mask", &t.upsample_mask, g.get("upsample_mask"), STAGE_REL_TOL);
 }
 
-fn check_set(dir: &Path, backend: Backend) {
-    let set = format!("{}[{backend}]", dir.file_name().unwrap().to_string_lossy());
+/// One set on `backend`, its kernels at `isa` (`None`: the default level).
+fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>) {
+    let level = isa.map_or(String::new(), |isa| format!(" {isa}"));
+    let set = format!("{}[{backend}{level}]", dir.file_name().unwrap().to_string_lossy());
     let g = Golden::load(dir);
     let model = Model::load(dir.join("weights.safetensors"), backend).expect("weights load");
+    let model = match isa {
+        Some(isa) => model.with_isa(isa.level()).expect("an available level"),
+        None => model,
+    };
 
     // The PNGs normalise to the official input tensors.
     let left_png = NormalizedImage::from_image(&image::open(dir.join("left.png")).unwrap());
@@ -147,24 +153,27 @@ fn check_set(dir: &Path, backend: Backend) {
     assert_abs(&set, "occ_pred (png)", &from_png.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 }
 
+/// At every instruction-set level this CPU has (capped by `CSTR_ISA`).
 #[test]
 fn golden_sets_match_official_on_native() {
-    for dir in fixture_sets() {
-        check_set(&dir, Backend::Native);
+    for isa in Isa::available() {
+        for dir in fixture_sets() {
+            check_set(&dir, Backend::Native, Some(isa));
+        }
     }
 }
 
 #[test]
 fn golden_sets_match_official_on_flex() {
     for dir in fixture_sets() {
-        check_set(&dir, Backend::Flex);
+        check_set(&dir, Backend::Flex, None);
     }
 }
 
 #[test]
 fn golden_sets_match_official_on_ndarray() {
     for dir in fixture_sets() {
-        check_set(&dir, Backend::NdArray);
+        check_set(&dir, Backend::NdArray, None);
     }
 }
 

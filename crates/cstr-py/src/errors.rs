@@ -23,9 +23,11 @@ pub fn to_py(err: cstr_core::Error) -> PyErr {
     use cstr_core::Error as E;
     match &err {
         E::Io { path, source } => io_error(path, source),
-        E::SizeMismatch { .. } | E::InvalidInput(_) | E::OverMemoryLimit { .. } | E::UnsupportedPrecision { .. } => {
-            PyValueError::new_err(err.to_string())
-        }
+        E::SizeMismatch { .. }
+        | E::InvalidInput(_)
+        | E::OverMemoryLimit { .. }
+        | E::UnsupportedPrecision { .. }
+        | E::Isa(_) => PyValueError::new_err(err.to_string()),
         // Weights, checkpoint, format and decoding errors, and any variant added later.
         _ => CstrError::new_err(err.to_string()),
     }

@@ -9,7 +9,7 @@
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
 //! the `2L−1` distinct rows are projected once per call. Sequences are processed in groups of
 //! about `TOKENS_PER_TASK` tokens, in parallel: each group gathers its tokens, projects
-//! q|k|v in one GEMM, runs the fused kernel of `attention_kernel.rs` per sequence and head,
+//! q|k|v in one GEMM, runs the fused kernel of `cstr_kernels::attention` per sequence and head,
 //! applies `out_proj` and scatters the result back. Memory per thread is bounded by the group
 //! size, whatever the image size.
 
@@ -17,14 +17,18 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::attention_kernel::{self, Projections, Scratch, Shape};
-use super::blocks::Linear;
-use super::matmul::{Accumulate, Aligned, Operand, SharedMut, matmul};
+use cstr_kernels::Isa;
+use cstr_kernels::attention::{self as kernel, Projections, Scratch, Shape};
+use cstr_kernels::buffers::DisjointRows;
+use cstr_kernels::gemm::{Aligned, Operand, matmul};
+use cstr_kernels::linear::Linear;
+
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
 
-pub use super::attention_kernel::Mask;
+pub use cstr_kernels::attention::Mask;
+pub use cstr_kernels::gemm::Accumulate;
 
 /// The direction in which a feature buffer is read as sequences.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -115,8 +119,9 @@ pub struct MultiheadAttentionRelative {
     in_proj: Linear,
     out_proj: Linear,
     num_heads: usize,
-    /// bf16 also rounds the value product's inputs (see `attention_kernel::attend`).
+    /// bf16 also rounds the value product's inputs (see `cstr_kernels::attention::attend`).
     precision: Precision,
+    isa: Isa,
     /// `in_proj ∘ previous.out_proj` when the tokens come from [`Self::forward_heads`] of a
     /// previous attention (see [`Self::fold_previous_output`]); the encodings still go
     /// through `in_proj`.
@@ -156,16 +161,27 @@ impl MultiheadAttentionRelative {
             out_proj: Linear::from_parts(out_weight, out_bias, dim, dim),
             num_heads,
             precision: Precision::F32,
+            isa: Isa::detected(),
             token_in_proj: None,
         }
     }
 
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.in_proj.set_isa(isa);
+        self.out_proj.set_isa(isa);
+        if let Some(folded) = &mut self.token_in_proj {
+            folded.set_isa(isa);
+        }
+        self.isa = isa;
+    }
+
     /// Switches the in- and out-projections and the value product to `precision`.
     pub fn set_precision(&mut self, precision: Precision) {
-        self.in_proj.set_precision(precision);
-        self.out_proj.set_precision(precision);
+        let bf16 = precision == Precision::Bf16;
+        self.in_proj.set_bf16(bf16);
+        self.out_proj.set_bf16(bf16);
         if let Some(folded) = &mut self.token_in_proj {
-            folded.set_precision(precision);
+            folded.set_bf16(bf16);
         }
         self.precision = precision;
     }
@@ -175,7 +191,8 @@ impl MultiheadAttentionRelative {
     /// token; linear layers compose exactly, up to rounding).
     pub fn fold_previous_output(&mut self, previous: &MultiheadAttentionRelative) {
         let mut folded = self.in_proj.after(&previous.out_proj);
-        folded.set_precision(self.precision);
+        folded.set_isa(self.isa);
+        folded.set_bf16(self.precision == Precision::Bf16);
         self.token_in_proj = Some(folded);
     }
 
@@ -201,19 +218,8 @@ impl MultiheadAttentionRelative {
         for (row, &b) in out.chunks_mut(np).zip(bias) {
             row.fill(b);
         }
-        // SAFETY: weight rows 0..2C are [2C, C]; pos is read transposed as [C, np]; out is [2C, np].
-        unsafe {
-            matmul(
-                2 * c,
-                np,
-                c,
-                out.as_mut_ptr(),
-                np,
-                Operand::rows(weight, c),
-                Operand::transposed(pos, c),
-                Accumulate::Add,
-            )
-        };
+        let (lhs, rhs) = (Operand::rows(weight, c), Operand::transposed(pos, c));
+        matmul(self.isa, 2 * c, np, c, &mut out, np, lhs, rhs, Accumulate::Add);
         out
     }
 
@@ -284,7 +290,8 @@ impl MultiheadAttentionRelative {
         }
         let pos = self.project_positions(pos, len);
         let shape = self.shape(len);
-        let out_ptr = SharedMut(out.as_mut_ptr());
+        // Each group writes the tokens of its own sequences.
+        let out = DisjointRows::new(out, c);
         Self::groups(seqs).par_iter().for_each(|group| {
             with_buffers(|bufs| {
                 self.project_group(seqs, query, kv, group, true, bufs);
@@ -292,31 +299,19 @@ impl MultiheadAttentionRelative {
                 bufs.heads.resize(n * c, 0.0);
                 for i in 0..group.len() {
                     let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
-                    attention_kernel::attend(
-                        shape,
-                        &p,
-                        self.precision,
-                        &mut bufs.scratch,
-                        &mut bufs.heads[i * len * c..],
-                    );
+                    let (bf16, heads) = (self.precision == Precision::Bf16, &mut bufs.heads[i * len * c..]);
+                    kernel::attend(self.isa, shape, &p, bf16, &mut bufs.scratch, heads);
                 }
-                // SAFETY (both arms): out holds images·h·w rows of C (checked); the tokens of
-                // distinct sequences are distinct, and each group owns its sequences.
                 match (seqs.contiguous(group), output) {
                     (Some(tokens), Output::Projected(acc)) => {
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(out_ptr.get().add(tokens.start * c), tokens.len() * c)
-                        };
-                        self.out_proj.forward_block(0..c, &bufs.heads, c, n, dst, c, acc);
+                        self.out_proj.forward_block(0..c, &bufs.heads, c, n, out.claim(tokens), c, acc);
                     }
                     (None, Output::Projected(acc)) => {
                         bufs.query.resize(n * c, 0.0);
                         self.out_proj.forward_block(0..c, &bufs.heads, c, n, &mut bufs.query, c, Accumulate::Overwrite);
-                        unsafe { scatter(seqs, &bufs.query, c, group, out_ptr, acc) };
+                        scatter(seqs, &bufs.query, group, &out, acc);
                     }
-                    (_, Output::Heads) => unsafe {
-                        scatter(seqs, &bufs.heads[..n * c], c, group, out_ptr, Accumulate::Overwrite)
-                    },
+                    (_, Output::Heads) => scatter(seqs, &bufs.heads[..n * c], group, &out, Accumulate::Overwrite),
                 }
             })
         });
@@ -350,7 +345,7 @@ impl MultiheadAttentionRelative {
                     let mut results = Vec::with_capacity(group.len());
                     for (i, b) in group.clone().enumerate() {
                         let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
-                        attention_kernel::summed_logits(shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
+                        kernel::summed_logits(self.isa, shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
                         results.push(f(b, &bufs.summed));
                     }
                     results
@@ -407,19 +402,13 @@ fn gather(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, dst: &mu
 }
 
 /// Writes or adds the rows of `src` (`[n, C]`, sequence order) at the tokens of `group` in `dst`.
-///
-/// # Safety
-/// `dst` must hold every token of `seqs` (C values each), and no other thread may touch the
-/// tokens of `group` meanwhile.
-unsafe fn scatter(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, dst: SharedMut, acc: Accumulate) {
-    for (i, b) in group.clone().enumerate() {
-        for t in 0..seqs.len() {
-            let row = &src[(i * seqs.len() + t) * c..][..c];
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.get().add(seqs.token(b, t) * c), c) };
-            match acc {
-                Accumulate::Overwrite => out.copy_from_slice(row),
-                Accumulate::Add => out.iter_mut().zip(row).for_each(|(o, v)| *o += v),
-            }
+fn scatter(seqs: Sequences, src: &[f32], group: &Range<usize>, dst: &DisjointRows, acc: Accumulate) {
+    let rows = group.clone().flat_map(|b| (0..seqs.len()).map(move |t| seqs.token(b, t)));
+    for (token, row) in rows.zip(src.chunks_exact(dst.row_len())) {
+        let out = dst.claim(token..token + 1);
+        match acc {
+            Accumulate::Overwrite => out.copy_from_slice(row),
+            Accumulate::Add => out.iter_mut().zip(row).for_each(|(o, v)| *o += v),
         }
     }
 }
@@ -428,7 +417,7 @@ unsafe fn scatter(seqs: Sequences, src: &[f32], c: usize, group: &Range<usize>, 
 mod tests {
     use super::*;
     use crate::model::position_encoding::relative_sine_encoding;
-    use crate::testing::noise;
+    use cstr_kernels::testing::noise;
 
     fn attention(dim: usize, heads: usize, seed: u64) -> MultiheadAttentionRelative {
         let scaled = |n: usize, s: u64| noise(n, s).into_iter().map(|v| v * 0.2).collect::<Vec<f32>>();

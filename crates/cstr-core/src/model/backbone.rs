@@ -13,6 +13,7 @@ use rayon::prelude::*;
 use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps};
 use crate::error::Result;
 use crate::weights::WeightTaker;
+use cstr_kernels::Isa;
 
 /// torchvision `BasicBlock`: conv-bn-relu, conv-bn, plus the (optionally downsampled) input.
 #[derive(Debug, Clone)]
@@ -39,6 +40,12 @@ impl BasicBlock {
             None
         };
         Ok(Self { conv1, conv2, downsample })
+    }
+
+    fn set_isa(&mut self, isa: Isa) {
+        self.conv1.set_isa(isa);
+        self.conv2.set_isa(isa);
+        self.downsample.iter_mut().for_each(|c| c.set_isa(isa));
     }
 
     /// `relu(conv2(relu(conv1(x))) + identity)`, identity downsampled when the shape changes.
@@ -145,6 +152,11 @@ impl SppBackbone {
             })
             .collect::<Result<_>>()?;
         Ok(Self { in_conv, resblock_1, resblock_2, branches })
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.in_conv.iter_mut().chain(&mut self.branches).for_each(|c| c.set_isa(isa));
+        self.resblock_1.iter_mut().chain(&mut self.resblock_2).for_each(|b| b.set_isa(isa));
     }
 
     /// `x`: `[N, 3, H, W]` normalised images. H and W must be at least [`super::MIN_INPUT_SIZE`].

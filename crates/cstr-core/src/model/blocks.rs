@@ -1,5 +1,5 @@
 //! Building blocks shared by the model parts: convolutions with BatchNorm or weight-norm folded
-//! in at load time, per-channel affine maps, LayerNorm, linear maps, and the exact index maths of
+//! in at load time, per-channel affine maps, LayerNorm, linear maps (run by `cstr-kernels`), and the exact index maths of
 //! PyTorch's `interpolate` (bilinear / linear with `align_corners=False`, and `nearest`).
 //!
 //! Nothing here imports from the model parts above it.
@@ -8,14 +8,11 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use super::buffers;
-use super::conv_kernel::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided};
-use super::fast_math::multiversion;
-use super::matmul::{Accumulate, Operand, matmul};
-#[cfg(amx)]
-use super::matmul_amx;
-#[cfg(target_arch = "x86_64")]
-use super::{linear_avx512, winograd, winograd_nhwc};
+use cstr_kernels::conv::layer::Conv;
+pub use cstr_kernels::conv::layer::ConvSpec;
+pub use cstr_kernels::linear::Linear;
+use cstr_kernels::{Isa, buffers, layer_norm};
+
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -92,87 +89,26 @@ impl Affine {
     }
 }
 
-/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride, run
-/// by the host kernels of `conv_kernel.rs`: stride-1 "same" convolutions tiled from row
-/// patches (bounded memory at any size), the strided ones from im2col tiles.
+/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`), square kernel and stride,
+/// loaded from the state dict; the kernel crate's [`Conv`] runs it.
 #[derive(Debug, Clone)]
 pub struct Conv2d {
-    spec: ConvSpec,
-    weight: Vec<f32>,
-    bias: Option<Vec<f32>>,
-    /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 precision only.
-    #[cfg(amx)]
-    bf16: Option<matmul_amx::PackedConv3x3>,
-    /// The Winograd-transformed weight in each layout, made on first use (a convolution
-    /// runs in one of them only).
-    #[cfg(target_arch = "x86_64")]
-    winograd: std::sync::OnceLock<Option<winograd::Filters>>,
-    #[cfg(target_arch = "x86_64")]
-    winograd_nhwc: std::sync::OnceLock<Option<winograd_nhwc::Filters>>,
-}
-
-/// Shape of one convolution as the state dict stores it.
-#[derive(Debug, Clone, Copy)]
-pub struct ConvSpec {
-    pub in_channels: usize,
-    pub out_channels: usize,
-    pub kernel: usize,
-    pub stride: usize,
-    pub padding: usize,
-}
-
-impl ConvSpec {
-    pub const fn new(in_channels: usize, out_channels: usize, kernel: usize) -> Self {
-        Self { in_channels, out_channels, kernel, stride: 1, padding: kernel / 2 }
-    }
-
-    /// Stride 1 and padding k/2: the output keeps the input's size.
-    pub fn is_same(&self) -> bool {
-        self.stride == 1 && self.kernel % 2 == 1 && self.padding == self.kernel / 2
-    }
-
-    pub const fn stride(mut self, stride: usize) -> Self {
-        self.stride = stride;
-        self
-    }
-
-    fn weight_shape(&self) -> [usize; 4] {
-        [self.out_channels, self.in_channels, self.kernel, self.kernel]
-    }
+    conv: Conv,
 }
 
 impl Conv2d {
-    pub(crate) fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
-        Self {
-            spec,
-            weight,
-            bias,
-            #[cfg(amx)]
-            bf16: None,
-            #[cfg(target_arch = "x86_64")]
-            winograd: Default::default(),
-            #[cfg(target_arch = "x86_64")]
-            winograd_nhwc: Default::default(),
-        }
+    pub fn from_parts(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
+        Self { conv: Conv::new(spec, weight, bias) }
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.conv.set_isa(isa);
     }
 
     /// bf16 packs the weight for [`Self::forward_channels_last`] where the AMX kernel takes
-    /// it (stride-1 3×3, input channels a multiple of 32); f32 drops the packed copy.
+    /// it; f32 drops the packed copy. The caller checks that the level runs the precision.
     pub fn set_precision(&mut self, precision: Precision) {
-        #[cfg(amx)]
-        {
-            let s = self.spec;
-            let takes =
-                self.is_same() && s.kernel == 3 && matmul_amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
-            self.bf16 = (precision == Precision::Bf16 && takes)
-                .then(|| matmul_amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
-        }
-        #[cfg(not(amx))]
-        assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
-    }
-
-    fn is_same(&self) -> bool {
-        self.spec.is_same()
+        self.conv.set_bf16(precision == Precision::Bf16);
     }
 
     /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
@@ -211,24 +147,9 @@ impl Conv2d {
         Ok(Self::from_parts(spec, weight, Some(bias)))
     }
 
-    /// `[batch, cin, h, w]` on the host; returns `[batch, cout, oh, ow]` and (oh, ow). The
-    /// stride-1 3×3 ones run as Winograd on AVX-512 CPUs where they have enough outputs.
+    /// `[batch, cin, h, w]` on the host; returns `[batch, cout, oh, ow]` and (oh, ow).
     pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
-        let s = self.spec;
-        let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
-        #[cfg(target_arch = "x86_64")]
-        if let Some(filters) = self.winograd_filters() {
-            return (winograd::conv2d_same(x, filters, self.bias.as_deref(), batch, h, w), h, w);
-        }
-        if self.is_same() {
-            (conv2d_same(x, &self.weight, self.bias.as_deref(), shape), h, w)
-        } else {
-            let (oh, ow) = (
-                conv_output_size(h, s.kernel, s.stride, s.padding),
-                conv_output_size(w, s.kernel, s.stride, s.padding),
-            );
-            (conv2d_strided(x, &self.weight, self.bias.as_deref(), shape, s.stride, s.padding), oh, ow)
-        }
+        self.conv.forward_batch(x, batch, h, w)
     }
 
     /// One image `[cin, h, w]` → `[cout, oh, ow]`.
@@ -247,81 +168,36 @@ impl Conv2d {
     /// The convolution over channels-last images `[batch, h, w, cin]` into `out`
     /// (`[batch, h, w, cout]`); stride-1, same-padded convolutions only.
     pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
-        let s = self.spec;
-        let shape = ConvShape { batch, cin: s.in_channels, cout: s.out_channels, h, w, kernel: s.kernel };
-        assert!(self.is_same(), "channels-last convolutions are stride-1 and same-padded");
-        #[cfg(amx)]
-        if let Some(packed) = &self.bf16 {
-            let zeros;
-            let bias = match &self.bias {
-                Some(b) => b.as_slice(),
-                None => {
-                    zeros = vec![0.0; s.out_channels];
-                    &zeros
-                }
-            };
-            return matmul_amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(filters) = self.winograd_nhwc_filters() {
-            let zeros = vec![0.0; s.out_channels];
-            return winograd_nhwc::conv2d_same(x, filters, self.bias.as_deref().unwrap_or(&zeros), batch, h, w, out);
-        }
-        conv2d_same_nhwc(x, &self.weight, self.bias.as_deref(), shape, out);
+        self.conv.forward_channels_last(x, batch, h, w, out);
     }
 
     /// A stride-1 "same" convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.
     pub fn forward_host(&self, x: &[f32], h: usize, w: usize) -> Vec<f32> {
-        assert!(self.is_same(), "forward_host keeps the size: stride-1, same-padded convolutions only");
+        assert!(self.spec().is_same(), "forward_host keeps the size: stride-1, same-padded convolutions only");
         self.forward_batch(x, 1, h, w).0
     }
 
     pub fn spec(&self) -> ConvSpec {
-        self.spec
+        self.conv.spec()
     }
 
     /// The PyTorch-layout weight and bias.
     pub fn weights(&self) -> (&[f32], Option<&[f32]>) {
-        (&self.weight, self.bias.as_deref())
+        self.conv.weights()
     }
 
-    #[cfg(target_arch = "x86_64")]
-    fn is_winograd_3x3(&self) -> bool {
-        self.spec.is_same() && self.spec.kernel == 3
-    }
-
-    /// The Winograd-transformed weight (NCHW kernel), on CPUs and convolutions that take that
-    /// path: 3×3 "same" with at least `WINOGRAD_MIN_OUTPUTS` outputs.
-    #[cfg(target_arch = "x86_64")]
-    pub fn winograd_filters(&self) -> Option<&winograd::Filters> {
-        let s = self.spec;
-        let takes = self.is_winograd_3x3() && s.out_channels >= WINOGRAD_MIN_OUTPUTS && winograd::available();
-        self.winograd
-            .get_or_init(|| takes.then(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels)))
-            .as_ref()
-    }
-
-    /// The Winograd-transformed weight for the channels-last kernel, where it takes this conv.
-    #[cfg(target_arch = "x86_64")]
-    fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
-        let s = self.spec;
-        let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
-        self.winograd_nhwc
-            .get_or_init(|| takes.then(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels)))
-            .as_ref()
+    /// The kernel crate's layer, for the kernels that fuse convolutions.
+    pub fn kernel(&self) -> &Conv {
+        &self.conv
     }
 }
-
-/// Fewer output channels than one register block (8) would waste most of the Winograd
-/// kernel's products; the direct kernel wastes the same, but without the transforms.
-#[cfg(target_arch = "x86_64")]
-const WINOGRAD_MIN_OUTPUTS: usize = 8;
 
 /// LayerNorm over the channels of host token rows (`weight`, `bias`), in f32 like PyTorch.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
+    isa: Isa,
 }
 
 impl LayerNorm {
@@ -329,183 +205,17 @@ impl LayerNorm {
         Ok(Self {
             weight: w.take(&format!("{prefix}.weight"), &[dim])?,
             bias: w.take(&format!("{prefix}.bias"), &[dim])?,
+            isa: Isa::detected(),
         })
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
     }
 
     /// Normalises each row of `dim` channels of `x` into `out` (same length), rows in parallel.
     pub fn forward_into(&self, x: &[f32], out: &mut [f32]) {
-        let dim = self.weight.len();
-        assert_eq!(x.len(), out.len(), "layer norm buffers");
-        const ROWS_PER_TASK: usize = 256;
-        out.par_chunks_mut(dim * ROWS_PER_TASK)
-            .zip(x.par_chunks(dim * ROWS_PER_TASK))
-            .for_each(|(out, x)| normalize_rows(x, out, &self.weight, &self.bias));
-    }
-}
-
-/// Σ of `values` in 16 lane sums (a serial f32 sum would not vectorise).
-#[inline(always)]
-fn lane_sum(values: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut lanes = [0f32; 16];
-    let mut chunks = values.chunks_exact(16);
-    for chunk in &mut chunks {
-        lanes.iter_mut().zip(chunk).for_each(|(l, &v)| *l += f(v));
-    }
-    chunks.remainder().iter().map(|&v| f(v)).sum::<f32>() + lanes.iter().sum::<f32>()
-}
-
-multiversion! {
-/// LayerNorm of each `weight.len()`-channel row of `x` into `out`.
-fn normalize_rows(x: &[f32], out: &mut [f32], weight: &[f32], bias: &[f32]) {
-    let dim = weight.len();
-    for (o, row) in out.chunks_mut(dim).zip(x.chunks(dim)) {
-        let n = dim as f32;
-        let mean = lane_sum(row, |v| v) / n;
-        let var = lane_sum(row, |v| (v - mean) * (v - mean)) / n;
-        let inv = 1.0 / (var + NORM_EPS as f32).sqrt();
-        for (((o, &v), &g), &b) in o.iter_mut().zip(row).zip(weight).zip(bias) {
-            *o = (v - mean) * inv * g + b;
-        }
-    }
-}
-}
-
-/// `y = x·Wᵀ + b` on host token rows; `weight` kept in PyTorch layout `[out, in]` and read
-/// transposed through strides. Any block of consecutive outputs can be computed on its own
-/// (the q, k, v blocks of an attention in-projection).
-#[derive(Debug, Clone)]
-pub struct Linear {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    in_dim: usize,
-    /// The weight rounded and packed for the AMX kernel, in bf16 precision only.
-    #[cfg(amx)]
-    bf16: Option<matmul_amx::PackedWeight>,
-    /// The weight packed for the AVX-512 f32 kernel, made on first use.
-    #[cfg(target_arch = "x86_64")]
-    f32_packed: std::sync::OnceLock<Option<linear_avx512::PackedWeight>>,
-}
-
-impl Linear {
-    pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize) -> Self {
-        assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
-        assert_eq!(bias.len(), out_dim, "linear bias size");
-        Self {
-            weight,
-            bias,
-            in_dim,
-            #[cfg(amx)]
-            bf16: None,
-            #[cfg(target_arch = "x86_64")]
-            f32_packed: Default::default(),
-        }
-    }
-
-    /// Packs the weight for bf16 products, or drops the packed copy for f32. The caller
-    /// checks that the precision is supported.
-    pub fn set_precision(&mut self, precision: Precision) {
-        #[cfg(amx)]
-        {
-            self.bf16 = (precision == Precision::Bf16)
-                .then(|| matmul_amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
-        }
-        #[cfg(not(amx))]
-        assert_eq!(precision, Precision::F32, "bf16 needs the AMX kernel");
-    }
-
-    pub fn out_dim(&self) -> usize {
-        self.bias.len()
-    }
-
-    /// The weight `[out, in]` and bias `[out]`.
-    pub fn parts(&self) -> (&[f32], &[f32]) {
-        (&self.weight, &self.bias)
-    }
-
-    /// `self ∘ inner`: one layer computing `self(inner(x))` (sums in f64, rounded once).
-    pub fn after(&self, inner: &Linear) -> Linear {
-        let (n, mid, k) = (self.out_dim(), self.in_dim, inner.in_dim);
-        assert_eq!(inner.out_dim(), mid, "composed linear layers' sizes");
-        let mut weight = vec![0f32; n * k];
-        let mut bias = vec![0f32; n];
-        // One output row at a time, the sum over m outermost: the same order of f64 additions
-        // per element as a dot product, but over contiguous rows of `inner` (vectorised).
-        weight.par_chunks_mut(k).zip(bias.par_iter_mut()).enumerate().for_each(|(o, (out, b))| {
-            let row = &self.weight[o * mid..(o + 1) * mid];
-            let mut acc = vec![0f64; k];
-            for (&w, inner_row) in row.iter().zip(inner.weight.chunks_exact(k)) {
-                acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
-            }
-            out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
-            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64)
-                as f32;
-        });
-        Linear::from_parts(weight, bias, n, k)
-    }
-
-    /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
-    /// the official code applies after the projection).
-    pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {
-        #[cfg(amx)]
-        assert!(self.bf16.is_none(), "scale a linear layer before packing it");
-        let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
-        self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
-        self.bias[outputs].iter_mut().for_each(scale);
-        #[cfg(target_arch = "x86_64")]
-        {
-            self.f32_packed = Default::default();
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    fn packed_f32(&self) -> Option<&linear_avx512::PackedWeight> {
-        let packed = || {
-            linear_avx512::available()
-                .then(|| linear_avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim))
-                .flatten()
-        };
-        self.f32_packed.get_or_init(packed).as_ref()
-    }
-
-    /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` into
-    /// `y` (row stride `y_stride`, `outputs.len()` columns used). Single-threaded.
-    #[allow(clippy::too_many_arguments)]
-    pub fn forward_block(
-        &self,
-        outputs: Range<usize>,
-        x: &[f32],
-        x_stride: usize,
-        rows: usize,
-        y: &mut [f32],
-        y_stride: usize,
-        acc: Accumulate,
-    ) {
-        let (k, n) = (self.in_dim, outputs.len());
-        if rows == 0 {
-            return;
-        }
-        assert!(outputs.end <= self.out_dim() && x_stride >= k && y_stride >= n);
-        assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear buffers");
-        let bias = &self.bias[outputs.clone()];
-        #[cfg(amx)]
-        if let Some(packed) = self.bf16.as_ref().filter(|_| matmul_amx::takes_outputs(&outputs)) {
-            matmul_amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
-            return;
-        }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(packed) = self.packed_f32().filter(|_| linear_avx512::takes_outputs(&outputs)) {
-            linear_avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
-            return;
-        }
-        for row in y.chunks_mut(y_stride).take(rows) {
-            match acc {
-                Accumulate::Overwrite => row[..n].copy_from_slice(bias),
-                Accumulate::Add => row[..n].iter_mut().zip(bias).for_each(|(o, b)| *o += b),
-            }
-        }
-        let w = Operand::transposed(&self.weight[outputs.start * k..], k);
-        // SAFETY: x and y bounds are asserted above; w reads rows outputs of the [out, in] weight.
-        unsafe { matmul(rows, n, k, y.as_mut_ptr(), y_stride, Operand::rows(x, x_stride), w, Accumulate::Add) };
+        layer_norm::layer_norm(self.isa, x, out, &self.weight, &self.bias, NORM_EPS as f32);
     }
 }
 
@@ -553,41 +263,6 @@ mod tests {
         let value = |(i0, i1, l): (usize, usize, f64)| [10.0, 20.0][i0] * (1.0 - l) + [10.0, 20.0][i1] * l;
         let got: Vec<f64> = taps.into_iter().map(value).collect();
         assert_eq!(got, vec![10.0, 12.5, 17.5, 20.0]);
-    }
-
-    /// `forward_block` against f64 sums, for output ranges the packed kernel takes (whole
-    /// vectors) and ranges it leaves to the `gemm` path, overwriting and accumulating.
-    fn check_linear(layer: &Linear, weight: &[f32], bias: &[f32], in_dim: usize, x: &[f32], rows: usize) {
-        for outputs in [0..48, 16..48, 0..8, 8..40] {
-            let n = outputs.len();
-            let start = crate::testing::noise(rows * n, 7);
-            for acc in [Accumulate::Overwrite, Accumulate::Add] {
-                let mut got = start.clone();
-                layer.forward_block(outputs.clone(), x, in_dim, rows, &mut got, n, acc);
-                for (i, &g) in got.iter().enumerate() {
-                    let (r, o) = (i / n, outputs.start + i % n);
-                    let dot: f64 = (0..in_dim).map(|t| x[r * in_dim + t] as f64 * weight[o * in_dim + t] as f64).sum();
-                    let want = dot + bias[o] as f64 + if acc == Accumulate::Add { start[i] as f64 } else { 0.0 };
-                    assert!((g as f64 - want).abs() < 1e-5, "outputs {outputs:?} {acc:?} at ({r}, {o}): {g} vs {want}");
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn linear_blocks_match_naive_sums_on_both_paths_and_after_scaling() {
-        let (out_dim, in_dim, rows) = (48, 37, 11);
-        let weight = crate::testing::noise(out_dim * in_dim, 1);
-        let bias = crate::testing::noise(out_dim, 2);
-        let x = crate::testing::noise(rows * in_dim, 3);
-        let mut layer = Linear::from_parts(weight.clone(), bias.clone(), out_dim, in_dim);
-        check_linear(&layer, &weight, &bias, in_dim, &x, rows);
-        // Scaling after a first use must reach the packed copy as well.
-        layer.scale_outputs(8..24, 0.5);
-        let (mut weight, mut bias) = (weight, bias);
-        weight[8 * in_dim..24 * in_dim].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
-        bias[8..24].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
-        check_linear(&layer, &weight, &bias, in_dim, &x, rows);
     }
 
     #[test]

@@ -2,41 +2,24 @@
 //!
 //! Follows `module/cstr.py` of the official code: backbone → tokenizer → relative position
 //! encodings → dual-path transformer → regression head (OT, raw regression, convex upsampling)
-//! → context adjustment. One module per official submodule, layered bottom-up: the host
-//! kernels (`buffers`, `matmul`, `linear_avx512`, `matmul_amx`, `fast_math`, `conv_kernel`, `conv_avx512`, `winograd`,
-//! `winograd_nhwc`, `attention_kernel`, `attention_avx512`, `attention_amx`) ← `blocks` ← `backbone`,
-//! `tokenizer`, `position_encoding`, `attention` ← `transformer` ← `regression_head`,
-//! `context_adjustment` ← this file. The `_amx` kernels are the opt-in bf16 precision's.
+//! → context adjustment. One module per official submodule, layered bottom-up: `blocks` ←
+//! `backbone`, `tokenizer`, `position_encoding`, `attention` ← `transformer` ←
+//! `regression_head`, `context_adjustment` ← this file. They say what is computed; the
+//! kernels that compute it, and the instruction-set level they run at ([`Isa`]), are
+//! `cstr-kernels`'.
+#![forbid(unsafe_code)]
 
 pub mod attention;
-#[cfg(amx)]
-pub mod attention_amx;
-#[cfg(target_arch = "x86_64")]
-pub mod attention_avx512;
-pub mod attention_kernel;
 pub mod backbone;
 pub mod blocks;
-pub mod buffers;
 pub mod context_adjustment;
-#[cfg(target_arch = "x86_64")]
-pub mod conv_avx512;
-pub mod conv_kernel;
-pub mod fast_math;
-#[cfg(target_arch = "x86_64")]
-pub mod linear_avx512;
-pub mod matmul;
-#[cfg(amx)]
-pub mod matmul_amx;
 pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;
 pub mod transformer;
-#[cfg(target_arch = "x86_64")]
-pub mod winograd;
-#[cfg(target_arch = "x86_64")]
-pub mod winograd_nhwc;
 
 use burn::tensor::Device;
+use cstr_kernels::{Isa, buffers};
 use rayon::prelude::*;
 
 use self::backbone::SppBackbone;
@@ -108,6 +91,7 @@ pub struct Cstr {
     transformer: Transformer,
     regression_head: RegressionHead,
     cal: ContextAdjustmentLayer,
+    isa: Isa,
     device: Device,
 }
 
@@ -125,28 +109,45 @@ fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
 }
 
 impl Cstr {
-    /// Builds the model from an official state dict; strict about names and shapes.
-    pub fn from_state_dict(dict: &StateDict, device: &Device) -> Result<Self> {
+    /// Builds the model from an official state dict (strict about names and shapes), its
+    /// kernels at `isa`.
+    pub fn from_state_dict(dict: &StateDict, device: &Device, isa: Isa) -> Result<Self> {
         // With no layer in the names (not a CSTR file at all), build one layer's worth anyway, so
         // that the taker lists every missing tensor instead of only the first.
         let layers = dict.num_attention_layers().max(1);
         let config = CstrConfig::with_layers(layers);
         let mut w = WeightTaker::new(dict);
-        let model = Self {
+        let mut model = Self {
             backbone: SppBackbone::load(&mut w)?,
             tokenizer: Tokenizer::load(&mut w, config.channel_dim)?,
             transformer: Transformer::load(&mut w, layers, config.channel_dim, config.num_heads)?,
             regression_head: RegressionHead::load(&mut w, config.channel_dim)?,
             cal: ContextAdjustmentLayer::load(&mut w, config.cal)?,
             config,
+            isa: Isa::detected(),
             device: device.clone(),
         };
         w.finish()?;
+        model.set_isa(isa);
         Ok(model)
     }
 
+    /// Runs every kernel at `isa` from now on.
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.backbone.set_isa(isa);
+        self.tokenizer.set_isa(isa);
+        self.transformer.set_isa(isa);
+        self.regression_head.set_isa(isa);
+        self.cal.set_isa(isa);
+        self.isa = isa;
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
     /// Switches the transformer's linear projections to `precision` (the caller checks that
-    /// this CPU supports it).
+    /// the level in use runs it: bf16 needs `amx`).
     pub fn set_precision(&mut self, precision: Precision) {
         self.transformer.set_precision(precision);
     }
@@ -197,8 +198,9 @@ impl Cstr {
         drop(tokens);
         // Rows are independent from the last cross-attention on: each row's logits go through
         // OT and regression as soon as they exist, so no [h4, w4, w4] tensor is ever held.
-        let (phi, keep) = (self.regression_head.phi, trace.is_some());
-        let rows = self.transformer.forward(main, context, &enc, |_, logits| regress_logits_row(logits, w4, phi, keep));
+        let (phi, keep, isa) = (self.regression_head.phi, trace.is_some(), self.isa);
+        let rows =
+            self.transformer.forward(main, context, &enc, |_, logits| regress_logits_row(isa, logits, w4, phi, keep));
         let low = assemble(rows, w4);
         let up = convex_upsample(&mask, &low.disparity, h4, w4);
         let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);

@@ -14,8 +14,9 @@
 
 use rayon::prelude::*;
 
+use cstr_kernels::{Isa, sinkhorn};
+
 use super::blocks::{Conv2d, ConvSpec, FeatureMap};
-use super::fast_math::{exp, max_of, multiversion};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -25,84 +26,10 @@ pub const SCALE: usize = 4;
 /// Mass of the 3-px window under which a pixel is taken as occluded (no renormalisation).
 const MIN_WINDOW_MASS: f32 = 0.1;
 
-/// Σ e^(x − shift) over `values`, exponentials in f32, sums in f64 (16 lanes, so that it
-/// vectorises).
-#[inline(always)]
-fn sum_exp(values: &[f32], shift: f32) -> f64 {
-    let mut lanes = [0f64; 16];
-    let mut chunks = values.chunks_exact(16);
-    for chunk in &mut chunks {
-        for (lane, &x) in lanes.iter_mut().zip(chunk) {
-            *lane += exp(x - shift) as f64;
-        }
-    }
-    chunks.remainder().iter().map(|&x| exp(x - shift) as f64).sum::<f64>() + lanes.iter().sum::<f64>()
-}
-
-/// Log-sum-exp of a slice; `−inf` for an all-`−inf` input.
-#[inline(always)]
-fn log_sum_exp(values: &[f32]) -> f32 {
-    let max = max_of(values);
-    if max == f32::NEG_INFINITY {
-        return f32::NEG_INFINITY;
-    }
-    max + sum_exp(values, max).ln() as f32
-}
-
-multiversion! {
 /// Log-domain Sinkhorn with dustbins for one row. `logits`: `[w, w]` (left × right).
-/// Returns the transport plan `[w+1, w+1]` as probabilities scaled by `2w`. Exponentials in
-/// f32 (the vectorisable [`exp`]), sums in f64; every loop is branch-free so that it vectorises.
-pub fn optimal_transport(logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
-    let n = w + 1;
-    let mut s = vec![phi; n * n];
-    for i in 0..w {
-        s[i * n..i * n + w].copy_from_slice(&logits[i * w..(i + 1) * w]);
-    }
-    let log_inner = (1.0 / (2.0 * w as f64)).ln() as f32;
-    let log_bin = (w as f64 / (2.0 * w as f64)).ln() as f32;
-    let log_marginal = |k: usize| if k < w { log_inner } else { log_bin };
-    let mut u = vec![0f32; n];
-    let mut v = vec![0f32; n];
-    let mut col_max = vec![0f32; n];
-    let mut col_sum = vec![0f64; n];
-    let mut shifted = vec![0f32; n];
-    for _ in 0..SINKHORN_ITERATIONS {
-        // v_j = log ν_j − LSE_i(S_ij + u_i): column reductions, done row by row for locality.
-        col_max.fill(f32::NEG_INFINITY);
-        for (row, &ui) in s.chunks_exact(n).zip(&u) {
-            for (m, &x) in col_max.iter_mut().zip(row) {
-                let y = x + ui;
-                *m = if y > *m { y } else { *m };
-            }
-        }
-        col_sum.fill(0.0);
-        for (row, &ui) in s.chunks_exact(n).zip(&u) {
-            for ((sum, &x), &m) in col_sum.iter_mut().zip(row).zip(&col_max) {
-                // an all-−inf column has −inf − (−inf) = NaN here: it contributes nothing
-                let e = exp(x + ui - m) as f64;
-                *sum += if m > f32::NEG_INFINITY { e } else { 0.0 };
-            }
-        }
-        for j in 0..n {
-            let lse = if col_max[j] == f32::NEG_INFINITY { f32::NEG_INFINITY } else { col_max[j] + col_sum[j].ln() as f32 };
-            v[j] = log_marginal(j) - lse;
-        }
-        // u_i = log μ_i − LSE_j(S_ij + v_j)
-        for (i, row) in s.chunks_exact(n).enumerate() {
-            shifted.iter_mut().zip(row).zip(&v).for_each(|((t, &x), &vj)| *t = x + vj);
-            u[i] = log_marginal(i) - log_sum_exp(&shifted);
-        }
-    }
-    let log_scale = (2.0 * w as f64).ln() as f32;
-    let mut plan = s;
-    for (row, &ui) in plan.chunks_exact_mut(n).zip(&u) {
-        for (x, &vj) in row.iter_mut().zip(&v) {
-            *x = exp(*x + ui + vj + log_scale);
-        }
-    }
-    plan
-}
+/// Returns the transport plan `[w+1, w+1]` as probabilities scaled by `2w`.
+pub fn optimal_transport(isa: Isa, logits: &[f32], w: usize, phi: f32) -> Vec<f32> {
+    sinkhorn::optimal_transport(isa, logits, w, phi, SINKHORN_ITERATIONS)
 }
 
 /// Raw disparity and occlusion of one row from its transport plan `[w+1, w+1]` (dustbins are
@@ -149,8 +76,8 @@ pub struct RowResult {
 }
 
 /// OT and raw regression of one row of logits `[w, w]`.
-pub fn regress_logits_row(logits: &[f32], w: usize, phi: f32, keep: bool) -> RowResult {
-    let plan = optimal_transport(logits, w, phi);
+pub fn regress_logits_row(isa: Isa, logits: &[f32], w: usize, phi: f32, keep: bool) -> RowResult {
+    let plan = optimal_transport(isa, logits, w, phi);
     let (disparity, occlusion) = regress_row(&plan, w);
     RowResult {
         disparity: disparity.into_iter().map(|v| v * SCALE as f32).collect(),
@@ -186,9 +113,9 @@ pub fn assemble(rows: Vec<RowResult>, w: usize) -> LowRes {
 }
 
 /// OT and raw regression over all rows of `logits` (`[h, w, w]` row-major), in parallel.
-pub fn regress(logits: &[f32], h: usize, w: usize, phi: f32, keep: bool) -> LowRes {
+pub fn regress(isa: Isa, logits: &[f32], h: usize, w: usize, phi: f32, keep: bool) -> LowRes {
     debug_assert_eq!(logits.len(), h * w * w);
-    let rows = logits.par_chunks(w * w).map(|row| regress_logits_row(row, w, phi, keep)).collect();
+    let rows = logits.par_chunks(w * w).map(|row| regress_logits_row(isa, row, w, phi, keep)).collect();
     assemble(rows, w)
 }
 
@@ -240,6 +167,10 @@ impl RegressionHead {
         Ok(Self { phi, masknet })
     }
 
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.masknet.iter_mut().for_each(|c| c.set_isa(isa));
+    }
+
     /// Upsampling mask logits `[1, 144, h, w]` from the tokenizer's left features `[1, C, h, w]`.
     /// The convex-upsampling logits `[144, h, w]` from the left image's tokens `[C, h, w]`.
     pub fn upsample_mask(&self, left_tokens: &FeatureMap) -> Vec<f32> {
@@ -259,7 +190,7 @@ mod tests {
         // After a final u-update every row of the plan sums to 2w·μ_i: 1 inside, w for the bin.
         let w = 6;
         let logits: Vec<f32> = (0..w * w).map(|k| ((k * 37 % 11) as f32 - 5.0) * 0.3).collect();
-        let plan = optimal_transport(&logits, w, 0.37);
+        let plan = optimal_transport(Isa::portable(), &logits, w, 0.37);
         for i in 0..=w {
             let sum: f32 = plan[i * (w + 1)..(i + 1) * (w + 1)].iter().sum();
             let want = if i < w { 1.0 } else { w as f32 };

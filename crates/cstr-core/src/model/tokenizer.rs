@@ -10,12 +10,11 @@
 //! transposed convolutions are one GEMM per block of output channels and chunk of input rows,
 //! scattered by tap.
 
-use rayon::prelude::*;
+use cstr_kernels::conv::transposed::{ConvTranspose3x3S2, Crop};
+use cstr_kernels::{Isa, buffers};
 
 use super::backbone::BackboneFeatures;
 use super::blocks::{Affine, Conv2d, ConvSpec, FeatureMap};
-use super::buffers;
-use super::matmul::{Accumulate, Operand, matmul};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -79,52 +78,26 @@ impl DenseBlock {
         }
         x
     }
+
+    fn set_isa(&mut self, isa: Isa) {
+        for layer in &mut self.layers {
+            layer.conv1.set_isa(isa);
+            layer.conv2.set_isa(isa);
+        }
+    }
 }
 
 /// `ConvTranspose2d(C, C, k3, s2, p0)` on host planes, centre-cropped, then the skip.
 #[derive(Debug, Clone)]
 struct TransitionUp {
-    /// `[co][tap][ci]`: the PyTorch `[ci, co, 3, 3]` weight regrouped so that one GEMM gives
-    /// every tap of a block of output channels.
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    channels: usize,
-}
-
-const UP_KERNEL: usize = 3;
-const UP_TAPS: usize = UP_KERNEL * UP_KERNEL;
-const UP_STRIDE: usize = 2;
-/// Output channels per task of the transposed convolution.
-const UP_CO_BLOCK: usize = 16;
-/// Input pixels per GEMM of one task (its tap buffer is 9·16 rows of this many values).
-const UP_CHUNK_PIXELS: usize = 2048;
-
-/// Where the centre crop puts the transposed convolution's output: the `h × w` window at
-/// (`top`, `left`) of the full `(2·h_in + 1) × (2·w_in + 1)` output.
-#[derive(Debug, Clone, Copy)]
-struct Crop {
-    top: usize,
-    left: usize,
-    h: usize,
-    w: usize,
+    conv_trans: ConvTranspose3x3S2,
 }
 
 impl TransitionUp {
     fn load(w: &mut WeightTaker, p: &str, channels: usize) -> Result<Self> {
-        let weight = w.take(&format!("{p}.convTrans.weight"), &[channels, channels, UP_KERNEL, UP_KERNEL])?;
+        let weight = w.take(&format!("{p}.convTrans.weight"), &[channels, channels, 3, 3])?;
         let bias = w.take(&format!("{p}.convTrans.bias"), &[channels])?;
-        Ok(Self::from_parts(&weight, bias, channels))
-    }
-
-    /// From the PyTorch weight `[ci, co, 3, 3]` and bias.
-    fn from_parts(weight: &[f32], bias: Vec<f32>, channels: usize) -> Self {
-        let mut regrouped = vec![0f32; weight.len()];
-        // weight[ci, co, tap] → regrouped[co, tap, ci]
-        for (i, &v) in weight.iter().enumerate() {
-            let (ci, co, tap) = (i / (channels * UP_TAPS), (i / UP_TAPS) % channels, i % UP_TAPS);
-            regrouped[(co * UP_TAPS + tap) * channels + ci] = v;
-        }
-        Self { weight: regrouped, bias, channels }
+        Ok(Self { conv_trans: ConvTranspose3x3S2::new(&weight, bias, channels) })
     }
 
     /// Upsamples both images, centre-crops each to its skip's size, puts it before the skip.
@@ -134,60 +107,13 @@ impl TransitionUp {
     }
 
     fn forward_image(&self, x: &FeatureMap, skip: FeatureMap) -> FeatureMap {
-        let c = self.channels;
-        let (full_h, full_w) = ((x.h - 1) * UP_STRIDE + UP_KERNEL, (x.w - 1) * UP_STRIDE + UP_KERNEL);
-        let crop = Crop { top: (full_h - skip.h) / 2, left: (full_w - skip.w) / 2, h: skip.h, w: skip.w };
-        let plane = crop.h * crop.w;
-        let mut data = buffers::zeros(c * plane + skip.data.len());
-        let (up, rest) = data.split_at_mut(c * plane);
+        let crop = Crop::centred(x.h, x.w, skip.h, skip.w);
+        let upsampled = self.conv_trans.channels() * crop.h * crop.w;
+        let mut data = buffers::zeros(upsampled + skip.data.len());
+        let (up, rest) = data.split_at_mut(upsampled);
         buffers::copy(rest, &skip.data);
-        up.par_chunks_mut(UP_CO_BLOCK * plane)
-            .enumerate()
-            .for_each_init(Vec::new, |taps, (b, planes)| self.upsample_block(x, b * UP_CO_BLOCK, planes, crop, taps));
+        self.conv_trans.forward_cropped(&x.data, x.h, x.w, crop, up);
         FeatureMap { data, h: crop.h, w: crop.w }
-    }
-
-    /// Output channels `co0..` (as many as `planes` holds) of the cropped output: per chunk of
-    /// input rows, one GEMM gives every (channel, tap) product, which is scattered to output
-    /// pixel (2y + ky, 2x + kx). `taps` is scratch.
-    fn upsample_block(&self, x: &FeatureMap, co0: usize, planes: &mut [f32], crop: Crop, taps: &mut Vec<f32>) {
-        let (c, h, w, hw) = (self.channels, x.h, x.w, x.hw());
-        let plane = crop.h * crop.w;
-        let n_co = planes.len() / plane;
-        for (co, p) in planes.chunks_mut(plane).enumerate() {
-            p.fill(self.bias[co0 + co]);
-        }
-        let chunk_rows = (UP_CHUNK_PIXELS / w).max(1);
-        for y0 in (0..h).step_by(chunk_rows) {
-            let rows = chunk_rows.min(h - y0);
-            let cols = rows * w;
-            taps.resize(n_co * UP_TAPS * cols, 0.0);
-            let lhs = Operand::rows(&self.weight[co0 * UP_TAPS * c..], c);
-            // Input rows y0.. of every channel: plane stride hw.
-            let rhs = Operand { ptr: x.data[y0 * w..].as_ptr(), row_stride: hw, col_stride: 1 };
-            // SAFETY: lhs holds n_co·9 rows of c weights from co0; rhs reads channel ci < c at
-            // (y0·w + col) + ci·hw < c·hw; taps holds n_co·9 rows of cols values.
-            unsafe { matmul(n_co * UP_TAPS, cols, c, taps.as_mut_ptr(), cols, lhs, rhs, Accumulate::Overwrite) };
-            for (i, products) in taps.chunks_exact(cols).enumerate() {
-                let (co, tap) = (i / UP_TAPS, i % UP_TAPS);
-                scatter_tap(products, y0, rows, w, tap, crop, &mut planes[co * plane..(co + 1) * plane]);
-            }
-        }
-    }
-}
-
-/// Adds tap (ky, kx)'s products of input rows `y0..y0+rows` (`rows × w`) to the cropped output
-/// plane at (2y + ky − top, 2x + kx − left), where that lies inside the crop.
-fn scatter_tap(products: &[f32], y0: usize, rows: usize, w: usize, tap: usize, crop: Crop, plane: &mut [f32]) {
-    let (ky, kx) = (tap / UP_KERNEL, tap % UP_KERNEL);
-    for (r, row) in products.chunks_exact(w).take(rows).enumerate() {
-        let Some(oy) = (UP_STRIDE * (y0 + r) + ky).checked_sub(crop.top).filter(|&oy| oy < crop.h) else { continue };
-        let out = &mut plane[oy * crop.w..(oy + 1) * crop.w];
-        for (xx, &v) in row.iter().enumerate() {
-            if let Some(ox) = (UP_STRIDE * xx + kx).checked_sub(crop.left).filter(|&ox| ox < crop.w) {
-                out[ox] += v;
-            }
-        }
     }
 }
 
@@ -242,64 +168,10 @@ impl Tokenizer {
         let context = [pool_width(&main[0]), pool_width(&main[1])];
         Tokens { main, context }
     }
-}
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::testing::noise;
-
-    /// Naive `ConvTranspose2d(k3, s2, p0)` of one image (`x` `[ci, h, w]`, PyTorch weight
-    /// `[ci, co, 3, 3]`), full `(2h+1) × (2w+1)` output, f64 sums.
-    fn reference(x: &[f32], weight: &[f32], bias: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
-        let (oh, ow) = (2 * h + 1, 2 * w + 1);
-        let mut out: Vec<f64> = (0..c * oh * ow).map(|i| bias[i / (oh * ow)] as f64).collect();
-        for ci in 0..c {
-            for co in 0..c {
-                for y in 0..h {
-                    for xx in 0..w {
-                        for ky in 0..3 {
-                            for kx in 0..3 {
-                                let v =
-                                    x[(ci * h + y) * w + xx] as f64 * weight[((ci * c + co) * 3 + ky) * 3 + kx] as f64;
-                                out[(co * oh + 2 * y + ky) * ow + 2 * xx + kx] += v;
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        out.into_iter().map(|v| v as f32).collect()
-    }
-
-    #[test]
-    fn transposed_conv_matches_naive_reference_on_random_shapes() {
-        // (channels, h, w, skip h, skip w): the tokenizer's 2× crops (odd and even skips),
-        // a channel count that is not a multiple of the task block, inputs wider than a chunk.
-        let shapes = [(4, 3, 5, 6, 10), (20, 5, 4, 11, 9), (3, 2, 1100, 4, 2199), (17, 1, 1, 2, 3)];
-        for (seed, &(c, h, w, sh, sw)) in shapes.iter().enumerate() {
-            let seed = seed as u64;
-            let (weight, bias) = (noise(c * c * 9, 10 + seed), noise(c, 20 + seed));
-            let up = TransitionUp::from_parts(&weight, bias.clone(), c);
-            let x = FeatureMap { data: noise(c * h * w, seed), h, w };
-            let skip = FeatureMap { data: noise(2 * sh * sw, 30 + seed), h: sh, w: sw };
-            let got = up.forward_image(&x, skip.clone());
-            assert_eq!((got.h, got.w, got.data.len()), (sh, sw, (c + 2) * sh * sw));
-            let full = reference(&x.data, &weight, &bias, c, h, w);
-            let (oh, ow) = (2 * h + 1, 2 * w + 1);
-            let (top, left) = ((oh - sh) / 2, (ow - sw) / 2);
-            for co in 0..c {
-                for y in 0..sh {
-                    for xx in 0..sw {
-                        let (g, r) = (got.data[(co * sh + y) * sw + xx], full[(co * oh + top + y) * ow + left + xx]);
-                        assert!(
-                            (g - r).abs() <= 1e-5 * (1.0 + r.abs()),
-                            "c={c} {h}x{w}→{sh}x{sw} at ({co},{y},{xx}): {g} vs {r}"
-                        );
-                    }
-                }
-            }
-            assert_eq!(&got.data[c * sh * sw..], &skip.data[..], "the skip follows the upsampled channels");
-        }
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.bottle_neck.set_isa(isa);
+        self.dense_block.iter_mut().for_each(|b| b.set_isa(isa));
+        self.up.iter_mut().for_each(|u| u.conv_trans.set_isa(isa));
     }
 }

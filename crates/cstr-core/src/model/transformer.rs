@@ -20,8 +20,9 @@
 
 use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
 use super::blocks::{Conv2d, ConvSpec, LayerNorm, Linear, linear_taps};
-use super::buffers;
-use super::matmul::Accumulate;
+use cstr_kernels::gemm::Accumulate;
+use cstr_kernels::{Isa, buffers};
+
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
@@ -134,6 +135,14 @@ impl TransformerSelfAttnLayer {
         }
     }
 
+    fn set_isa(&mut self, isa: Isa) {
+        for attn in [&mut self.self_attn1, &mut self.self_attn2, &mut self.self_attn3, &mut self.self_attn4] {
+            attn.set_isa(isa);
+        }
+        self.norm1.set_isa(isa);
+        self.norm2.set_isa(isa);
+    }
+
     fn forward_main(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
         axial_attention(feat, &self.norm1, &self.self_attn2, &self.self_attn1, &enc.x, &enc.y, ws);
     }
@@ -204,9 +213,19 @@ impl TransformerCrossAttnLayer {
     fn set_precision(&mut self, precision: Precision) {
         self.cross_attn.set_precision(precision);
         self.cross_attn1.set_precision(precision);
-        self.merge0.context.set_precision(precision);
-        self.merge0.main.set_precision(precision);
+        self.merge0.context.set_bf16(precision == Precision::Bf16);
+        self.merge0.main.set_bf16(precision == Precision::Bf16);
         self.merge1.set_precision(precision);
+    }
+
+    fn set_isa(&mut self, isa: Isa) {
+        self.cross_attn.set_isa(isa);
+        self.cross_attn1.set_isa(isa);
+        self.norm1.set_isa(isa);
+        self.norm2.set_isa(isa);
+        self.merge0.context.set_isa(isa);
+        self.merge0.main.set_isa(isa);
+        self.merge1.set_isa(isa);
     }
 
     /// The main path up to the left update: right ← right + attn(norm(right), norm(left)); then
@@ -320,6 +339,11 @@ impl Transformer {
     pub fn set_precision(&mut self, precision: Precision) {
         self.self_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));
         self.cross_attn_layers.iter_mut().for_each(|l| l.set_precision(precision));
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.self_attn_layers.iter_mut().for_each(|l| l.set_isa(isa));
+        self.cross_attn_layers.iter_mut().for_each(|l| l.set_isa(isa));
     }
 
     /// `main`, `context`: the tokenizer's features of both images. The last layer's masked

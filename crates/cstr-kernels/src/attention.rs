@@ -10,11 +10,13 @@
 //! with vector copies rather than scalar gathers. `reference` is the naive twin the tests
 //! compare against.
 
+use crate::fast_math::{multiversion, softmax_numerators};
+use crate::gemm::{Accumulate, Operand, matmul};
+use crate::isa::Isa;
 #[cfg(target_arch = "x86_64")]
-use super::attention_avx512 as avx512;
-use super::fast_math::{multiversion, softmax_numerators};
-use super::matmul::{Accumulate, Operand, matmul};
-use crate::precision::Precision;
+use crate::isa::Level;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx512::attention as avx512;
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
 /// cross-attention layer does (right index > left index cannot be a match).
@@ -102,7 +104,7 @@ impl Scratch {
 
 multiversion! {
 /// Masked logits of head `e` into `scratch.logits[..L·L]` (checked inputs, fitted scratch).
-fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Scratch) {
+fn head_logits(isa: Isa, s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Scratch) {
     let (l, d, rs, np) = (s.len, s.head_dim(), p.stride, s.positions());
     let (q, k) = (&p.q[e * d..], &p.k[e * d..]);
     let (q_r, k_r) = (&p.q_r[e * d * np..], &p.k_r[e * d * np..]);
@@ -113,20 +115,15 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
         }
     }
     let logits = &mut scratch.logits[..l * l];
-    // SAFETY (all matmuls below): token operands are read at (row·stride + ch) for rows inside
-    // the sequence and ch < d, encodings at (ch·np + t) for t < np, inside the slices by
-    // `Projections::check`; keys_t is [d, L]; the destinations are the scratch buffers, fitted
-    // to L·L and BLOCK·(L+BLOCK−1).
     // Content: [L, D] · [D, L].
-    unsafe { matmul(l, l, d, logits.as_mut_ptr(), l, Operand::rows(q, rs), Operand::rows(keys_t, l), Accumulate::Overwrite) };
+    matmul(isa, l, l, d, logits, l, Operand::rows(q, rs), Operand::rows(keys_t, l), Accumulate::Overwrite);
     for start in (0..l).step_by(BLOCK) {
         let rows = BLOCK.min(l - start);
         let width = l + rows - 1;
-        let out = scratch.positional.as_mut_ptr();
         // Queries start..start+rows against encodings from t0 = L − (start+rows).
         let t0 = l - start - rows;
         let (lhs, rhs) = (Operand::rows(&q[start * rs..], rs), Operand::rows(&k_r[t0..], np));
-        unsafe { matmul(rows, width, d, out, width, lhs, rhs, Accumulate::Overwrite) };
+        matmul(isa, rows, width, d, &mut scratch.positional[..rows * width], width, lhs, rhs, Accumulate::Overwrite);
         for r in 0..rows {
             let i = start + r;
             let pos = &scratch.positional[r * width + (l - 1 - i - t0)..][..l];
@@ -134,7 +131,7 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
         }
         // Keys start..start+rows against encodings from t0 = start: key j, query i reads t = L−1−i+j.
         let (lhs, rhs) = (Operand::rows(&k[start * rs..], rs), Operand::rows(&q_r[start..], np));
-        unsafe { matmul(rows, width, d, out, width, lhs, rhs, Accumulate::Overwrite) };
+        matmul(isa, rows, width, d, &mut scratch.positional[..rows * width], width, lhs, rhs, Accumulate::Overwrite);
         for i in 0..l {
             let row = &mut logits[i * l + start..i * l + start + rows];
             for (r, x) in row.iter_mut().enumerate() {
@@ -150,14 +147,14 @@ fn head_logits(s: Shape, p: &Projections, e: usize, mask: Mask, scratch: &mut Sc
 
 /// Which implementation runs: the AVX-512 kernel where the CPU has it and heads have its
 /// size, the portable GEMM-based one elsewhere.
-fn use_avx512(s: Shape) -> bool {
+fn use_avx512(isa: Isa, s: Shape) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        s.head_dim() == avx512::HEAD_DIM && avx512::available()
+        s.head_dim() == avx512::HEAD_DIM && isa.has(Level::Avx512)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = s;
+        let _ = (isa, s);
         false
     }
 }
@@ -178,38 +175,37 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
-/// side by side on channels. In bf16 precision the logits and the value product take bf16
-/// inputs where the AMX kernels run (heads of 32 on AMX CPUs); the softmax stays f32.
-pub fn attend(s: Shape, p: &Projections, precision: Precision, scratch: &mut Scratch, out: &mut [f32]) {
+/// side by side on channels. With `bf16` (which needs the `amx` level) the logits and the value
+/// product take bf16 inputs where the AMX kernels run (heads of 32); the softmax stays f32.
+pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
+    assert!(
+        !bf16 || cfg!(amx) && isa.level() == crate::isa::Level::Amx,
+        "bf16 attention needs the amx level, not {isa}"
+    );
     #[cfg(target_arch = "x86_64")]
-    if use_avx512(s) {
+    if use_avx512(isa, s) {
         p.check(s);
         let d = s.head_dim();
-        let bf16 = precision == Precision::Bf16 && precision.is_supported();
         for e in 0..s.heads {
             avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16);
         }
         return;
     }
-    let _ = precision;
-    attend_portable(s, p, scratch, out);
+    attend_portable(isa, s, p, scratch, out);
 }
 
 /// [`attend`] on the portable GEMM path (any CPU, any head size).
-pub fn attend_portable(s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32]) {
+pub fn attend_portable(isa: Isa, s: Shape, p: &Projections, scratch: &mut Scratch, out: &mut [f32]) {
     let (l, c, d) = (s.len, s.dim, s.head_dim());
     p.check(s);
     assert!(out.len() >= l * c, "attention output rows");
     scratch.fit(s);
     for e in 0..s.heads {
-        head_logits(s, p, e, Mask::None, scratch);
-        softmax_numerators(&mut scratch.logits[..l * l], l, &mut scratch.inv_sums);
-        // SAFETY: numerators are [L, L]; v rows of head e are inside p.v (checked); out is
-        // [L, C] and head e writes its columns e·d..(e+1)·d.
-        unsafe {
-            let (lhs, rhs) = (Operand::rows(&scratch.logits, l), Operand::rows(&p.v[e * d..], p.stride));
-            matmul(l, d, l, out[e * d..].as_mut_ptr(), c, lhs, rhs, Accumulate::Overwrite);
-        }
+        head_logits(isa, s, p, e, Mask::None, scratch);
+        softmax_numerators(isa, &mut scratch.logits[..l * l], l, &mut scratch.inv_sums);
+        // Head e writes columns e·d..(e+1)·d of the [L, C] output.
+        let (lhs, rhs) = (Operand::rows(&scratch.logits, l), Operand::rows(&p.v[e * d..], p.stride));
+        matmul(isa, l, d, l, &mut out[e * d..], c, lhs, rhs, Accumulate::Overwrite);
         // The softmax denominators, applied to the [L, D] output rather than the [L, L] weights.
         for (row, &inv) in out.chunks_mut(c).take(l).zip(&scratch.inv_sums) {
             row[e * d..(e + 1) * d].iter_mut().for_each(|x| *x *= inv);
@@ -218,9 +214,9 @@ pub fn attend_portable(s: Shape, p: &Projections, scratch: &mut Scratch, out: &m
 }
 
 /// The masked logits of one sequence summed over heads, `[L, L]`, into `summed`.
-pub fn summed_logits(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
+pub fn summed_logits(isa: Isa, s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if use_avx512(s) {
+    if use_avx512(isa, s) {
         let l = s.len;
         p.check(s);
         let summed = &mut summed[..l * l];
@@ -233,7 +229,7 @@ pub fn summed_logits(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratc
         }
         return;
     }
-    summed_logits_portable(s, p, mask, scratch, summed);
+    summed_logits_portable(isa, s, p, mask, scratch, summed);
 }
 
 fn mask_future_keys(logits: &mut [f32], l: usize) {
@@ -243,13 +239,20 @@ fn mask_future_keys(logits: &mut [f32], l: usize) {
 }
 
 /// [`summed_logits`] on the portable GEMM path.
-pub fn summed_logits_portable(s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
+pub fn summed_logits_portable(
+    isa: Isa,
+    s: Shape,
+    p: &Projections,
+    mask: Mask,
+    scratch: &mut Scratch,
+    summed: &mut [f32],
+) {
     let l = s.len;
     p.check(s);
     scratch.fit(s);
     let summed = &mut summed[..l * l];
     for e in 0..s.heads {
-        head_logits(s, p, e, mask, scratch);
+        head_logits(isa, s, p, e, mask, scratch);
         let logits = &scratch.logits[..l * l];
         if e == 0 {
             summed.copy_from_slice(logits);
@@ -261,6 +264,7 @@ pub fn summed_logits_portable(s: Shape, p: &Projections, mask: Mask, scratch: &m
 
 /// Naive twin of [`attend`] / [`summed_logits`], straight from the official formula with f64
 /// sums: returns (outputs `[L, C]`, summed logits `[L, L]`).
+#[cfg(any(test, feature = "reference"))]
 pub fn reference(s: Shape, p: &Projections, mask: Mask) -> (Vec<f32>, Vec<f32>) {
     let (l, c, d) = (s.len, s.dim, s.head_dim());
     let mut out = vec![0f32; l * c];
@@ -329,24 +333,26 @@ mod tests {
                 .collect();
             let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4] };
             let mut scratch = Scratch::default();
-            type Logits = fn(Shape, &Projections, Mask, &mut Scratch, &mut [f32]);
-            type Attend = fn(Shape, &Projections, &mut Scratch, &mut [f32]);
-            let f32_dispatch: Attend = |s, p, scratch, out| attend(s, p, Precision::F32, scratch, out);
+            type Logits = fn(Isa, Shape, &Projections, Mask, &mut Scratch, &mut [f32]);
+            type Attend = fn(Isa, Shape, &Projections, &mut Scratch, &mut [f32]);
+            let f32_dispatch: Attend = |isa, s, p, scratch, out| attend(isa, s, p, false, scratch, out);
             let paths: [(&str, Logits, Attend); 2] =
                 [("dispatch", summed_logits, f32_dispatch), ("portable", summed_logits_portable, attend_portable)];
-            for (path, logits_fn, attend_fn) in paths {
+            for ((path, logits_fn, attend_fn), isa) in
+                paths.into_iter().flat_map(|p| Isa::available().into_iter().map(move |i| (p, i)))
+            {
                 for mask in [Mask::None, Mask::FutureKeys] {
                     let (want_out, want_logits) = reference(s, &p, mask);
                     let mut got_logits = vec![0f32; len * len];
-                    logits_fn(s, &p, mask, &mut scratch, &mut got_logits);
+                    logits_fn(isa, s, &p, mask, &mut scratch, &mut got_logits);
                     for (g, w) in got_logits.iter().zip(&want_logits) {
-                        assert!(g == w || (g - w).abs() < 1e-4, "{path} {s:?} {mask:?}: logit {g} vs {w}");
+                        assert!(g == w || (g - w).abs() < 1e-4, "{path} {isa} {s:?} {mask:?}: logit {g} vs {w}");
                     }
                     if mask == Mask::None {
                         let mut got_out = vec![0f32; len * s.dim];
-                        attend_fn(s, &p, &mut scratch, &mut got_out);
+                        attend_fn(isa, s, &p, &mut scratch, &mut got_out);
                         for (g, w) in got_out.iter().zip(&want_out) {
-                            assert!((g - w).abs() < 1e-5, "{path} {s:?}: output {g} vs {w}");
+                            assert!((g - w).abs() < 1e-5, "{path} {isa} {s:?}: output {g} vs {w}");
                         }
                     }
                 }
@@ -355,14 +361,10 @@ mod tests {
             // which leaves the rounding of the probabilities (2^-9 relative) and f32 sums: the
             // outputs, weighted means of values in [−1, 1], are within a few 2^-9.
             #[cfg(amx)]
-            if Precision::Bf16.is_supported() {
+            if let Ok(amx) = Isa::new(crate::isa::Level::Amx) {
                 let rounded: Vec<Vec<f32>> = data
                     .iter()
-                    .map(|d| {
-                        d.iter()
-                            .map(|&x| super::super::matmul_amx::from_bf16(super::super::matmul_amx::to_bf16(x)))
-                            .collect()
-                    })
+                    .map(|d| d.iter().map(|&x| crate::x86_64::amx::from_bf16(crate::x86_64::amx::to_bf16(x))).collect())
                     .collect();
                 let pr = Projections {
                     q: &rounded[0],
@@ -374,7 +376,7 @@ mod tests {
                 };
                 let want_out = reference(s, &pr, Mask::None).0;
                 let mut got_out = vec![0f32; len * s.dim];
-                attend(s, &p, Precision::Bf16, &mut scratch, &mut got_out);
+                attend(amx, s, &p, true, &mut scratch, &mut got_out);
                 for (g, w) in got_out.iter().zip(&want_out) {
                     assert!((g - w).abs() < 5e-3, "bf16 {s:?}: output {g} vs {w}");
                 }

@@ -11,12 +11,19 @@
 //! too.
 //! `reference` is the naive twin the tests compare against.
 
+pub mod layer;
+pub mod residual;
+pub mod transposed;
+
 use rayon::prelude::*;
 
-use super::buffers;
+use crate::buffers;
+use crate::gemm::{Accumulate, Operand, SharedMut, matmul, matmul_to_ptr};
+use crate::isa::Isa;
 #[cfg(target_arch = "x86_64")]
-use super::conv_avx512;
-use super::matmul::{Accumulate, Operand, SharedMut, matmul};
+use crate::isa::Level;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx512::conv as conv_avx512;
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
 const TILE_COLUMNS: usize = 1024;
@@ -92,6 +99,7 @@ fn row_patch(planes: Planes, s: ConvShape, y0: usize, rows: usize, patch: &mut [
 /// not touched by anyone else meanwhile.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn conv_rows(
+    isa: Isa,
     planes: Planes,
     weight: &[f32],
     bias: Option<&[f32]>,
@@ -103,7 +111,9 @@ pub unsafe fn conv_rows(
     dst_plane: usize,
 ) {
     // SAFETY: forwarded contract.
-    unsafe { conv_rows_using(Method::best(s.kernel), planes, weight, bias, s, y0, rows, scratch, dst, dst_plane) }
+    unsafe {
+        conv_rows_using(isa, Method::best(isa, s.kernel), planes, weight, bias, s, y0, rows, scratch, dst, dst_plane)
+    }
 }
 
 /// Per-thread scratch of [`conv_rows`], reused across tiles.
@@ -125,21 +135,21 @@ enum Method {
 }
 
 impl Method {
-    fn best(kernel: usize) -> Self {
+    fn best(isa: Isa, kernel: usize) -> Self {
         #[cfg(target_arch = "x86_64")]
-        if kernel == 3 && conv_avx512::available() {
+        if kernel == 3 && isa.has(Level::Avx512) {
             return Method::Direct;
         }
-        let _ = kernel;
+        let _ = (isa, kernel);
         Method::Gemm
     }
 
     /// Every method this CPU can run for a k×k kernel (for the tests).
     #[cfg(test)]
-    fn all(kernel: usize) -> Vec<Self> {
+    fn all(isa: Isa, kernel: usize) -> Vec<Self> {
         let mut methods = vec![Method::Gemm];
-        if Method::best(kernel) != Method::Gemm {
-            methods.push(Method::best(kernel));
+        if Method::best(isa, kernel) != Method::Gemm {
+            methods.push(Method::best(isa, kernel));
         }
         methods
     }
@@ -151,6 +161,7 @@ impl Method {
 /// As [`conv_rows`].
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_rows_using(
+    isa: Isa,
     method: Method,
     planes: Planes,
     weight: &[f32],
@@ -187,7 +198,7 @@ unsafe fn conv_rows_using(
             let cols = n * w;
             let rhs = match planes {
                 // A 1×1 conv of a contiguous image reads the input rows in place: plane stride hw.
-                Planes::Image(x) => Operand { ptr: x[(y0 + r0) * w..].as_ptr(), row_stride: hw, col_stride: 1 },
+                Planes::Image(x) => Operand::strided(&x[(y0 + r0) * w..], hw, 1),
                 Planes::Split(_) => {
                     patch.resize(s.cin * cols, 0.0);
                     row_patch(planes, s, y0 + r0, n, patch);
@@ -197,10 +208,21 @@ unsafe fn conv_rows_using(
             // SAFETY: lhs is the [cout, cin] weight; rhs is the [cin, cols] patch or input rows
             // (inside the image); dst columns r0·w.. of each plane, valid as above.
             unsafe {
-                matmul(s.cout, cols, kk, dst.add(r0 * w), dst_plane, Operand::rows(weight, kk), rhs, Accumulate::Add)
+                matmul_to_ptr(
+                    isa,
+                    s.cout,
+                    cols,
+                    kk,
+                    dst.add(r0 * w),
+                    dst_plane,
+                    Operand::rows(weight, kk),
+                    rhs,
+                    Accumulate::Add,
+                )
             };
         } else {
-            unsafe { conv_rows_shifted(planes, weight, s, y0 + r0, n, patch, dst.add(r0 * w), dst_plane) };
+            // SAFETY: rows r0..r0 + n of the destination, valid by the caller's contract.
+            unsafe { conv_rows_shifted(isa, planes, weight, s, y0 + r0, n, patch, dst.add(r0 * w), dst_plane) };
         }
     }
 }
@@ -212,6 +234,7 @@ unsafe fn conv_rows_using(
 /// As [`conv_rows`] for `rows` rows.
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_rows_shifted(
+    isa: Isa,
     planes: Planes,
     weight: &[f32],
     s: ConvShape,
@@ -233,12 +256,12 @@ unsafe fn conv_rows_shifted(
     row_patch(planes, s, y0, rows, rows_buf);
     for kx in 0..k {
         // weight[co, ci, ky, kx] as a [cout, cin·k] matrix: row stride cin·k², column stride k
-        let lhs = Operand { ptr: weight[kx..].as_ptr(), row_stride: s.cin * k * k, col_stride: k };
+        let lhs = Operand::strided(&weight[kx..], s.cin * k * k, k);
         let rhs = Operand::rows(&rows_buf[kx..], len);
         let acc = if kx == 0 { Accumulate::Overwrite } else { Accumulate::Add };
-        // SAFETY: lhs reads weight[co·cin·k² + m·k + kx] < cout·cin·k²; rhs reads row m of the
-        // patch at columns kx..kx+cols ≤ len; the tile is [cout, len].
-        unsafe { matmul(s.cout, cols, s.cin * k, tile.as_mut_ptr(), len, lhs, rhs, acc) };
+        // The tile is [cout, len]; lhs reads weight[co·cin·k² + m·k + kx], rhs row m of the
+        // patch at columns kx..kx+cols ≤ len.
+        matmul(isa, s.cout, cols, s.cin * k, tile, len, lhs, rhs, acc);
     }
     for co in 0..s.cout {
         // SAFETY: plane co of the destination, rows·w values, valid by the caller's contract.
@@ -435,11 +458,18 @@ struct DirectScratch {
 
 /// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
 /// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
-pub fn conv2d_same(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
-    conv2d_same_using(Method::best(s.kernel), x, weight, bias, s)
+pub fn conv2d_same(isa: Isa, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+    conv2d_same_using(isa, Method::best(isa, s.kernel), x, weight, bias, s)
 }
 
-fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
+fn conv2d_same_using(
+    isa: Isa,
+    method: Method,
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+) -> Vec<f32> {
     let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     let mut out = buffers::zeros(s.batch * s.cout * hw);
@@ -453,6 +483,7 @@ fn conv2d_same_using(method: Method, x: &[f32], weight: &[f32], bias: Option<&[f
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
         unsafe {
             conv_rows_using(
+                isa,
                 method,
                 image,
                 weight,
@@ -479,7 +510,7 @@ const NHWC_TILE_PIXELS: usize = 1024;
 /// buffer `w + 2·(k/2)` pixels wide. In that buffer, tap (ky, kx) of every output pixel lies
 /// `ky·width + kx` pixels further on, so each tap is a single GEMM over the whole tile
 /// (`[pixels, cin] · [cin, cout]`); the outputs that land on the border columns are discarded.
-pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, out: &mut [f32]) {
+pub fn conv2d_same_nhwc(isa: Isa, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape, out: &mut [f32]) {
     let (k, pad, cin, cout) = (s.kernel, s.kernel / 2, s.cin, s.cout);
     assert_eq!(x.len(), s.batch * s.h * s.w * cin, "conv input size");
     assert_eq!(out.len(), s.batch * s.h * s.w * cout, "conv output size");
@@ -513,9 +544,9 @@ pub fn conv2d_same_nhwc(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: Conv
                 let lhs = Operand::rows(&padded[(ky * padded_w + kx) * cin..], cin);
                 let rhs = Operand::rows(&taps[tap * cin * cout..], cout);
                 let acc = if tap == 0 { Accumulate::Overwrite } else { Accumulate::Add };
-                // SAFETY: lhs reads pixels up to (2pad·padded_w + 2pad) + pixels − 1, inside
-                // `padded` by its length; rhs is one [cin, cout] tap; tile_out holds pixels·cout.
-                unsafe { matmul(pixels, cout, cin, tile_out.as_mut_ptr(), cout, lhs, rhs, acc) };
+                // lhs reads pixels up to (2pad·padded_w + 2pad) + pixels − 1, inside `padded` by
+                // its length; rhs is one [cin, cout] tap.
+                matmul(isa, pixels, cout, cin, tile_out, cout, lhs, rhs, acc);
             }
             for r in 0..rows {
                 // SAFETY: row y0+r of image n belongs to this tile only.
@@ -575,6 +606,7 @@ fn strided_patch(
 /// `[cout, cin, k, k]`; returns `[N, cout, oh, ow]` with `oh`, `ow` from
 /// [`conv_output_size`]. Tiles of output rows build their own im2col patch and run in parallel.
 pub fn conv2d_strided(
+    isa: Isa,
     x: &[f32],
     weight: &[f32],
     bias: Option<&[f32]>,
@@ -596,6 +628,7 @@ pub fn conv2d_strided(
         let cols = rows * ow;
         patch.resize(kk * cols, 0.0);
         strided_patch(&x[n * s.cin * hw..(n + 1) * s.cin * hw], s, stride, pad, oy0, rows, ow, patch);
+        // SAFETY: the offset of row oy0 of image n, inside `out`.
         let dst = unsafe { out_ptr.get().add(n * s.cout * ohw + oy0 * ow) };
         for co in 0..s.cout {
             // SAFETY: rows oy0..oy0+rows of plane co of image n belong to this tile only.
@@ -604,18 +637,30 @@ pub fn conv2d_strided(
         }
         // SAFETY: lhs is the [cout, kk] weight, rhs the [kk, cols] patch, dst as above.
         unsafe {
-            matmul(s.cout, cols, kk, dst, ohw, Operand::rows(weight, kk), Operand::rows(patch, cols), Accumulate::Add)
+            matmul_to_ptr(
+                isa,
+                s.cout,
+                cols,
+                kk,
+                dst,
+                ohw,
+                Operand::rows(weight, kk),
+                Operand::rows(patch, cols),
+                Accumulate::Add,
+            )
         };
     });
     out
 }
 
 /// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.
+#[cfg(any(test, feature = "reference"))]
 pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     reference_strided(x, weight, bias, s, 1, s.kernel / 2)
 }
 
 /// Naive direct convolution with any stride and zero padding: the twin of [`conv2d_strided`].
+#[cfg(any(test, feature = "reference"))]
 pub fn reference_strided(
     x: &[f32],
     weight: &[f32],
@@ -694,11 +739,13 @@ mod tests {
             let x = noise(batch * cin * h * w, seed as u64);
             let weight = noise(cout * cin * kernel * kernel, 100 + seed as u64);
             let bias = noise(cout, 200 + seed as u64);
-            let got = conv2d_strided(&x, &weight, Some(&bias), s, stride, pad);
             let want = reference_strided(&x, &weight, Some(&bias), s, stride, pad);
-            assert_eq!(got.len(), want.len());
-            let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
-            assert!(worst < 1e-5, "{s:?} stride {stride}: max |Δ| {worst}");
+            for isa in Isa::available() {
+                let got = conv2d_strided(isa, &x, &weight, Some(&bias), s, stride, pad);
+                assert_eq!(got.len(), want.len());
+                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+                assert!(worst < 1e-5, "{isa} {s:?} stride {stride}: max |Δ| {worst}");
+            }
         }
     }
 
@@ -727,21 +774,24 @@ mod tests {
             let bias = noise(cout, 200 + seed as u64);
             for b in [None, Some(bias.as_slice())] {
                 let want = reference(&x, &weight, b, s);
-                let mut nhwc = vec![0f32; want.len()];
-                conv2d_same_nhwc(&to_channels_last(&x, batch, cin, h * w), &weight, b, s, &mut nhwc);
-                let want_nhwc = to_channels_last(&want, batch, cout, h * w);
-                let mut results = vec![("nhwc".to_string(), nhwc, want_nhwc)];
-                for method in Method::all(kernel) {
-                    results.push((
-                        format!("nchw {method:?}"),
-                        conv2d_same_using(method, &x, &weight, b, s),
-                        want.clone(),
-                    ));
-                }
-                for (layout, got, want) in &results {
-                    // Relative to the output's size: fp32 sums over cin·k² up to 576 terms.
-                    let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
-                    assert!(worst < 1e-5, "{layout} {s:?} bias={}: max |Δ|/(1+|want|) {worst}", b.is_some());
+                for isa in Isa::available() {
+                    let mut nhwc = vec![0f32; want.len()];
+                    conv2d_same_nhwc(isa, &to_channels_last(&x, batch, cin, h * w), &weight, b, s, &mut nhwc);
+                    let want_nhwc = to_channels_last(&want, batch, cout, h * w);
+                    let mut results = vec![(format!("{isa} nhwc"), nhwc, want_nhwc)];
+                    for method in Method::all(isa, kernel) {
+                        results.push((
+                            format!("{isa} nchw {method:?}"),
+                            conv2d_same_using(isa, method, &x, &weight, b, s),
+                            want.clone(),
+                        ));
+                    }
+                    for (layout, got, want) in &results {
+                        // Relative to the output's size: fp32 sums over cin·k² up to 576 terms.
+                        let worst =
+                            got.iter().zip(want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
+                        assert!(worst < 1e-5, "{layout} {s:?} bias={}: max |Δ|/(1+|want|) {worst}", b.is_some());
+                    }
                 }
             }
         }

@@ -22,9 +22,9 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use super::buffers;
-use super::conv_kernel::Planes;
-use super::matmul::SharedMut;
+use crate::buffers;
+use crate::conv::Planes;
+use crate::gemm::SharedMut;
 
 const LANES: usize = 16;
 const CO_BLOCK: usize = 8;
@@ -196,7 +196,7 @@ pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
 /// `ring.len − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
 /// Returns `stride`.
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
-    assert!(super::conv_avx512::available(), "Winograd kernel on a CPU without AVX-512");
+    assert!(available(), "Winograd kernel on a CPU without AVX-512");
     assert_eq!(ring.channels, filters.cin, "Winograd input channels");
     let cols = ring.len - 2;
     // Whole vectors of tiles; the last register block may hold one or two of them.
@@ -236,10 +236,7 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
     stride
 }
 
-/// Whether [`conv2d_same`] runs on this CPU.
-pub fn available() -> bool {
-    super::conv_avx512::available()
-}
+pub use super::available;
 
 /// Columns per strip of [`conv2d_same`]: 2·48·5 − 2, whole register blocks of column pairs
 /// once the padding is added.
@@ -459,7 +456,7 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::{ConvShape, Planes, reference};
+    use crate::conv::{ConvShape, Planes, reference};
     use crate::testing::noise;
 
     #[test]
@@ -487,7 +484,7 @@ mod tests {
     /// Every output row pair of random images against the naive direct convolution.
     #[test]
     fn pairs_match_the_naive_convolution_on_random_shapes() {
-        if !super::super::conv_avx512::available() {
+        if !available() {
             return;
         }
         // Widths below, at and past one chunk of tiles, odd and even; channels past a block.

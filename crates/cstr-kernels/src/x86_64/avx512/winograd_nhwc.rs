@@ -12,8 +12,8 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use super::matmul::SharedMut;
 use super::winograd::{XI, XI_PAD, input_transform, output_transform, transform_filters};
+use crate::gemm::SharedMut;
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
@@ -26,7 +26,7 @@ const CHUNK_TILES: usize = 4 * TILE_ROWS;
 
 /// Whether [`conv2d_same`] takes a convolution with these channels on this CPU.
 pub fn takes(cin: usize, cout: usize) -> bool {
-    cin.is_multiple_of(LANES) && cout.is_multiple_of(CO_BLOCK) && super::conv_avx512::available()
+    cin.is_multiple_of(LANES) && cout.is_multiple_of(CO_BLOCK) && super::available()
 }
 
 /// `G g Gᵀ` of every filter as `[ξ][cin][cout]`: one right-hand matrix per frequency.
@@ -234,7 +234,7 @@ unsafe fn transform_output(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::{ConvShape, reference};
+    use crate::conv::{ConvShape, reference};
     use crate::testing::noise;
 
     fn channels_last(x: &[f32], batch: usize, c: usize, hw: usize) -> Vec<f32> {

@@ -19,12 +19,15 @@
 //! tiles when dropped. `reference` and the tests' sums are the naive twins (the same bf16
 //! rounding, f64 sums).
 
+pub mod attention;
+
 use std::arch::asm;
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
-use super::matmul::Accumulate;
-pub(crate) use super::matmul::Aligned;
+use crate::gemm::Accumulate;
+pub(crate) use crate::gemm::Aligned;
+use crate::isa::{Isa, Level};
 
 /// Rows and outputs per tile; inputs per tile step (16 pairs of bf16).
 const TILE: usize = 16;
@@ -36,19 +39,26 @@ const OUTS: usize = 2 * TILE;
 
 /// Whether this CPU and OS run the AMX kernel (AMX-TILE, AMX-BF16, AVX-512F and AVX512-BF16,
 /// which every AMX-BF16 CPU has, and the tile state granted to this process).
+/// The soundness check of the safe entry points; which kernels run is the caller's `Isa`.
 pub fn available() -> bool {
-    static GRANTED: OnceLock<bool> = OnceLock::new();
-    let vector = || std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512bf16");
-    *GRANTED.get_or_init(|| cpu_has_amx_bf16() && vector() && request_tile_permission())
+    Isa::detected().has(Level::Amx)
 }
 
-fn cpu_has_amx_bf16() -> bool {
-    // CPUID leaf 7: EDX bit 22 is AMX-BF16, bit 24 AMX-TILE (leaf 7 exists when the max leaf ≥ 7).
-    if __cpuid(0).eax < 7 {
-        return false;
-    }
-    let edx = __cpuid_count(7, 0).edx;
-    edx & (1 << 22) != 0 && edx & (1 << 24) != 0
+/// The AMX features CPUID does not report (leaf 7, EDX bit 22 AMX-BF16, bit 24 AMX-TILE; leaf
+/// 7 exists when the max leaf is at least 7).
+pub(crate) fn cpu_features() -> Vec<&'static str> {
+    let edx = if __cpuid(0).eax < 7 { 0 } else { __cpuid_count(7, 0).edx };
+    [(22, "amx-bf16"), (24, "amx-tile")]
+        .into_iter()
+        .filter(|&(bit, _)| edx & (1 << bit) == 0)
+        .map(|(_, name)| name)
+        .collect()
+}
+
+/// Whether Linux granted this process the tile state (asked once).
+pub(crate) fn tile_state_granted() -> bool {
+    static GRANTED: OnceLock<bool> = OnceLock::new();
+    *GRANTED.get_or_init(request_tile_permission)
 }
 
 /// Asks Linux for the AMX tile-data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`).
@@ -613,7 +623,7 @@ pub fn conv3x3_channels_last(
     let rows_per_tile = (CONV_TILE_PIXELS / grid_w).clamp(1, h.max(1));
     let tiles: Vec<(usize, usize)> =
         (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
-    let out_ptr = super::matmul::SharedMut(out.as_mut_ptr());
+    let out_ptr = crate::gemm::SharedMut(out.as_mut_ptr());
     tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(h - y0);
         let image = &x[n * h * width * cin..][..h * width * cin];

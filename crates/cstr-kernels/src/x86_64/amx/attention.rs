@@ -13,7 +13,7 @@
 use std::arch::asm;
 use std::arch::x86_64::*;
 
-use super::matmul_amx::{Aligned, TileScope, round_rows, round16};
+use super::{Aligned, TileScope, round_rows, round16};
 
 /// Channels per head.
 pub const HEAD_DIM: usize = 32;

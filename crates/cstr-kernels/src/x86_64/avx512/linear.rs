@@ -15,7 +15,7 @@
 use std::arch::x86_64::*;
 use std::ops::Range;
 
-use super::matmul::Accumulate;
+use crate::gemm::Accumulate;
 
 const LANES: usize = 16;
 /// Tokens per register block.
@@ -23,10 +23,7 @@ const ROWS: usize = 6;
 /// Output vectors per register block (64 outputs).
 const VECS: usize = 4;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-}
+pub use super::available;
 
 /// Whether a call may use the kernel for `outputs` (whole vectors of outputs).
 pub fn takes_outputs(outputs: &Range<usize>) -> bool {

@@ -31,31 +31,39 @@ pub fn exp(x: f32) -> f32 {
     if x < LO { 0.0 } else { p * scale }
 }
 
-/// Defines `pub fn $name(args) -> ret` that runs `$body` compiled with AVX-512 where the CPU
-/// supports it, and the baseline build elsewhere. Helpers the body calls should be
-/// `#[inline(always)]` so that they are compiled into each copy.
+/// Defines `pub fn $name(isa: Isa, args) -> ret` (the definition names its `isa: Isa` first
+/// argument, which `$body` may use) that runs `$body` compiled for the highest
+/// level `isa` allows: with AVX-512 (F, VL, DQ, BW), with AVX2 and FMA, or the baseline build.
+/// Rust never contracts a multiply and an add into an FMA, so every copy gives the same bits;
+/// the wider ones are only faster. Helpers the body calls should be `#[inline(always)]` so that
+/// they are compiled into each copy.
 macro_rules! multiversion {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? $body:block) => {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($isa:ident: Isa $(, $arg:ident: $ty:ty)* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+        $vis fn $name($isa: $crate::isa::Isa, $($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
-            fn body($($arg: $ty),*) $(-> $ret)? $body
+            #[allow(unused_variables)]
+            fn body($isa: $crate::isa::Isa, $($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
-                fn avx512($($arg: $ty),*) $(-> $ret)? {
-                    body($($arg),*)
+                fn avx512($isa: $crate::isa::Isa, $($arg: $ty),*) $(-> $ret)? {
+                    body($isa, $($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                {
-                    // SAFETY: the features `avx512` is compiled with were detected just above.
-                    return unsafe { avx512($($arg),*) };
+                #[target_feature(enable = "avx2,fma")]
+                fn avx2($isa: $crate::isa::Isa, $($arg: $ty),*) $(-> $ret)? {
+                    body($isa, $($arg),*)
+                }
+                if $isa.has($crate::isa::Level::Avx512) {
+                    // SAFETY: an `Isa` of this level exists only where the CPU has its features.
+                    return unsafe { avx512($isa, $($arg),*) };
+                }
+                if $isa.has($crate::isa::Level::Avx2) {
+                    // SAFETY: as above.
+                    return unsafe { avx2($isa, $($arg),*) };
                 }
             }
-            body($($arg),*)
+            body($isa, $($arg),*)
         }
     };
 }
@@ -64,7 +72,7 @@ pub(crate) use multiversion;
 multiversion! {
     /// Softmax numerators of each `len`-long row of `rows`, in place (`e^(x − row max)`), and
     /// the reciprocal of each row's sum into `inv_sums`.
-    pub fn softmax_numerators(rows: &mut [f32], len: usize, inv_sums: &mut [f32]) {
+    pub fn softmax_numerators(isa: Isa, rows: &mut [f32], len: usize, inv_sums: &mut [f32]) {
         for (row, inv) in rows.chunks_exact_mut(len).zip(inv_sums.iter_mut()) {
             *inv = 1.0 / exp_shifted(row);
         }
@@ -111,6 +119,7 @@ pub fn max_of(values: &[f32]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::isa::Isa;
 
     fn ulps(got: f32, want: f64) -> f64 {
         let want32 = want as f32;
@@ -133,17 +142,17 @@ mod tests {
     }
 
     #[test]
-    fn softmax_numerators_match_f64_on_every_length() {
-        for len in [1, 5, 16, 17, 100] {
+    fn softmax_numerators_match_f64_on_every_length_at_every_level() {
+        for (isa, len) in Isa::available().into_iter().flat_map(|isa| [1, 5, 16, 17, 100].map(|len| (isa, len))) {
             let rows: Vec<f32> = (0..3 * len).map(|i| ((i * 37 % 11) as f32 - 5.0) * 1.7).collect();
             let mut got = rows.clone();
             let mut inv = vec![0f32; 3];
-            softmax_numerators(&mut got, len, &mut inv);
+            softmax_numerators(isa, &mut got, len, &mut inv);
             for (r, row) in rows.chunks(len).enumerate() {
                 let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let want: Vec<f64> = row.iter().map(|&x| ((x - max) as f64).exp()).collect();
                 for (g, w) in got[r * len..(r + 1) * len].iter().zip(&want) {
-                    assert!(ulps(*g, *w) <= 2.0, "len {len}: {g} vs {w}");
+                    assert!(ulps(*g, *w) <= 2.0, "{isa} len {len}: {g} vs {w}");
                 }
                 let sum: f64 = want.iter().sum();
                 assert!((inv[r] as f64 * sum - 1.0).abs() < 1e-6, "len {len}: 1/sum {} vs {}", inv[r], 1.0 / sum);

@@ -15,11 +15,11 @@
 
 use std::arch::x86_64::*;
 
+use crate::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
 #[cfg(amx)]
-use super::attention_amx;
-use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+use crate::x86_64::amx;
 #[cfg(amx)]
-use super::matmul_amx as amx;
+use crate::x86_64::amx::attention as attention_amx;
 
 /// Channels per head this kernel is written for.
 pub const HEAD_DIM: usize = 32;
@@ -33,10 +33,7 @@ const GROUPS: usize = QUERIES / SHIFTS;
 const VALUE_ROWS: usize = 8;
 const LANES: usize = 16;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-}
+pub use super::available;
 
 /// Per-thread buffers: the transposed keys of one head and the rows of one query block.
 #[derive(Debug, Default)]
@@ -215,7 +212,7 @@ fn add_logits_avx512(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
 }
 
 /// `e^x` on 16 lanes for x ≤ 0 (below −104 the result underflows to 0, as in f32): Cody–Waite
-/// reduction `x = n·ln2 + r`, the degree-7 polynomial of [`super::fast_math::exp`], and
+/// reduction `x = n·ln2 + r`, the degree-7 polynomial of [`crate::fast_math::exp`], and
 /// `vscalefps` for the `2^n` (which also handles the underflow).
 #[inline]
 #[target_feature(enable = "avx512f")]

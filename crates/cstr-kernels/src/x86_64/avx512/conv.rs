@@ -21,10 +21,7 @@ const PX_VECS: usize = 3;
 pub const PX_BLOCK: usize = PX_VECS * LANES;
 const TAPS: usize = 9;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f")
-}
+pub use super::available;
 
 /// Output-channel blocks of a convolution with `cout` outputs.
 pub fn blocks(cout: usize) -> usize {

@@ -7,7 +7,10 @@
 //! about 10 % of `predict`'s wall time, mostly zeroing and copying; with these fills, about
 //! 4.5 % (perf samples of that thread, one run each).
 
+use std::marker::PhantomData;
 use std::mem::MaybeUninit;
+use std::ops::Range;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
@@ -53,6 +56,47 @@ pub fn extend(buf: &mut Vec<f32>, src: &[f32]) {
     unsafe { buf.set_len(old + src.len()) };
 }
 
+/// A buffer of equal rows that the tasks of one parallel loop write in disjoint parts: each
+/// row can be handed out once, to whichever task asks first, and a second claim panics. What
+/// would otherwise be a shared raw pointer and a promise is checked (one atomic flag per row).
+pub struct DisjointRows<'a> {
+    ptr: *mut f32,
+    row_len: usize,
+    claimed: Vec<AtomicBool>,
+    _buffer: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: the rows handed out are disjoint (checked by `claimed`), so tasks on other threads
+// never reach the same element; the buffer is borrowed mutably for 'a.
+unsafe impl Send for DisjointRows<'_> {}
+// SAFETY: as for Send: `claim` hands each row out once, whatever thread asks.
+unsafe impl Sync for DisjointRows<'_> {}
+
+impl<'a> DisjointRows<'a> {
+    /// `data` as rows of `row_len` values.
+    pub fn new(data: &'a mut [f32], row_len: usize) -> Self {
+        assert!(row_len > 0 && data.len().is_multiple_of(row_len), "{} values as rows of {row_len}", data.len());
+        let claimed = (0..data.len() / row_len).map(|_| AtomicBool::new(false)).collect();
+        Self { ptr: data.as_mut_ptr(), row_len, claimed, _buffer: PhantomData }
+    }
+
+    pub fn row_len(&self) -> usize {
+        self.row_len
+    }
+
+    /// Rows `rows`, contiguous; panics if one of them was handed out before.
+    #[allow(clippy::mut_from_ref)] // each row is handed out once: the borrows never alias
+    pub fn claim(&self, rows: Range<usize>) -> &mut [f32] {
+        assert!(rows.end <= self.claimed.len(), "rows {rows:?} of {}", self.claimed.len());
+        for r in rows.clone() {
+            assert!(!self.claimed[r].swap(true, Ordering::Relaxed), "row {r} written by two tasks");
+        }
+        // SAFETY: the rows lie inside the buffer (asserted), which is borrowed mutably for 'a,
+        // and no other claim covers them (the flags above were all clear).
+        unsafe { std::slice::from_raw_parts_mut(self.ptr.add(rows.start * self.row_len), rows.len() * self.row_len) }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -78,5 +122,18 @@ mod tests {
             extend(&mut appended, &src);
             assert_eq!(appended, [src.as_slice(), &src].concat());
         }
+    }
+
+    #[test]
+    fn disjoint_rows_are_handed_out_once() {
+        let mut data = vec![0f32; 12];
+        let rows = DisjointRows::new(&mut data, 3);
+        let (a, b) = (rows.claim(0..2), rows.claim(3..4));
+        a.fill(1.0);
+        b.fill(2.0);
+        let again = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| rows.claim(1..3).len()));
+        assert!(again.is_err(), "row 1 was claimed twice");
+        drop(rows);
+        assert_eq!(data, [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 2.0, 2.0, 2.0]);
     }
 }

@@ -1,0 +1,241 @@
+//! A convolution layer's weights and the choice of kernel for each call: Winograd (AVX-512,
+//! both layouts), the direct 3×3 kernel (AVX-512), AMX tiles (bf16), or the portable
+//! GEMM-based tiles, by the layer's [`Isa`] and shape.
+
+#[cfg(target_arch = "x86_64")]
+use std::sync::OnceLock;
+
+use super::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided};
+use crate::isa::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::isa::Level;
+#[cfg(amx)]
+use crate::x86_64::amx;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx512::{winograd, winograd_nhwc};
+
+/// Shape of one convolution as PyTorch stores it: square kernel and stride, zero padding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvSpec {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl ConvSpec {
+    /// Stride 1, padding k/2.
+    pub const fn new(in_channels: usize, out_channels: usize, kernel: usize) -> Self {
+        Self { in_channels, out_channels, kernel, stride: 1, padding: kernel / 2 }
+    }
+
+    /// Stride 1 and padding k/2: the output keeps the input's size.
+    pub fn is_same(&self) -> bool {
+        self.stride == 1 && self.kernel % 2 == 1 && self.padding == self.kernel / 2
+    }
+
+    pub const fn stride(mut self, stride: usize) -> Self {
+        self.stride = stride;
+        self
+    }
+
+    /// `[out, in, k, k]`
+    pub fn weight_shape(&self) -> [usize; 4] {
+        [self.out_channels, self.in_channels, self.kernel, self.kernel]
+    }
+
+    fn shape(&self, batch: usize, h: usize, w: usize) -> ConvShape {
+        ConvShape { batch, cin: self.in_channels, cout: self.out_channels, h, w, kernel: self.kernel }
+    }
+}
+
+/// Fewer output channels than one register block (8) would waste most of the Winograd
+/// kernel's products; the direct kernel wastes the same, but without the transforms.
+#[cfg(target_arch = "x86_64")]
+const WINOGRAD_MIN_OUTPUTS: usize = 8;
+
+/// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`) run at its [`Isa`].
+#[derive(Debug, Clone)]
+pub struct Conv {
+    spec: ConvSpec,
+    weight: Vec<f32>,
+    bias: Option<Vec<f32>>,
+    isa: Isa,
+    /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 only.
+    #[cfg(amx)]
+    bf16: Option<amx::PackedConv3x3>,
+    /// The Winograd-transformed weight in each layout, made on first use (a convolution
+    /// runs in one of them only).
+    #[cfg(target_arch = "x86_64")]
+    winograd: OnceLock<winograd::Filters>,
+    #[cfg(target_arch = "x86_64")]
+    winograd_nhwc: OnceLock<winograd_nhwc::Filters>,
+}
+
+impl Conv {
+    /// Panics unless `weight` is `[out, in, k, k]` and `bias` (if any) `[out]`. Runs at the
+    /// detected level until [`Conv::set_isa`].
+    pub fn new(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Self {
+        assert_eq!(weight.len(), spec.weight_shape().iter().product::<usize>(), "conv weight size for {spec:?}");
+        assert!(bias.as_ref().is_none_or(|b| b.len() == spec.out_channels), "conv bias size for {spec:?}");
+        Self {
+            spec,
+            weight,
+            bias,
+            isa: Isa::detected(),
+            #[cfg(amx)]
+            bf16: None,
+            #[cfg(target_arch = "x86_64")]
+            winograd: OnceLock::new(),
+            #[cfg(target_arch = "x86_64")]
+            winograd_nhwc: OnceLock::new(),
+        }
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
+        #[cfg(amx)]
+        if isa.level() != crate::isa::Level::Amx {
+            self.bf16 = None;
+        }
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    /// With `bf16` (the `amx` level only), packs the weight for the AMX kernel of
+    /// [`Conv::forward_channels_last`] where it takes this convolution (stride-1 3×3, input
+    /// channels a multiple of 32); without, drops the packed copy.
+    pub fn set_bf16(&mut self, bf16: bool) {
+        assert!(!bf16 || cfg!(amx) && self.isa.level() == crate::isa::Level::Amx, "bf16 needs the amx level");
+        #[cfg(amx)]
+        {
+            let s = self.spec;
+            let takes = s.is_same() && s.kernel == 3 && amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
+            self.bf16 = (bf16 && takes).then(|| amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
+        }
+    }
+
+    pub fn spec(&self) -> ConvSpec {
+        self.spec
+    }
+
+    /// The PyTorch-layout weight and bias.
+    pub fn weights(&self) -> (&[f32], Option<&[f32]>) {
+        (&self.weight, self.bias.as_deref())
+    }
+
+    /// `[batch, cin, h, w]`; returns `[batch, cout, oh, ow]` and (oh, ow). The stride-1 3×3
+    /// ones run as Winograd at the `avx512` level where they have enough outputs.
+    pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
+        let s = self.spec;
+        #[cfg(target_arch = "x86_64")]
+        if let Some(filters) = self.winograd_filters() {
+            return (winograd::conv2d_same(x, filters, self.bias.as_deref(), batch, h, w), h, w);
+        }
+        let shape = s.shape(batch, h, w);
+        if s.is_same() {
+            (conv2d_same(self.isa, x, &self.weight, self.bias.as_deref(), shape), h, w)
+        } else {
+            let (oh, ow) = (
+                conv_output_size(h, s.kernel, s.stride, s.padding),
+                conv_output_size(w, s.kernel, s.stride, s.padding),
+            );
+            (conv2d_strided(self.isa, x, &self.weight, self.bias.as_deref(), shape, s.stride, s.padding), oh, ow)
+        }
+    }
+
+    /// The convolution over channels-last images `[batch, h, w, cin]` into `out`
+    /// (`[batch, h, w, cout]`); stride-1, same-padded convolutions only.
+    pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
+        let s = self.spec;
+        assert!(s.is_same(), "channels-last convolutions are stride-1 and same-padded");
+        #[cfg(amx)]
+        if let Some(packed) = &self.bf16 {
+            let zeros;
+            let bias = match &self.bias {
+                Some(b) => b.as_slice(),
+                None => {
+                    zeros = vec![0.0; s.out_channels];
+                    &zeros
+                }
+            };
+            return amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(filters) = self.winograd_nhwc_filters() {
+            let zeros = vec![0.0; s.out_channels];
+            return winograd_nhwc::conv2d_same(x, filters, self.bias.as_deref().unwrap_or(&zeros), batch, h, w, out);
+        }
+        conv2d_same_nhwc(self.isa, x, &self.weight, self.bias.as_deref(), s.shape(batch, h, w), out);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn is_winograd_3x3(&self) -> bool {
+        self.spec.is_same() && self.spec.kernel == 3 && self.isa.has(Level::Avx512)
+    }
+
+    /// The Winograd-transformed weight (NCHW kernel), where this level and shape take that
+    /// path: 3×3 "same" at `avx512` with at least `WINOGRAD_MIN_OUTPUTS` outputs.
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn winograd_filters(&self) -> Option<&winograd::Filters> {
+        let s = self.spec;
+        let takes = self.is_winograd_3x3() && s.out_channels >= WINOGRAD_MIN_OUTPUTS;
+        takes.then(|| self.winograd.get_or_init(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels)))
+    }
+
+    /// The Winograd-transformed weight for the channels-last kernel, where it takes this conv.
+    #[cfg(target_arch = "x86_64")]
+    fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
+        let s = self.spec;
+        let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
+        takes.then(|| {
+            self.winograd_nhwc.get_or_init(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels))
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::conv::{reference, reference_strided};
+    use crate::testing::noise;
+
+    /// Every path a layer takes at every level, both layouts, against the naive twin.
+    #[test]
+    fn layers_match_the_naive_reference_at_every_level() {
+        // (cin, cout, k, stride, h, w): Winograd-sized (≥ 8 outputs, 16-multiple inputs for the
+        // channels-last kernel), too few outputs, 1×1, strided, tiny and odd sizes.
+        let cases =
+            [(16, 16, 3, 1, 9, 13), (3, 4, 3, 1, 5, 7), (32, 8, 1, 1, 3, 5), (5, 6, 3, 2, 9, 11), (16, 32, 3, 1, 1, 1)];
+        for (seed, (cin, cout, k, stride, h, w)) in cases.into_iter().enumerate() {
+            let seed = seed as u64 * 10;
+            let spec = ConvSpec::new(cin, cout, k).stride(stride);
+            let (weight, bias) = (noise(cout * cin * k * k, seed), noise(cout, seed + 1));
+            let x = noise(2 * cin * h * w, seed + 2);
+            let s = spec.shape(2, h, w);
+            let want = reference_strided(&x, &weight, Some(&bias), s, stride, k / 2);
+            for isa in Isa::available() {
+                let mut conv = Conv::new(spec, weight.clone(), Some(bias.clone()));
+                conv.set_isa(isa);
+                let (got, _, _) = conv.forward_batch(&x, 2, h, w);
+                let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
+                assert!(got.len() == want.len() && worst < 1e-5, "{isa} {spec:?} {h}x{w}: {worst}");
+                if spec.is_same() {
+                    let hw = h * w;
+                    let nhwc = |v: &[f32], c: usize| -> Vec<f32> {
+                        (0..2 * hw * c).map(|i| v[((i / (hw * c)) * c + i % c) * hw + (i / c) % hw]).collect()
+                    };
+                    let mut out = vec![0f32; 2 * hw * cout];
+                    conv.forward_channels_last(&nhwc(&x, cin), 2, h, w, &mut out);
+                    let want = nhwc(&reference(&x, &weight, Some(&bias), s), cout);
+                    let worst =
+                        out.iter().zip(&want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
+                    assert!(worst < 1e-5, "{isa} channels-last {spec:?} {h}x{w}: {worst}");
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,215 @@
+//! Linear layers `y = x·Wᵀ + b` on host token rows, at the layer's [`Isa`]: the packed AVX-512
+//! kernel (`avx512`, whole vectors of outputs), AMX tiles (bf16), or `gemm` reading the PyTorch
+//! `[out, in]` weight transposed through strides.
+
+use std::ops::Range;
+#[cfg(target_arch = "x86_64")]
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+use crate::gemm::{Accumulate, Operand, matmul};
+use crate::isa::Isa;
+#[cfg(target_arch = "x86_64")]
+use crate::isa::Level;
+#[cfg(amx)]
+use crate::x86_64::amx;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx512::linear as avx512;
+
+/// `y = x·Wᵀ + b`, weight kept in PyTorch layout `[out, in]`. Any block of consecutive outputs
+/// can be computed on its own (the q, k, v blocks of an attention in-projection).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    in_dim: usize,
+    isa: Isa,
+    /// The weight rounded and packed for the AMX kernel, in bf16 only.
+    #[cfg(amx)]
+    bf16: Option<amx::PackedWeight>,
+    /// The weight packed for the AVX-512 f32 kernel, made on first use.
+    #[cfg(target_arch = "x86_64")]
+    f32_packed: OnceLock<Option<avx512::PackedWeight>>,
+}
+
+impl Linear {
+    /// Runs at the detected level until [`Linear::set_isa`].
+    pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize) -> Self {
+        assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
+        assert_eq!(bias.len(), out_dim, "linear bias size");
+        Self {
+            weight,
+            bias,
+            in_dim,
+            isa: Isa::detected(),
+            #[cfg(amx)]
+            bf16: None,
+            #[cfg(target_arch = "x86_64")]
+            f32_packed: OnceLock::new(),
+        }
+    }
+
+    pub fn set_isa(&mut self, isa: Isa) {
+        self.isa = isa;
+        #[cfg(amx)]
+        if isa.level() != crate::isa::Level::Amx {
+            self.bf16 = None;
+        }
+    }
+
+    /// With `bf16` (the `amx` level only), packs the weight for bf16 products; without, drops
+    /// the packed copy.
+    pub fn set_bf16(&mut self, bf16: bool) {
+        assert!(!bf16 || cfg!(amx) && self.isa.level() == crate::isa::Level::Amx, "bf16 needs the amx level");
+        #[cfg(amx)]
+        {
+            self.bf16 = bf16.then(|| amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
+        }
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// The weight `[out, in]` and bias `[out]`.
+    pub fn parts(&self) -> (&[f32], &[f32]) {
+        (&self.weight, &self.bias)
+    }
+
+    /// `self ∘ inner`: one layer computing `self(inner(x))` (sums in f64, rounded once).
+    pub fn after(&self, inner: &Linear) -> Linear {
+        let (n, mid, k) = (self.out_dim(), self.in_dim, inner.in_dim);
+        assert_eq!(inner.out_dim(), mid, "composed linear layers' sizes");
+        let mut weight = vec![0f32; n * k];
+        let mut bias = vec![0f32; n];
+        // One output row at a time, the sum over m outermost: the same order of f64 additions
+        // per element as a dot product, but over contiguous rows of `inner` (vectorised).
+        weight.par_chunks_mut(k).zip(bias.par_iter_mut()).enumerate().for_each(|(o, (out, b))| {
+            let row = &self.weight[o * mid..(o + 1) * mid];
+            let mut acc = vec![0f64; k];
+            for (&w, inner_row) in row.iter().zip(inner.weight.chunks_exact(k)) {
+                acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
+            }
+            out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
+            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64)
+                as f32;
+        });
+        let mut composed = Linear::from_parts(weight, bias, n, k);
+        composed.set_isa(self.isa);
+        composed
+    }
+
+    /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
+    /// the official code applies after the projection).
+    pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {
+        #[cfg(amx)]
+        assert!(self.bf16.is_none(), "scale a linear layer before packing it");
+        let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
+        self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
+        self.bias[outputs].iter_mut().for_each(scale);
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.f32_packed = OnceLock::new();
+        }
+    }
+
+    /// The AVX-512 packed weight, at that level and for whole vectors of outputs.
+    #[cfg(target_arch = "x86_64")]
+    fn packed_f32(&self) -> Option<&avx512::PackedWeight> {
+        if !self.isa.has(Level::Avx512) {
+            return None;
+        }
+        let packed = || avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim);
+        self.f32_packed.get_or_init(packed).as_ref()
+    }
+
+    /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` into
+    /// `y` (row stride `y_stride`, `outputs.len()` columns used). Single-threaded.
+    #[allow(clippy::too_many_arguments)]
+    pub fn forward_block(
+        &self,
+        outputs: Range<usize>,
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        y: &mut [f32],
+        y_stride: usize,
+        acc: Accumulate,
+    ) {
+        let (k, n) = (self.in_dim, outputs.len());
+        if rows == 0 {
+            return;
+        }
+        assert!(outputs.end <= self.out_dim() && x_stride >= k && y_stride >= n, "linear block {outputs:?}");
+        assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear buffers");
+        let bias = &self.bias[outputs.clone()];
+        #[cfg(amx)]
+        if let Some(packed) = self.bf16.as_ref().filter(|_| amx::takes_outputs(&outputs)) {
+            amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if let Some(packed) = self.packed_f32().filter(|_| avx512::takes_outputs(&outputs)) {
+            avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            return;
+        }
+        for row in y.chunks_mut(y_stride).take(rows) {
+            match acc {
+                Accumulate::Overwrite => row[..n].copy_from_slice(bias),
+                Accumulate::Add => row[..n].iter_mut().zip(bias).for_each(|(o, b)| *o += b),
+            }
+        }
+        let w = Operand::transposed(&self.weight[outputs.start * k..], k);
+        matmul(self.isa, rows, n, k, y, y_stride, Operand::rows(x, x_stride), w, Accumulate::Add);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    /// `forward_block` against f64 sums, for output ranges the packed kernel takes (whole
+    /// vectors) and ranges it leaves to the `gemm` path, overwriting and accumulating.
+    fn check_linear(layer: &Linear, weight: &[f32], bias: &[f32], in_dim: usize, x: &[f32], rows: usize) {
+        for outputs in [0..48, 16..48, 0..8, 8..40] {
+            let n = outputs.len();
+            let start = noise(rows * n, 7);
+            for acc in [Accumulate::Overwrite, Accumulate::Add] {
+                let mut got = start.clone();
+                layer.forward_block(outputs.clone(), x, in_dim, rows, &mut got, n, acc);
+                for (i, &g) in got.iter().enumerate() {
+                    let (r, o) = (i / n, outputs.start + i % n);
+                    let dot: f64 = (0..in_dim).map(|t| x[r * in_dim + t] as f64 * weight[o * in_dim + t] as f64).sum();
+                    let want = dot + bias[o] as f64 + if acc == Accumulate::Add { start[i] as f64 } else { 0.0 };
+                    let isa = layer.isa;
+                    assert!(
+                        (g as f64 - want).abs() < 1e-5,
+                        "{isa} outputs {outputs:?} {acc:?} at ({r}, {o}): {g} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn linear_blocks_match_naive_sums_at_every_level_and_after_scaling() {
+        for (out_dim, in_dim, rows) in [(48, 37, 11), (48, 1, 1), (48, 128, 7)] {
+            let weight = noise(out_dim * in_dim, 1);
+            let bias = noise(out_dim, 2);
+            let x = noise(rows * in_dim, 3);
+            for isa in Isa::available() {
+                let mut layer = Linear::from_parts(weight.clone(), bias.clone(), out_dim, in_dim);
+                layer.set_isa(isa);
+                check_linear(&layer, &weight, &bias, in_dim, &x, rows);
+                // Scaling after a first use must reach the packed copy as well.
+                layer.scale_outputs(8..24, 0.5);
+                let (mut weight, mut bias) = (weight.clone(), bias.clone());
+                weight[8 * in_dim..24 * in_dim].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
+                bias[8..24].iter_mut().for_each(|v| *v = (*v as f64 * 0.5) as f32);
+                check_linear(&layer, &weight, &bias, in_dim, &x, rows);
+            }
+        }
+    }
+}
