@@ -16,6 +16,8 @@ use crate::isa::Isa;
 #[cfg(target_arch = "x86_64")]
 use crate::isa::Level;
 #[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx2::attention as avx2;
+#[cfg(target_arch = "x86_64")]
 use crate::x86_64::avx512::attention as avx512;
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
@@ -85,6 +87,8 @@ pub struct Scratch {
     inv_sums: Vec<f32>,
     #[cfg(target_arch = "x86_64")]
     avx512: avx512::Buffers,
+    #[cfg(target_arch = "x86_64")]
+    avx2: avx2::Buffers,
 }
 
 impl Scratch {
@@ -145,8 +149,8 @@ fn head_logits(isa: Isa, s: Shape, p: &Projections, e: usize, mask: Mask, scratc
 }
 }
 
-/// Which implementation runs: the AVX-512 kernel where the CPU has it and heads have its
-/// size, the portable GEMM-based one elsewhere.
+/// Which implementation runs: the AVX-512 kernel at that level for heads of its size, else
+/// its AVX2 twin at the `avx2` level ([`use_avx2`]), else the portable GEMM-based one.
 fn use_avx512(isa: Isa, s: Shape) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -159,7 +163,14 @@ fn use_avx512(isa: Isa, s: Shape) -> bool {
     }
 }
 
-/// Head `e` of one sequence as the AVX-512 kernel takes it.
+/// Whether the AVX2 kernel runs: heads of its size at the `avx2` level where the AVX-512
+/// kernel does not run.
+#[cfg(target_arch = "x86_64")]
+fn use_avx2(isa: Isa, s: Shape) -> bool {
+    s.head_dim() == avx2::HEAD_DIM && isa.has(Level::Avx2) && !use_avx512(isa, s)
+}
+
+/// Head `e` of one sequence as the AVX-512 and AVX2 kernels take it.
 #[cfg(target_arch = "x86_64")]
 fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
     let (d, np) = (s.head_dim(), s.positions());
@@ -191,6 +202,15 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
         }
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if use_avx2(isa, s) {
+        p.check(s);
+        let d = s.head_dim();
+        for e in 0..s.heads {
+            avx2::attend_head(&head(s, p, e), &mut scratch.avx2, &mut out[e * d..], s.dim, bf16);
+        }
+        return;
+    }
     attend_portable(isa, s, p, scratch, out);
 }
 
@@ -216,13 +236,16 @@ pub fn attend_portable(isa: Isa, s: Shape, p: &Projections, scratch: &mut Scratc
 /// The masked logits of one sequence summed over heads, `[L, L]`, into `summed`.
 pub fn summed_logits(isa: Isa, s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if use_avx512(isa, s) {
+    if use_avx512(isa, s) || use_avx2(isa, s) {
         let l = s.len;
         p.check(s);
         let summed = &mut summed[..l * l];
         summed.fill(0.0);
         for e in 0..s.heads {
-            avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed);
+            match use_avx512(isa, s) {
+                true => avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed),
+                false => avx2::add_head_logits(&head(s, p, e), &mut scratch.avx2, summed),
+            }
         }
         if mask == Mask::FutureKeys {
             mask_future_keys(summed, l);
@@ -309,8 +332,8 @@ mod tests {
     fn fused_kernel_matches_naive_reference_on_random_shapes() {
         // (len, heads, head_dim, extra row stride): strided rows as in a fused q|k|v buffer,
         // lengths below, at and across the positional block size.
-        // Heads of 32 also run the AVX-512 kernel (on CPUs that have it), including lengths
-        // that are not multiples of its 8-query and 16-key blocks.
+        // Heads of 32 also run the AVX-512 kernel at that level and its AVX2 twin at `avx2`,
+        // including lengths that are not multiples of their query and key blocks.
         let shapes = [
             (1, 1, 4, 0),
             (5, 2, 3, 7),

@@ -1,6 +1,6 @@
 //! Linear layers `y = x·Wᵀ + b` on host token rows, at the layer's [`Isa`]: the packed AVX-512
-//! kernel (`avx512`, whole vectors of outputs), AMX tiles (bf16), or `gemm` reading the PyTorch
-//! `[out, in]` weight transposed through strides.
+//! kernel (`avx512`, whole vectors of outputs) or its AVX2 twin (`avx2`, same packing), AMX
+//! tiles (bf16), or `gemm` reading the PyTorch `[out, in]` weight transposed through strides.
 
 use std::ops::Range;
 #[cfg(target_arch = "x86_64")]
@@ -15,6 +15,8 @@ use crate::isa::Level;
 #[cfg(amx)]
 use crate::x86_64::amx;
 #[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx2::linear as avx2;
+#[cfg(target_arch = "x86_64")]
 use crate::x86_64::avx512::linear as avx512;
 
 /// `y = x·Wᵀ + b`, weight kept in PyTorch layout `[out, in]`. Any block of consecutive outputs
@@ -28,7 +30,7 @@ pub struct Linear {
     /// The weight rounded and packed for the AMX kernel, in bf16 only.
     #[cfg(amx)]
     bf16: Option<amx::PackedWeight>,
-    /// The weight packed for the AVX-512 f32 kernel, made on first use.
+    /// The weight packed for the AVX-512 f32 kernel and its AVX2 twin, made on first use.
     #[cfg(target_arch = "x86_64")]
     f32_packed: OnceLock<Option<avx512::PackedWeight>>,
 }
@@ -114,10 +116,10 @@ impl Linear {
         }
     }
 
-    /// The AVX-512 packed weight, at that level and for whole vectors of outputs.
+    /// The packed weight, at the `avx2` level and above and for whole vectors of outputs.
     #[cfg(target_arch = "x86_64")]
     fn packed_f32(&self) -> Option<&avx512::PackedWeight> {
-        if !self.isa.has(Level::Avx512) {
+        if !self.isa.has(Level::Avx2) {
             return None;
         }
         let packed = || avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim);
@@ -151,7 +153,10 @@ impl Linear {
         }
         #[cfg(target_arch = "x86_64")]
         if let Some(packed) = self.packed_f32().filter(|_| avx512::takes_outputs(&outputs)) {
-            avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            match self.isa.has(Level::Avx512) {
+                true => avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
+                false => avx2::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
+            }
             return;
         }
         for row in y.chunks_mut(y_stride).take(rows) {

@@ -3,4 +3,5 @@
 
 #[cfg(amx)]
 pub mod amx;
+pub mod avx2;
 pub mod avx512;

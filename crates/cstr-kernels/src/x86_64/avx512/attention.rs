@@ -65,7 +65,7 @@ pub struct Head<'a> {
 }
 
 impl Head<'_> {
-    fn check(&self) {
+    pub(crate) fn check(&self) {
         let (l, np) = (self.len, 2 * self.len - 1);
         let tokens = (l - 1) * self.stride + HEAD_DIM;
         assert!(l > 0 && self.stride >= HEAD_DIM, "attention head shape");

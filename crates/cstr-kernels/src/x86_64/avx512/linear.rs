@@ -56,6 +56,19 @@ impl PackedWeight {
         }
         Some(Self { data, in_dim, out_dim })
     }
+
+    /// The packed blocks, `[out/16][in][16]`.
+    pub(crate) fn blocks(&self) -> &[f32] {
+        &self.data
+    }
+
+    pub(crate) fn in_dim(&self) -> usize {
+        self.in_dim
+    }
+
+    pub(crate) fn out_dim(&self) -> usize {
+        self.out_dim
+    }
 }
 
 /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus
@@ -175,7 +188,7 @@ impl Call {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::testing::noise;
 
@@ -206,6 +219,15 @@ mod tests {
             eprintln!("skipped: no AVX-512");
             return;
         }
+        check_against_naive(linear);
+    }
+
+    /// The signature of [`linear`] and its twins.
+    pub(crate) type LinearFn =
+        fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
+
+    /// `linear` against the f64 naive sums on random shapes, both accumulation modes.
+    pub(crate) fn check_against_naive(linear: LinearFn) {
         // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks
         // of rows and of output vectors, strided rows, output ranges not at 0.
         let cases = [
@@ -215,6 +237,7 @@ mod tests {
             (48, 7, 16..48, 5, 3, 0),
             (16, 1, 0..16, 1, 0, 0),
             (80, 33, 0..80, 7, 2, 16),
+            (32, 3, 16..32, 11, 1, 1),
         ];
         for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
             let seed = seed as u64 * 10;
