@@ -1,13 +1,14 @@
 //! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3): the 1×1s,
-//! the 3×3s that the Winograd kernels (`winograd.rs`, `winograd_nhwc.rs`) do not take (fewer
-//! than 8 outputs, or no AVX-512), and the portable context adjustment path.
+//! the 3×3s that the Winograd kernels (`x86_64/*/winograd.rs`, `winograd_nhwc.rs`) do not take
+//! (fewer than 8 outputs, or below the `avx2` level), and the portable context adjustment path.
 //!
 //! Output rows are cut into tiles of about `TILE_COLUMNS` pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
-//! with the `gemm` crate straight into the output planes. Tiles run in parallel. On AVX-512
-//! CPUs the 3×3 tiles instead copy their rows into zero-bordered planes (`PaddedShape`) and
-//! run the direct kernel of `conv_avx512.rs`. The strided and channels-last variants live here
+//! with the `gemm` crate straight into the output planes. Tiles run in parallel. At the `avx2`
+//! level and above the 3×3 tiles instead copy their rows into zero-bordered planes
+//! (`PaddedShape`) and run the direct kernel of `x86_64/avx512/conv.rs` (at `avx2`, its twin
+//! `x86_64/avx2/conv.rs`, same packing and tile). The strided and channels-last variants live here
 //! too.
 //! `reference` is the naive twin the tests compare against.
 
@@ -22,6 +23,8 @@ use crate::gemm::{Accumulate, Operand, SharedMut, matmul, matmul_to_ptr};
 use crate::isa::Isa;
 #[cfg(target_arch = "x86_64")]
 use crate::isa::Level;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx2::conv as conv_avx2;
 #[cfg(target_arch = "x86_64")]
 use crate::x86_64::avx512::conv as conv_avx512;
 
@@ -129,7 +132,7 @@ pub struct ConvScratch {
 enum Method {
     /// k GEMMs over a row patch (any CPU, any k).
     Gemm,
-    /// The AVX-512 direct 3×3 kernel (`conv_avx512.rs`).
+    /// The direct 3×3 kernel of the level: AVX-512 (`x86_64/avx512/conv.rs`) or its AVX2 twin.
     #[cfg(target_arch = "x86_64")]
     Direct,
 }
@@ -137,7 +140,7 @@ enum Method {
 impl Method {
     fn best(isa: Isa, kernel: usize) -> Self {
         #[cfg(target_arch = "x86_64")]
-        if kernel == 3 && isa.has(Level::Avx512) {
+        if kernel == 3 && isa.has(Level::Avx2) {
             return Method::Direct;
         }
         let _ = (isa, kernel);
@@ -182,7 +185,9 @@ unsafe fn conv_rows_using(
     #[cfg(target_arch = "x86_64")]
     if method == Method::Direct && s.kernel == 3 {
         // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
-        return unsafe { conv_rows_direct(planes, weight, bias, s, y0, rows, &mut scratch.direct, dst, dst_plane) };
+        return unsafe {
+            conv_rows_direct(isa, planes, weight, bias, s, y0, rows, &mut scratch.direct, dst, dst_plane)
+        };
     }
     let patch = &mut scratch.patch;
     for co in 0..s.cout {
@@ -352,12 +357,6 @@ fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: 
     }
 }
 
-/// Whether [`conv3x3_padded`] runs on this CPU.
-#[cfg(target_arch = "x86_64")]
-fn direct_3x3_available() -> bool {
-    conv_avx512::available()
-}
-
 /// PyTorch `[cout, cin, 3, 3]` weights in the direct kernel's packed layout, into `packed`.
 #[cfg(target_arch = "x86_64")]
 fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
@@ -371,6 +370,7 @@ fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn conv3x3_padded(
+    isa: Isa,
     input: &[f32],
     shape: PaddedShape,
     packed: &[f32],
@@ -381,7 +381,10 @@ fn conv3x3_padded(
     mut emit: impl FnMut(usize, usize, &[f32]),
 ) {
     use conv_avx512::{PX_BLOCK, Tile};
-    assert!(direct_3x3_available(), "direct 3x3 kernel on a CPU without AVX-512");
+    // The AVX-512 kernel at that level, its AVX2 twin at avx2 (same packing, tile and rounding).
+    let avx512 = isa.has(Level::Avx512);
+    assert!(isa.has(Level::Avx2), "direct 3x3 kernel below the avx2 level");
+    assert!(if avx512 { conv_avx512::available() } else { conv_avx2::available() }, "direct 3x3 kernel: CPU check");
     assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
     assert_eq!(
         packed.len(),
@@ -398,10 +401,15 @@ fn conv3x3_padded(
         let pixels = n * width;
         let out_stride = pixels.next_multiple_of(PX_BLOCK);
         let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
-        // SAFETY: AVX-512F checked above; the input slice holds required_len values (the slack
-        // in `shape.buffer_len()` covers the rounding of this chunk), and `tile` holds blocks·8 rows
-        // of out_stride values (tile_len).
-        unsafe { conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride) };
+        // SAFETY: the kernel's features (AVX-512F, or AVX2+FMA) checked above; the input slice
+        // holds required_len values (the slack in `shape.buffer_len()` covers the rounding of
+        // this chunk), and `tile` holds blocks·8 rows of out_stride values (tile_len).
+        unsafe {
+            match avx512 {
+                true => conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride),
+                false => conv_avx2::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride),
+            }
+        };
         for co in 0..cout {
             for r in 0..n {
                 emit(co, c0 + r, &tile[co * out_stride + r * width..][..w]);
@@ -414,10 +422,11 @@ fn conv3x3_padded(
 /// one-row halo) are copied into zero-bordered planes and convolved there.
 ///
 /// # Safety
-/// As [`conv_rows`]; the CPU must support AVX-512F.
+/// As [`conv_rows`]; `isa` at `avx2` or above.
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_rows_direct(
+    isa: Isa,
     planes: Planes,
     weight: &[f32],
     bias: Option<&[f32]>,
@@ -437,13 +446,23 @@ unsafe fn conv_rows_direct(
         // The chunk's rows plus one halo row each side (zero outside the image).
         let shape = PaddedShape { channels: s.cin, rows: n + 2, w };
         fill_padded(planes, s.h, y0 + c0, shape, &mut scratch.input);
-        conv3x3_padded(&scratch.input, shape, &scratch.packed, s.cout, 1, n, &mut scratch.tile, |co, r, values| {
-            let b = bias.map_or(0.0, |b| b[co]);
-            // SAFETY: row c0 + r − 1 < rows of plane co of the destination, valid by the
-            // caller's contract.
-            let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane + (c0 + r - 1) * w), w) };
-            out.iter_mut().zip(values).for_each(|(o, v)| *o = v + b);
-        });
+        conv3x3_padded(
+            isa,
+            &scratch.input,
+            shape,
+            &scratch.packed,
+            s.cout,
+            1,
+            n,
+            &mut scratch.tile,
+            |co, r, values| {
+                let b = bias.map_or(0.0, |b| b[co]);
+                // SAFETY: row c0 + r − 1 < rows of plane co of the destination, valid by the
+                // caller's contract.
+                let out = unsafe { std::slice::from_raw_parts_mut(dst.add(co * dst_plane + (c0 + r - 1) * w), w) };
+                out.iter_mut().zip(values).for_each(|(o, v)| *o = v + b);
+            },
+        );
     }
 }
 

@@ -1,6 +1,6 @@
-//! A convolution layer's weights and the choice of kernel for each call: Winograd (AVX-512,
-//! both layouts), the direct 3×3 kernel (AVX-512), AMX tiles (bf16), or the portable
-//! GEMM-based tiles, by the layer's [`Isa`] and shape.
+//! A convolution layer's weights and the choice of kernel for each call: Winograd (AVX-512 or
+//! its AVX2 twin, both layouts), the direct 3×3 kernel (AVX-512 or AVX2), AMX tiles (bf16), or
+//! the portable GEMM-based tiles, by the layer's [`Isa`] and shape.
 
 #[cfg(target_arch = "x86_64")]
 use std::sync::OnceLock;
@@ -11,6 +11,8 @@ use crate::isa::Isa;
 use crate::isa::Level;
 #[cfg(amx)]
 use crate::x86_64::amx;
+#[cfg(target_arch = "x86_64")]
+use crate::x86_64::avx2::{winograd as winograd_avx2, winograd_nhwc as winograd_nhwc_avx2};
 #[cfg(target_arch = "x86_64")]
 use crate::x86_64::avx512::{winograd, winograd_nhwc};
 
@@ -128,12 +130,13 @@ impl Conv {
     }
 
     /// `[batch, cin, h, w]`; returns `[batch, cout, oh, ow]` and (oh, ow). The stride-1 3×3
-    /// ones run as Winograd at the `avx512` level where they have enough outputs.
+    /// ones run as Winograd at the `avx2` level and above where they have enough outputs.
     pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
         let s = self.spec;
         #[cfg(target_arch = "x86_64")]
         if let Some(filters) = self.winograd_filters() {
-            return (winograd::conv2d_same(x, filters, self.bias.as_deref(), batch, h, w), h, w);
+            let kernel = self.winograd_pair_kernel();
+            return (winograd::conv2d_same(kernel, x, filters, self.bias.as_deref(), batch, h, w), h, w);
         }
         let shape = s.shape(batch, h, w);
         if s.is_same() {
@@ -167,18 +170,22 @@ impl Conv {
         #[cfg(target_arch = "x86_64")]
         if let Some(filters) = self.winograd_nhwc_filters() {
             let zeros = vec![0.0; s.out_channels];
-            return winograd_nhwc::conv2d_same(x, filters, self.bias.as_deref().unwrap_or(&zeros), batch, h, w, out);
+            let bias = self.bias.as_deref().unwrap_or(&zeros);
+            return match self.isa.has(Level::Avx512) {
+                true => winograd_nhwc::conv2d_same(x, filters, bias, batch, h, w, out),
+                false => winograd_nhwc_avx2::conv2d_same(x, filters, bias, batch, h, w, out),
+            };
         }
         conv2d_same_nhwc(self.isa, x, &self.weight, self.bias.as_deref(), s.shape(batch, h, w), out);
     }
 
     #[cfg(target_arch = "x86_64")]
     fn is_winograd_3x3(&self) -> bool {
-        self.spec.is_same() && self.spec.kernel == 3 && self.isa.has(Level::Avx512)
+        self.spec.is_same() && self.spec.kernel == 3 && self.isa.has(Level::Avx2)
     }
 
     /// The Winograd-transformed weight (NCHW kernel), where this level and shape take that
-    /// path: 3×3 "same" at `avx512` with at least `WINOGRAD_MIN_OUTPUTS` outputs.
+    /// path: 3×3 "same" at `avx2` and above with at least `WINOGRAD_MIN_OUTPUTS` outputs.
     #[cfg(target_arch = "x86_64")]
     pub(crate) fn winograd_filters(&self) -> Option<&winograd::Filters> {
         let s = self.spec;
@@ -186,11 +193,27 @@ impl Conv {
         takes.then(|| self.winograd.get_or_init(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels)))
     }
 
-    /// The Winograd-transformed weight for the channels-last kernel, where it takes this conv.
+    /// The Winograd row-pair kernel of this level (with [`Conv::winograd_filters`]): AVX-512
+    /// at `avx512` and above, its AVX2 twin at `avx2`.
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn winograd_pair_kernel(&self) -> winograd::PairFn {
+        assert!(self.isa.has(Level::Avx2), "Winograd below the avx2 level");
+        match self.isa.has(Level::Avx512) {
+            true => winograd::conv3x3_pair,
+            false => winograd_avx2::conv3x3_pair,
+        }
+    }
+
+    /// The Winograd-transformed weight for the channels-last kernel, where this level's kernel
+    /// (AVX-512, or its AVX2 twin at `avx2`; the same channel multiples) takes this conv.
     #[cfg(target_arch = "x86_64")]
     fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
         let s = self.spec;
-        let takes = self.is_winograd_3x3() && winograd_nhwc::takes(s.in_channels, s.out_channels);
+        let takes_channels = match self.isa.has(Level::Avx512) {
+            true => winograd_nhwc::takes,
+            false => winograd_nhwc_avx2::takes,
+        };
+        let takes = self.is_winograd_3x3() && takes_channels(s.in_channels, s.out_channels);
         takes.then(|| {
             self.winograd_nhwc.get_or_init(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels))
         })

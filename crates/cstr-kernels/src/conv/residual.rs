@@ -1,7 +1,7 @@
 //! The context adjustment's residual block `x + conv(relu(conv([disp, x])))`, fused so that
 //! the inner activation (`[64, h, w]`, 1.5 GB at 2000×3000) never exists: the portable path
-//! tiles it by rows (with a one-row halo) in a per-thread buffer; the AVX-512 path (Winograd)
-//! walks bands of rows keeping only four activation rows of a column strip.
+//! tiles it by rows (with a one-row halo) in a per-thread buffer; the Winograd path (AVX-512 or
+//! AVX2) walks bands of rows keeping only four activation rows of a column strip.
 
 use rayon::prelude::*;
 
@@ -10,7 +10,7 @@ use super::{ConvScratch, ConvShape, Planes, conv_rows};
 use crate::buffers;
 use crate::gemm::SharedMut;
 #[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::winograd::{Filters, Workspace, conv3x3_pair, with_workspace};
+use crate::x86_64::avx512::winograd::{Filters, Workspace, with_workspace};
 
 /// Rows per band of the Winograd residual block: each band recomputes one activation row above
 /// and below it.
@@ -54,7 +54,8 @@ fn tiles(h: usize, w: usize) -> (usize, Vec<usize>) {
     (rows_per_tile, (0..h).step_by(rows_per_tile).collect())
 }
 
-/// [`residual_block`] through the AVX-512 Winograd kernel, by bands of rows and strips of
+/// [`residual_block`] through the Winograd kernel of the convolutions' level (AVX-512 or its
+/// AVX2 twin, [`Conv::winograd_pair_kernel`]), by bands of rows and strips of
 /// columns. A band walks down its rows two at a time, keeping four rows of the input and
 /// of the 64-channel inner activation in ring buffers: each step computes two activation
 /// rows and the two output rows above them, so the activation is computed once per band
@@ -71,6 +72,7 @@ fn forward_winograd(
     h: usize,
     w: usize,
 ) -> Vec<f32> {
+    let conv3x3_pair = inner.winograd_pair_kernel();
     let ((_, b1), (_, b2)) = (inner.weights(), outer.weights());
     let (b1, b2) = (b1.expect("residual convs have a bias"), b2.expect("residual convs have a bias"));
     let (cin, mid, cout) = (inner.spec().in_channels, inner.spec().out_channels, outer.spec().out_channels);

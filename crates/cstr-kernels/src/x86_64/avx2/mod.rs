@@ -3,7 +3,10 @@
 //! path that gives the AVX-512 outputs.
 
 pub mod attention;
+pub mod conv;
 pub mod linear;
+pub mod winograd;
+pub mod winograd_nhwc;
 
 use crate::isa::{Isa, Level};
 

@@ -27,14 +27,14 @@ use crate::conv::Planes;
 use crate::gemm::SharedMut;
 
 const LANES: usize = 16;
-const CO_BLOCK: usize = 8;
+pub(crate) const CO_BLOCK: usize = 8;
 /// Vectors of tiles per full register block (24 accumulators, as in the direct kernel).
 const TILE_VECS: usize = 3;
-const TILE_BLOCK: usize = TILE_VECS * LANES;
+pub(crate) const TILE_BLOCK: usize = TILE_VECS * LANES;
 /// Column tiles per pass through transform, products and inverse transform: one register
 /// block, so that the transformed input of 17 channels (52 KiB) stays about in L1; with more,
 /// its stores missed L1 and cost as much as the products.
-const CHUNK_TILES: usize = TILE_BLOCK;
+pub(crate) const CHUNK_TILES: usize = TILE_BLOCK;
 /// Frequencies of a 4×4 transformed patch.
 pub(crate) const XI: usize = 16;
 /// Extra floats between the frequencies' slices of the scratch buffers: unpadded, their
@@ -42,7 +42,7 @@ pub(crate) const XI: usize = 16;
 /// sixteen loads of an inverse transform) all hit one L1 set.
 pub(crate) const XI_PAD: usize = 16;
 /// Frequency stride of a register block's products: 8 × 48 values, 24 KiB in all.
-const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
+pub(crate) const M_XI_STRIDE: usize = CO_BLOCK * TILE_BLOCK;
 
 /// `G g Gᵀ` of every filter of PyTorch `[cout, cin, 3, 3]` weights into a buffer of `len`
 /// values (zero elsewhere): frequency ξ of filter (co, ci) at `index(ξ, co, ci)`.
@@ -92,8 +92,17 @@ impl Filters {
         Self { cin, cout, u }
     }
 
-    fn blocks(&self) -> usize {
+    pub(crate) fn blocks(&self) -> usize {
         self.cout.div_ceil(CO_BLOCK)
+    }
+
+    pub(crate) fn cin(&self) -> usize {
+        self.cin
+    }
+
+    /// The transformed filters, `[ξ][cout / 8][cin][8]`.
+    pub(crate) fn u(&self) -> &[f32] {
+        &self.u
     }
 }
 
@@ -125,6 +134,15 @@ impl RowRing {
         self.data.resize(channels * RING_SLOTS * stride, 0.0);
     }
 
+    pub(crate) fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Values per row: the convolution's columns and a column of padding on either side.
+    pub(crate) fn len(&self) -> usize {
+        self.len
+    }
+
     fn offset(&self, c: usize, row: isize) -> usize {
         (c * RING_SLOTS + row.rem_euclid(RING_SLOTS as isize) as usize) * self.stride
     }
@@ -136,7 +154,7 @@ impl RowRing {
     }
 
     /// Row `row` of channel `c` with its slack: `len + 96` values or more.
-    fn row(&self, c: usize, row: isize) -> &[f32] {
+    pub(crate) fn row(&self, c: usize, row: isize) -> &[f32] {
         let at = self.offset(c, row);
         &self.data[at..at + self.stride]
     }
@@ -166,8 +184,8 @@ impl RowRing {
 /// `XI_PAD` longer) and one register block's products `[ξ][8][48]`.
 #[derive(Debug, Default)]
 pub struct Scratch {
-    v: Vec<f32>,
-    m: Vec<f32>,
+    pub(crate) v: Vec<f32>,
+    pub(crate) m: Vec<f32>,
 }
 
 /// One thread's buffers for a band walk: two input rings (a residual block chains two
@@ -238,15 +256,27 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
 
 pub use super::available;
 
+/// The signature of [`conv3x3_pair`] and its AVX2 twin (`x86_64::avx2::winograd`): the kernel
+/// a band walk runs, picked by the caller's level.
+pub type PairFn = fn(&RowRing, isize, &Filters, &mut Scratch, &mut Vec<f32>) -> usize;
+
 /// Columns per strip of [`conv2d_same`]: 2·48·5 − 2, whole register blocks of column pairs
 /// once the padding is added.
 pub const STRIP_COLUMNS: usize = 478;
 
 /// The 3×3 stride-1 "same" convolution of `x` `[batch, cin, h, w]` with `filters`, plus
-/// `bias`: `[batch, cout, h, w]`. Tasks are bands of rows × strips of columns (bands short
-/// enough for every thread to get several); each walks down its band two output rows at a
-/// time over a four-row input ring.
-pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: usize, h: usize, w: usize) -> Vec<f32> {
+/// `bias`: `[batch, cout, h, w]`, each row pair computed by `kernel` ([`conv3x3_pair`] or its
+/// twin). Tasks are bands of rows × strips of columns (bands short enough for every thread to
+/// get several); each walks down its band two output rows at a time over a four-row input ring.
+pub fn conv2d_same(
+    kernel: PairFn,
+    x: &[f32],
+    filters: &Filters,
+    bias: Option<&[f32]>,
+    batch: usize,
+    h: usize,
+    w: usize,
+) -> Vec<f32> {
     let (cin, cout, hw) = (filters.cin, filters.cout, h * w);
     assert_eq!(x.len(), batch * cin * hw, "conv input size");
     assert!(bias.is_none_or(|b| b.len() == cout), "conv bias size");
@@ -274,7 +304,7 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: Option<&[f32]>, batch: us
                 for r in [q as isize + 1, q as isize + 2] {
                     ring.fill_row(planes, h, w, r, first);
                 }
-                let stride = conv3x3_pair(ring, q as isize - 1, filters, scratch, pair);
+                let stride = kernel(ring, q as isize - 1, filters, scratch, pair);
                 for (k, row) in [q, q + 1].into_iter().enumerate().filter(|&(_, row)| row < y1) {
                     for co in 0..cout {
                         let at = (n * cout + co) * hw + row * w + x0;
@@ -454,7 +484,7 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::conv::{ConvShape, Planes, reference};
     use crate::testing::noise;
@@ -462,6 +492,7 @@ mod tests {
     #[test]
     fn same_convolution_matches_the_naive_one_on_random_shapes() {
         if !available() {
+            eprintln!("skipped: no AVX-512 (x86_64::avx2::winograd runs this convolution at avx2)");
             return;
         }
         // Batch > 1, odd and even heights, one-pixel and one-row images, widths past a strip
@@ -475,21 +506,36 @@ mod tests {
             let (x, weight, bias) =
                 (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
             let want = reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 });
-            let got = conv2d_same(&x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
+            let got = conv2d_same(conv3x3_pair, &x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
             let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
             assert!(worst < 2e-5, "{batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
         }
     }
 
-    /// Every output row pair of random images against the naive direct convolution.
     #[test]
     fn pairs_match_the_naive_convolution_on_random_shapes() {
         if !available() {
+            eprintln!("skipped: no AVX-512");
             return;
         }
-        // Widths below, at and past one chunk of tiles, odd and even; channels past a block.
-        for (seed, (cin, cout, h, w)) in
-            [(3, 5, 4, 7), (17, 64, 6, 96), (64, 16, 5, 193), (2, 9, 3, 1), (5, 3, 4, 250)].into_iter().enumerate()
+        check_pairs(conv3x3_pair);
+    }
+
+    /// Every output row pair of random images against the naive direct convolution.
+    pub(crate) fn check_pairs(conv3x3_pair: PairFn) {
+        // Widths below, at and past one chunk of tiles and its register blocks, odd and even,
+        // one column; channels past a block and below half a block.
+        for (seed, (cin, cout, h, w)) in [
+            (3, 5, 4, 7),
+            (17, 64, 6, 96),
+            (64, 16, 5, 193),
+            (2, 9, 3, 1),
+            (5, 3, 4, 250),
+            (1, 8, 2, 63),
+            (8, 12, 7, 130),
+        ]
+        .into_iter()
+        .enumerate()
         {
             let seed = seed as u64 * 10;
             let (x, weight) = (noise(cin * h * w, seed), noise(cout * cin * 9, seed + 1));

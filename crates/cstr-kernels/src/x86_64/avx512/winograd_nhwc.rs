@@ -43,6 +43,19 @@ impl Filters {
         let u = transform_filters(weight, cin, cout, XI * cin * cout, |xi, co, ci| (xi * cin + ci) * cout + co);
         Self { cin, cout, u }
     }
+
+    pub(crate) fn cin(&self) -> usize {
+        self.cin
+    }
+
+    pub(crate) fn cout(&self) -> usize {
+        self.cout
+    }
+
+    /// The transformed filters, `[ξ][cin][cout]`.
+    pub(crate) fn u(&self) -> &[f32] {
+        &self.u
+    }
 }
 
 thread_local! {
@@ -248,6 +261,7 @@ mod tests {
             [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50)].into_iter().enumerate()
         {
             if !takes(cin, cout) {
+                eprintln!("skipped: no AVX-512 (x86_64::avx2::winograd_nhwc runs these convolutions at avx2)");
                 return;
             }
             let seed = 3 + seed as u64 * 10;
