@@ -15,9 +15,9 @@
 //! | family | safe wrapper | level kernels |
 //! |---|---|---|
 //! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
-//! | linear layers | [`linear::Linear::forward_block`] | `x86_64::avx512::linear`, `x86_64::amx` |
-//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::avx512::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
-//! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::avx512::attention`, `x86_64::amx::attention` |
+//! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
+//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
+//! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
 //! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
 //! | scratch and fills | [`buffers`] | — |
 //!
