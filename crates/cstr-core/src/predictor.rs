@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use burn::tensor::Device;
+use cstr_kernels::{Isa, Level};
 use image::DynamicImage;
 
 use crate::backend::Backend;
@@ -64,7 +65,8 @@ pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
 }
 
 impl Model {
-    /// Loads a `.safetensors` file with the official state-dict names.
+    /// Loads a `.safetensors` file with the official state-dict names. The kernels run at the
+    /// highest instruction-set level this CPU has, capped by `CSTR_ISA` (see [`Model::with_isa`]).
     pub fn load(path: impl AsRef<Path>, backend: Backend) -> Result<Self> {
         let dict = match backend.is_burn() {
             // The burn engine reads weights through burn-store.
@@ -75,8 +77,10 @@ impl Model {
     }
 
     pub fn from_state_dict(dict: &StateDict, backend: Backend) -> Result<Self> {
+        // A misspelt or unavailable CSTR_ISA is an error on every engine, not only where it is read.
+        let isa = Isa::from_env()?;
         let engine = match backend.burn_device()? {
-            None => Engine::Native(Box::new(Cstr::from_state_dict(dict, &Device::flex())?)),
+            None => Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)),
             Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
         };
         Ok(Self { engine, backend, precision: Precision::F32, max_memory: None })
@@ -98,6 +102,12 @@ impl Model {
             });
         }
         if let Engine::Native(net) = &mut self.engine {
+            if !precision.runs_at(net.isa()) {
+                return Err(Error::UnsupportedPrecision {
+                    precision: precision.name(),
+                    needs: "the amx instruction-set level, not the one in use (see --isa / CSTR_ISA)",
+                });
+            }
             net.set_precision(precision);
         }
         self.precision = precision;
@@ -106,6 +116,33 @@ impl Model {
 
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// Runs the native engine's kernels at instruction-set `level` (for this model only, as
+    /// `CSTR_ISA` caps it for all). An error, and no change, where this CPU lacks the level
+    /// (naming what is missing), where bf16 precision is set and `level` is not `amx`, or on a
+    /// burn engine, whose device runs its own code.
+    pub fn with_isa(mut self, level: Level) -> Result<Self> {
+        let isa = Isa::new(level)?;
+        let Engine::Native(net) = &mut self.engine else {
+            return Err(Error::InvalidInput(format!(
+                "an instruction-set level selects the native engine's kernels; the {} backend runs the burn engine",
+                self.backend
+            )));
+        };
+        if !self.precision.runs_at(isa) {
+            return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
+        }
+        net.set_isa(isa);
+        Ok(self)
+    }
+
+    /// The instruction-set level the native engine's kernels run at; `None` on a burn engine.
+    pub fn isa(&self) -> Option<Isa> {
+        match &self.engine {
+            Engine::Native(net) => Some(net.isa()),
+            Engine::Burn(..) => None,
+        }
     }
 
     /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,

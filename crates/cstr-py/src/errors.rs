@@ -28,7 +28,8 @@ pub fn to_py(err: cstr_core::Error) -> PyErr {
         | E::InvalidInput(_)
         | E::BadRequest(_)
         | E::OverMemoryLimit { .. }
-        | E::UnsupportedPrecision { .. } => PyValueError::new_err(err.to_string()),
+        | E::UnsupportedPrecision { .. }
+        | E::Isa(_) => PyValueError::new_err(err.to_string()),
         // Weights, checkpoint, format and decoding errors, and any variant added later.
         _ => CstrError::new_err(err.to_string()),
     }

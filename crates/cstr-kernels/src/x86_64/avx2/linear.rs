@@ -1,4 +1,4 @@
-//! AVX2+FMA twin of the f32 linear kernel (`linear_avx512.rs`), with the same entry points and
+//! AVX2+FMA twin of the f32 linear kernel (`x86_64/avx512/linear.rs`), with the same entry points and
 //! the same packed weight (`[out/16][in][16]`: each 16-output block is two 8-lane vectors per
 //! input here). A register block of [`ROWS`] tokens × 16 outputs (12 accumulators) runs down
 //! the inputs, adding the bias as it stores. Each output sums its products from zero in input
@@ -9,8 +9,8 @@
 use std::arch::x86_64::*;
 use std::ops::Range;
 
-pub use super::linear_avx512::{PackedWeight, takes_outputs};
-use super::matmul::Accumulate;
+use crate::gemm::Accumulate;
+pub use crate::x86_64::avx512::linear::{PackedWeight, takes_outputs};
 
 const LANES: usize = 8;
 /// Outputs per packed block of the weight.
@@ -20,10 +20,7 @@ const ROWS: usize = 6;
 /// Output vectors per register block (one packed block).
 const VECS: usize = BLOCK / LANES;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    super::isa_cap::avx2_available()
-}
+pub use super::available;
 
 /// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus
 /// their `bias`) into `y` (row stride `y_stride`). Single-threaded.
@@ -104,14 +101,17 @@ impl Call {
     #[target_feature(enable = "avx2,fma")]
     #[inline]
     unsafe fn block<const R: usize>(&self, w: *const f32, bias: *const f32, r0: usize, col: usize) {
-        // SAFETY (all accesses below): the caller's contract.
-        let x = unsafe { self.x.add(r0 * self.x_stride) };
-        let y = unsafe { self.y.add(r0 * self.y_stride + col) };
+        // SAFETY: rows r0.. of `x` and `y` (from column `col`) lie inside their buffers (the
+        // caller's contract), so these offsets stay inside them.
+        let (x, y) = unsafe { (self.x.add(r0 * self.x_stride), self.y.add(r0 * self.y_stride + col)) };
+        // SAFETY: `bias` points at the block's 16 biases (the caller's contract).
         let b: [__m256; VECS] = std::array::from_fn(|v| unsafe { _mm256_loadu_ps(bias.add(v * LANES)) });
         let mut acc = [[_mm256_setzero_ps(); VECS]; R];
         for i in 0..self.k {
+            // SAFETY: input i < k of the packed block, 16 values at w + i·16 (the caller's contract).
             let wv: [__m256; VECS] = std::array::from_fn(|v| unsafe { _mm256_loadu_ps(w.add(i * BLOCK + v * LANES)) });
             for (r, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: value i < k of row r < R of `x`, inside the buffer (the caller's contract).
                 let xb = _mm256_set1_ps(unsafe { *x.add(r * self.x_stride + i) });
                 for (a, &wv) in acc.iter_mut().zip(&wv) {
                     *a = _mm256_fmadd_ps(xb, wv, *a);
@@ -120,9 +120,13 @@ impl Call {
         }
         for (r, acc) in acc.iter().enumerate() {
             for (v, &a) in acc.iter().enumerate() {
-                let out = unsafe { y.add(r * self.y_stride + v * LANES) };
-                let base = if self.add { unsafe { _mm256_add_ps(_mm256_loadu_ps(out), b[v]) } } else { b[v] };
-                unsafe { _mm256_storeu_ps(out, _mm256_add_ps(base, a)) };
+                // SAFETY: columns col + 8v..+8 of row r < R of `y`, inside the buffer (the
+                // caller's contract); AVX2 is enabled in this function.
+                unsafe {
+                    let out = y.add(r * self.y_stride + v * LANES);
+                    let base = if self.add { _mm256_add_ps(_mm256_loadu_ps(out), b[v]) } else { b[v] };
+                    _mm256_storeu_ps(out, _mm256_add_ps(base, a));
+                }
             }
         }
     }
@@ -139,12 +143,12 @@ mod tests {
             eprintln!("skipped: no AVX2+FMA");
             return;
         }
-        super::super::linear_avx512::tests::check_against_naive(linear);
+        crate::x86_64::avx512::linear::tests::check_against_naive(linear);
     }
 
     #[test]
     fn gives_the_avx512_kernels_outputs() {
-        if !available() || !super::super::linear_avx512::available() {
+        if !available() || !crate::x86_64::avx512::linear::available() {
             eprintln!("skipped: needs AVX2+FMA and AVX-512");
             return;
         }
@@ -155,7 +159,7 @@ mod tests {
         let mut got = vec![0f32; rows * out_dim];
         let mut want = got.clone();
         linear(&packed, 0..out_dim, &bias, &x, in_dim, rows, &mut got, out_dim, Accumulate::Overwrite);
-        let avx512 = super::super::linear_avx512::linear;
+        let avx512 = crate::x86_64::avx512::linear::linear;
         avx512(&packed, 0..out_dim, &bias, &x, in_dim, rows, &mut want, out_dim, Accumulate::Overwrite);
         assert_eq!(got, want);
     }

@@ -15,7 +15,7 @@
 use std::arch::x86_64::*;
 use std::ops::Range;
 
-use super::matmul::Accumulate;
+use crate::gemm::Accumulate;
 
 const LANES: usize = 16;
 /// Tokens per register block.
@@ -23,10 +23,7 @@ const ROWS: usize = 6;
 /// Output vectors per register block (64 outputs).
 const VECS: usize = 4;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    super::isa_cap::avx512_allowed() && std::arch::is_x86_feature_detected!("avx512f")
-}
+pub use super::available;
 
 /// Whether a call may use the kernel for `outputs` (whole vectors of outputs).
 pub fn takes_outputs(outputs: &Range<usize>) -> bool {
@@ -61,15 +58,15 @@ impl PackedWeight {
     }
 
     /// The packed blocks, `[out/16][in][16]`.
-    pub(super) fn blocks(&self) -> &[f32] {
+    pub(crate) fn blocks(&self) -> &[f32] {
         &self.data
     }
 
-    pub(super) fn in_dim(&self) -> usize {
+    pub(crate) fn in_dim(&self) -> usize {
         self.in_dim
     }
 
-    pub(super) fn out_dim(&self) -> usize {
+    pub(crate) fn out_dim(&self) -> usize {
         self.out_dim
     }
 }
@@ -191,7 +188,7 @@ impl Call {
 }
 
 #[cfg(test)]
-pub(super) mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::testing::noise;
 
@@ -226,11 +223,11 @@ pub(super) mod tests {
     }
 
     /// The signature of [`linear`] and its twins.
-    pub(in crate::model) type LinearFn =
+    pub(crate) type LinearFn =
         fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
 
     /// `linear` against the f64 naive sums on random shapes, both accumulation modes.
-    pub(in crate::model) fn check_against_naive(linear: LinearFn) {
+    pub(crate) fn check_against_naive(linear: LinearFn) {
         // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks
         // of rows and of output vectors, strided rows, output ranges not at 0.
         let cases = [

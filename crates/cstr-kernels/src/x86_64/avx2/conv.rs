@@ -1,5 +1,5 @@
 //! AVX2+FMA twin of the direct 3×3 convolution over zero-bordered NCHW tiles
-//! (`conv_avx512.rs`), with the same entry point, tile, weight packing (`[cout/8][cin·9][8]`)
+//! (`x86_64/avx512/conv.rs`), with the same entry point, tile, weight packing (`[cout/8][cin·9][8]`)
 //! and pixel rounding ([`PX_BLOCK`] = 48), so that the callers' buffers fit both. A register
 //! block is 4 output channels × 24 pixels (12 accumulators); each output sums its taps in the
 //! AVX-512 kernel's order, so both give the same outputs. Only compiled for x86-64; callers
@@ -7,7 +7,7 @@
 
 use std::arch::x86_64::*;
 
-pub use super::conv_avx512::{CO_BLOCK, PX_BLOCK, Tile, blocks, pack_weights};
+pub use crate::x86_64::avx512::conv::{CO_BLOCK, PX_BLOCK, Tile, blocks, pack_weights};
 
 const LANES: usize = 8;
 const PX_VECS: usize = 3;
@@ -17,14 +17,11 @@ const PX_ROWS: usize = PX_VECS * LANES;
 const CO_ROWS: usize = 4;
 const TAPS: usize = 9;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    super::isa_cap::avx2_available()
-}
+pub use super::available;
 
 /// `out[co·out_stride + p] = Σ_{ci, ky, kx} w[co, ci, ky, kx] · plane_ci[p + ky·width + kx]`
 /// for `p < pixels` rounded up to [`PX_BLOCK`] and every channel of the `blocks(cout)` blocks
-/// of `packed` (see [`pack_weights`]), as [`super::conv_avx512::conv3x3`].
+/// of `packed` (see [`pack_weights`]), as [`crate::x86_64::avx512::conv::conv3x3`].
 ///
 /// # Safety
 /// The CPU must support AVX2 and FMA; `t.input` must hold [`Tile::required_len`] values, and
@@ -67,6 +64,7 @@ unsafe fn register_block(t: Tile, weights: &[f32], c0: usize, p0: usize, out: *m
                 let tap = &taps.next().expect("a weight block holds cin·9 taps")[c0..c0 + CO_ROWS];
                 // SAFETY: p0 + ky·width + kx + 23 < required_len in plane ci (caller's check).
                 let src = unsafe { input.add(ci * t.plane_len + p0 + ky * t.width + kx) };
+                // SAFETY: the 24 values from `src`, inside the tile input as just said.
                 let x: [__m256; PX_VECS] = std::array::from_fn(|v| unsafe { _mm256_loadu_ps(src.add(v * LANES)) });
                 for (acc, &w) in acc.iter_mut().zip(tap) {
                     let wv = _mm256_set1_ps(w);
@@ -133,12 +131,14 @@ mod tests {
                 // Sums of cin·9 products of unit-scale values rounded in f32.
                 assert!((g - w).abs() <= 1e-6 * (cin * 9) as f64, "{cin}->{cout} w{width}: [{co}, {p}] {g} vs {w}");
             }
-            if super::super::conv_avx512::available() {
+            if crate::x86_64::avx512::available() {
                 let mut avx512 = vec![f32::NAN; out.len()];
                 // SAFETY: as above, AVX-512F checked.
-                unsafe { super::super::conv_avx512::conv3x3(t, &packed, pixels, avx512.as_mut_ptr(), out_stride) };
+                unsafe { crate::x86_64::avx512::conv::conv3x3(t, &packed, pixels, avx512.as_mut_ptr(), out_stride) };
                 let same = out.iter().zip(&avx512).all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{cin}->{cout}: differs from the AVX-512 kernel");
+            } else if seed == 0 {
+                eprintln!("skipped: the comparison with the AVX-512 direct kernel (no AVX-512 on this CPU)");
             }
         }
     }

@@ -1,4 +1,4 @@
-//! AVX2+FMA twin of the Winograd F(2×2, 3×3) kernel of NCHW planes (`winograd.rs`), with the
+//! AVX2+FMA twin of the Winograd F(2×2, 3×3) kernel of NCHW planes (`x86_64/avx512/winograd.rs`), with the
 //! same entry point [`conv3x3_pair`] and the same filters, rings and scratch: column tiles run
 //! along 8 lanes, the per-frequency channel sums in 4-channel × 24-tile register blocks (12
 //! accumulators). Each sum runs over the input channels in the AVX-512 kernel's order and the
@@ -7,7 +7,9 @@
 
 use std::arch::x86_64::*;
 
-use super::winograd::{CHUNK_TILES, CO_BLOCK, Filters, M_XI_STRIDE, RowRing, Scratch, TILE_BLOCK, XI, XI_PAD};
+use crate::x86_64::avx512::winograd::{
+    CHUNK_TILES, CO_BLOCK, Filters, M_XI_STRIDE, RowRing, Scratch, TILE_BLOCK, XI, XI_PAD,
+};
 
 const LANES: usize = 8;
 /// Output channels per register block: half of a filter block of [`CO_BLOCK`].
@@ -15,13 +17,10 @@ const CO_ROWS: usize = 4;
 /// Vectors of tiles per full register block.
 const TILE_VECS: usize = 3;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    super::isa_cap::avx2_available()
-}
+pub use super::available;
 
 /// Output rows `top + 1` and `top + 2` of the 3×3 "same" convolution whose input rows
-/// `top ..= top + 3` are in `ring`, without bias, as [`super::winograd::conv3x3_pair`] lays
+/// `top ..= top + 3` are in `ring`, without bias, as [`crate::x86_64::avx512::winograd::conv3x3_pair`] lays
 /// them out. Returns the row stride.
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
     assert!(available(), "AVX2 Winograd kernel on a CPU without AVX2 and FMA");
@@ -239,7 +238,7 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::conv_kernel::Planes;
+    use crate::conv::Planes;
     use crate::testing::noise;
 
     #[test]
@@ -248,13 +247,13 @@ mod tests {
             eprintln!("skipped: no AVX2+FMA");
             return;
         }
-        super::super::winograd::tests::check_pairs(conv3x3_pair);
+        crate::x86_64::avx512::winograd::tests::check_pairs(conv3x3_pair);
     }
 
     /// The same sums in the same order as the AVX-512 kernel: the same outputs.
     #[test]
     fn pairs_are_the_avx512_kernels() {
-        if !available() || !super::super::conv_avx512::available() {
+        if !available() || !crate::x86_64::avx512::available() {
             eprintln!("skipped: needs AVX2+FMA and AVX-512");
             return;
         }
@@ -268,7 +267,7 @@ mod tests {
         }
         let (mut got, mut want) = (Vec::new(), Vec::new());
         let stride = conv3x3_pair(&ring, -1, &filters, &mut scratch, &mut got);
-        assert_eq!(stride, super::super::winograd::conv3x3_pair(&ring, -1, &filters, &mut scratch, &mut want));
+        assert_eq!(stride, crate::x86_64::avx512::winograd::conv3x3_pair(&ring, -1, &filters, &mut scratch, &mut want));
         assert_eq!(got, want);
     }
 }

@@ -1,4 +1,4 @@
-//! AVX2+FMA twin of the AVX-512 attention kernel (`attention_avx512.rs`), with the same entry
+//! AVX2+FMA twin of the AVX-512 attention kernel (`x86_64/avx512/attention.rs`), with the same entry
 //! points, for CPUs without AVX-512: heads of 32 channels, one sequence and head at a time.
 //!
 //! The same diagonal scheme on 8 lanes and 16 registers: blocks of `QUERIES` = 8 queries × 8
@@ -11,8 +11,8 @@
 
 use std::arch::x86_64::*;
 
-pub use super::attention_avx512::{HEAD_DIM, Head};
-use super::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+use crate::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+pub use crate::x86_64::avx512::attention::{HEAD_DIM, Head};
 
 /// Queries per block of logits (8 accumulators), each with its own key shift.
 const QUERIES: usize = 8;
@@ -22,10 +22,7 @@ const VALUE_ROWS: usize = 4;
 const VALUE_VECS: usize = 2;
 const LANES: usize = 8;
 
-/// Whether the CPU runs this kernel.
-pub fn available() -> bool {
-    super::isa_cap::avx2_available()
-}
+pub use super::available;
 
 /// Per-thread buffers: the transposed keys of one head and the rows of one query block.
 #[derive(Debug, Default)]
@@ -108,7 +105,7 @@ fn add_logits_avx2(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
     }
 }
 
-/// `e^x` on 8 lanes for x ≤ 0: the reduction and polynomial of [`super::fast_math::exp`], the
+/// `e^x` on 8 lanes for x ≤ 0: the reduction and polynomial of [`crate::fast_math::exp`], the
 /// `2^n` built in the exponent bits; below −87.34 (where `2^n` would leave f32's normal range)
 /// the result is 0.
 #[inline]
@@ -347,7 +344,7 @@ unsafe fn value_block(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::attention_kernel::{Mask, Projections, Shape, reference};
+    use crate::attention::{Mask, Projections, Shape, reference};
     use crate::testing::noise;
 
     #[test]
