@@ -8,14 +8,10 @@ cd "$(dirname "$0")/.."
 
 # Formatting first: it costs nothing.
 cargo fmt --all --check
-# Release mode: the model's forward pass is far too slow unoptimised.
+# Release mode: the model's forward pass is far too slow unoptimised. The golden tests run the
+# native engine at every instruction-set level this CPU has, and each burn engine, in one binary;
+# the kernel tests run every kernel at every level against its naive twin.
 cargo test --release --locked
-# The native engine's golden sets again at the levels below this CPU's best (CSTR_ISA is read once
-# a process): the portable path always; the AVX2 kernels where AVX-512 would otherwise run.
-CSTR_ISA=portable cargo test --release --locked --test golden -- golden_sets_match_official_on_native
-if grep -qw avx512f /proc/cpuinfo 2>/dev/null; then
-    CSTR_ISA=avx2 cargo test --release --locked --test golden -- golden_sets_match_official_on_native
-fi
 cargo bench --locked --no-run
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh

@@ -36,7 +36,7 @@ impl Level {
     }
 
     /// The CPU (or OS) features this level needs that this machine lacks, empty where it runs.
-    fn missing_features(self) -> Vec<&'static str> {
+    pub fn missing_features(self) -> Vec<&'static str> {
         let mut missing = Vec::new();
         if self >= Level::Avx2 {
             missing.extend(detect::missing_avx2());

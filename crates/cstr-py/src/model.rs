@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use cstr_core::{Backend, Model, NormalizedImage, Precision, Prediction};
+use cstr_core::{Backend, Level, Model, NormalizedImage, Precision, Prediction};
 use numpy::PyArray2;
 use pyo3::exceptions::PyKeyError;
 use pyo3::prelude::*;
@@ -34,6 +34,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
 ///         above this, before any work starts; ``None`` (default) sets no limit.
+///     isa: instruction-set level of the kernels, ``"portable"``, ``"avx2"``, ``"avx512"`` or
+///         ``"amx"``; ``None`` (default) takes the highest this CPU has, capped by
+///         ``CSTR_ISA``. A level the CPU lacks is a ``ValueError`` naming what is missing.
 ///
 /// Example:
 ///     >>> import numpy as np, cstr_rs
@@ -51,7 +54,7 @@ pub struct PyModel {
 #[pymethods]
 impl PyModel {
     #[new]
-    #[pyo3(signature = (path = None, backend = "native", threads = None, max_memory = None, precision = "f32"))]
+    #[pyo3(signature = (path = None, backend = "native", threads = None, max_memory = None, precision = "f32", isa = None))]
     fn new(
         py: Python<'_>,
         path: Option<PathBuf>,
@@ -59,15 +62,24 @@ impl PyModel {
         threads: Option<usize>,
         max_memory: Option<u64>,
         precision: &str,
+        isa: Option<&str>,
     ) -> PyResult<Self> {
         let path = path.map_or_else(cstr_core::find_weights, Ok).map_err(to_py)?;
         let backend: Backend = backend.parse().map_err(to_py)?;
         let precision: Precision = precision.parse().map_err(to_py)?;
+        let isa = isa.map(str::parse::<Level>).transpose().map_err(|e| to_py(e.into()))?;
         if let Some(threads) = threads {
             cstr_core::set_num_threads(threads).map_err(to_py)?;
         }
         let inner = py
-            .detach(|| Model::load(&path, backend)?.with_precision(precision))
+            .detach(|| {
+                let model = Model::load(&path, backend)?;
+                let model = match isa {
+                    Some(level) => model.with_isa(level)?,
+                    None => model,
+                };
+                model.with_precision(precision)
+            })
             .map_err(to_py)?
             .with_max_memory(max_memory);
         Ok(Self { inner, path })
@@ -138,12 +150,19 @@ impl PyModel {
         self.inner.precision().name()
     }
 
+    /// The instruction-set level the native engine's kernels run at; ``None`` on a burn engine.
+    #[getter]
+    fn isa(&self) -> Option<&'static str> {
+        self.inner.isa().map(|isa| isa.name())
+    }
+
     fn __repr__(&self) -> String {
         format!(
-            "Model('{}', backend='{}', precision='{}', num_layers={})",
+            "Model('{}', backend='{}', precision='{}', isa={}, num_layers={})",
             self.path.display(),
             self.inner.backend().name(),
             self.inner.precision().name(),
+            self.inner.isa().map_or("None".to_string(), |isa| format!("'{isa}'")),
             self.inner.num_layers()
         )
     }
@@ -230,4 +249,15 @@ impl PyPrediction {
     fn __repr__(&self) -> String {
         format!("Prediction(height={}, width={}, keys={:?})", self.height, self.width, KEYS).replace('"', "'")
     }
+}
+
+/// The instruction-set levels this CPU has, lowest first: the values ``Model(isa=...)`` takes
+/// here. ``CSTR_ISA`` does not shorten the list (it caps only the default level).
+///
+/// Example:
+///     >>> cstr_rs.isa_levels()
+///     ['portable', 'avx2']
+#[pyfunction]
+pub fn isa_levels() -> Vec<&'static str> {
+    Level::ALL.into_iter().filter(|level| level.missing_features().is_empty()).map(Level::name).collect()
 }

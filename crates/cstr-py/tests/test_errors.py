@@ -164,3 +164,22 @@ def test_inputs_over_max_memory_are_value_errors_with_the_estimate():
     img = np.zeros((200, 300, 3), np.uint8)
     with pytest.raises(ValueError, match=r"300x200 pair needs about \d+ MB, over the memory limit of 50 MB"):
         model.predict(img, img)
+
+
+def test_unknown_isa_is_value_error_listing_the_levels():
+    with pytest.raises(ValueError, match=r"valid: portable, avx2, avx512, amx"):
+        cstr_rs.Model(WEIGHTS, isa="avx3")
+
+
+def test_isa_the_cpu_lacks_is_value_error_naming_what_is_missing():
+    lacking = [level for level in ("portable", "avx2", "avx512", "amx") if level not in cstr_rs.isa_levels()]
+    if not lacking:
+        pytest.skip("this CPU has every level up to amx, so none can be refused")
+    with pytest.raises(ValueError, match=rf"instruction-set level {lacking[0]} needs .*which this machine lacks"):
+        cstr_rs.Model(WEIGHTS, isa=lacking[0])
+
+
+def test_isa_on_a_burn_backend_is_value_error():
+    with pytest.raises(ValueError, match="the flex backend runs the burn engine"):
+        cstr_rs.Model(WEIGHTS, backend="flex", isa="portable")
+    assert cstr_rs.Model(WEIGHTS, backend="flex").isa is None

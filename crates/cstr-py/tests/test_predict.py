@@ -25,6 +25,19 @@ def test_each_engine_matches_official_outputs(pair, reference, backend):
     assert_matches_reference(pred, reference)
 
 
+@pytest.mark.parametrize("isa", cstr_rs.isa_levels())
+def test_each_isa_level_this_cpu_has_matches_official_outputs(pair, reference, isa):
+    model = cstr_rs.Model(str(WEIGHTS), isa=isa)
+    assert model.isa == isa
+    assert_matches_reference(model.predict(*pair), reference)
+
+
+def test_isa_levels_start_with_portable():
+    levels = cstr_rs.isa_levels()
+    assert levels[0] == "portable"
+    assert levels == [level for level in ("portable", "avx2", "avx512", "amx") if level in levels]
+
+
 def test_burn_and_native_engines_compute_differently(pair):
     # Same result within the parity bar, but not bit for bit: different kernels ran.
     native = cstr_rs.Model(str(WEIGHTS), backend="native").predict(*pair)
@@ -148,4 +161,5 @@ def test_prediction_is_dict_like(baseline):
 def test_model_attributes(model):
     assert model.num_layers == 2
     assert model.backend == "native"
-    assert repr(model) == f"Model('{WEIGHTS}', backend='native', precision='f32', num_layers=2)"
+    assert model.isa == cstr_rs.isa_levels()[-1]
+    assert repr(model) == f"Model('{WEIGHTS}', backend='native', precision='f32', isa='{model.isa}', num_layers=2)"

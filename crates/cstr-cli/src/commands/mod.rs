@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use cstr_core::{Backend, Model, Precision};
+use cstr_core::{Backend, Level, Model, Precision};
 
 /// How to load and run the model.
 #[derive(Args, Debug, Clone)]
@@ -26,6 +26,10 @@ pub struct ModelArgs {
     /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
     #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
     pub precision: Precision,
+    /// Instruction-set level of the kernels: portable, avx2, avx512 or amx (default: the
+    /// highest this CPU has, capped by $CSTR_ISA)
+    #[arg(long, value_name = "LEVEL", value_parser = parse_isa)]
+    pub isa: Option<Level>,
     /// Worker threads (default: one per core)
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
@@ -78,6 +82,10 @@ fn parse_precision(text: &str) -> Result<Precision, String> {
     text.parse().map_err(|e: cstr_core::Error| e.to_string())
 }
 
+pub fn parse_isa(text: &str) -> Result<Level, String> {
+    text.parse().map_err(|e: cstr_core::IsaError| e.to_string())
+}
+
 impl ModelArgs {
     /// Sizes the thread pool (before any parallel work starts) and loads the weights.
     pub fn load(&self) -> Result<Model> {
@@ -88,6 +96,10 @@ impl ModelArgs {
         let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
         // Weights errors from the model name tensors, not the file: add it.
         let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
+        let model = match self.isa {
+            Some(level) => model.with_isa(level)?,
+            None => model,
+        };
         Ok(model.with_precision(self.precision)?.with_max_memory(limit))
     }
 

@@ -36,6 +36,9 @@ pub struct ConvertArgs {
 pub struct InfoArgs {
     #[arg(value_name = "WEIGHTS.safetensors")]
     pub weights: PathBuf,
+    /// Instruction-set level to report as in use, as for `predict --isa`
+    #[arg(long, value_name = "LEVEL", value_parser = super::parse_isa)]
+    pub isa: Option<cstr_core::Level>,
 }
 
 pub fn convert(args: ConvertArgs) -> Result<()> {
@@ -75,6 +78,10 @@ pub fn info(args: InfoArgs) -> Result<()> {
     let dict = StateDict::from_safetensors_bytes(&bytes, path)?;
     let dtypes = dtype_counts(&bytes, path)?;
     let model = Model::from_state_dict(&dict, Backend::default()).with_context(|| format!("{}", path.display()))?;
+    let model = match args.isa {
+        Some(level) => model.with_isa(level)?,
+        None => model,
+    };
     let dtype_text: Vec<String> = dtypes.iter().map(|(dtype, n)| format!("{dtype} ({n} tensors)")).collect();
     println!("file:             {}", path.display());
     println!("file size:        {} bytes ({:.1} MiB)", bytes.len(), bytes.len() as f64 / (1024.0 * 1024.0));
@@ -83,6 +90,11 @@ pub fn info(args: InfoArgs) -> Result<()> {
     println!("parameters:       {}", dict.num_parameters());
     println!("tensors:          {}", dict.len());
     println!("dtype:            {}", dtype_text.join(", "));
+    println!("isa detected:     {}", cstr_core::Isa::detected());
+    match model.isa() {
+        Some(isa) => println!("isa in use:       {isa}"),
+        None => println!("isa in use:       none (the {} backend runs the burn engine)", model.backend()),
+    }
     print_engines();
     Ok(())
 }

@@ -53,7 +53,14 @@ pub fn scratch(tag: &str) -> Scratch {
 }
 
 pub fn cli(args: &[&str]) -> Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli")).args(args).output().expect("run cstr-cli")
+    cli_with_env(args, &[])
+}
+
+/// `cstr-cli` with extra environment variables set for the child only.
+pub fn cli_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"));
+    command.args(args).envs(env.iter().copied());
+    command.output().expect("run cstr-cli")
 }
 
 pub fn stderr(out: &Output) -> String {

@@ -58,13 +58,15 @@ class Model:
             with AMX-BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+        isa: instruction-set level of the kernels; ``None`` takes the highest this CPU has,
+            capped by the ``CSTR_ISA`` environment variable.
 
     Raises:
         FileNotFoundError: ``path`` does not exist, or none was given and none was found
             (the message names the places tried).
         CstrError: the file is not CSTR weights.
-        ValueError: unknown backend or precision, bf16 on a CPU without AMX-BF16, or bad
-            thread count.
+        ValueError: unknown backend, precision or isa, bf16 on a CPU without AMX-BF16 or at
+            an isa other than ``"amx"``, an isa this CPU lacks, or bad thread count.
 
     Example:
         >>> import numpy as np, cstr_rs
@@ -81,6 +83,7 @@ class Model:
         threads: Optional[int] = None,
         max_memory: Optional[int] = None,
         precision: Literal["f32", "bf16"] = "f32",
+        isa: Optional[Literal["portable", "avx2", "avx512", "amx"]] = None,
     ) -> None: ...
     @property
     def num_layers(self) -> int:
@@ -91,6 +94,10 @@ class Model:
     @property
     def precision(self) -> str:
         """``"f32"`` or ``"bf16"``."""
+    @property
+    def isa(self) -> Optional[str]:
+        """The native engine's instruction-set level: ``"portable"``, ``"avx2"``, ``"avx512"``
+        or ``"amx"``; ``None`` on a burn engine (flex, ndarray, wgpu), whose device runs its own code."""
     def predict(self, left: _Image, right: _Image) -> Prediction:
         """Predicts one rectified pair: ``(H, W, 3)`` RGB or ``(H, W)`` grayscale, ``uint8``
         (0-255) or ``float32`` (0-1), both of one size. Runs without the GIL.
@@ -108,6 +115,11 @@ class Model:
         Example:
             >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
         """
+
+def isa_levels() -> List[str]:
+    """The instruction-set levels this CPU has, lowest first (``"portable"``, ``"avx2"``,
+    ``"avx512"``, ``"amx"``): the values ``Model(isa=...)`` accepts here. ``CSTR_ISA`` caps
+    only the default level, not this list."""
 
 def read_pfm(path: _Path) -> npt.NDArray[np.float32]:
     """Reads a PFM file as an ``(H, W)`` float32 array, rows top-down.

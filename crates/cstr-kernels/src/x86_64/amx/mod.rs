@@ -352,7 +352,8 @@ struct Block {
 
 impl Block {
     fn tile(self, t: usize) -> *mut f32 {
-        // SAFETY (of the offsets): callers give blocks of 32 rows × 32 columns.
+        // SAFETY: callers give blocks of 32 rows × 32 columns at `stride`, so tile t's first
+        // element (row 16·(t / 2), column 16·(t % 2)) lies inside the block.
         unsafe { self.ptr.byte_add((t / 2) * TILE * self.stride).add((t % 2) * TILE) }
     }
 }

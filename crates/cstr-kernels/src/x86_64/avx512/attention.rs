@@ -250,6 +250,7 @@ unsafe fn softmax_numerators(row: &mut [f32]) -> f32 {
     let mut sum = _mm512_setzero_ps();
     for j0 in (0..n).step_by(LANES) {
         let m = range_mask(j0 as isize, n as isize);
+        // SAFETY: lanes masked to j < n, inside the row; AVX-512F is enabled in this function.
         unsafe {
             let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, ptr.add(j0)), max));
             _mm512_mask_storeu_ps(ptr.add(j0), m, e);
@@ -283,8 +284,11 @@ unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
     let mut j0 = -last_shift;
     while j0 < l {
         if valid == QUERIES && j0 >= 0 && j0 + last_shift + lanes <= l {
+            // SAFETY: the unmasked form's condition (all rows valid, the window inside 0..L)
+            // holds, and `h`, `keys_t` and `rows` are as `diagonal_block` needs (this contract).
             unsafe { diagonal_block::<false>(h, keys_t, &queries, i0, valid, j0, rows) };
         } else {
+            // SAFETY: the masked form needs only this function's contract.
             unsafe { diagonal_block::<true>(h, keys_t, &queries, i0, valid, j0, rows) };
         }
         j0 += lanes;
@@ -328,6 +332,9 @@ unsafe fn diagonal_block<const MASKED: bool>(
         std::array::from_fn(|r| if r < valid { window_masks[r % SHIFTS] } else { 0 });
     let mut acc = [_mm512_setzero_ps(); QUERIES];
     for ch in 0..HEAD_DIM {
+        // SAFETY: every lane outside the positions 0..2L−1 or the keys 0..L is masked off in the
+        // masked form, and the unmasked form runs only where none is (this function's
+        // contract); `queries` holds HEAD_DIM × QUERIES values, so q + r is inside it.
         unsafe {
             // Pointers may start before their row (masked lanes only): wrapping arithmetic.
             let pos: [(__m512, __m512); GROUPS] = std::array::from_fn(|g| {
@@ -358,6 +365,8 @@ unsafe fn diagonal_block<const MASKED: bool>(
     }
     for (r, acc) in acc.iter().enumerate() {
         let dst = rows.as_mut_ptr().wrapping_offset(r as isize * l + j0 + (r % SHIFTS) as isize);
+        // SAFETY: row r < QUERIES of `rows` (`[QUERIES, L]`); lanes outside the row's keys, and
+        // rows ≥ valid, are masked off unless the unmasked form's condition holds.
         unsafe {
             if MASKED {
                 _mm512_mask_storeu_ps(dst, store_masks[r], *acc);
@@ -387,6 +396,8 @@ unsafe fn value_block(
     let l = h.len;
     let mut acc = [[_mm512_setzero_ps(); 2]; VALUE_ROWS];
     for j in 0..l {
+        // SAFETY: key j < L of the checked head (32 values at row j of `v`), and probability
+        // r·L + j < VALUE_ROWS·L ≤ QUERIES·L, inside `rows`.
         unsafe {
             let v = h.v.as_ptr().add(j * h.stride);
             let (v0, v1) = (_mm512_loadu_ps(v), _mm512_loadu_ps(v.add(LANES)));
@@ -399,6 +410,7 @@ unsafe fn value_block(
     }
     for r in 0..valid {
         let scale = _mm512_set1_ps(inv[r]);
+        // SAFETY: query i0 + r < L, and `out` is checked for L rows of 32 channels at `out_stride`.
         unsafe {
             let dst = out.as_mut_ptr().add((i0 + r) * out_stride);
             _mm512_storeu_ps(dst, _mm512_mul_ps(acc[r][0], scale));

@@ -95,6 +95,7 @@ unsafe fn register_block(t: Tile, weights: &[f32], p0: usize, out: *mut f32, out
             for kx in 0..3 {
                 // SAFETY: p0 + ky·width + kx + 47 < required_len in plane ci (caller's check).
                 let src = unsafe { input.add(ci * t.plane_len + p0 + ky * t.width + kx) };
+                // SAFETY: the PX_VECS·16 = 48 pixels from src stay inside plane ci (as above).
                 let x: [__m512; PX_VECS] = std::array::from_fn(|v| unsafe { _mm512_loadu_ps(src.add(v * LANES)) });
                 for (co, acc) in acc.iter_mut().enumerate() {
                     // SAFETY: w walks the block's cin·9·8 weights, one tap of 8 at a time.
@@ -103,6 +104,7 @@ unsafe fn register_block(t: Tile, weights: &[f32], p0: usize, out: *mut f32, out
                         *a = _mm512_fmadd_ps(x, wv, *a);
                     }
                 }
+                // SAFETY: the next tap's 8 weights, or one past the block's last (never read).
                 w = unsafe { w.add(CO_BLOCK) };
             }
         }

@@ -163,14 +163,18 @@ impl Call {
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn block<const R: usize, const V: usize>(&self, w: *const f32, bias: *const f32, r0: usize, col: usize) {
-        let x = unsafe { self.x.add(r0 * self.x_stride) };
-        let y = unsafe { self.y.add(r0 * self.y_stride + col) };
-        // SAFETY (all accesses): the caller's contract.
+        // SAFETY: rows r0.. of `x` and `y` (from column `col`) lie inside their buffers (the
+        // caller's contract), so these offsets stay inside them.
+        let (x, y) = unsafe { (self.x.add(r0 * self.x_stride), self.y.add(r0 * self.y_stride + col)) };
+        // SAFETY: `bias` points at the blocks' 16·V biases (the caller's contract).
         let b: [__m512; V] = std::array::from_fn(|v| unsafe { _mm512_loadu_ps(bias.add(v * LANES)) });
         let mut acc = [[_mm512_setzero_ps(); V]; R];
         for i in 0..self.k {
+            // SAFETY: input i < k of packed block v < V, 16 values at w + (v·k + i)·16 (the
+            // caller's contract).
             let wv: [__m512; V] = std::array::from_fn(|v| unsafe { _mm512_loadu_ps(w.add((v * self.k + i) * LANES)) });
             for (r, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: value i < k of row r < R of `x`, inside the buffer (the caller's contract).
                 let xb = _mm512_set1_ps(unsafe { *x.add(r * self.x_stride + i) });
                 for (a, &wv) in acc.iter_mut().zip(&wv) {
                     *a = _mm512_fmadd_ps(xb, wv, *a);
@@ -179,9 +183,13 @@ impl Call {
         }
         for (r, acc) in acc.iter().enumerate() {
             for (v, &a) in acc.iter().enumerate() {
-                let out = unsafe { y.add(r * self.y_stride + v * LANES) };
-                let base = if self.add { unsafe { _mm512_add_ps(_mm512_loadu_ps(out), b[v]) } } else { b[v] };
-                unsafe { _mm512_storeu_ps(out, _mm512_add_ps(base, a)) };
+                // SAFETY: columns col + 16v..+16 of row r < R of `y`, inside the buffer (the
+                // caller's contract); AVX-512F is enabled in this function.
+                unsafe {
+                    let out = y.add(r * self.y_stride + v * LANES);
+                    let base = if self.add { _mm512_add_ps(_mm512_loadu_ps(out), b[v]) } else { b[v] };
+                    _mm512_storeu_ps(out, _mm512_add_ps(base, a));
+                }
             }
         }
     }

@@ -378,6 +378,7 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
     for t in (0..n).step_by(LANES) {
         // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
         let cols = rows.map(|r| {
+            // SAFETY: c0 + 2t + 34 ≤ the row's length (checked above), so p is inside the row.
             let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
             // SAFETY: p + 34 ≤ the row's end (checked above).
             let (a, b, a2, b2) = unsafe {

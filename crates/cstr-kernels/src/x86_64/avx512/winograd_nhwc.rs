@@ -124,9 +124,11 @@ unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usiz
             std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize))
         });
         for c in (0..s.cin).step_by(LANES) {
-            // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
             let d: [[__m512; 4]; 4] = offsets.map(|row| {
-                row.map(|at| at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) }))
+                row.map(|at| {
+                    // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
+                    at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) })
+                })
             });
             for (xi, value) in input_transform(d).into_iter().enumerate() {
                 // SAFETY: ξ·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
