@@ -18,6 +18,13 @@ if [ -f scripts/python-test.sh ]; then
 fi
 # The CLI, the tests, the benches and the wheel must have shared one compiled burn.
 bash scripts/check-one-build.sh
+# Other architectures compile the portable level only (every x86 kernel is cfg-gated): the kernel
+# crate is checked for aarch64 where rustup has its standard library.
+if rustup target list --installed 2>/dev/null | grep -qx aarch64-unknown-linux-gnu; then
+    cargo clippy --locked --target aarch64-unknown-linux-gnu -p cstr-kernels --all-targets -- -D warnings
+else
+    echo "test.sh: no aarch64 standard library (rustup target add aarch64-unknown-linux-gnu): cross-check skipped"
+fi
 # Clippy with warnings as errors, in the release profile so that it reuses the build scripts and
 # proc-macros the tests compiled.
 cargo clippy --release --locked --workspace --all-targets -- -D warnings

@@ -151,16 +151,9 @@ fn head_logits(isa: Isa, s: Shape, p: &Projections, e: usize, mask: Mask, scratc
 
 /// Which implementation runs: the AVX-512 kernel at that level for heads of its size, else
 /// its AVX2 twin at the `avx2` level ([`use_avx2`]), else the portable GEMM-based one.
+#[cfg(target_arch = "x86_64")]
 fn use_avx512(isa: Isa, s: Shape) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        s.head_dim() == avx512::HEAD_DIM && isa.has(Level::Avx512)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = (isa, s);
-        false
-    }
+    s.head_dim() == avx512::HEAD_DIM && isa.has(Level::Avx512)
 }
 
 /// Whether the AVX2 kernel runs: heads of its size at the `avx2` level where the AVX-512

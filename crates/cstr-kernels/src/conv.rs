@@ -182,6 +182,9 @@ unsafe fn conv_rows_using(
         "conv tile inputs"
     );
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
+    // Elsewhere the direct kernel does not exist and `best` never picks it.
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (isa, method);
     #[cfg(target_arch = "x86_64")]
     if method == Method::Direct && s.kernel == 3 {
         // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
