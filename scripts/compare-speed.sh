@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# Side-by-side timing, runs alternated within each round so that the machine's drift hits every
+# configuration alike: `cstr-cli predict` (the whole process: load, decode, forward, write) on
+# the native engine at every instruction-set level this CPU has and on the burn engine (flex),
+# and, where OFFICIAL names a checkout of the official code and PYTHON a Python with torch, the
+# official PyTorch forward pass alone (scripts/time_official.py, random weights, same threads).
+#
+#   scripts/compare-speed.sh WEIGHTS LEFT RIGHT [ROUNDS]
+#   OFFICIAL=/path/to/Context-Enhanced-Stereo-Transformer PYTHON=/path/to/venv/bin/python \
+#       scripts/compare-speed.sh ../shared/golden/syn-128x256-L6/weights.safetensors \
+#       ../shared/data/KITTI_2015/training/image_2/000046_10.png \
+#       ../shared/data/KITTI_2015/training/image_3/000046_10.png 2
+#
+# Prints one line per run (seconds, peak RSS) and, at the end, each configuration's range and
+# its ratio to the official code's time in the same round. THREADS (default 2) sets every engine's threads;
+# ENGINES (default "native flex") picks the engines; CLI names the cstr-cli binary (default
+# target/release/cstr-cli, built if missing).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+[ $# -ge 3 ] || { sed -n '2,17p' "$0"; exit 2; }
+weights=$1 left=$2 right=$3 rounds=${4:-2}
+threads=${THREADS:-2}
+engines=${ENGINES:-native flex}
+cli=${CLI:-target/release/cstr-cli}
+[ -x "$cli" ] || cargo build --release --locked -p cstr-cli
+out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
+
+levels=$("$cli" info "$weights" | sed -n 's/^isa detected: *//p')
+all_levels="portable avx2 avx512 amx"
+available=""
+for level in $all_levels; do
+    available="$available $level"
+    [ "$level" = "$levels" ] && break
+done
+read -r height width < <(python3 -c "
+import struct, sys
+with open(sys.argv[1], 'rb') as f:
+    head = f.read(24)
+assert head[:8] == b'\x89PNG\r\n\x1a\n', 'LEFT must be a PNG'
+w, h = struct.unpack('>II', head[16:24])
+print(h, w)" "$left")
+
+results="$out/results"
+# One timed run: NAME then the command; appends "NAME SECONDS RSS_MB" to the results.
+timed() {
+    local name=$1
+    shift
+    /usr/bin/time -f "%e %M" -o "$out/time" "$@" >"$out/log" 2>&1 || { cat "$out/log" >&2; exit 1; }
+    local seconds rss
+    read -r seconds rss <"$out/time"
+    if [ "$name" = official ]; then
+        # The forward pass alone, as the script prints it.
+        seconds=$(sed -n 's/.*run 0: \([0-9.]*\) s/\1/p' "$out/log")
+    fi
+    printf '%-18s %8.2f s %7d MB   (load %s)\n' "$name" "$seconds" $((rss / 1024)) "$(cut -d' ' -f1 /proc/loadavg)"
+    echo "$name $seconds $rss" >>"$results"
+}
+
+echo "== ${height}x${width}, $threads threads, $rounds rounds; levels:$available; engines: $engines"
+for round in $(seq 1 "$rounds"); do
+    echo "-- round $round"
+    if [ -n "${OFFICIAL:-}" ]; then
+        timed official "${PYTHON:-python3}" scripts/time_official.py "$OFFICIAL" \
+            --height "$height" --width "$width" --threads "$threads" --runs 1
+    fi
+    for engine in $engines; do
+        if [ "$engine" = native ]; then
+            for level in $available; do
+                timed "native-$level" "$cli" predict --threads "$threads" --isa "$level" --weights "$weights" \
+                    "$left" "$right" --disparity "$out/d.pfm"
+            done
+        else
+            timed "$engine" "$cli" predict --threads "$threads" --backend "$engine" --weights "$weights" \
+                "$left" "$right" --disparity "$out/d.pfm"
+        fi
+    done
+done
+
+echo "== summary (min–max over rounds; ratios of runs in the same round, min–max)"
+python3 - "$results" <<'EOF'
+import collections, sys
+runs = collections.defaultdict(list)
+rss = collections.defaultdict(list)
+for line in open(sys.argv[1]):
+    name, seconds, kb = line.split()
+    runs[name].append(float(seconds))
+    rss[name].append(int(kb) / 1024)
+base = runs.get("official")
+for name, times in runs.items():
+    ratio = ""
+    if base and name != "official":
+        ratios = [t / o for t, o in zip(times, base)]
+        ratio = f"  {min(ratios):.2f}–{max(ratios):.2f}× the official time"
+    print(f"{name:<18} {min(times):8.2f}–{max(times):.2f} s  peak RSS {max(rss[name]):.0f} MB{ratio}")
+EOF
