@@ -47,7 +47,7 @@ fn pair(h: usize, w: usize) -> (NormalizedImage, NormalizedImage) {
         let mut rgb = Vec::with_capacity(h * w * 3);
         for y in 0..h {
             for x in 0..w {
-                let stripe = if ((x + shift) / 3 + y / 5) % 2 == 0 { 0.8 } else { 0.2 };
+                let stripe = if ((x + shift) / 3 + y / 5).is_multiple_of(2) { 0.8 } else { 0.2 };
                 rgb.extend([stripe, y as f32 / h as f32, (x as f32 / w as f32) * 0.5]);
             }
         }
