@@ -5,3 +5,4 @@
 pub mod amx;
 pub mod avx2;
 pub mod avx512;
+pub(crate) mod vector;

@@ -8,7 +8,8 @@
 use std::arch::x86_64::*;
 
 use crate::x86_64::avx512::winograd::{
-    CHUNK_TILES, CO_BLOCK, Filters, M_XI_STRIDE, RowRing, Scratch, TILE_BLOCK, XI, XI_PAD,
+    CHUNK_TILES, CO_BLOCK, Filters, M_XI_STRIDE, RowRing, Scratch, TILE_BLOCK, XI, XI_PAD, input_transform,
+    output_transform,
 };
 
 const LANES: usize = 8;
@@ -63,39 +64,6 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
     stride
 }
 
-/// `Bᵀ d B` of a 4×4 patch `d[row][column]` (one vector per position): frequency ξ = 4i + j
-/// at index ξ. The AVX-512 kernel's additions, on 8 lanes.
-#[target_feature(enable = "avx2")]
-#[inline]
-pub(crate) fn input_transform(d: [[__m256; 4]; 4]) -> [__m256; XI] {
-    let z: [[__m256; 4]; 4] = std::array::from_fn(|k| {
-        let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
-        [_mm256_sub_ps(d0, d2), _mm256_add_ps(d1, d2), _mm256_sub_ps(d2, d1), _mm256_sub_ps(d1, d3)]
-    });
-    std::array::from_fn(|xi| {
-        let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
-        match xi % 4 {
-            0 => _mm256_sub_ps(e, e2),
-            1 => _mm256_add_ps(o, e2),
-            2 => _mm256_sub_ps(e2, o),
-            _ => _mm256_sub_ps(o, o2),
-        }
-    })
-}
-
-/// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
-#[target_feature(enable = "avx2")]
-#[inline]
-pub(crate) fn output_transform(f: &[__m256; XI]) -> [[__m256; 2]; 2] {
-    std::array::from_fn(|r| {
-        let [s0, s1, s2, s3]: [__m256; 4] = std::array::from_fn(|j| {
-            let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-            if r == 0 { _mm256_add_ps(_mm256_add_ps(m0, m1), m2) } else { _mm256_sub_ps(_mm256_sub_ps(m1, m2), m3) }
-        });
-        [_mm256_add_ps(_mm256_add_ps(s0, s1), s2), _mm256_sub_ps(_mm256_sub_ps(s1, s2), s3)]
-    })
-}
-
 /// The even and the odd elements of `a` then `b` (16 consecutive values): two vectors of 8.
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -134,7 +102,9 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
             let ((c0, c1), (c2, c3)) = (deinterleave(a, b), deinterleave(a2, b2));
             [c0, c1, c2, c3]
         });
-        for (xi, value) in input_transform(cols).into_iter().enumerate() {
+        // SAFETY: AVX2 (this function's contract).
+        let frequencies = unsafe { input_transform(cols) };
+        for (xi, value) in frequencies.into_iter().enumerate() {
             // SAFETY: ξ·xi_stride + t + 8 ≤ v.len() (checked above).
             unsafe { _mm256_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
         }
@@ -222,7 +192,8 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
     for t in (0..n).step_by(LANES) {
         // SAFETY: ξ·xi_stride + t + 8 ≤ m.len() (checked above).
         let f: [__m256; XI] = std::array::from_fn(|xi| unsafe { _mm256_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
-        let y = output_transform(&f);
+        // SAFETY: AVX2 (this function's contract).
+        let y = unsafe { output_transform(&f) };
         for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
             // (y0_0 y1_0 y0_1 y1_1 | y0_4 ..) and (y0_2 .. | y0_6 ..): the halves in column order.
             let (lo, hi) = (_mm256_unpacklo_ps(y0, y1), _mm256_unpackhi_ps(y0, y1));

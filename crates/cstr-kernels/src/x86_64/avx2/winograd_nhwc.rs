@@ -1,25 +1,17 @@
 //! AVX2+FMA twin of the channels-last Winograd F(2×2, 3×3) kernel (`x86_64/avx512/winograd_nhwc.rs`), with
 //! the same entry points and filters: lanes along the channels (8 here), the per-frequency
-//! products in 6-tile × 16-channel register blocks (12 accumulators). Each sum runs over the
-//! input channels in the AVX-512 kernel's order and the transforms are the same additions, so
-//! the outputs are the same. Only compiled for x86-64; callers check [`takes`].
+//! products in 6-tile × 16-channel register blocks (12 accumulators). The task split, the
+//! transforms and the product loops are the AVX-512 kernel's own code (its `Kernel` trait); each
+//! sum runs over the input channels in its order, so the outputs are the same. Only compiled for
+//! x86-64; callers check [`takes`].
 
 use std::arch::x86_64::*;
 
-use rayon::prelude::*;
-
-use super::winograd::{input_transform, output_transform};
-use crate::gemm::SharedMut;
-use crate::x86_64::avx512::winograd::{XI, XI_PAD};
-use crate::x86_64::avx512::winograd_nhwc::Filters;
+use crate::x86_64::avx512::winograd_nhwc::{Filters, Kernel, TILE_ROWS, Task, conv2d_same_on, task};
 
 const LANES: usize = 8;
-/// Tiles × output vectors of a register block (12 accumulators).
-const TILE_ROWS: usize = 6;
+/// Output vectors of a register block (6 tiles × 2: 12 accumulators).
 const CO_VECS: usize = 2;
-const CO_BLOCK: usize = CO_VECS * LANES;
-/// Column tiles per task, as in the AVX-512 kernel.
-const CHUNK_TILES: usize = 4 * TILE_ROWS;
 
 /// Whether [`conv2d_same`] takes a convolution with these channels on this CPU: the channel
 /// multiples of the AVX-512 kernel (16 in, 64 out), so both take the same convolutions.
@@ -27,193 +19,49 @@ pub fn takes(cin: usize, cout: usize) -> bool {
     cin.is_multiple_of(16) && cout.is_multiple_of(64) && super::available()
 }
 
-#[derive(Debug, Clone, Copy)]
-struct Shape {
-    h: usize,
-    w: usize,
-    cin: usize,
-    cout: usize,
-}
-
-thread_local! {
-    /// Each thread's transformed patches and products, kept across tasks and calls.
-    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = std::cell::RefCell::default();
-}
-
 /// The 3×3 "same" convolution of `x` `[batch, h, w, cin]` into `out` `[batch, h, w, cout]`,
 /// plus `bias`.
 pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
-    let (cin, cout) = (filters.cin(), filters.cout());
-    assert!(takes(cin, cout), "channels-last Winograd on unsupported channels or CPU");
-    assert!(x.len() == batch * h * w * cin && out.len() == batch * h * w * cout && bias.len() == cout, "conv buffers");
-    let tiles = w.div_ceil(2);
-    let tasks: Vec<(usize, usize, usize)> = (0..batch)
-        .flat_map(|n| (0..h).step_by(2).flat_map(move |r| (0..tiles).step_by(CHUNK_TILES).map(move |t| (n, r, t))))
-        .collect();
-    let out_ptr = SharedMut(out.as_mut_ptr());
-    let (v_stride, m_stride) = (CHUNK_TILES * cin + XI_PAD, CHUNK_TILES * cout + XI_PAD);
-    tasks.par_iter().for_each(|&(n, r0, t0)| {
-        SCRATCH.with(|s| {
-            let (v, m) = &mut *s.borrow_mut();
-            v.resize(XI * v_stride, 0.0);
-            m.resize(XI * m_stride, 0.0);
-            let image = &x[n * h * w * cin..][..h * w * cin];
-            let count = CHUNK_TILES.min(tiles - t0).next_multiple_of(TILE_ROWS);
-            let shape = Shape { h, w, cin, cout };
-            // SAFETY: AVX2+FMA checked by `takes`; the scratch holds XI frequencies of
-            // CHUNK_TILES ≥ count tiles; the task writes output rows r0, r0 + 1 (below h),
-            // columns 2·t0 .. 2·(t0 + count) (below w) of image n, which no other task writes.
-            unsafe {
-                transform_input(image, shape, r0, t0, count, v, v_stride);
-                products(filters, v, v_stride, m, m_stride, count);
-                let image_out = std::slice::from_raw_parts_mut(out_ptr.get().add(n * h * w * cout), h * w * cout);
-                transform_output(m, m_stride, shape, r0, t0, count, bias, image_out);
-            }
-        });
-    });
+    conv2d_same_on::<Avx2>(x, filters, bias, batch, h, w, out);
 }
 
-/// `Bᵀ d B` of the 4×4 patches (input rows r0 − 1 ..= r0 + 2, columns 2t − 1 ..= 2t + 2, zero
-/// outside the image) of tiles t0 .. t0 + count: `v[ξ·v_stride + t·cin + c]`.
-///
-/// # Safety
-/// AVX2; `v` must hold `XI·v_stride` values with `v_stride ≥ count·cin`.
-#[target_feature(enable = "avx2")]
-unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usize, v: &mut [f32], v_stride: usize) {
-    assert!(
-        v.len() >= XI * v_stride && v_stride >= count * s.cin && x.len() == s.h * s.w * s.cin,
-        "Winograd input transform bounds"
-    );
-    let pixel = |row: isize, col: isize| -> Option<usize> {
-        (row >= 0 && col >= 0 && (row as usize) < s.h && (col as usize) < s.w)
-            .then(|| (row as usize * s.w + col as usize) * s.cin)
-    };
-    for t in 0..count {
-        let offsets: [[Option<usize>; 4]; 4] = std::array::from_fn(|a| {
-            std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize))
-        });
-        for c in (0..s.cin).step_by(LANES) {
-            let load = |at: usize| {
-                // SAFETY: every offset is a pixel of the image, c + 8 ≤ cin.
-                unsafe { _mm256_loadu_ps(x.as_ptr().add(at + c)) }
-            };
-            let d: [[__m256; 4]; 4] = offsets.map(|row| row.map(|at| at.map_or(_mm256_setzero_ps(), load)));
-            for (xi, value) in input_transform(d).into_iter().enumerate() {
-                // SAFETY: ξ·v_stride + t·cin + c + 8 ≤ XI·v_stride (checked above).
-                unsafe { _mm256_storeu_ps(v.as_mut_ptr().add(xi * v_stride + t * s.cin + c), value) };
-            }
-        }
-    }
-}
+/// The AVX2+FMA level: 8 lanes, 6 tiles × 16 channels per register block.
+struct Avx2;
 
-/// `m[ξ][t][co] = Σ_ci v[ξ][t][ci] · u[ξ][ci][co]` for the chunk's `count` tiles (a multiple of 6).
-///
-/// # Safety
-/// AVX2 and FMA; `v`, `m` as in [`conv2d_same`].
-#[target_feature(enable = "avx2,fma")]
-unsafe fn products(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
-    let (cin, cout) = (f.cin(), f.cout());
-    assert!(
-        count.is_multiple_of(TILE_ROWS)
-            && cout.is_multiple_of(CO_BLOCK)
-            && v.len() >= XI * v_stride
-            && v_stride >= count * cin
-            && m.len() >= XI * m_stride
-            && m_stride >= count * cout
-            && f.u().len() >= XI * cin * cout,
-        "Winograd product bounds"
-    );
-    for xi in 0..XI {
-        for co in (0..cout).step_by(CO_BLOCK) {
-            for t in (0..count).step_by(TILE_ROWS) {
-                // SAFETY: rows t..t+6 of frequency ξ's [count, cin] and [count, cout] blocks,
-                // columns co..co+16 of its [cin, cout] filter matrix (checked above).
-                unsafe {
-                    register_block(
-                        v.as_ptr().add(xi * v_stride + t * cin),
-                        f.u().as_ptr().add(xi * cin * cout + co),
-                        cin,
-                        cout,
-                        m.as_mut_ptr().add(xi * m_stride + t * cout + co),
-                    )
-                };
-            }
-        }
-    }
-}
+impl Kernel for Avx2 {
+    type V = __m256;
+    const CO_VECS: usize = CO_VECS;
 
-/// 6 tiles × 16 output channels: `v` rows `cin` apart, `u` and `m` rows `cout` apart.
-///
-/// # Safety
-/// AVX2 and FMA; 6 rows of `cin` values at `v`, `cin` rows of 16 at `u`, 6 rows of 16 at `m`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32) {
-    let mut acc = [[_mm256_setzero_ps(); CO_VECS]; TILE_ROWS];
-    for ci in 0..cin {
-        // SAFETY: row ci of u, 16 values from co (the caller's contract).
-        let w: [__m256; CO_VECS] = std::array::from_fn(|k| unsafe { _mm256_loadu_ps(u.add(ci * cout + k * LANES)) });
-        for (r, acc) in acc.iter_mut().enumerate() {
-            // SAFETY: value ci of tile row r.
-            let x = _mm256_set1_ps(unsafe { *v.add(r * cin + ci) });
-            for (a, &w) in acc.iter_mut().zip(&w) {
-                *a = _mm256_fmadd_ps(x, w, *a);
-            }
-        }
+    fn takes(cin: usize, cout: usize) -> bool {
+        takes(cin, cout)
     }
-    for (r, acc) in acc.iter().enumerate() {
-        for (k, &a) in acc.iter().enumerate() {
-            // SAFETY: tile row r, 16 values from co (the caller's contract).
-            unsafe { _mm256_storeu_ps(m.add(r * cout + k * LANES), a) };
-        }
-    }
-}
 
-/// `Aᵀ M A + bias` of the chunk's tiles into output rows r0, r0 + 1 and columns 2t, 2t + 1,
-/// where those are inside the image.
-///
-/// # Safety
-/// AVX2; `m` as in [`conv2d_same`]; `out` is the image's `[h, w, cout]`.
-#[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn transform_output(
-    m: &[f32],
-    m_stride: usize,
-    s: Shape,
-    r0: usize,
-    t0: usize,
-    count: usize,
-    bias: &[f32],
-    out: &mut [f32],
-) {
-    assert!(
-        m.len() >= XI * m_stride
-            && m_stride >= count * s.cout
-            && out.len() == s.h * s.w * s.cout
-            && bias.len() == s.cout,
-        "Winograd output transform bounds"
-    );
-    for t in 0..count {
-        let col = 2 * (t0 + t);
-        if col >= s.w {
-            break;
-        }
-        for c in (0..s.cout).step_by(LANES) {
-            // SAFETY: ξ·m_stride + t·cout + c + 8 ≤ XI·m_stride (checked above).
-            let f: [__m256; XI] =
-                std::array::from_fn(|xi| unsafe { _mm256_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
-            // SAFETY: c + 8 ≤ cout = bias.len().
-            let b = unsafe { _mm256_loadu_ps(bias.as_ptr().add(c)) };
-            for (r, y) in output_transform(&f).into_iter().enumerate().filter(|&(r, _)| r0 + r < s.h) {
-                for (k, y) in y.into_iter().enumerate().filter(|&(k, _)| col + k < s.w) {
-                    // SAFETY: pixel (r0 + r, col + k) is inside the image, c + 8 ≤ cout.
-                    unsafe {
-                        _mm256_storeu_ps(
-                            out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c),
-                            _mm256_add_ps(y, b),
-                        )
-                    };
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn task(t: Task<'_>) {
+        // SAFETY: AVX2 and FMA are enabled here; the rest is the caller's contract.
+        unsafe { task::<Self>(t) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32) {
+        let mut acc = [[_mm256_setzero_ps(); CO_VECS]; TILE_ROWS];
+        for ci in 0..cin {
+            // SAFETY: row ci of u, 16 values from co (the caller's contract).
+            let w: [__m256; CO_VECS] =
+                std::array::from_fn(|k| unsafe { _mm256_loadu_ps(u.add(ci * cout + k * LANES)) });
+            for (r, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: value ci of tile row r.
+                let x = _mm256_set1_ps(unsafe { *v.add(r * cin + ci) });
+                for (a, &w) in acc.iter_mut().zip(&w) {
+                    *a = _mm256_fmadd_ps(x, w, *a);
                 }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            for (k, &a) in acc.iter().enumerate() {
+                // SAFETY: tile row r, 16 values from co (the caller's contract).
+                unsafe { _mm256_storeu_ps(m.add(r * cout + k * LANES), a) };
             }
         }
     }

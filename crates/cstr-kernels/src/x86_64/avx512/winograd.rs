@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use crate::buffers;
 use crate::conv::Planes;
 use crate::gemm::SharedMut;
+use crate::x86_64::vector::F32Vector;
 
 const LANES: usize = 16;
 pub(crate) const CO_BLOCK: usize = 8;
@@ -321,39 +322,58 @@ pub fn conv2d_same(
 }
 
 /// `Bᵀ d B` of a 4×4 patch `d[row][column]` (one vector per position): frequency ξ = 4i + j
-/// at index ξ. Only adds and subtracts.
-#[target_feature(enable = "avx512f")]
-#[inline]
-pub(crate) fn input_transform(d: [[__m512; 4]; 4]) -> [__m512; XI] {
-    // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
-    let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
-        let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
-        [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
-    });
-    // · B over columns, the same combination.
-    std::array::from_fn(|xi| {
-        let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
-        match xi % 4 {
-            0 => _mm512_sub_ps(e, e2),
-            1 => _mm512_add_ps(o, e2),
-            2 => _mm512_sub_ps(e2, o),
-            _ => _mm512_sub_ps(o, o2),
+/// at index ξ. Only adds and subtracts, the same at every level's vector width.
+///
+/// # Safety
+/// The CPU features of `V`'s level ([`F32Vector`]).
+#[inline(always)]
+pub(crate) unsafe fn input_transform<V: F32Vector>(d: [[V; 4]; 4]) -> [V; XI] {
+    // Loops, not `array::from_fn`: closures do not get the caller's target features, and the
+    // intrinsics in them stayed calls.
+    // SAFETY: V's level (the caller's contract).
+    unsafe {
+        // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
+        let mut z = [[V::zero(); 4]; 4];
+        for (k, z) in z.iter_mut().enumerate() {
+            let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
+            *z = [d0.sub(d2), d1.add(d2), d2.sub(d1), d1.sub(d3)];
         }
-    })
+        // · B over columns, the same combination.
+        let mut v = [V::zero(); XI];
+        for (xi, v) in v.iter_mut().enumerate() {
+            let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
+            *v = match xi % 4 {
+                0 => e.sub(e2),
+                1 => o.add(e2),
+                2 => e2.sub(o),
+                _ => o.sub(o2),
+            };
+        }
+        v
+    }
 }
 
 /// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
-#[target_feature(enable = "avx512f")]
-#[inline]
-pub(crate) fn output_transform(f: &[__m512; XI]) -> [[__m512; 2]; 2] {
-    // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column; then the same over columns.
-    std::array::from_fn(|r| {
-        let [s0, s1, s2, s3]: [__m512; 4] = std::array::from_fn(|j| {
-            let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-            if r == 0 { _mm512_add_ps(_mm512_add_ps(m0, m1), m2) } else { _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3) }
-        });
-        [_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3)]
-    })
+///
+/// # Safety
+/// The CPU features of `V`'s level ([`F32Vector`]).
+#[inline(always)]
+pub(crate) unsafe fn output_transform<V: F32Vector>(f: &[V; XI]) -> [[V; 2]; 2] {
+    // SAFETY: V's level (the caller's contract).
+    unsafe {
+        // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column; then the same over columns.
+        let mut y = [[V::zero(); 2]; 2];
+        for (r, y) in y.iter_mut().enumerate() {
+            let mut s = [V::zero(); 4];
+            for (j, s) in s.iter_mut().enumerate() {
+                let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
+                *s = if r == 0 { m0.add(m1).add(m2) } else { m1.sub(m2).sub(m3) };
+            }
+            let [s0, s1, s2, s3] = s;
+            *y = [s0.add(s1).add(s2), s1.sub(s2).sub(s3)];
+        }
+        y
+    }
 }
 
 /// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
@@ -396,7 +416,9 @@ unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32],
                 _mm512_permutex2var_ps(a2, odd, b2),
             ]
         });
-        for (xi, value) in input_transform(cols).into_iter().enumerate() {
+        // SAFETY: AVX-512F (this function's contract).
+        let frequencies = unsafe { input_transform(cols) };
+        for (xi, value) in frequencies.into_iter().enumerate() {
             // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
             unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
         }
@@ -473,7 +495,8 @@ unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f3
     for t in (0..n).step_by(LANES) {
         // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
         let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
-        let y = output_transform(&f);
+        // SAFETY: AVX-512F (this function's contract).
+        let y = unsafe { output_transform(&f) };
         for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
             // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
             unsafe {

@@ -14,15 +14,16 @@ use rayon::prelude::*;
 
 use super::winograd::{XI, XI_PAD, input_transform, output_transform, transform_filters};
 use crate::gemm::SharedMut;
+use crate::x86_64::vector::F32Vector;
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
-const TILE_ROWS: usize = 6;
+pub(crate) const TILE_ROWS: usize = 6;
 const CO_VECS: usize = 4;
 const CO_BLOCK: usize = CO_VECS * LANES;
 /// Column tiles per task: the transformed chunk and its products (192 KiB each at 128
 /// channels) stay in L2.
-const CHUNK_TILES: usize = 4 * TILE_ROWS;
+pub(crate) const CHUNK_TILES: usize = 4 * TILE_ROWS;
 
 /// Whether [`conv2d_same`] takes a convolution with these channels on this CPU.
 pub fn takes(cin: usize, cout: usize) -> bool {
@@ -43,18 +44,77 @@ impl Filters {
         let u = transform_filters(weight, cin, cout, XI * cin * cout, |xi, co, ci| (xi * cin + ci) * cout + co);
         Self { cin, cout, u }
     }
+}
 
-    pub(crate) fn cin(&self) -> usize {
-        self.cin
+/// One level's half of the channels-last kernel: its vector and its register block. The task
+/// split, the transforms and the product loops around the register blocks are this module's,
+/// for every level (the AVX2 twin is `x86_64::avx2::winograd_nhwc`).
+pub(crate) trait Kernel {
+    /// The level's f32 vector; its lanes run along the channels.
+    type V: F32Vector;
+    /// Output vectors per register block.
+    const CO_VECS: usize;
+    /// Output channels per register block.
+    const CO_BLOCK: usize = Self::CO_VECS * <Self::V as F32Vector>::LANES;
+
+    /// Whether this level's kernel takes these channels on this CPU (the CPU check of
+    /// [`conv2d_same_on`]).
+    fn takes(cin: usize, cout: usize) -> bool;
+
+    /// [`task`] compiled with the level's CPU features.
+    ///
+    /// # Safety
+    /// The level's CPU features; [`task`]'s contract.
+    unsafe fn task(t: Task<'_>);
+
+    /// `TILE_ROWS` tiles × `CO_BLOCK` output channels of one frequency: `v` rows `cin` apart,
+    /// `u` and `m` rows `cout` apart.
+    ///
+    /// # Safety
+    /// The level's CPU features; `TILE_ROWS` rows of `cin` values at `v`, `cin` rows of
+    /// `CO_BLOCK` at `u`, `TILE_ROWS` rows of `CO_BLOCK` at `m`.
+    unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32);
+}
+
+/// The AVX-512 level: 16 lanes, 6 tiles × 64 channels per register block (24 accumulators).
+pub(crate) struct Avx512;
+
+impl Kernel for Avx512 {
+    type V = __m512;
+    const CO_VECS: usize = CO_VECS;
+
+    fn takes(cin: usize, cout: usize) -> bool {
+        takes(cin, cout)
     }
 
-    pub(crate) fn cout(&self) -> usize {
-        self.cout
+    #[target_feature(enable = "avx512f")]
+    unsafe fn task(t: Task<'_>) {
+        // SAFETY: AVX-512F is enabled here; the rest is the caller's contract.
+        unsafe { task::<Self>(t) }
     }
 
-    /// The transformed filters, `[ξ][cin][cout]`.
-    pub(crate) fn u(&self) -> &[f32] {
-        &self.u
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32) {
+        let mut acc = [[_mm512_setzero_ps(); CO_VECS]; TILE_ROWS];
+        for ci in 0..cin {
+            // SAFETY: row ci of u, 64 values from co (the caller's contract).
+            let w: [__m512; CO_VECS] =
+                std::array::from_fn(|k| unsafe { _mm512_loadu_ps(u.add(ci * cout + k * LANES)) });
+            for (r, acc) in acc.iter_mut().enumerate() {
+                // SAFETY: value ci of tile row r.
+                let x = _mm512_set1_ps(unsafe { *v.add(r * cin + ci) });
+                for (a, &w) in acc.iter_mut().zip(&w) {
+                    *a = _mm512_fmadd_ps(x, w, *a);
+                }
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            for (k, &a) in acc.iter().enumerate() {
+                // SAFETY: tile row r, 64 values from co (the caller's contract).
+                unsafe { _mm512_storeu_ps(m.add(r * cout + k * LANES), a) };
+            }
+        }
     }
 }
 
@@ -66,8 +126,21 @@ thread_local! {
 /// The 3×3 "same" convolution of `x` `[batch, h, w, cin]` into `out` `[batch, h, w, cout]`,
 /// plus `bias`.
 pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
+    conv2d_same_on::<Avx512>(x, filters, bias, batch, h, w, out);
+}
+
+/// [`conv2d_same`] with level `K`'s register blocks.
+pub(crate) fn conv2d_same_on<K: Kernel>(
+    x: &[f32],
+    filters: &Filters,
+    bias: &[f32],
+    batch: usize,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
     let (cin, cout) = (filters.cin, filters.cout);
-    assert!(takes(cin, cout), "channels-last Winograd on unsupported channels or CPU");
+    assert!(K::takes(cin, cout), "channels-last Winograd on unsupported channels or CPU");
     assert!(x.len() == batch * h * w * cin && out.len() == batch * h * w * cout && bias.len() == cout, "conv buffers");
     let tiles = w.div_ceil(2);
     let tasks: Vec<(usize, usize, usize)> = (0..batch)
@@ -83,14 +156,13 @@ pub fn conv2d_same(x: &[f32], filters: &Filters, bias: &[f32], batch: usize, h: 
             let image = &x[n * h * w * cin..][..h * w * cin];
             let count = CHUNK_TILES.min(tiles - t0).next_multiple_of(TILE_ROWS);
             let shape = Shape { h, w, cin, cout };
-            // SAFETY: AVX-512F checked by `takes`; the scratch holds XI frequencies of
-            // CHUNK_TILES ≥ count tiles; the task writes output rows r0, r0 + 1 (below h),
-            // columns 2·t0 .. 2·(t0 + count) (below w) of image n, which no other task writes.
+            // SAFETY: the level's CPU features checked by `K::takes`; the scratch holds XI
+            // frequencies of CHUNK_TILES ≥ count tiles; the task writes output rows r0, r0 + 1
+            // (below h), columns 2·t0 .. 2·(t0 + count) (below w) of image n, which no other
+            // task writes.
             unsafe {
-                transform_input(image, shape, r0, t0, count, v, v_stride);
-                products(filters, v, v_stride, m, m_stride, count);
-                let image_out = std::slice::from_raw_parts_mut(out_ptr.get().add(n * h * w * cout), h * w * cout);
-                transform_output(m, m_stride, shape, r0, t0, count, bias, image_out);
+                let out = std::slice::from_raw_parts_mut(out_ptr.get().add(n * h * w * cout), h * w * cout);
+                K::task(Task { image, filters, bias, shape, r0, t0, count, v, v_stride, m, m_stride, out });
             }
         });
     });
@@ -104,62 +176,122 @@ struct Shape {
     cout: usize,
 }
 
+/// One task of [`conv2d_same_on`]: output rows r0, r0 + 1 × the `count` column tiles from t0
+/// of one image (`image` `[h, w, cin]` into `out` `[h, w, cout]`), through the thread's
+/// transformed patches `v` and products `m` (frequencies `v_stride`, `m_stride` apart).
+pub(crate) struct Task<'a> {
+    image: &'a [f32],
+    filters: &'a Filters,
+    bias: &'a [f32],
+    shape: Shape,
+    r0: usize,
+    t0: usize,
+    count: usize,
+    v: &'a mut [f32],
+    v_stride: usize,
+    m: &'a mut [f32],
+    m_stride: usize,
+    out: &'a mut [f32],
+}
+
+/// Transform the task's patches, their products with the filters, the inverse transform into
+/// the output.
+///
+/// # Safety
+/// The CPU features of level `K`; `count ≤ CHUNK_TILES` a multiple of `TILE_ROWS`, the
+/// scratch as [`conv2d_same_on`] sizes it.
+#[inline(always)]
+pub(crate) unsafe fn task<K: Kernel>(t: Task<'_>) {
+    let Task { image, filters, bias, shape, r0, t0, count, v, v_stride, m, m_stride, out } = t;
+    // SAFETY: the caller's contract.
+    unsafe {
+        transform_input::<K::V>(image, shape, r0, t0, count, v, v_stride);
+        products::<K>(filters, v, v_stride, m, m_stride, count);
+        transform_output::<K::V>(m, m_stride, shape, r0, t0, count, bias, out);
+    }
+}
+
 /// `Bᵀ d B` of the 4×4 patches (input rows r0 − 1 ..= r0 + 2, columns 2t − 1 ..= 2t + 2, zero
 /// outside the image) of tiles t0 .. t0 + count: `v[ξ·v_stride + t·cin + c]`.
 ///
 /// # Safety
-/// AVX-512F; `v` must hold `XI·v_stride` values with `v_stride ≥ count·cin`.
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_input(x: &[f32], s: Shape, r0: usize, t0: usize, count: usize, v: &mut [f32], v_stride: usize) {
+/// The CPU features of `V`'s level; `v` must hold `XI·v_stride` values with `v_stride ≥ count·cin`.
+#[inline(always)]
+unsafe fn transform_input<V: F32Vector>(
+    x: &[f32],
+    s: Shape,
+    r0: usize,
+    t0: usize,
+    count: usize,
+    v: &mut [f32],
+    v_stride: usize,
+) {
     assert!(
-        v.len() >= XI * v_stride && v_stride >= count * s.cin && x.len() == s.h * s.w * s.cin,
+        v.len() >= XI * v_stride
+            && v_stride >= count * s.cin
+            && x.len() == s.h * s.w * s.cin
+            && s.cin.is_multiple_of(V::LANES),
         "Winograd input transform bounds"
     );
     let pixel = |row: isize, col: isize| -> Option<usize> {
         (row >= 0 && col >= 0 && (row as usize) < s.h && (col as usize) < s.w)
             .then(|| (row as usize * s.w + col as usize) * s.cin)
     };
+    // SAFETY: V's level (the caller's contract).
+    let zero = unsafe { V::zero() };
     for t in 0..count {
         let offsets: [[Option<usize>; 4]; 4] = std::array::from_fn(|a| {
             std::array::from_fn(|b| pixel(r0 as isize - 1 + a as isize, 2 * (t0 + t) as isize - 1 + b as isize))
         });
-        for c in (0..s.cin).step_by(LANES) {
-            let d: [[__m512; 4]; 4] = offsets.map(|row| {
-                row.map(|at| {
-                    // SAFETY: every offset is a pixel of the image, c + 16 ≤ cin.
-                    at.map_or(_mm512_setzero_ps(), |at| unsafe { _mm512_loadu_ps(x.as_ptr().add(at + c)) })
-                })
-            });
-            for (xi, value) in input_transform(d).into_iter().enumerate() {
-                // SAFETY: ξ·v_stride + t·cin + c + 16 ≤ XI·v_stride (checked above).
-                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * v_stride + t * s.cin + c), value) };
+        for c in (0..s.cin).step_by(V::LANES) {
+            // Loops, not closures, here and below: see `input_transform`.
+            let mut d = [[zero; 4]; 4];
+            for (d, offsets) in d.iter_mut().zip(&offsets) {
+                for (d, at) in d.iter_mut().zip(offsets) {
+                    *d = match at {
+                        // SAFETY: V's level (the caller's contract); every offset is a pixel of
+                        // the image, c + LANES ≤ cin.
+                        Some(at) => unsafe { V::load(x.as_ptr().add(at + c)) },
+                        None => zero,
+                    };
+                }
+            }
+            // SAFETY: V's level (the caller's contract).
+            let frequencies = unsafe { input_transform(d) };
+            for (xi, value) in frequencies.into_iter().enumerate() {
+                // SAFETY: ξ·v_stride + t·cin + c + LANES ≤ XI·v_stride (checked above).
+                unsafe { value.store(v.as_mut_ptr().add(xi * v_stride + t * s.cin + c)) };
             }
         }
     }
 }
 
-/// `m[ξ][t][co] = Σ_ci v[ξ][t][ci] · u[ξ][ci][co]` for the chunk's `count` tiles (a multiple of 6).
+/// `m[ξ][t][co] = Σ_ci v[ξ][t][ci] · u[ξ][ci][co]` for the chunk's `count` tiles (a multiple of 6),
+/// in level `K`'s register blocks.
 ///
 /// # Safety
-/// AVX-512F; `v`, `m` as in [`conv2d_same`].
-#[target_feature(enable = "avx512f")]
-unsafe fn products(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
+/// The CPU features of level `K`; `v`, `m` as in [`conv2d_same_on`].
+#[inline(always)]
+unsafe fn products<K: Kernel>(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
     let (cin, cout) = (f.cin, f.cout);
     assert!(
         count.is_multiple_of(TILE_ROWS)
+            && cout.is_multiple_of(K::CO_BLOCK)
             && v.len() >= XI * v_stride
             && v_stride >= count * cin
             && m.len() >= XI * m_stride
-            && m_stride >= count * cout,
+            && m_stride >= count * cout
+            && f.u.len() >= XI * cin * cout,
         "Winograd product bounds"
     );
     for xi in 0..XI {
-        for co in (0..cout).step_by(CO_BLOCK) {
+        for co in (0..cout).step_by(K::CO_BLOCK) {
             for t in (0..count).step_by(TILE_ROWS) {
-                // SAFETY: rows t..t+6 of frequency ξ's [count, cin] and [count, cout] blocks,
-                // columns co..co+64 of its [cin, cout] filter matrix (checked above).
+                // SAFETY: the level's CPU features (the caller's contract); rows t..t+6 of
+                // frequency ξ's [count, cin] and [count, cout] blocks, columns co..co+CO_BLOCK
+                // of its [cin, cout] filter matrix (checked above).
                 unsafe {
-                    register_block(
+                    K::register_block(
                         v.as_ptr().add(xi * v_stride + t * cin),
                         f.u.as_ptr().add(xi * cin * cout + co),
                         cin,
@@ -172,38 +304,15 @@ unsafe fn products(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_str
     }
 }
 
-/// 6 tiles × 64 output channels: `v` rows `cin` apart, `u` and `m` rows `cout` apart.
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn register_block(v: *const f32, u: *const f32, cin: usize, cout: usize, m: *mut f32) {
-    let mut acc = [[_mm512_setzero_ps(); CO_VECS]; TILE_ROWS];
-    for ci in 0..cin {
-        // SAFETY: row ci of u, 64 values from co (the caller's contract).
-        let w: [__m512; CO_VECS] = std::array::from_fn(|k| unsafe { _mm512_loadu_ps(u.add(ci * cout + k * LANES)) });
-        for (r, acc) in acc.iter_mut().enumerate() {
-            // SAFETY: value ci of tile row r.
-            let x = _mm512_set1_ps(unsafe { *v.add(r * cin + ci) });
-            for (a, &w) in acc.iter_mut().zip(&w) {
-                *a = _mm512_fmadd_ps(x, w, *a);
-            }
-        }
-    }
-    for (r, acc) in acc.iter().enumerate() {
-        for (k, &a) in acc.iter().enumerate() {
-            // SAFETY: tile row r, 64 values from co (the caller's contract).
-            unsafe { _mm512_storeu_ps(m.add(r * cout + k * LANES), a) };
-        }
-    }
-}
-
 /// `Aᵀ M A + bias` of the chunk's tiles into output rows r0, r0 + 1 and columns 2t, 2t + 1,
 /// where those are inside the image.
 ///
 /// # Safety
-/// AVX-512F; `m` as in [`conv2d_same`]; `out` is the image's `[h, w, cout]`.
-#[target_feature(enable = "avx512f")]
+/// The CPU features of `V`'s level; `m` as in [`conv2d_same_on`]; `out` is the image's
+/// `[h, w, cout]`.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn transform_output(
+unsafe fn transform_output<V: F32Vector>(
     m: &[f32],
     m_stride: usize,
     s: Shape,
@@ -217,29 +326,30 @@ unsafe fn transform_output(
         m.len() >= XI * m_stride
             && m_stride >= count * s.cout
             && out.len() == s.h * s.w * s.cout
-            && bias.len() == s.cout,
+            && bias.len() == s.cout
+            && s.cout.is_multiple_of(V::LANES),
         "Winograd output transform bounds"
     );
+    // SAFETY: V's level (the caller's contract).
+    let zero = unsafe { V::zero() };
     for t in 0..count {
         let col = 2 * (t0 + t);
         if col >= s.w {
             break;
         }
-        for c in (0..s.cout).step_by(LANES) {
-            // SAFETY: ξ·m_stride + t·cout + c + 16 ≤ XI·m_stride (checked above).
-            let f: [__m512; XI] =
-                std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * m_stride + t * s.cout + c)) });
-            // SAFETY: c + 16 ≤ cout = bias.len().
-            let b = unsafe { _mm512_loadu_ps(bias.as_ptr().add(c)) };
-            for (r, y) in output_transform(&f).into_iter().enumerate().filter(|&(r, _)| r0 + r < s.h) {
+        for c in (0..s.cout).step_by(V::LANES) {
+            let mut f = [zero; XI];
+            for (xi, f) in f.iter_mut().enumerate() {
+                // SAFETY: V's level (the caller's contract); ξ·m_stride + t·cout + c + LANES ≤
+                // XI·m_stride (checked above).
+                *f = unsafe { V::load(m.as_ptr().add(xi * m_stride + t * s.cout + c)) };
+            }
+            // SAFETY: as above; c + LANES ≤ cout = bias.len().
+            let (y, b) = unsafe { (output_transform(&f), V::load(bias.as_ptr().add(c))) };
+            for (r, y) in y.into_iter().enumerate().filter(|&(r, _)| r0 + r < s.h) {
                 for (k, y) in y.into_iter().enumerate().filter(|&(k, _)| col + k < s.w) {
-                    // SAFETY: pixel (r0 + r, col + k) is inside the image, c + 16 ≤ cout.
-                    unsafe {
-                        _mm512_storeu_ps(
-                            out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c),
-                            _mm512_add_ps(y, b),
-                        )
-                    };
+                    // SAFETY: as above; pixel (r0 + r, col + k) is inside the image, c + LANES ≤ cout.
+                    unsafe { y.add(b).store(out.as_mut_ptr().add(((r0 + r) * s.w + col + k) * s.cout + c)) };
                 }
             }
         }
