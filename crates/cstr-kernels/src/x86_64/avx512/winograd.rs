@@ -135,15 +135,6 @@ impl RowRing {
         self.data.resize(channels * RING_SLOTS * stride, 0.0);
     }
 
-    pub(crate) fn channels(&self) -> usize {
-        self.channels
-    }
-
-    /// Values per row: the convolution's columns and a column of padding on either side.
-    pub(crate) fn len(&self) -> usize {
-        self.len
-    }
-
     fn offset(&self, c: usize, row: isize) -> usize {
         (c * RING_SLOTS + row.rem_euclid(RING_SLOTS as isize) as usize) * self.stride
     }
@@ -215,10 +206,50 @@ pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
 /// `ring.len − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
 /// Returns `stride`.
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
-    assert!(available(), "Winograd kernel on a CPU without AVX-512");
+    conv3x3_pair_on::<Avx512>(ring, top, filters, scratch, out)
+}
+
+/// One level's half of [`conv3x3_pair`]: its transforms (the lane shuffles differ) and its
+/// products (register blocks); [`conv3x3_pair_on`] walks the chunks of tiles and the blocks of
+/// output channels for every level (the AVX2 twin is `x86_64::avx2::winograd`).
+pub(crate) trait PairKernel {
+    /// Whether this CPU has the level's features (the CPU check of [`conv3x3_pair_on`]).
+    fn available() -> bool;
+
+    /// `Bᵀ d B` for the `n` tiles starting at padded column `c0` of four input rows:
+    /// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
+    ///
+    /// # Safety
+    /// The level's CPU features; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
+    unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize);
+
+    /// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
+    /// chunk's `n ≤ 48` tiles, every ξ.
+    ///
+    /// # Safety
+    /// The level's CPU features; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
+    unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize);
+
+    /// `Aᵀ M A` for the `n` tiles of one output channel into columns 2t, 2t + 1 of `row0`, `row1`.
+    ///
+    /// # Safety
+    /// The level's CPU features; `m` must hold `15·xi_stride + n` values, the rows `2n`.
+    unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]);
+}
+
+/// [`conv3x3_pair`] with level `K`'s transforms and products.
+pub(crate) fn conv3x3_pair_on<K: PairKernel>(
+    ring: &RowRing,
+    top: isize,
+    filters: &Filters,
+    scratch: &mut Scratch,
+    out: &mut Vec<f32>,
+) -> usize {
+    assert!(K::available(), "Winograd kernel on a CPU without its level's features");
     assert_eq!(ring.channels, filters.cin, "Winograd input channels");
     let cols = ring.len - 2;
-    // Whole vectors of tiles; the last register block may hold one or two of them.
+    // Whole vectors of 16 tiles at every level (the same output layout); the last register
+    // block may hold one or two of them.
     let tiles = cols.div_ceil(2).next_multiple_of(LANES);
     let stride = 2 * tiles;
     let v_stride = filters.cin * CHUNK_TILES + XI_PAD;
@@ -229,19 +260,19 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
         let n = CHUNK_TILES.min(tiles - t0);
         for ci in 0..filters.cin {
             let rows: [&[f32]; 4] = std::array::from_fn(|i| ring.row(ci, top + i as isize));
-            // SAFETY: AVX-512F checked above; the ring rows' slack covers reads up to column
-            // 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
-            unsafe { transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
+            // SAFETY: the level's features checked above; the ring rows' slack covers reads up
+            // to column 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
+            unsafe { K::transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
         }
         for b in 0..filters.blocks() {
             // SAFETY: as above; v holds the chunk's n ≤ 48 tiles and m one block of every
             // frequency.
-            unsafe { products(filters, b, &scratch.v, v_stride, &mut scratch.m, n) };
+            unsafe { K::products(filters, b, &scratch.v, v_stride, &mut scratch.m, n) };
             for co in b * CO_BLOCK..(b + 1) * CO_BLOCK {
                 let (row0, row1) = out[2 * co * stride..][..2 * stride].split_at_mut(stride);
                 // SAFETY: as above; m holds n tiles of (ξ, co), the rows 2·(t0 + n) ≤ stride.
                 unsafe {
-                    transform_output(
+                    K::transform_output(
                         &scratch.m[(co % CO_BLOCK) * TILE_BLOCK..],
                         M_XI_STRIDE,
                         n,
@@ -376,82 +407,122 @@ pub(crate) unsafe fn output_transform<V: F32Vector>(f: &[V; XI]) -> [[V; 2]; 2] 
     }
 }
 
+/// The AVX-512 level: 16 tiles per vector, 8 channels × 48 tiles per register block.
+struct Avx512;
+
+impl PairKernel for Avx512 {
+    fn available() -> bool {
+        available()
+    }
+
+    /// `Bᵀ d B` for the `n` tiles (multiple of 16) starting at padded column `c0` of four input rows:
+    /// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
+    ///
+    /// # Safety
+    /// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
+        assert!(
+            rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n,
+            "Winograd input transform bounds"
+        );
+        let (even, odd) = deinterleave_indices();
+        for t in (0..n).step_by(LANES) {
+            // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
+            let cols = rows.map(|r| {
+                // SAFETY: c0 + 2t + 34 ≤ the row's length (checked above), so p is inside the row.
+                let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
+                // SAFETY: p + 34 ≤ the row's end (checked above).
+                let (a, b, a2, b2) = unsafe {
+                    (
+                        _mm512_loadu_ps(p),
+                        _mm512_loadu_ps(p.add(LANES)),
+                        _mm512_loadu_ps(p.add(2)),
+                        _mm512_loadu_ps(p.add(2 + LANES)),
+                    )
+                };
+                [
+                    _mm512_permutex2var_ps(a, even, b),
+                    _mm512_permutex2var_ps(a, odd, b),
+                    _mm512_permutex2var_ps(a2, even, b2),
+                    _mm512_permutex2var_ps(a2, odd, b2),
+                ]
+            });
+            // SAFETY: AVX-512F (this function's contract).
+            let frequencies = unsafe { input_transform(cols) };
+            for (xi, value) in frequencies.into_iter().enumerate() {
+                // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
+                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
+            }
+        }
+    }
+
+    /// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
+    /// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
+    /// `M_XI_STRIDE`-strided buffer that stays in L1 for the inverse transform.
+    ///
+    /// # Safety
+    /// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
+        let (cin, blocks) = (filters.cin, filters.blocks());
+        assert!(
+            v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK
+                && m.len() >= XI * M_XI_STRIDE
+                && b < blocks,
+            "Winograd product bounds"
+        );
+        for xi in 0..XI {
+            let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
+            let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
+            // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
+            // 48 from ξ·M_XI_STRIDE (checked above).
+            unsafe {
+                match n {
+                    48 => register_block::<3>(u, v, cin, m),
+                    32 => register_block::<2>(u, v, cin, m),
+                    16 => register_block::<1>(u, v, cin, m),
+                    _ => unreachable!("chunks are whole vectors of tiles, at most three"),
+                }
+            }
+        }
+    }
+
+    /// `Aᵀ M A` for the `n` tiles of one output channel (frequency ξ at `m[ξ·xi_stride..]`): the
+    /// two outputs of tile t in each row go to columns 2t and 2t + 1 of `row0` and `row1`.
+    ///
+    /// # Safety
+    /// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
+        assert!(
+            m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n,
+            "Winograd output transform bounds"
+        );
+        let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+        let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
+        for t in (0..n).step_by(LANES) {
+            // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
+            let f: [__m512; XI] =
+                std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
+            // SAFETY: AVX-512F (this function's contract).
+            let y = unsafe { output_transform(&f) };
+            for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
+                // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
+                unsafe {
+                    _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
+                    _mm512_storeu_ps(row.as_mut_ptr().add(2 * t + LANES), _mm512_permutex2var_ps(y0, hi, y1));
+                }
+            }
+        }
+    }
+}
+
 /// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
 #[target_feature(enable = "avx512f")]
 fn deinterleave_indices() -> (__m512i, __m512i) {
     let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     (even, _mm512_add_epi32(even, _mm512_set1_epi32(1)))
-}
-
-/// `Bᵀ d B` for the `n` tiles (multiple of 16) starting at padded column `c0` of four input rows:
-/// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
-///
-/// # Safety
-/// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
-    assert!(
-        rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n,
-        "Winograd input transform bounds"
-    );
-    let (even, odd) = deinterleave_indices();
-    for t in (0..n).step_by(LANES) {
-        // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
-        let cols = rows.map(|r| {
-            // SAFETY: c0 + 2t + 34 ≤ the row's length (checked above), so p is inside the row.
-            let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
-            // SAFETY: p + 34 ≤ the row's end (checked above).
-            let (a, b, a2, b2) = unsafe {
-                (
-                    _mm512_loadu_ps(p),
-                    _mm512_loadu_ps(p.add(LANES)),
-                    _mm512_loadu_ps(p.add(2)),
-                    _mm512_loadu_ps(p.add(2 + LANES)),
-                )
-            };
-            [
-                _mm512_permutex2var_ps(a, even, b),
-                _mm512_permutex2var_ps(a, odd, b),
-                _mm512_permutex2var_ps(a2, even, b2),
-                _mm512_permutex2var_ps(a2, odd, b2),
-            ]
-        });
-        // SAFETY: AVX-512F (this function's contract).
-        let frequencies = unsafe { input_transform(cols) };
-        for (xi, value) in frequencies.into_iter().enumerate() {
-            // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
-            unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
-        }
-    }
-}
-
-/// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
-/// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
-/// `M_XI_STRIDE`-strided buffer that stays in L1 for the inverse transform.
-///
-/// # Safety
-/// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
-#[target_feature(enable = "avx512f")]
-unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
-    let (cin, blocks) = (filters.cin, filters.blocks());
-    assert!(
-        v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks,
-        "Winograd product bounds"
-    );
-    for xi in 0..XI {
-        let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
-        let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
-        // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
-        // 48 from ξ·M_XI_STRIDE (checked above).
-        unsafe {
-            match n {
-                48 => register_block::<3>(u, v, cin, m),
-                32 => register_block::<2>(u, v, cin, m),
-                16 => register_block::<1>(u, v, cin, m),
-                _ => unreachable!("chunks are whole vectors of tiles, at most three"),
-            }
-        }
-    }
 }
 
 /// 8 output channels × `16·VECS` tiles of one frequency: input rows `CHUNK_TILES` apart,
@@ -475,34 +546,6 @@ unsafe fn register_block<const VECS: usize>(u: &[f32], v: *const f32, cin: usize
         for (k, &a) in acc.iter().enumerate() {
             // SAFETY: row co of the block, 16·VECS ≤ 48 values (the caller's contract).
             unsafe { _mm512_storeu_ps(m.add(co * TILE_BLOCK + k * LANES), a) };
-        }
-    }
-}
-
-/// `Aᵀ M A` for the `n` tiles of one output channel (frequency ξ at `m[ξ·xi_stride..]`): the
-/// two outputs of tile t in each row go to columns 2t and 2t + 1 of `row0` and `row1`.
-///
-/// # Safety
-/// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
-    assert!(
-        m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n,
-        "Winograd output transform bounds"
-    );
-    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-    let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
-    for t in (0..n).step_by(LANES) {
-        // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
-        let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
-        // SAFETY: AVX-512F (this function's contract).
-        let y = unsafe { output_transform(&f) };
-        for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
-            // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
-            unsafe {
-                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
-                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t + LANES), _mm512_permutex2var_ps(y0, hi, y1));
-            }
         }
     }
 }
