@@ -70,12 +70,7 @@ impl Kernel for Avx2 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::conv::{ConvShape, reference};
-    use crate::testing::noise;
-
-    fn channels_last(x: &[f32], batch: usize, c: usize, hw: usize) -> Vec<f32> {
-        (0..batch * hw * c).map(|i| x[(i / (hw * c)) * c * hw + (i % c) * hw + (i / c) % hw]).collect()
-    }
+    use crate::x86_64::avx512::winograd_nhwc::tests::check_conv;
 
     #[test]
     fn matches_the_naive_convolution_on_random_shapes() {
@@ -83,28 +78,6 @@ mod tests {
             eprintln!("skipped: no AVX2+FMA");
             return;
         }
-        // Batch > 1, odd heights and widths, a width past one chunk, one-pixel images.
-        for (seed, (batch, cin, cout, h, w)) in
-            [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50), (1, 48, 64, 2, 13)]
-                .into_iter()
-                .enumerate()
-        {
-            let seed = 4 + seed as u64 * 10;
-            let (x, weight, bias) =
-                (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
-            let want = channels_last(
-                &reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 }),
-                batch,
-                cout,
-                h * w,
-            );
-            let mut got = vec![f32::NAN; want.len()];
-            let filters = Filters::new(&weight, cin, cout);
-            conv2d_same(&channels_last(&x, batch, cin, h * w), &filters, &bias, batch, h, w, &mut got);
-            // The output starts as NaN: a pixel left unwritten fails.
-            assert!(got.iter().all(|v| v.is_finite()), "{batch}x{cin}->{cout} {h}x{w}: unwritten outputs");
-            let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
-            assert!(worst < 2e-5, "{batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
-        }
+        check_conv(conv2d_same);
     }
 }

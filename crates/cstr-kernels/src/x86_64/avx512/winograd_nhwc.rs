@@ -357,7 +357,7 @@ unsafe fn transform_output<V: F32Vector>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::conv::{ConvShape, reference};
     use crate::testing::noise;
@@ -368,15 +368,25 @@ mod tests {
 
     #[test]
     fn matches_the_naive_convolution_on_random_shapes() {
+        if !super::super::available() {
+            eprintln!("skipped: no AVX-512 (x86_64::avx2::winograd_nhwc runs these convolutions at avx2)");
+            return;
+        }
+        check_conv(conv2d_same);
+    }
+
+    /// The signature of [`conv2d_same`] and its AVX2 twin.
+    pub(crate) type ConvFn = fn(&[f32], &Filters, &[f32], usize, usize, usize, &mut [f32]);
+
+    /// `conv2d_same` of random images against the naive convolution.
+    pub(crate) fn check_conv(conv2d_same: ConvFn) {
         // Batch > 1, odd heights and widths, a width past one chunk, one-pixel images.
         for (seed, (batch, cin, cout, h, w)) in
-            [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50)].into_iter().enumerate()
+            [(2, 16, 64, 5, 7), (1, 32, 128, 6, 61), (1, 16, 64, 1, 1), (1, 128, 128, 9, 50), (1, 48, 64, 2, 13)]
+                .into_iter()
+                .enumerate()
         {
-            if !takes(cin, cout) {
-                eprintln!("skipped: no AVX-512 (x86_64::avx2::winograd_nhwc runs these convolutions at avx2)");
-                return;
-            }
-            let seed = 3 + seed as u64 * 10;
+            let seed = 4 + seed as u64 * 10;
             let (x, weight, bias) =
                 (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
             let want = channels_last(
@@ -386,15 +396,8 @@ mod tests {
                 h * w,
             );
             let mut got = vec![f32::NAN; want.len()];
-            conv2d_same(
-                &channels_last(&x, batch, cin, h * w),
-                &Filters::new(&weight, cin, cout),
-                &bias,
-                batch,
-                h,
-                w,
-                &mut got,
-            );
+            let filters = Filters::new(&weight, cin, cout);
+            conv2d_same(&channels_last(&x, batch, cin, h * w), &filters, &bias, batch, h, w, &mut got);
             // The output starts as NaN: a pixel left unwritten fails.
             assert!(got.iter().all(|v| v.is_finite()), "{batch}x{cin}->{cout} {h}x{w}: unwritten outputs");
             let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
