@@ -359,29 +359,26 @@ pub fn conv2d_same(
 /// The CPU features of `V`'s level ([`F32Vector`]).
 #[inline(always)]
 pub(crate) unsafe fn input_transform<V: F32Vector>(d: [[V; 4]; 4]) -> [V; XI] {
-    // Loops, not `array::from_fn`: closures do not get the caller's target features, and the
-    // intrinsics in them stayed calls.
+    // Straight-line code through #[inline(always)] helpers: closures do not get the caller's
+    // target features (their intrinsics stayed calls), and loops kept the arrays on the stack.
+    let column = |k: usize| [d[0][k], d[1][k], d[2][k], d[3][k]];
     // SAFETY: V's level (the caller's contract).
-    unsafe {
-        // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
-        let mut z = [[V::zero(); 4]; 4];
-        for (k, z) in z.iter_mut().enumerate() {
-            let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
-            *z = [d0.sub(d2), d1.add(d2), d2.sub(d1), d1.sub(d3)];
-        }
-        // · B over columns, the same combination.
-        let mut v = [V::zero(); XI];
-        for (xi, v) in v.iter_mut().enumerate() {
-            let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
-            *v = match xi % 4 {
-                0 => e.sub(e2),
-                1 => o.add(e2),
-                2 => e2.sub(o),
-                _ => o.sub(o2),
-            };
-        }
-        v
-    }
+    let z = unsafe { [bt(column(0)), bt(column(1)), bt(column(2)), bt(column(3))] };
+    // · B over columns, the same combination: frequency row i from element i of every z.
+    let row = |i: usize| [z[0][i], z[1][i], z[2][i], z[3][i]];
+    // SAFETY: as above.
+    let [y0, y1, y2, y3] = unsafe { [bt(row(0)), bt(row(1)), bt(row(2)), bt(row(3))] };
+    [y0[0], y0[1], y0[2], y0[3], y1[0], y1[1], y1[2], y1[3], y2[0], y2[1], y2[2], y2[3], y3[0], y3[1], y3[2], y3[3]]
+}
+
+/// `Bᵀ` along one axis: `(x0 − x2, x1 + x2, x2 − x1, x1 − x3)`.
+///
+/// # Safety
+/// The CPU features of `V`'s level.
+#[inline(always)]
+unsafe fn bt<V: F32Vector>([x0, x1, x2, x3]: [V; 4]) -> [V; 4] {
+    // SAFETY: the caller's contract.
+    unsafe { [x0.sub(x2), x1.add(x2), x2.sub(x1), x1.sub(x3)] }
 }
 
 /// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
@@ -390,21 +387,23 @@ pub(crate) unsafe fn input_transform<V: F32Vector>(d: [[V; 4]; 4]) -> [V; XI] {
 /// The CPU features of `V`'s level ([`F32Vector`]).
 #[inline(always)]
 pub(crate) unsafe fn output_transform<V: F32Vector>(f: &[V; XI]) -> [[V; 2]; 2] {
+    // Aᵀ over rows, column by column (straight-line, as in `input_transform`).
+    let column = |j: usize| [f[j], f[4 + j], f[8 + j], f[12 + j]];
     // SAFETY: V's level (the caller's contract).
-    unsafe {
-        // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column; then the same over columns.
-        let mut y = [[V::zero(); 2]; 2];
-        for (r, y) in y.iter_mut().enumerate() {
-            let mut s = [V::zero(); 4];
-            for (j, s) in s.iter_mut().enumerate() {
-                let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-                *s = if r == 0 { m0.add(m1).add(m2) } else { m1.sub(m2).sub(m3) };
-            }
-            let [s0, s1, s2, s3] = s;
-            *y = [s0.add(s1).add(s2), s1.sub(s2).sub(s3)];
-        }
-        y
-    }
+    let [a0, a1, a2, a3] = unsafe { [at(column(0)), at(column(1)), at(column(2)), at(column(3))] };
+    // Then the same over columns: output row r from element r of every column.
+    // SAFETY: as above.
+    unsafe { [at([a0[0], a1[0], a2[0], a3[0]]), at([a0[1], a1[1], a2[1], a3[1]])] }
+}
+
+/// `Aᵀ` along one axis: `(x0 + x1 + x2, x1 − x2 − x3)`.
+///
+/// # Safety
+/// The CPU features of `V`'s level.
+#[inline(always)]
+unsafe fn at<V: F32Vector>([x0, x1, x2, x3]: [V; 4]) -> [V; 2] {
+    // SAFETY: the caller's contract.
+    unsafe { [x0.add(x1).add(x2), x1.sub(x2).sub(x3)] }
 }
 
 /// The AVX-512 level: 16 tiles per vector, 8 channels × 48 tiles per register block.
