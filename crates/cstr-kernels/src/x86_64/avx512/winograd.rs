@@ -25,6 +25,7 @@ use rayon::prelude::*;
 use crate::buffers;
 use crate::conv::Planes;
 use crate::gemm::SharedMut;
+use crate::x86_64::vector::F32Vector;
 
 const LANES: usize = 16;
 pub(crate) const CO_BLOCK: usize = 8;
@@ -134,15 +135,6 @@ impl RowRing {
         self.data.resize(channels * RING_SLOTS * stride, 0.0);
     }
 
-    pub(crate) fn channels(&self) -> usize {
-        self.channels
-    }
-
-    /// Values per row: the convolution's columns and a column of padding on either side.
-    pub(crate) fn len(&self) -> usize {
-        self.len
-    }
-
     fn offset(&self, c: usize, row: isize) -> usize {
         (c * RING_SLOTS + row.rem_euclid(RING_SLOTS as isize) as usize) * self.stride
     }
@@ -214,10 +206,50 @@ pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
 /// `ring.len − 2` values of output row `r ∈ {0, 1}` of channel co at `out[(2·co + r)·stride..]`.
 /// Returns `stride`.
 pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut Scratch, out: &mut Vec<f32>) -> usize {
-    assert!(available(), "Winograd kernel on a CPU without AVX-512");
+    conv3x3_pair_on::<Avx512>(ring, top, filters, scratch, out)
+}
+
+/// One level's half of [`conv3x3_pair`]: its transforms (the lane shuffles differ) and its
+/// products (register blocks); [`conv3x3_pair_on`] walks the chunks of tiles and the blocks of
+/// output channels for every level (the AVX2 twin is `x86_64::avx2::winograd`).
+pub(crate) trait PairKernel {
+    /// Whether this CPU has the level's features (the CPU check of [`conv3x3_pair_on`]).
+    fn available() -> bool;
+
+    /// `Bᵀ d B` for the `n` tiles starting at padded column `c0` of four input rows:
+    /// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
+    ///
+    /// # Safety
+    /// The level's CPU features; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
+    unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize);
+
+    /// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
+    /// chunk's `n ≤ 48` tiles, every ξ.
+    ///
+    /// # Safety
+    /// The level's CPU features; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
+    unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize);
+
+    /// `Aᵀ M A` for the `n` tiles of one output channel into columns 2t, 2t + 1 of `row0`, `row1`.
+    ///
+    /// # Safety
+    /// The level's CPU features; `m` must hold `15·xi_stride + n` values, the rows `2n`.
+    unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]);
+}
+
+/// [`conv3x3_pair`] with level `K`'s transforms and products.
+pub(crate) fn conv3x3_pair_on<K: PairKernel>(
+    ring: &RowRing,
+    top: isize,
+    filters: &Filters,
+    scratch: &mut Scratch,
+    out: &mut Vec<f32>,
+) -> usize {
+    assert!(K::available(), "Winograd kernel on a CPU without its level's features");
     assert_eq!(ring.channels, filters.cin, "Winograd input channels");
     let cols = ring.len - 2;
-    // Whole vectors of tiles; the last register block may hold one or two of them.
+    // Whole vectors of 16 tiles at every level (the same output layout); the last register
+    // block may hold one or two of them.
     let tiles = cols.div_ceil(2).next_multiple_of(LANES);
     let stride = 2 * tiles;
     let v_stride = filters.cin * CHUNK_TILES + XI_PAD;
@@ -228,19 +260,19 @@ pub fn conv3x3_pair(ring: &RowRing, top: isize, filters: &Filters, scratch: &mut
         let n = CHUNK_TILES.min(tiles - t0);
         for ci in 0..filters.cin {
             let rows: [&[f32]; 4] = std::array::from_fn(|i| ring.row(ci, top + i as isize));
-            // SAFETY: AVX-512F checked above; the ring rows' slack covers reads up to column
-            // 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
-            unsafe { transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
+            // SAFETY: the level's features checked above; the ring rows' slack covers reads up
+            // to column 2·tiles + 1 (RowRing::reset), and v holds n tiles for (ξ, ci).
+            unsafe { K::transform_input(rows, 2 * t0, n, &mut scratch.v[ci * CHUNK_TILES..], v_stride) };
         }
         for b in 0..filters.blocks() {
             // SAFETY: as above; v holds the chunk's n ≤ 48 tiles and m one block of every
             // frequency.
-            unsafe { products(filters, b, &scratch.v, v_stride, &mut scratch.m, n) };
+            unsafe { K::products(filters, b, &scratch.v, v_stride, &mut scratch.m, n) };
             for co in b * CO_BLOCK..(b + 1) * CO_BLOCK {
                 let (row0, row1) = out[2 * co * stride..][..2 * stride].split_at_mut(stride);
                 // SAFETY: as above; m holds n tiles of (ξ, co), the rows 2·(t0 + n) ≤ stride.
                 unsafe {
-                    transform_output(
+                    K::transform_output(
                         &scratch.m[(co % CO_BLOCK) * TILE_BLOCK..],
                         M_XI_STRIDE,
                         n,
@@ -321,39 +353,168 @@ pub fn conv2d_same(
 }
 
 /// `Bᵀ d B` of a 4×4 patch `d[row][column]` (one vector per position): frequency ξ = 4i + j
-/// at index ξ. Only adds and subtracts.
-#[target_feature(enable = "avx512f")]
-#[inline]
-pub(crate) fn input_transform(d: [[__m512; 4]; 4]) -> [__m512; XI] {
-    // Bᵀ over rows: (d0 − d2, d1 + d2, d2 − d1, d1 − d3), column by column.
-    let z: [[__m512; 4]; 4] = std::array::from_fn(|k| {
-        let [d0, d1, d2, d3] = [d[0][k], d[1][k], d[2][k], d[3][k]];
-        [_mm512_sub_ps(d0, d2), _mm512_add_ps(d1, d2), _mm512_sub_ps(d2, d1), _mm512_sub_ps(d1, d3)]
-    });
-    // · B over columns, the same combination.
-    std::array::from_fn(|xi| {
-        let [e, o, e2, o2] = [z[0][xi / 4], z[1][xi / 4], z[2][xi / 4], z[3][xi / 4]];
-        match xi % 4 {
-            0 => _mm512_sub_ps(e, e2),
-            1 => _mm512_add_ps(o, e2),
-            2 => _mm512_sub_ps(e2, o),
-            _ => _mm512_sub_ps(o, o2),
-        }
-    })
+/// at index ξ. Only adds and subtracts, the same at every level's vector width.
+///
+/// # Safety
+/// The CPU features of `V`'s level ([`F32Vector`]).
+#[inline(always)]
+pub(crate) unsafe fn input_transform<V: F32Vector>(d: [[V; 4]; 4]) -> [V; XI] {
+    // Straight-line code through #[inline(always)] helpers: closures do not get the caller's
+    // target features (their intrinsics stayed calls), and loops kept the arrays on the stack.
+    let column = |k: usize| [d[0][k], d[1][k], d[2][k], d[3][k]];
+    // SAFETY: V's level (the caller's contract).
+    let z = unsafe { [bt(column(0)), bt(column(1)), bt(column(2)), bt(column(3))] };
+    // · B over columns, the same combination: frequency row i from element i of every z.
+    let row = |i: usize| [z[0][i], z[1][i], z[2][i], z[3][i]];
+    // SAFETY: as above.
+    let [y0, y1, y2, y3] = unsafe { [bt(row(0)), bt(row(1)), bt(row(2)), bt(row(3))] };
+    [y0[0], y0[1], y0[2], y0[3], y1[0], y1[1], y1[2], y1[3], y2[0], y2[1], y2[2], y2[3], y3[0], y3[1], y3[2], y3[3]]
+}
+
+/// `Bᵀ` along one axis: `(x0 − x2, x1 + x2, x2 − x1, x1 − x3)`.
+///
+/// # Safety
+/// The CPU features of `V`'s level.
+#[inline(always)]
+unsafe fn bt<V: F32Vector>([x0, x1, x2, x3]: [V; 4]) -> [V; 4] {
+    // SAFETY: the caller's contract.
+    unsafe { [x0.sub(x2), x1.add(x2), x2.sub(x1), x1.sub(x3)] }
 }
 
 /// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
-#[target_feature(enable = "avx512f")]
-#[inline]
-pub(crate) fn output_transform(f: &[__m512; XI]) -> [[__m512; 2]; 2] {
-    // Aᵀ over rows: (m0 + m1 + m2, m1 − m2 − m3), column by column; then the same over columns.
-    std::array::from_fn(|r| {
-        let [s0, s1, s2, s3]: [__m512; 4] = std::array::from_fn(|j| {
-            let [m0, m1, m2, m3] = [f[j], f[4 + j], f[8 + j], f[12 + j]];
-            if r == 0 { _mm512_add_ps(_mm512_add_ps(m0, m1), m2) } else { _mm512_sub_ps(_mm512_sub_ps(m1, m2), m3) }
-        });
-        [_mm512_add_ps(_mm512_add_ps(s0, s1), s2), _mm512_sub_ps(_mm512_sub_ps(s1, s2), s3)]
-    })
+///
+/// # Safety
+/// The CPU features of `V`'s level ([`F32Vector`]).
+#[inline(always)]
+pub(crate) unsafe fn output_transform<V: F32Vector>(f: &[V; XI]) -> [[V; 2]; 2] {
+    // Aᵀ over rows, column by column (straight-line, as in `input_transform`).
+    let column = |j: usize| [f[j], f[4 + j], f[8 + j], f[12 + j]];
+    // SAFETY: V's level (the caller's contract).
+    let [a0, a1, a2, a3] = unsafe { [at(column(0)), at(column(1)), at(column(2)), at(column(3))] };
+    // Then the same over columns: output row r from element r of every column.
+    // SAFETY: as above.
+    unsafe { [at([a0[0], a1[0], a2[0], a3[0]]), at([a0[1], a1[1], a2[1], a3[1]])] }
+}
+
+/// `Aᵀ` along one axis: `(x0 + x1 + x2, x1 − x2 − x3)`.
+///
+/// # Safety
+/// The CPU features of `V`'s level.
+#[inline(always)]
+unsafe fn at<V: F32Vector>([x0, x1, x2, x3]: [V; 4]) -> [V; 2] {
+    // SAFETY: the caller's contract.
+    unsafe { [x0.add(x1).add(x2), x1.sub(x2).sub(x3)] }
+}
+
+/// The AVX-512 level: 16 tiles per vector, 8 channels × 48 tiles per register block.
+struct Avx512;
+
+impl PairKernel for Avx512 {
+    fn available() -> bool {
+        available()
+    }
+
+    /// `Bᵀ d B` for the `n` tiles (multiple of 16) starting at padded column `c0` of four input rows:
+    /// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
+    ///
+    /// # Safety
+    /// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
+        assert!(
+            rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n,
+            "Winograd input transform bounds"
+        );
+        let (even, odd) = deinterleave_indices();
+        for t in (0..n).step_by(LANES) {
+            // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
+            let cols = rows.map(|r| {
+                // SAFETY: c0 + 2t + 34 ≤ the row's length (checked above), so p is inside the row.
+                let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
+                // SAFETY: p + 34 ≤ the row's end (checked above).
+                let (a, b, a2, b2) = unsafe {
+                    (
+                        _mm512_loadu_ps(p),
+                        _mm512_loadu_ps(p.add(LANES)),
+                        _mm512_loadu_ps(p.add(2)),
+                        _mm512_loadu_ps(p.add(2 + LANES)),
+                    )
+                };
+                [
+                    _mm512_permutex2var_ps(a, even, b),
+                    _mm512_permutex2var_ps(a, odd, b),
+                    _mm512_permutex2var_ps(a2, even, b2),
+                    _mm512_permutex2var_ps(a2, odd, b2),
+                ]
+            });
+            // SAFETY: AVX-512F (this function's contract).
+            let frequencies = unsafe { input_transform(cols) };
+            for (xi, value) in frequencies.into_iter().enumerate() {
+                // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
+                unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
+            }
+        }
+    }
+
+    /// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
+    /// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
+    /// `M_XI_STRIDE`-strided buffer that stays in L1 for the inverse transform.
+    ///
+    /// # Safety
+    /// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
+        let (cin, blocks) = (filters.cin, filters.blocks());
+        assert!(
+            v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK
+                && m.len() >= XI * M_XI_STRIDE
+                && b < blocks,
+            "Winograd product bounds"
+        );
+        for xi in 0..XI {
+            let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
+            let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
+            // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
+            // 48 from ξ·M_XI_STRIDE (checked above).
+            unsafe {
+                match n {
+                    48 => register_block::<3>(u, v, cin, m),
+                    32 => register_block::<2>(u, v, cin, m),
+                    16 => register_block::<1>(u, v, cin, m),
+                    _ => unreachable!("chunks are whole vectors of tiles, at most three"),
+                }
+            }
+        }
+    }
+
+    /// `Aᵀ M A` for the `n` tiles of one output channel (frequency ξ at `m[ξ·xi_stride..]`): the
+    /// two outputs of tile t in each row go to columns 2t and 2t + 1 of `row0` and `row1`.
+    ///
+    /// # Safety
+    /// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
+        assert!(
+            m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n,
+            "Winograd output transform bounds"
+        );
+        let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+        let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
+        for t in (0..n).step_by(LANES) {
+            // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
+            let f: [__m512; XI] =
+                std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
+            // SAFETY: AVX-512F (this function's contract).
+            let y = unsafe { output_transform(&f) };
+            for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
+                // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
+                unsafe {
+                    _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
+                    _mm512_storeu_ps(row.as_mut_ptr().add(2 * t + LANES), _mm512_permutex2var_ps(y0, hi, y1));
+                }
+            }
+        }
+    }
 }
 
 /// Lane indices picking the even (`0, 2, …, 30`) and odd elements of two concatenated vectors.
@@ -361,75 +522,6 @@ pub(crate) fn output_transform(f: &[__m512; XI]) -> [[__m512; 2]; 2] {
 fn deinterleave_indices() -> (__m512i, __m512i) {
     let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     (even, _mm512_add_epi32(even, _mm512_set1_epi32(1)))
-}
-
-/// `Bᵀ d B` for the `n` tiles (multiple of 16) starting at padded column `c0` of four input rows:
-/// frequency ξ = 4i + j of tile t goes to `v[ξ·xi_stride + t]`.
-///
-/// # Safety
-/// AVX-512F; every row must hold `c0 + 2n + 2` values, `v` `15·xi_stride + n`.
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_input(rows: [&[f32]; 4], c0: usize, n: usize, v: &mut [f32], xi_stride: usize) {
-    assert!(
-        rows.iter().all(|r| r.len() >= c0 + 2 * n + 2) && v.len() >= 15 * xi_stride + n,
-        "Winograd input transform bounds"
-    );
-    let (even, odd) = deinterleave_indices();
-    for t in (0..n).step_by(LANES) {
-        // Columns 2t + {0, 1, 2, 3} of each row as four vectors over the 16 tiles.
-        let cols = rows.map(|r| {
-            // SAFETY: c0 + 2t + 34 ≤ the row's length (checked above), so p is inside the row.
-            let p = unsafe { r.as_ptr().add(c0 + 2 * t) };
-            // SAFETY: p + 34 ≤ the row's end (checked above).
-            let (a, b, a2, b2) = unsafe {
-                (
-                    _mm512_loadu_ps(p),
-                    _mm512_loadu_ps(p.add(LANES)),
-                    _mm512_loadu_ps(p.add(2)),
-                    _mm512_loadu_ps(p.add(2 + LANES)),
-                )
-            };
-            [
-                _mm512_permutex2var_ps(a, even, b),
-                _mm512_permutex2var_ps(a, odd, b),
-                _mm512_permutex2var_ps(a2, even, b2),
-                _mm512_permutex2var_ps(a2, odd, b2),
-            ]
-        });
-        for (xi, value) in input_transform(cols).into_iter().enumerate() {
-            // SAFETY: ξ·xi_stride + t + 16 ≤ v.len() (checked above).
-            unsafe { _mm512_storeu_ps(v.as_mut_ptr().add(xi * xi_stride + t), value) };
-        }
-    }
-}
-
-/// `m[ξ][co][t] = Σ_ci u[ξ][co][ci] · v[ξ][ci][t]` for the 8 channels of block `b` and the
-/// chunk's `n ∈ {16, 32, 48}` tiles (frequency ξ at `v[ξ·v_stride..]`), every ξ: a
-/// `M_XI_STRIDE`-strided buffer that stays in L1 for the inverse transform.
-///
-/// # Safety
-/// AVX-512F; `v` must hold `15·v_stride + (cin − 1)·CHUNK_TILES + 48` values.
-#[target_feature(enable = "avx512f")]
-unsafe fn products(filters: &Filters, b: usize, v: &[f32], v_stride: usize, m: &mut [f32], n: usize) {
-    let (cin, blocks) = (filters.cin, filters.blocks());
-    assert!(
-        v.len() >= 15 * v_stride + (cin - 1) * CHUNK_TILES + TILE_BLOCK && m.len() >= XI * M_XI_STRIDE && b < blocks,
-        "Winograd product bounds"
-    );
-    for xi in 0..XI {
-        let u = &filters.u[(xi * blocks + b) * cin * CO_BLOCK..][..cin * CO_BLOCK];
-        let (v, m) = (v[xi * v_stride..].as_ptr(), m[xi * M_XI_STRIDE..].as_mut_ptr());
-        // SAFETY: v holds cin rows of 48 values CHUNK_TILES apart from ξ·v_stride, m 8 rows of
-        // 48 from ξ·M_XI_STRIDE (checked above).
-        unsafe {
-            match n {
-                48 => register_block::<3>(u, v, cin, m),
-                32 => register_block::<2>(u, v, cin, m),
-                16 => register_block::<1>(u, v, cin, m),
-                _ => unreachable!("chunks are whole vectors of tiles, at most three"),
-            }
-        }
-    }
 }
 
 /// 8 output channels × `16·VECS` tiles of one frequency: input rows `CHUNK_TILES` apart,
@@ -453,33 +545,6 @@ unsafe fn register_block<const VECS: usize>(u: &[f32], v: *const f32, cin: usize
         for (k, &a) in acc.iter().enumerate() {
             // SAFETY: row co of the block, 16·VECS ≤ 48 values (the caller's contract).
             unsafe { _mm512_storeu_ps(m.add(co * TILE_BLOCK + k * LANES), a) };
-        }
-    }
-}
-
-/// `Aᵀ M A` for the `n` tiles of one output channel (frequency ξ at `m[ξ·xi_stride..]`): the
-/// two outputs of tile t in each row go to columns 2t and 2t + 1 of `row0` and `row1`.
-///
-/// # Safety
-/// AVX-512F; `m` must hold `15·xi_stride + n` values, the rows `2n`.
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_output(m: &[f32], xi_stride: usize, n: usize, row0: &mut [f32], row1: &mut [f32]) {
-    assert!(
-        m.len() >= 15 * xi_stride + n && row0.len() >= 2 * n && row1.len() >= 2 * n,
-        "Winograd output transform bounds"
-    );
-    let lo = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-    let hi = _mm512_add_epi32(lo, _mm512_set1_epi32(8));
-    for t in (0..n).step_by(LANES) {
-        // SAFETY: ξ·xi_stride + t + 16 ≤ m.len() (checked above).
-        let f: [__m512; XI] = std::array::from_fn(|xi| unsafe { _mm512_loadu_ps(m.as_ptr().add(xi * xi_stride + t)) });
-        let y = output_transform(&f);
-        for ([y0, y1], row) in y.into_iter().zip([&mut *row0, &mut *row1]) {
-            // SAFETY: columns 2t .. 2t + 32 ≤ 2n ≤ row.len() (checked above).
-            unsafe {
-                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t), _mm512_permutex2var_ps(y0, lo, y1));
-                _mm512_storeu_ps(row.as_mut_ptr().add(2 * t + LANES), _mm512_permutex2var_ps(y0, hi, y1));
-            }
         }
     }
 }
