@@ -28,6 +28,7 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 
 levels=$("$cli" info "$weights" | sed -n 's/^isa detected: *//p')
+[ -n "$levels" ] || { echo "compare-speed.sh: $cli info prints no detected level (an old build?)" >&2; exit 1; }
 all_levels="portable avx2 avx512 amx"
 available=""
 for level in $all_levels; do
