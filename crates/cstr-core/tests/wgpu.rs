@@ -3,10 +3,12 @@
 //! Mesa's software Vulkan driver (llvmpipe) and runs it on `DeviceKind::Cpu`.
 //!
 //! Tolerance: wgpu's shaders reduce in another order than the CPU backends (tiled matmuls and
-//! convolutions, tree reductions) and WGSL's `exp`/`log` are not correctly rounded, so the bar
-//! is looser than the CPU engines' 1e-5: WGPU_REL_TOL of the disparity range and
-//! WGPU_OCC_ABS_TOL on the occlusion probability — still far below what a wrong operation
-//! gives (a shifted or transposed weight moves most pixels by many pixels).
+//! convolutions, tree reductions) and WGSL's `exp`/`log` are not correctly rounded. Measured on
+//! llvmpipe (Mesa 22.3.6, `DeviceKind::Cpu`), three runs in a row, identical each time:
+//! disparity max|Δ| = 2.53e-4 of max|ref| 127.5 (ratio 1.98e-6), low-res disparity ratio
+//! 2.20e-7, occlusion max|Δ| = 1.79e-7 — inside the CPU engines' 1e-5 bars. The bars below are
+//! about 10× the worst seen: WGPU_REL_TOL of the disparity range, WGPU_OCC_ABS_TOL on the
+//! occlusion probability. A wrong operation moves most pixels by many pixels, far beyond them.
 #![cfg(feature = "wgpu")]
 
 use std::path::Path;
@@ -15,8 +17,8 @@ use burn::tensor::{Device, DeviceKind, Tensor, TensorData};
 use cstr_core::StateDict;
 use cstr_core::burn_engine::Cstr;
 
-const WGPU_REL_TOL: f32 = 1e-4;
-const WGPU_OCC_ABS_TOL: f32 = 1e-4;
+const WGPU_REL_TOL: f32 = 2e-5;
+const WGPU_OCC_ABS_TOL: f32 = 2e-6;
 
 fn max_diff(got: &[f32], want: &[f32]) -> f32 {
     assert_eq!(got.len(), want.len());
