@@ -40,3 +40,16 @@ for run in $(seq 1 "$runs"); do
     cargo test --release --locked -p cstr-core --features wgpu --test wgpu -- --nocapture
     awk -v a="$start" -v b="$EPOCHREALTIME" -v r="$run" 'BEGIN { printf "== run %d: %.1f s\n", r, b - a }'
 done
+
+echo "== cstr-cli predict --backend wgpu on the committed fixture"
+cargo build --release --locked -p cstr-cli --features wgpu
+fixture=crates/cstr-core/tests/fixtures/syn-136x212-L2
+out="$(mktemp -d)"
+trap 'rm -rf "$out"' EXIT
+"$CARGO_TARGET_DIR/release/cstr-cli" predict --backend wgpu --weights "$fixture/weights.safetensors" \
+    "$fixture/left.png" "$fixture/right.png" \
+    --disparity "$out/disparity.pfm" --occlusion "$out/occlusion.png" --color "$out/disparity_color.png"
+for file in disparity.pfm occlusion.png disparity_color.png; do
+    [[ -s "$out/$file" ]] || fail "cstr-cli predict --backend wgpu wrote no $file"
+done
+echo "== cstr-cli wrote disparity.pfm, occlusion.png and disparity_color.png"
