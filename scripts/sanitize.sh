@@ -4,8 +4,9 @@
 # engine's predict over random image sizes (tests/sizes.rs: 1 px up to 300, odd and prime
 # widths, every level), all built with `-Zsanitizer=address` on the nightly toolchain.
 # ASan aborts on the first bad access, so any report fails this script; so does a missing
-# toolchain. Not part of CI: the instrumented build of every dependency takes ~20 minutes on
-# 2 cores. CSTR_ASAN_TARGET overrides the build folder (default target/asan).
+# toolchain. Not part of CI: every dependency is rebuilt instrumented (burn included), which
+# is long on 2 cores (the kernel-test half alone took about 10 minutes on a loaded machine).
+# CSTR_ASAN_TARGET overrides the build folder (default target/asan).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
