@@ -5,7 +5,8 @@
 # widths, every level), all built with `-Zsanitizer=address` on the nightly toolchain.
 # ASan aborts on the first bad access, so any report fails this script; so does a missing
 # toolchain. Not part of CI: every dependency is rebuilt instrumented (burn included), which
-# is long on 2 cores (the kernel-test half alone took about 10 minutes on a loaded machine).
+# is long on 2 cores (on a loaded 2-core machine, at low priority, the instrumented burn-flex
+# had not finished compiling after 95 minutes).
 # CSTR_ASAN_TARGET overrides the build folder (default target/asan).
 set -euo pipefail
 cd "$(dirname "$0")/.."
