@@ -13,8 +13,8 @@ use burn_store::{ModuleStore, SafetensorsStore, bridge};
 use crate::error::{Error, Result};
 use crate::weights::{HostTensor, StateDict, WeightTaker};
 
-/// BatchNorm and LayerNorm epsilon of every norm in the official model.
-pub const NORM_EPS: f64 = 1e-5;
+pub use crate::model::blocks::NORM_EPS;
+use crate::model::blocks::{batch_norm_scale_shift, take_weight_norm};
 
 pub fn tensor<const D: usize>(data: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
     Tensor::from_data(TensorData::new(data, shape), device)
@@ -55,15 +55,10 @@ pub fn read_safetensors(path: &Path) -> Result<StateDict> {
 
 pub use crate::model::blocks::ConvSpec;
 
-/// PyTorch's `[out, in, k, k]` convolution weight shape.
-fn weight_shape(spec: &ConvSpec) -> [usize; 4] {
-    [spec.out_channels, spec.in_channels, spec.kernel, spec.kernel]
-}
-
 fn conv2d(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Device) -> Conv2d {
     let p = spec.padding;
     Conv2d {
-        weight: Param::from_tensor(tensor(weight, weight_shape(&spec), device)),
+        weight: Param::from_tensor(tensor(weight, spec.weight_shape(), device)),
         bias: bias.map(|b| Param::from_tensor(tensor(b, [spec.out_channels], device))),
         stride: [spec.stride; 2],
         kernel_size: [spec.kernel; 2],
@@ -75,24 +70,12 @@ fn conv2d(spec: ConvSpec, weight: Vec<f32>, bias: Option<Vec<f32>>, device: &Dev
 
 /// `{prefix}.weight` and, if `bias`, `{prefix}.bias`.
 pub fn conv(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool, device: &Device) -> Result<Conv2d> {
-    let weight = w.take(&format!("{prefix}.weight"), &weight_shape(&spec))?;
+    let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
     let bias = match bias {
         true => Some(w.take(&format!("{prefix}.bias"), &[spec.out_channels])?),
         false => None,
     };
     Ok(conv2d(spec, weight, bias, device))
-}
-
-/// BatchNorm (running statistics) as a per-channel (scale, shift), in f64.
-fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
-    let shape = [channels];
-    let gamma = w.take(&format!("{prefix}.weight"), &shape)?;
-    let beta = w.take(&format!("{prefix}.bias"), &shape)?;
-    let mean = w.take(&format!("{prefix}.running_mean"), &shape)?;
-    let var = w.take(&format!("{prefix}.running_var"), &shape)?;
-    let scale: Vec<f64> = (0..channels).map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt()).collect();
-    let shift = (0..channels).map(|c| beta[c] as f64 - mean[c] as f64 * scale[c]).collect();
-    Ok((scale, shift))
 }
 
 /// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one convolution.
@@ -103,7 +86,7 @@ pub fn conv_batch_norm(
     spec: ConvSpec,
     device: &Device,
 ) -> Result<Conv2d> {
-    let weight = w.take(&format!("{prefix}.weight"), &weight_shape(&spec))?;
+    let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
     let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
     let per_out = weight.len() / spec.out_channels;
     let folded = weight.iter().enumerate().map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32).collect();
@@ -114,16 +97,7 @@ pub fn conv_batch_norm(
 /// A weight-normalised convolution (`weight_g`, `weight_v`, `bias`): `w = g·v/‖v‖`, the norm per
 /// output channel over the other three axes.
 pub fn conv_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, device: &Device) -> Result<Conv2d> {
-    let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
-    let v = w.take(&format!("{prefix}.weight_v"), &weight_shape(&spec))?;
-    let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
-    let per_out = v.len() / spec.out_channels;
-    let mut weight = Vec::with_capacity(v.len());
-    for (o, chunk) in v.chunks(per_out).enumerate() {
-        let norm = chunk.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
-        let factor = g[o] as f64 / norm;
-        weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
-    }
+    let (weight, bias) = take_weight_norm(w, prefix, spec)?;
     Ok(conv2d(spec, weight, Some(bias), device))
 }
 

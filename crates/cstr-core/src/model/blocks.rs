@@ -55,8 +55,8 @@ pub struct Affine {
     shift: Vec<f32>,
 }
 
-/// BatchNorm folded to a per-channel (scale, shift), computed in f64.
-fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+/// BatchNorm folded to a per-channel (scale, shift), computed in f64 (both engines fold with it).
+pub fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
     let shape = [channels];
     let gamma = w.take(&format!("{prefix}.weight"), &shape)?;
     let beta = w.take(&format!("{prefix}.bias"), &shape)?;
@@ -65,6 +65,22 @@ fn batch_norm_scale_shift(w: &mut WeightTaker, prefix: &str, channels: usize) ->
     let scale: Vec<f64> = (0..channels).map(|c| gamma[c] as f64 / (var[c] as f64 + NORM_EPS).sqrt()).collect();
     let shift = (0..channels).map(|c| beta[c] as f64 - mean[c] as f64 * scale[c]).collect();
     Ok((scale, shift))
+}
+
+/// The folded weight `g·v/‖v‖` (norm per output channel over the other three axes, in f64)
+/// and the bias of the weight-normalised convolution `prefix` (both engines fold with it).
+pub fn take_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec) -> Result<(Vec<f32>, Vec<f32>)> {
+    let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
+    let v = w.take(&format!("{prefix}.weight_v"), &spec.weight_shape())?;
+    let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
+    let per_out = v.len() / spec.out_channels;
+    let mut weight = Vec::with_capacity(v.len());
+    for (o, chunk) in v.chunks(per_out).enumerate() {
+        let norm = chunk.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
+        let factor = g[o] as f64 / norm;
+        weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
+    }
+    Ok((weight, bias))
 }
 
 impl Affine {
@@ -132,16 +148,7 @@ impl Conv2d {
     /// A weight-normalised convolution (`weight_g`, `weight_v`, `bias`): `w = g·v/‖v‖`, the norm
     /// taken per output channel over the other three axes, computed in f64.
     pub fn load_weight_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec) -> Result<Self> {
-        let g = w.take(&format!("{prefix}.weight_g"), &[spec.out_channels, 1, 1, 1])?;
-        let v = w.take(&format!("{prefix}.weight_v"), &spec.weight_shape())?;
-        let bias = w.take(&format!("{prefix}.bias"), &[spec.out_channels])?;
-        let per_out = v.len() / spec.out_channels;
-        let mut weight = Vec::with_capacity(v.len());
-        for (o, chunk) in v.chunks(per_out).enumerate() {
-            let norm = chunk.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt();
-            let factor = g[o] as f64 / norm;
-            weight.extend(chunk.iter().map(|&x| (x as f64 * factor) as f32));
-        }
+        let (weight, bias) = take_weight_norm(w, prefix, spec)?;
         Ok(Self::from_parts(spec, weight, Some(bias)))
     }
 
