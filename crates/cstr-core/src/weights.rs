@@ -5,6 +5,7 @@
 //! implies. At the end the taker checks that nothing was missing and nothing unknown was left:
 //! a checkpoint from another model must never load "mostly".
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
@@ -162,18 +163,39 @@ fn decode_float(dtype: Dtype, bytes: &[u8]) -> Option<Vec<f32>> {
 /// Constructed only inside the crate; public so that model constructors can name it.
 pub struct WeightTaker<'a> {
     dict: &'a StateDict,
+    /// How a requested name is spelt in the dict (the burn engine asks by its module paths).
+    official_key: fn(&str) -> Cow<'_, str>,
+    /// The names asked for, as asked.
+    requested: Vec<String>,
     taken: BTreeSet<String>,
     missing: Vec<(String, Vec<usize>)>,
 }
 
 impl<'a> WeightTaker<'a> {
+    /// A taker asked for tensors by their official names.
     pub(crate) fn new(dict: &'a StateDict) -> Self {
-        Self { dict, taken: BTreeSet::new(), missing: Vec::new() }
+        fn as_asked(key: &str) -> Cow<'_, str> {
+            Cow::Borrowed(key)
+        }
+        Self::with_key_map(dict, as_asked)
+    }
+
+    /// A taker asked for tensors by names that `official_key` turns into official ones; errors
+    /// name the official key.
+    pub(crate) fn with_key_map(dict: &'a StateDict, official_key: fn(&str) -> Cow<'_, str>) -> Self {
+        Self { dict, official_key, requested: Vec::new(), taken: BTreeSet::new(), missing: Vec::new() }
+    }
+
+    /// Every name asked for so far, as asked.
+    pub(crate) fn requested(&self) -> &[String] {
+        &self.requested
     }
 
     /// Takes `key` with exactly `shape`. A missing key is recorded (zeros stand in, so that every
     /// missing key can be listed at the end); a wrong shape or dtype fails at once.
-    pub(crate) fn take(&mut self, key: &str, shape: &[usize]) -> Result<Vec<f32>> {
+    pub(crate) fn take(&mut self, requested: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        self.requested.push(requested.to_string());
+        let key = &*(self.official_key)(requested);
         self.taken.insert(key.to_string());
         match self.dict.get(key) {
             Some(t) if t.shape == shape => Ok(t.data.clone()),

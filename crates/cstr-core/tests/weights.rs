@@ -1,4 +1,6 @@
-//! Strict weight loading: every malformed state dict is refused with an error naming the key.
+//! Strict weight loading: every malformed state dict is refused with an error naming the key,
+//! by the native loader and by the burn engine's (which asks by burn module paths and maps them
+//! to the official names through its key table).
 
 use std::path::{Path, PathBuf};
 
@@ -12,8 +14,16 @@ fn dict() -> StateDict {
     StateDict::from_safetensors_file(&fixture_weights()).unwrap()
 }
 
+/// Loads `d` on the native engine and on the burn engine; the two must agree on the outcome.
 fn load(d: &StateDict) -> Result<Model, Error> {
-    Model::from_state_dict(d, Backend::Native)
+    let native = Model::from_state_dict(d, Backend::Native);
+    let burn = Model::from_state_dict(d, Backend::Flex);
+    match (&native, &burn) {
+        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string(), "native and burn loaders disagree"),
+        (Ok(a), Ok(b)) => assert_eq!(a.num_layers(), b.num_layers()),
+        _ => panic!("native loader gave {:?}, burn loader {:?}", native.as_ref().err(), burn.as_ref().err()),
+    }
+    native
 }
 
 #[test]
@@ -34,6 +44,15 @@ fn a_missing_tensor_is_named_with_its_shape() {
         }
         other => panic!("unexpected {other}"),
     }
+}
+
+#[test]
+fn a_missing_batch_norm_statistic_is_named_by_its_official_key() {
+    let mut d = dict();
+    d.remove("backbone.in_conv.4.running_var");
+    assert!(
+        matches!(load(&d).unwrap_err(), Error::MissingTensor { key, .. } if key == "backbone.in_conv.4.running_var")
+    );
 }
 
 #[test]

@@ -45,8 +45,8 @@ pub struct MultiheadAttentionRelative {
 
 impl MultiheadAttentionRelative {
     pub fn load(w: &mut WeightTaker, p: &str, dim: usize, num_heads: usize, device: &Device) -> Result<Self> {
-        let weight = w.take(&format!("{p}.in_proj_weight"), &[3 * dim, dim])?;
-        let bias = w.take(&format!("{p}.in_proj_bias"), &[3 * dim])?;
+        let weight = w.take(&format!("{p}.in_proj.weight"), &[3 * dim, dim])?;
+        let bias = w.take(&format!("{p}.in_proj.bias"), &[3 * dim])?;
         let block = |i: usize| {
             let rows = weight[i * dim * dim..(i + 1) * dim * dim].to_vec();
             linear(rows, bias[i * dim..(i + 1) * dim].to_vec(), dim, dim, device)

@@ -28,12 +28,12 @@ pub struct BasicBlock {
 impl BasicBlock {
     fn load(w: &mut WeightTaker, p: &str, inp: usize, out: usize, stride: usize, device: &Device) -> Result<Self> {
         let spec1 = ConvSpec::new(inp, out, 3).stride(stride);
-        let conv1 = conv_batch_norm(w, &format!("{p}.conv1"), &format!("{p}.bn1"), spec1, device)?;
+        let conv1 = conv_batch_norm(w, &format!("{p}.conv1"), spec1, device)?;
         let spec2 = ConvSpec::new(out, out, 3);
-        let conv2 = conv_batch_norm(w, &format!("{p}.conv2"), &format!("{p}.bn2"), spec2, device)?;
+        let conv2 = conv_batch_norm(w, &format!("{p}.conv2"), spec2, device)?;
         let downsample = if stride != 1 || inp != out {
             let spec = ConvSpec::new(inp, out, 1).stride(stride);
-            Some(conv_batch_norm(w, &format!("{p}.downsample.0"), &format!("{p}.downsample.1"), spec, device)?)
+            Some(conv_batch_norm(w, &format!("{p}.downsample"), spec, device)?)
         } else {
             None
         };
@@ -75,11 +75,11 @@ pub struct BackboneFeatures {
 
 #[derive(Module, Debug)]
 pub struct SppBackbone {
-    /// `in_conv.{0,3,6}` with their BatchNorms `in_conv.{1,4,7}`.
+    /// Official `in_conv.{0,3,6}` with their BatchNorms `in_conv.{1,4,7}`.
     in_conv: Vec<Conv2d>,
     resblock_1: Vec<BasicBlock>,
     resblock_2: Vec<BasicBlock>,
-    /// `branch{1..4}.1` with BatchNorm `branch{1..4}.2`.
+    /// Official `branch{1..4}.1` with BatchNorm `branch{1..4}.2`.
     branches: Vec<Conv2d>,
 }
 
@@ -89,18 +89,12 @@ impl SppBackbone {
         let in_conv = in_specs
             .iter()
             .enumerate()
-            .map(|(i, spec)| {
-                let (conv, bn) = (format!("backbone.in_conv.{}", 3 * i), format!("backbone.in_conv.{}", 3 * i + 1));
-                conv_batch_norm(w, &conv, &bn, *spec, device)
-            })
+            .map(|(i, spec)| conv_batch_norm(w, &format!("backbone.in_conv.{i}"), *spec, device))
             .collect::<Result<_>>()?;
         let resblock_1 = load_stage(w, "backbone.resblock_1", 32, 64, device)?;
         let resblock_2 = load_stage(w, "backbone.resblock_2", 64, 128, device)?;
-        let branches = (1..=4)
-            .map(|b| {
-                let (conv, bn) = (format!("backbone.branch{b}.1"), format!("backbone.branch{b}.2"));
-                conv_batch_norm(w, &conv, &bn, ConvSpec::new(128, 32, 1), device)
-            })
+        let branches = (0..4)
+            .map(|b| conv_batch_norm(w, &format!("backbone.branches.{b}"), ConvSpec::new(128, 32, 1), device))
             .collect::<Result<_>>()?;
         Ok(Self { in_conv, resblock_1, resblock_2, branches })
     }

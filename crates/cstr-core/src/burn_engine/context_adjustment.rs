@@ -26,7 +26,7 @@ pub const BAND_HALO: usize = 18;
 /// activations and the convolutions' patch matrices (fitted to flex's peak, rounded up).
 pub const BYTES_PER_PIXEL: usize = 3072;
 
-/// `layers.{i}.module.{0,2}`: weight-normed 3×3 convs around a ReLU.
+/// Official `layers.{i}.module.{0,2}`: weight-normed 3×3 convs around a ReLU.
 #[derive(Module, Debug)]
 struct ResBlock {
     module: Vec<Conv2d>,
@@ -44,20 +44,20 @@ pub struct ContextAdjustmentLayer {
     in_conv: Conv2d,
     layers: Vec<ResBlock>,
     out_conv: Conv2d,
-    /// `occ_head.{0,1,3,4}` weight-normed, `occ_head.6` plain.
+    /// Official `occ_head.{0,1,3,4}` weight-normed, `occ_head.6` plain.
     occ_head: Vec<Conv2d>,
 }
 
 impl ContextAdjustmentLayer {
     pub fn load(w: &mut WeightTaker, cfg: CalConfig, device: &Device) -> Result<Self> {
-        let p = "regression_head.cal";
+        let p = "cal";
         let f = cfg.feature_dim;
         let wn = |w: &mut WeightTaker, name: &str, spec| conv_weight_norm(w, &format!("{p}.{name}"), spec, device);
         let in_conv = conv(w, &format!("{p}.in_conv"), ConvSpec::new(4, f, 3), true, device)?;
         let layers = (0..cfg.num_blocks)
             .map(|i| {
                 let first = wn(w, &format!("layers.{i}.module.0"), ConvSpec::new(f + 1, f * cfg.expansion, 3))?;
-                let second = wn(w, &format!("layers.{i}.module.2"), ConvSpec::new(f * cfg.expansion, f, 3))?;
+                let second = wn(w, &format!("layers.{i}.module.1"), ConvSpec::new(f * cfg.expansion, f, 3))?;
                 Ok(ResBlock { module: vec![first, second] })
             })
             .collect::<Result<_>>()?;
@@ -65,9 +65,9 @@ impl ContextAdjustmentLayer {
         let occ_head = vec![
             wn(w, "occ_head.0", ConvSpec::new(4, f, 3))?,
             wn(w, "occ_head.1", ConvSpec::new(f, f, 3))?,
+            wn(w, "occ_head.2", ConvSpec::new(f, f, 3))?,
             wn(w, "occ_head.3", ConvSpec::new(f, f, 3))?,
-            wn(w, "occ_head.4", ConvSpec::new(f, f, 3))?,
-            conv(w, &format!("{p}.occ_head.6"), ConvSpec::new(f, 1, 3), true, device)?,
+            conv(w, &format!("{p}.occ_head.4"), ConvSpec::new(f, 1, 3), true, device)?,
         ];
         Ok(Self { in_conv, layers, out_conv, occ_head })
     }

@@ -1,6 +1,7 @@
-//! Weights into burn-nn modules: the official tensors read through burn-store, checked by the
-//! strict taker the native engine uses, and folded at load time (BatchNorm into the convolution
-//! before it, weight norm into its weight), in f64.
+//! Weights into burn-nn modules: the official tensors read through burn-store, asked for by burn
+//! module paths (mapped to official names by [`super::keys::KEY_MAP`]), checked by the strict
+//! taker the native engine uses, and folded at load time (BatchNorm into the convolution before
+//! it, weight norm into its weight), in f64.
 
 use std::path::Path;
 
@@ -78,16 +79,11 @@ pub fn conv(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, bias: bool, devic
     Ok(conv2d(spec, weight, bias, device))
 }
 
-/// A bias-free convolution followed by the BatchNorm `bn_prefix`, folded into one convolution.
-pub fn conv_batch_norm(
-    w: &mut WeightTaker,
-    prefix: &str,
-    bn_prefix: &str,
-    spec: ConvSpec,
-    device: &Device,
-) -> Result<Conv2d> {
+/// A bias-free convolution followed by a BatchNorm (asked for as `{prefix}.bn`), folded into
+/// one convolution.
+pub fn conv_batch_norm(w: &mut WeightTaker, prefix: &str, spec: ConvSpec, device: &Device) -> Result<Conv2d> {
     let weight = w.take(&format!("{prefix}.weight"), &spec.weight_shape())?;
-    let (scale, shift) = batch_norm_scale_shift(w, bn_prefix, spec.out_channels)?;
+    let (scale, shift) = batch_norm_scale_shift(w, &format!("{prefix}.bn"), spec.out_channels)?;
     let per_out = weight.len() / spec.out_channels;
     let folded = weight.iter().enumerate().map(|(i, &v)| (v as f64 * scale[i / per_out]) as f32).collect();
     let bias = shift.into_iter().map(|b| b as f32).collect();
@@ -148,10 +144,10 @@ pub fn linear(weight: Vec<f32>, bias: Vec<f32>, out_dim: usize, in_dim: usize, d
     }
 }
 
-/// `{prefix}.weight` and `{prefix}.bias` of a LayerNorm over `dim` channels.
+/// `{prefix}.gamma` and `{prefix}.beta` of a LayerNorm over `dim` channels.
 pub fn layer_norm(w: &mut WeightTaker, prefix: &str, dim: usize, device: &Device) -> Result<LayerNorm> {
     let mut norm = LayerNormConfig::new(dim).with_epsilon(NORM_EPS).init(device);
-    norm.gamma = Param::from_tensor(tensor(w.take(&format!("{prefix}.weight"), &[dim])?, [dim], device));
-    norm.beta = Some(Param::from_tensor(tensor(w.take(&format!("{prefix}.bias"), &[dim])?, [dim], device)));
+    norm.gamma = Param::from_tensor(tensor(w.take(&format!("{prefix}.gamma"), &[dim])?, [dim], device));
+    norm.beta = Some(Param::from_tensor(tensor(w.take(&format!("{prefix}.beta"), &[dim])?, [dim], device)));
     Ok(norm)
 }

@@ -23,6 +23,7 @@
 pub mod attention;
 pub mod backbone;
 pub mod context_adjustment;
+pub mod keys;
 pub mod load;
 pub mod position_encoding;
 pub mod regression_head;
@@ -110,10 +111,15 @@ impl Cstr {
 
     /// Builds the model from an official state dict, as strictly as [`Cstr::load`].
     pub fn from_state_dict(dict: &StateDict, device: &Device) -> Result<Self> {
+        Ok(Self::load_recording_keys(dict, device)?.0)
+    }
+
+    /// [`Cstr::from_state_dict`], also giving the burn paths the modules asked for.
+    pub(crate) fn load_recording_keys(dict: &StateDict, device: &Device) -> Result<(Self, Vec<String>)> {
         // With no layer in the names (not a CSTR file at all), build one layer's worth anyway, so
         // that the taker lists every missing tensor instead of only the first.
         let layers = dict.num_attention_layers().max(1);
-        let mut w = WeightTaker::new(dict);
+        let mut w = WeightTaker::with_key_map(dict, keys::official_key);
         let model = Self {
             backbone: SppBackbone::load(&mut w, device)?,
             tokenizer: Tokenizer::load(&mut w, CHANNEL_DIM, device)?,
@@ -122,8 +128,9 @@ impl Cstr {
             cal: ContextAdjustmentLayer::load(&mut w, CalConfig::default(), device)?,
             chunk_budget: DEFAULT_CHUNK_BUDGET,
         };
+        let requested = w.requested().to_vec();
         w.finish()?;
-        Ok(model)
+        Ok((model, requested))
     }
 
     pub fn num_layers(&self) -> usize {

@@ -103,7 +103,7 @@ pub fn convex_upsample(mask: Tensor<4>, disparity: Tensor<4>) -> Tensor<2> {
 pub struct RegressionHead {
     /// Dustbin score.
     pub phi: f32,
-    /// `masknet.0` (3×3, 128→256) and `masknet.2` (1×1, 256→144), ReLU between.
+    /// Official `masknet.0` (3×3, 128→256) and `masknet.2` (1×1, 256→144), ReLU between.
     masknet: Vec<Conv2d>,
 }
 
@@ -112,7 +112,7 @@ impl RegressionHead {
         let phi = w.take("regression_head.phi", &[])?[0];
         let masknet = vec![
             conv(w, "regression_head.masknet.0", ConvSpec::new(dim, 2 * dim, 3), true, device)?,
-            conv(w, "regression_head.masknet.2", ConvSpec::new(2 * dim, 9 * SCALE * SCALE, 1), true, device)?,
+            conv(w, "regression_head.masknet.1", ConvSpec::new(2 * dim, 9 * SCALE * SCALE, 1), true, device)?,
         ];
         Ok(Self { phi, masknet })
     }

@@ -41,7 +41,7 @@ impl DenseLayer {
         Ok(Self {
             norm1_scale,
             norm1_shift,
-            conv1: conv_batch_norm(w, &format!("{p}.conv1"), &format!("{p}.norm2"), spec1, device)?,
+            conv1: conv_batch_norm(w, &format!("{p}.conv1"), spec1, device)?,
             conv2: conv(w, &format!("{p}.conv2"), ConvSpec::new(BOTTLENECK, GROWTH, 3), false, device)?,
         })
     }
@@ -61,7 +61,7 @@ struct DenseBlock {
 impl DenseBlock {
     fn load(w: &mut WeightTaker, p: &str, inp: usize, device: &Device) -> Result<Self> {
         let layers = (0..LAYERS_PER_BLOCK)
-            .map(|i| DenseLayer::load(w, &format!("{p}.denselayer{}", i + 1), inp + i * GROWTH, device))
+            .map(|i| DenseLayer::load(w, &format!("{p}.layers.{i}"), inp + i * GROWTH, device))
             .collect::<Result<_>>()?;
         Ok(Self { layers })
     }
@@ -89,7 +89,7 @@ struct TransitionUp {
 
 impl TransitionUp {
     fn load(w: &mut WeightTaker, p: &str, channels: usize, device: &Device) -> Result<Self> {
-        Ok(Self { conv_trans: conv_transpose(w, &format!("{p}.convTrans"), channels, 3, 2, device)? })
+        Ok(Self { conv_trans: conv_transpose(w, &format!("{p}.conv_trans"), channels, 3, 2, device)? })
     }
 
     fn forward(&self, x: Tensor<4>, skip: Tensor<4>) -> Tensor<4> {
