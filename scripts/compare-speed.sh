@@ -13,12 +13,13 @@
 #
 # Prints one line per run (seconds, peak RSS) and, at the end, each configuration's range and
 # its ratio to the official code's time in the same round. THREADS (default 2) sets every engine's threads;
-# ENGINES (default "native flex") picks the engines; CLI names the cstr-cli binary (default
-# target/release/cstr-cli, built if missing).
+# ENGINES (default "native flex") picks the engines; LEVELS (default: every level the CPU has)
+# the native engine's levels; CLI names the cstr-cli binary (default target/release/cstr-cli,
+# built if missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-[ $# -ge 3 ] || { sed -n '2,17p' "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,18p' "$0"; exit 2; }
 weights=$1 left=$2 right=$3 rounds=${4:-2}
 threads=${THREADS:-2}
 engines=${ENGINES:-native flex}
@@ -35,6 +36,7 @@ for level in $all_levels; do
     available="$available $level"
     [ "$level" = "$levels" ] && break
 done
+available=${LEVELS:-$available}
 read -r height width < <(python3 -c "
 import struct, sys
 with open(sys.argv[1], 'rb') as f:

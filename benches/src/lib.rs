@@ -5,6 +5,10 @@ use std::path::{Path, PathBuf};
 pub use cstr_core::testing::noise;
 use cstr_core::{NormalizedImage, StateDict};
 
+// Every bench binary links this crate: they run on the CLI's allocator (see `cstr-cli`).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// The committed two-layer fixture's weights.
 pub fn fixture_weights() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../crates/cstr-core/tests/fixtures/syn-136x212-L2/weights.safetensors")

@@ -5,6 +5,11 @@
 
 use pyo3::prelude::*;
 
+/// The allocator of the extension's own allocations (the interpreter keeps its own): mimalloc,
+/// as in the CLI, which see.
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 mod arrays;
 mod batch;
 mod errors;

@@ -8,10 +8,14 @@
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
 //! the `2L−1` distinct rows are projected once per call and the `[L, 2L−1]` products are
 //! "skewed" into `[L, L]` by a reshape: the same products, summed in a different order.
+//! Inside the network the two position terms are an additive bias to burn's fused attention
+//! (`softmax(q·kᵀ + bias)·v` without the logits or probabilities in memory, on flex in L2-sized
+//! tiles per head); only the last layer's logits, which the regression head needs, are formed.
 
 use burn::module::Module;
 use burn::nn::Linear;
-use burn::tensor::activation::softmax;
+use burn::tensor::module::attention;
+use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
 
 use super::load::{linear, tensor};
@@ -83,23 +87,33 @@ impl MultiheadAttentionRelative {
         PositionProjections { q_r: to_heads(q_r), k_r: to_heads(k_r) }
     }
 
-    /// Logits `[B, E, L, L]` and the values `[B, E, L, D]`.
-    fn logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: &PositionProjections, mask: Mask) -> (Tensor<4>, Tensor<4>) {
-        let [_, len, c] = query.dims();
+    /// The scaled queries, keys and values `[B, E, L, D]` of one chunk of sequences.
+    fn project(&self, query: Tensor<3>, kv: Tensor<3>) -> [Tensor<4>; 3] {
+        let [_, _, c] = query.dims();
         let q = self.split_heads(self.in_proj_q.forward(query) * self.scaling(c));
         let k = self.split_heads(self.in_proj_k.forward(kv.clone()));
         let v = self.split_heads(self.in_proj_v.forward(kv));
-        let content = q.clone().matmul(k.clone().swap_dims(2, 3));
-        // q_i · k_r[(L−1−i)+j]
-        let query_pos = skew(q.matmul(pos.k_r.clone()));
-        // k_j · q_r[(L−1−i)+j]: against q_r with its rows reversed, row j of the skew reads that
-        // index for key i; transposed to rows i.
-        let key_pos = skew(k.matmul(pos.q_r.clone().flip([3]))).swap_dims(2, 3);
-        let mut logits = content + query_pos + key_pos;
-        if mask == Mask::FutureKeys {
-            logits = logits + future_mask(len, &v.device());
+        [q, k, v]
+    }
+
+    /// The position terms of the logits, `[B, E, L, L]`: `q_i·k_r[(L−1−i)+j] + k_j·q_r[(L−1−i)+j]`.
+    fn position_logits(q: &Tensor<4>, k: &Tensor<4>, pos: &PositionProjections) -> Tensor<4> {
+        let query_pos = skew(q.clone().matmul(pos.k_r.clone()));
+        // Against q_r with its rows reversed, row j of the skew reads index (L−1−i)+j for key i;
+        // transposed to rows i.
+        let key_pos = skew(k.clone().matmul(pos.q_r.clone().flip([3]))).swap_dims(2, 3);
+        query_pos + key_pos
+    }
+
+    /// Logits `[B, E, L, L]`.
+    fn logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: &PositionProjections, mask: Mask) -> Tensor<4> {
+        let [_, len, _] = query.dims();
+        let [q, k, _] = self.project(query, kv);
+        let logits = q.clone().matmul(k.clone().swap_dims(2, 3)) + Self::position_logits(&q, &k, pos);
+        match mask {
+            Mask::None => logits,
+            Mask::FutureKeys => logits + future_mask(len, &q.device()),
         }
-        (logits, v)
     }
 
     /// Attention output `[B, L, C]` for queries `query` over keys/values `kv` (both `[B, L, C]`),
@@ -113,11 +127,13 @@ impl MultiheadAttentionRelative {
             .step_by(chunk)
             .map(|start| {
                 let n = chunk.min(b - start);
-                let (logits, v) =
-                    self.logits(query.clone().narrow(0, start, n), kv.clone().narrow(0, start, n), &pos, Mask::None);
+                let [q, k, v] = self.project(query.clone().narrow(0, start, n), kv.clone().narrow(0, start, n));
+                let bias = Self::position_logits(&q, &k, &pos);
+                // q is scaled already: softmax(q·kᵀ + bias)·v.
+                let options = AttentionModuleOptions { scale: Some(1.0), softcap: None, is_causal: false };
+                let heads = attention(q, k, v, None, Some(bias), options);
                 // [n, E, L, D] → [n, L, E·D]
-                let heads = softmax(logits, 3).matmul(v).swap_dims(1, 2).reshape([n, len, c]);
-                self.out_proj.forward(heads)
+                self.out_proj.forward(heads.swap_dims(1, 2).reshape([n, len, c]))
             })
             .collect();
         Tensor::cat(outputs, 0)
@@ -127,8 +143,7 @@ impl MultiheadAttentionRelative {
     /// last layer hands to the regression head.
     pub fn raw_logits(&self, query: Tensor<3>, kv: Tensor<3>, pos: &PositionProjections, mask: Mask) -> Tensor<3> {
         let [n, len, _] = query.dims();
-        let (logits, _) = self.logits(query, kv, pos, mask);
-        logits.sum_dim(1).reshape([n, len, len])
+        self.logits(query, kv, pos, mask).sum_dim(1).reshape([n, len, len])
     }
 }
 
