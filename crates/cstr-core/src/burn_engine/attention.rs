@@ -8,9 +8,11 @@
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
 //! the `2L−1` distinct rows are projected once per call and the `[L, 2L−1]` products are
 //! "skewed" into `[L, L]` by a reshape: the same products, summed in a different order.
-//! Inside the network the two position terms are an additive bias to burn's fused attention
-//! (`softmax(q·kᵀ + bias)·v` without the logits or probabilities in memory, on flex in L2-sized
-//! tiles per head); only the last layer's logits, which the regression head needs, are formed.
+//! Inside the network the two position terms are an additive bias `[n, E, L, L]` to burn's fused
+//! attention `softmax(q·kᵀ + bias)·v`: the bias is formed (one chunk of rows at a time), but
+//! not the content logits, their sum with it or the probabilities (flex keeps those per head in
+//! a score tile of at most 1 MB, or tiles over the keys beyond that). Only the last layer's
+//! logits, which the regression head needs, are formed whole.
 
 use burn::module::Module;
 use burn::nn::Linear;
