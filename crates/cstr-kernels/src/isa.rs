@@ -1,11 +1,18 @@
 //! The one instruction-set switch: the level this CPU runs, detected once.
 //!
-//! Levels, lowest first: `portable` (no SIMD beyond the target's baseline; the only level on
-//! architectures other than x86-64), `avx2` (AVX2 + FMA), `avx512` (AVX-512 F, VL, DQ, BW),
-//! `amx` (AVX-512 plus AMX-TILE, AMX-BF16 and AVX512-BF16, with the tile state granted by
-//! Linux). An [`Isa`] value exists only for a level this CPU has: every kernel takes one and
-//! may use any instruction its level implies. `CSTR_ISA=<level>` caps the level in use, the
-//! way oneDNN's `ONEDNN_MAX_CPU_ISA` does.
+//! Each architecture has its own ladder of levels, lowest first, and `portable` (no SIMD beyond
+//! the target's baseline) is the bottom rung of every ladder:
+//! - x86-64: `portable` < `avx2` (AVX2 + FMA) < `avx512` (AVX-512 F, VL, DQ, BW) < `amx`
+//!   (AVX-512 plus AMX-TILE, AMX-BF16 and AVX512-BF16, with the tile state granted by Linux);
+//! - aarch64: `portable` < `neon` (Advanced SIMD with the project's hand-written kernels; NEON is
+//!   part of the aarch64 baseline, so `portable` code is auto-vectorised with it too).
+//!
+//! An [`Isa`] value exists only for a level this CPU has: every kernel takes one and may use any
+//! instruction its level implies. `CSTR_ISA=<level>` caps the level in use, the way oneDNN's
+//! `ONEDNN_MAX_CPU_ISA` does; a level of another architecture is an error naming what it needs.
+//!
+//! Detection lives here alone (CPUID, `arch_prctl`, `is_aarch64_feature_detected!`): the kernel
+//! modules ask an [`Isa`], never the CPU, so that imports run one way (kernels → `isa`).
 
 use std::fmt;
 use std::str::FromStr;
@@ -21,10 +28,33 @@ pub enum Level {
     Avx2,
     Avx512,
     Amx,
+    Neon,
+}
+
+/// The architecture a level belongs to (`portable` belongs to every one).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Arch {
+    Any,
+    X86_64,
+    Aarch64,
+}
+
+impl Arch {
+    /// The architecture this build targets.
+    pub const fn current() -> Arch {
+        if cfg!(target_arch = "x86_64") {
+            Arch::X86_64
+        } else if cfg!(target_arch = "aarch64") {
+            Arch::Aarch64
+        } else {
+            Arch::Any
+        }
+    }
 }
 
 impl Level {
-    pub const ALL: [Level; 4] = [Level::Portable, Level::Avx2, Level::Avx512, Level::Amx];
+    /// Every level of every architecture, each ladder lowest first.
+    pub const ALL: [Level; 5] = [Level::Portable, Level::Avx2, Level::Avx512, Level::Amx, Level::Neon];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -32,20 +62,47 @@ impl Level {
             Level::Avx2 => "avx2",
             Level::Avx512 => "avx512",
             Level::Amx => "amx",
+            Level::Neon => "neon",
         }
+    }
+
+    pub const fn arch(self) -> Arch {
+        match self {
+            Level::Portable => Arch::Any,
+            Level::Avx2 | Level::Avx512 | Level::Amx => Arch::X86_64,
+            Level::Neon => Arch::Aarch64,
+        }
+    }
+
+    /// Whether this level belongs to the architecture this build targets.
+    pub fn is_native(self) -> bool {
+        matches!(self.arch(), Arch::Any) || self.arch() == Arch::current()
+    }
+
+    /// Whether code of `lower` may run where this level runs: the same ladder, not above.
+    pub fn includes(self, lower: Level) -> bool {
+        lower == Level::Portable || (lower.arch() == self.arch() && lower <= self)
+    }
+
+    /// The levels of this build's architecture, lowest first.
+    pub fn ladder() -> impl Iterator<Item = Level> {
+        Level::ALL.into_iter().filter(|l| l.is_native())
     }
 
     /// The CPU (or OS) features this level needs that this machine lacks, empty where it runs.
     pub fn missing_features(self) -> Vec<&'static str> {
         let mut missing = Vec::new();
-        if self >= Level::Avx2 {
+        if self.includes(Level::Avx2) {
             missing.extend(detect::missing_avx2());
         }
-        if self >= Level::Avx512 {
+        if self.includes(Level::Avx512) {
             missing.extend(detect::missing_avx512());
         }
-        if self >= Level::Amx {
+        if self.includes(Level::Amx) {
             missing.extend(detect::missing_amx());
+        }
+        if self.includes(Level::Neon) {
+            missing.extend(detect::missing_neon());
         }
         missing
     }
@@ -120,33 +177,39 @@ impl Isa {
     pub fn detected() -> Self {
         static DETECTED: OnceLock<Isa> = OnceLock::new();
         *DETECTED.get_or_init(|| {
-            let highest = Level::ALL.into_iter().rev().find(|l| l.missing_features().is_empty());
+            let highest = Level::ladder().filter(|l| l.missing_features().is_empty()).last();
             Isa(highest.unwrap_or(Level::Portable))
         })
     }
 
     /// The level in use by default: [`Isa::detected`] capped by `CSTR_ISA` where it is set
-    /// (a cap above the detected level leaves the detected one).
+    /// (a cap above the detected level leaves the detected one; a level of another
+    /// architecture is an error naming what it needs).
     pub fn from_env() -> Result<Self, IsaError> {
         match std::env::var(ENV_VAR) {
             Ok(value) if !value.trim().is_empty() => {
                 let cap = value.parse::<Level>().map_err(|_| IsaError::BadEnv(value))?;
-                Ok(Isa::detected().capped(cap))
+                Isa::detected().capped(cap)
             }
             _ => Ok(Isa::detected()),
         }
     }
 
-    /// This level or `cap`, whichever is lower.
-    pub fn capped(self, cap: Level) -> Self {
-        Isa(self.0.min(cap))
+    /// This level or `cap`, whichever is lower on this architecture's ladder; `cap` of another
+    /// architecture is [`IsaError::Missing`].
+    pub fn capped(self, cap: Level) -> Result<Self, IsaError> {
+        if !cap.is_native() {
+            return Err(IsaError::Missing { level: cap, features: cap.missing_features() });
+        }
+        Ok(Isa(self.0.min(cap)))
     }
 
     /// Every level this machine has up to the level in use ([`Isa::from_env`], or the
-    /// detected one where `CSTR_ISA` is not a level), lowest first: what the tests run.
+    /// detected one where `CSTR_ISA` is not a level of this machine), lowest first: what the
+    /// tests run.
     pub fn available() -> Vec<Isa> {
         let top = Isa::from_env().unwrap_or_else(|_| Isa::detected());
-        Level::ALL.into_iter().filter(|&l| l <= top.0).map(Isa).collect()
+        Level::ALL.into_iter().filter(|&l| top.has(l)).map(Isa).collect()
     }
 
     pub fn level(self) -> Level {
@@ -157,9 +220,9 @@ impl Isa {
         self.0.name()
     }
 
-    /// Whether kernels of `level` may run under this one.
+    /// Whether kernels of `level` may run under this one (the same ladder, not above).
     pub fn has(self, level: Level) -> bool {
-        self.0 >= level
+        self.0.includes(level)
     }
 }
 
@@ -194,9 +257,8 @@ mod detect {
         #[cfg(amx)]
         {
             let mut missing = missing(&[("avx512bf16", has!("avx512bf16"))]);
-            let cpu = crate::x86_64::amx::cpu_features();
-            missing.extend(cpu);
-            if missing.is_empty() && !crate::x86_64::amx::tile_state_granted() {
+            missing.extend(missing_amx_cpuid());
+            if missing.is_empty() && !tile_state_granted() {
                 missing.push("the AMX tile state from the OS (arch_prctl)");
             }
             missing
@@ -204,10 +266,44 @@ mod detect {
         #[cfg(not(amx))]
         vec!["Linux (the AMX tile state is asked for with arch_prctl)"]
     }
+
+    pub fn missing_neon() -> Vec<&'static str> {
+        vec!["an aarch64 CPU with NEON"]
+    }
+
+    /// The AMX features CPUID does not report (leaf 7, EDX bit 22 AMX-BF16, bit 24 AMX-TILE;
+    /// leaf 7 exists when the max leaf is at least 7). `std` has no names for them yet.
+    #[cfg(amx)]
+    fn missing_amx_cpuid() -> Vec<&'static str> {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        let edx = if __cpuid(0).eax < 7 { 0 } else { __cpuid_count(7, 0).edx };
+        [(22, "amx-bf16"), (24, "amx-tile")]
+            .into_iter()
+            .filter(|&(bit, _)| edx & (1 << bit) == 0)
+            .map(|(_, name)| name)
+            .collect()
+    }
+
+    /// Whether Linux granted this process the AMX tile state (asked once).
+    #[cfg(amx)]
+    fn tile_state_granted() -> bool {
+        static GRANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *GRANTED.get_or_init(request_tile_permission)
+    }
+
+    /// Asks Linux for the AMX tile-data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`).
+    #[cfg(amx)]
+    fn request_tile_permission() -> bool {
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: arch_prctl with these arguments only changes this process's XSAVE permissions.
+        unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
+    }
 }
 
 #[cfg(not(target_arch = "x86_64"))]
 mod detect {
+    // One "x86-64 CPU" for the whole x86 ladder (asked at its first rung).
     pub fn missing_avx2() -> Vec<&'static str> {
         vec!["an x86-64 CPU"]
     }
@@ -218,6 +314,19 @@ mod detect {
 
     pub fn missing_amx() -> Vec<&'static str> {
         Vec::new()
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    pub fn missing_neon() -> Vec<&'static str> {
+        match std::arch::is_aarch64_feature_detected!("neon") {
+            true => Vec::new(),
+            false => vec!["neon"],
+        }
+    }
+
+    #[cfg(not(target_arch = "aarch64"))]
+    pub fn missing_neon() -> Vec<&'static str> {
+        vec!["an aarch64 CPU with NEON"]
     }
 }
 
@@ -232,7 +341,7 @@ mod tests {
             assert_eq!(level.name().to_uppercase().parse::<Level>(), Ok(level));
         }
         let err = "avx-512".parse::<Level>().unwrap_err().to_string();
-        assert!(err.contains("avx-512") && err.contains("portable, avx2, avx512, amx"), "{err}");
+        assert!(err.contains("avx-512") && err.contains("portable, avx2, avx512, amx, neon"), "{err}");
     }
 
     #[test]
@@ -256,8 +365,36 @@ mod tests {
     #[test]
     fn a_cap_lowers_but_never_raises() {
         let top = Isa::detected();
-        assert_eq!(top.capped(Level::Portable), Isa::portable());
-        assert_eq!(top.capped(Level::Amx), top);
-        assert!(top.has(Level::Portable) && !Isa::portable().has(Level::Avx2));
+        let highest = Level::ladder().last().unwrap();
+        assert_eq!(top.capped(Level::Portable), Ok(Isa::portable()));
+        assert_eq!(top.capped(highest), Ok(top));
+        assert!(top.has(Level::Portable) && !Isa::portable().has(Level::Avx2) && !Isa::portable().has(Level::Neon));
+    }
+
+    #[test]
+    fn ladders_do_not_mix_and_a_foreign_level_names_its_architecture() {
+        // An x86 level never includes neon, whatever the enum's order, and the other way round.
+        for x86 in [Level::Avx2, Level::Avx512, Level::Amx] {
+            assert!(!x86.includes(Level::Neon) && !Level::Neon.includes(x86));
+            assert!(x86.includes(Level::Portable));
+        }
+        assert!(Level::Neon.includes(Level::Portable) && Level::Amx.includes(Level::Avx2));
+        let foreign = Level::ALL.into_iter().filter(|l| !l.is_native());
+        for level in foreign {
+            let err = Isa::detected().capped(level).unwrap_err();
+            let message = err.to_string();
+            let wanted = match level.arch() {
+                Arch::Aarch64 => "aarch64",
+                _ => "x86-64",
+            };
+            assert!(message.contains(level.name()) && message.contains(wanted), "{message}");
+            assert!(Isa::new(level).is_err());
+        }
+        let ladder: Vec<Level> = Level::ladder().collect();
+        match Arch::current() {
+            Arch::X86_64 => assert_eq!(ladder, [Level::Portable, Level::Avx2, Level::Avx512, Level::Amx]),
+            Arch::Aarch64 => assert_eq!(ladder, [Level::Portable, Level::Neon]),
+            Arch::Any => assert_eq!(ladder, [Level::Portable]),
+        }
     }
 }

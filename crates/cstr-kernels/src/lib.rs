@@ -32,6 +32,8 @@
 //! and, with the `reference` feature, for other crates' tests; they are not public API.
 #![deny(clippy::undocumented_unsafe_blocks)]
 
+#[cfg(target_arch = "aarch64")]
+pub mod aarch64;
 pub mod attention;
 pub mod buffers;
 pub mod conv;
@@ -40,6 +42,7 @@ pub mod gemm;
 pub mod isa;
 pub mod layer_norm;
 pub mod linear;
+pub(crate) mod simd;
 pub mod sinkhorn;
 #[doc(hidden)]
 pub mod testing;

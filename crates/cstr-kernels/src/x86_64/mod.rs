@@ -5,4 +5,3 @@
 pub mod amx;
 pub mod avx2;
 pub mod avx512;
-pub(crate) mod vector;

@@ -23,7 +23,6 @@ pub mod attention;
 
 use std::arch::asm;
 use std::arch::x86_64::*;
-use std::sync::OnceLock;
 
 use crate::gemm::Accumulate;
 pub(crate) use crate::gemm::Aligned;
@@ -42,31 +41,6 @@ const OUTS: usize = 2 * TILE;
 /// The soundness check of the safe entry points; which kernels run is the caller's `Isa`.
 pub fn available() -> bool {
     Isa::detected().has(Level::Amx)
-}
-
-/// The AMX features CPUID does not report (leaf 7, EDX bit 22 AMX-BF16, bit 24 AMX-TILE; leaf
-/// 7 exists when the max leaf is at least 7).
-pub(crate) fn cpu_features() -> Vec<&'static str> {
-    let edx = if __cpuid(0).eax < 7 { 0 } else { __cpuid_count(7, 0).edx };
-    [(22, "amx-bf16"), (24, "amx-tile")]
-        .into_iter()
-        .filter(|&(bit, _)| edx & (1 << bit) == 0)
-        .map(|(_, name)| name)
-        .collect()
-}
-
-/// Whether Linux granted this process the tile state (asked once).
-pub(crate) fn tile_state_granted() -> bool {
-    static GRANTED: OnceLock<bool> = OnceLock::new();
-    *GRANTED.get_or_init(request_tile_permission)
-}
-
-/// Asks Linux for the AMX tile-data state (`ARCH_REQ_XCOMP_PERM`, `XFEATURE_XTILEDATA`).
-fn request_tile_permission() -> bool {
-    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
-    const XFEATURE_XTILEDATA: libc::c_long = 18;
-    // SAFETY: arch_prctl with these arguments only changes this process's XSAVE permissions.
-    unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) == 0 }
 }
 
 /// f32 → bf16, rounding to nearest even (finite inputs).

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 use crate::buffers;
 use crate::conv::Planes;
 use crate::gemm::SharedMut;
-use crate::x86_64::vector::F32Vector;
+use crate::simd::F32Vector;
 
 const LANES: usize = 16;
 pub(crate) const CO_BLOCK: usize = 8;

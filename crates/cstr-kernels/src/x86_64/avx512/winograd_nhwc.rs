@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use super::winograd::{XI, XI_PAD, input_transform, output_transform, transform_filters};
 use crate::gemm::SharedMut;
-use crate::x86_64::vector::F32Vector;
+use crate::simd::F32Vector;
 
 const LANES: usize = 16;
 /// Tiles × output vectors of a register block (24 accumulators).
