@@ -353,7 +353,7 @@ mod tests {
             match Isa::new(level) {
                 Ok(isa) => assert!(isa <= Isa::detected() && isa.level() == level),
                 Err(IsaError::Missing { level: l, features }) => {
-                    assert!(l == level && level > Isa::detected().level() && !features.is_empty());
+                    assert!(l == level && !Isa::detected().has(level) && !features.is_empty());
                     let message = IsaError::Missing { level: l, features: features.clone() }.to_string();
                     assert!(message.contains(features[0]), "{message}");
                 }
