@@ -6,27 +6,30 @@
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
 //! 64-channel adjustment conv at KITTI size would be ~1 GB) and multiplies it by the weights
 //! with the `gemm` crate straight into the output planes. Tiles run in parallel. At the `avx2`
-//! level and above the 3×3 tiles instead copy their rows into zero-bordered planes
-//! (`PaddedShape`) and run the direct kernel of `x86_64/avx512/conv.rs` (at `avx2`, its twin
-//! `x86_64/avx2/conv.rs`, same packing and tile). The strided and channels-last variants live here
-//! too.
+//! level and above, and at `neon`, the 3×3 tiles instead copy their rows into zero-bordered planes
+//! (`PaddedShape`) and run the direct kernel of [`direct`] (one driver; its levels' halves in
+//! `x86_64/{avx512,avx2}/conv.rs` and `aarch64/neon/conv.rs`, all on the same packing and tile).
+//! The strided and channels-last variants live here too.
 //! `reference` is the naive twin the tests compare against.
 
+pub mod direct;
 pub mod layer;
 pub mod residual;
 pub mod transposed;
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "aarch64")]
+use crate::aarch64::neon::conv::Neon as DirectNeon;
 use crate::buffers;
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+use crate::conv::direct as conv_direct;
 use crate::gemm::{Accumulate, Operand, SharedMut, matmul, matmul_to_ptr};
 use crate::isa::Isa;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::isa::Level;
 #[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx2::conv as conv_avx2;
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::conv as conv_avx512;
+use crate::x86_64::{avx2::conv::Avx2 as DirectAvx2, avx512::conv::Avx512 as DirectAvx512};
 
 /// Pixels per tile: patch of `cin·k²` × this many floats per thread.
 const TILE_COLUMNS: usize = 1024;
@@ -123,7 +126,7 @@ pub unsafe fn conv_rows(
 #[derive(Debug, Default)]
 pub struct ConvScratch {
     patch: Vec<f32>,
-    #[cfg(target_arch = "x86_64")]
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     direct: DirectScratch,
 }
 
@@ -132,15 +135,15 @@ pub struct ConvScratch {
 enum Method {
     /// k GEMMs over a row patch (any CPU, any k).
     Gemm,
-    /// The direct 3×3 kernel of the level: AVX-512 (`x86_64/avx512/conv.rs`) or its AVX2 twin.
-    #[cfg(target_arch = "x86_64")]
+    /// The direct 3×3 kernel of the level ([`direct`]: `avx512`, `avx2`, `neon`).
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     Direct,
 }
 
 impl Method {
     fn best(isa: Isa, kernel: usize) -> Self {
-        #[cfg(target_arch = "x86_64")]
-        if kernel == 3 && isa.has(Level::Avx2) {
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        if kernel == 3 && (isa.has(Level::Avx2) || isa.has(Level::Neon)) {
             return Method::Direct;
         }
         let _ = (isa, kernel);
@@ -183,9 +186,9 @@ unsafe fn conv_rows_using(
     );
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     // Elsewhere the direct kernel does not exist and `best` never picks it.
-    #[cfg(not(target_arch = "x86_64"))]
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
     let _ = (isa, method);
-    #[cfg(target_arch = "x86_64")]
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     if method == Method::Direct && s.kernel == 3 {
         // SAFETY: forwarded contract; Direct is only chosen where the CPU runs it.
         return unsafe {
@@ -281,13 +284,13 @@ unsafe fn conv_rows_shifted(
 }
 
 /// Output pixels per chunk of the direct 3×3 path (whole rows, at least one).
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 const DIRECT_TILE_PIXELS: usize = 2048;
 
 /// Geometry of the direct 3×3 kernel's input: `channels` planes of `rows + 2` rows, `w + 2`
 /// wide, zero on the border, then the slack the kernel reads past the last plane. Value
 /// (c, r, x) of the image (r < rows, x < w) sits at [`PaddedShape::index`].
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[derive(Debug, Clone, Copy)]
 struct PaddedShape {
     channels: usize,
@@ -295,7 +298,7 @@ struct PaddedShape {
     w: usize,
 }
 
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 impl PaddedShape {
     fn width(&self) -> usize {
         self.w + 2
@@ -307,8 +310,8 @@ impl PaddedShape {
 
     /// Buffer length, slack included (every chunk's pixel count rounds up to a register block).
     fn buffer_len(&self) -> usize {
-        conv_avx512::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width())
-            + conv_avx512::PX_BLOCK
+        conv_direct::Tile::required_len(self.channels, self.plane_len(), self.width(), self.rows * self.width())
+            + conv_direct::PX_BLOCK
     }
 
     fn index(&self, c: usize, r: usize, x: usize) -> usize {
@@ -335,15 +338,15 @@ impl PaddedShape {
     /// Scratch length [`conv3x3_padded`] needs for `cout` outputs.
     fn tile_len(&self, cout: usize) -> usize {
         let chunk = (DIRECT_TILE_PIXELS / self.width()).clamp(1, self.rows.max(1));
-        conv_avx512::blocks(cout)
-            * conv_avx512::CO_BLOCK
-            * (chunk * self.width()).next_multiple_of(conv_avx512::PX_BLOCK)
+        conv_direct::blocks(cout)
+            * conv_direct::CO_BLOCK
+            * (chunk * self.width()).next_multiple_of(conv_direct::PX_BLOCK)
     }
 }
 
 /// Fills `buf` (laid out as `shape`, `w` wide) from `planes` (`[h, w]` each): row r of the
 /// shape is image row `first + r − 1`; rows outside the image and the border stay zero.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: &mut Vec<f32>) {
     let w = shape.w;
     buf.resize(shape.buffer_len(), 0.0);
@@ -361,16 +364,16 @@ fn fill_padded(planes: Planes, h: usize, first: usize, shape: PaddedShape, buf: 
 }
 
 /// PyTorch `[cout, cin, 3, 3]` weights in the direct kernel's packed layout, into `packed`.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn pack_3x3(weight: &[f32], cin: usize, cout: usize, packed: &mut Vec<f32>) {
-    packed.resize(conv_avx512::blocks(cout) * cin * 9 * conv_avx512::CO_BLOCK, 0.0);
-    conv_avx512::pack_weights(weight, cin, cout, packed);
+    packed.resize(conv_direct::blocks(cout) * cin * 9 * conv_direct::CO_BLOCK, 0.0);
+    conv_direct::pack_weights(weight, cin, cout, packed);
 }
 
 /// Output rows `r0..r0+rows` of the 3×3 "same" convolution of `input` (laid out as `shape`,
 /// whose zero border is the padding) with weights from [`pack_3x3`]: `emit(co, r, values)`
 /// gets the `w` values of output row r of channel co, without bias. `tile` is scratch.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[allow(clippy::too_many_arguments)]
 fn conv3x3_padded(
     isa: Isa,
@@ -383,15 +386,28 @@ fn conv3x3_padded(
     tile: &mut Vec<f32>,
     mut emit: impl FnMut(usize, usize, &[f32]),
 ) {
-    use conv_avx512::{PX_BLOCK, Tile};
-    // The AVX-512 kernel at that level, its AVX2 twin at avx2 (same packing, tile and rounding).
-    let avx512 = isa.has(Level::Avx512);
-    assert!(isa.has(Level::Avx2), "direct 3x3 kernel below the avx2 level");
-    assert!(if avx512 { conv_avx512::available() } else { conv_avx2::available() }, "direct 3x3 kernel: CPU check");
+    use conv_direct::{PX_BLOCK, Tile, conv3x3_on};
+    // The level's half of the one driver (same packing, tile and rounding at every level).
+    let kernel: unsafe fn(Tile, &[f32], usize, *mut f32, usize);
+    #[cfg(target_arch = "x86_64")]
+    {
+        kernel = match (isa.has(Level::Avx512), isa.has(Level::Avx2)) {
+            (true, _) => conv3x3_on::<DirectAvx512>,
+            (false, true) => conv3x3_on::<DirectAvx2>,
+            (false, false) => panic!("direct 3x3 kernel below the avx2 level"),
+        };
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        kernel = match isa.has(Level::Neon) {
+            true => conv3x3_on::<DirectNeon>,
+            false => panic!("direct 3x3 kernel below the neon level"),
+        };
+    }
     assert!(input.len() >= shape.buffer_len() && r0 + rows <= shape.rows, "padded conv input");
     assert_eq!(
         packed.len(),
-        conv_avx512::blocks(cout) * shape.channels * 9 * conv_avx512::CO_BLOCK,
+        conv_direct::blocks(cout) * shape.channels * 9 * conv_direct::CO_BLOCK,
         "packed 3x3 weights"
     );
     let (width, w) = (shape.width(), shape.w);
@@ -404,15 +420,10 @@ fn conv3x3_padded(
         let pixels = n * width;
         let out_stride = pixels.next_multiple_of(PX_BLOCK);
         let tile_input = Tile { input: &input[c0 * width..], cin: shape.channels, plane_len: shape.plane_len(), width };
-        // SAFETY: the kernel's features (AVX-512F, or AVX2+FMA) checked above; the input slice
-        // holds required_len values (the slack in `shape.buffer_len()` covers the rounding of
-        // this chunk), and `tile` holds blocks·8 rows of out_stride values (tile_len).
-        unsafe {
-            match avx512 {
-                true => conv_avx512::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride),
-                false => conv_avx2::conv3x3(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride),
-            }
-        };
+        // SAFETY: `tile` holds blocks·8 rows of out_stride values (tile_len); the kernel checks
+        // its CPU features and its input (the slack in `shape.buffer_len()` covers the rounding
+        // of this chunk).
+        unsafe { kernel(tile_input, packed, pixels, tile.as_mut_ptr(), out_stride) };
         for co in 0..cout {
             for r in 0..n {
                 emit(co, c0 + r, &tile[co * out_stride + r * width..][..w]);
@@ -425,8 +436,8 @@ fn conv3x3_padded(
 /// one-row halo) are copied into zero-bordered planes and convolved there.
 ///
 /// # Safety
-/// As [`conv_rows`]; `isa` at `avx2` or above.
-#[cfg(target_arch = "x86_64")]
+/// As [`conv_rows`]; `isa` at a level with a direct kernel (`avx2` and above, `neon`).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[allow(clippy::too_many_arguments)]
 unsafe fn conv_rows_direct(
     isa: Isa,
@@ -470,7 +481,7 @@ unsafe fn conv_rows_direct(
 }
 
 /// Scratch of the direct 3×3 path: packed weights, padded input, output tile.
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[derive(Debug, Default)]
 struct DirectScratch {
     packed: Vec<f32>,
@@ -725,7 +736,7 @@ mod tests {
     use super::*;
     use crate::testing::noise;
 
-    #[cfg(target_arch = "x86_64")]
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     #[test]
     fn padded_fill_leaves_only_image_rows_nonzero_in_a_reused_buffer() {
         let (h, w) = (5, 7);

@@ -15,8 +15,8 @@
 //! | family | safe wrapper | level kernels |
 //! |---|---|---|
 //! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
-//! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
-//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
+//! | linear layers | [`linear::Linear::forward_block`] | one driver, [`linear::driver`] (packing common to the levels); its levels' halves `x86_64::{avx2, avx512}::linear`, `aarch64::neon::linear`; `x86_64::amx` (bf16) |
+//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | direct 3×3: one driver, [`conv::direct`]; its levels' halves `x86_64::{avx2, avx512}::conv`, `aarch64::neon::conv`. Winograd: `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`; `x86_64::amx` |
 //! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
 //! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
 //! | scratch and fills | [`buffers`] | — |

@@ -1,23 +1,34 @@
-//! Linear layers `y = x·Wᵀ + b` on host token rows, at the layer's [`Isa`]: the packed AVX-512
-//! kernel (`avx512`, whole vectors of outputs) or its AVX2 twin (`avx2`, same packing), AMX
-//! tiles (bf16), or `gemm` reading the PyTorch `[out, in]` weight transposed through strides.
+//! Linear layers `y = x·Wᵀ + b` on host token rows, at the layer's [`Isa`]: the packed f32
+//! kernel of [`driver`] for whole 16-output blocks (one driver, instantiated at `avx512`,
+//! `avx2` and `neon`, all on the same packed copy), AMX tiles (bf16), or `gemm` reading the
+//! PyTorch `[out, in]` weight transposed through strides (`portable`, and outputs the packed
+//! kernel does not take).
+//!
+//! The level dispatch is in one place, [`Linear::forward_block`]; a level's kernel is its
+//! [`driver::LinearLevel`] impl (see [`driver`] for how to add one).
+
+pub mod driver;
 
 use std::ops::Range;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+#[cfg(target_arch = "aarch64")]
+use crate::aarch64::neon::linear::Neon;
 use crate::gemm::{Accumulate, Operand, matmul};
 use crate::isa::Isa;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::isa::Level;
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+use crate::linear::driver::{PackedWeight, linear_on, takes_outputs};
 #[cfg(amx)]
 use crate::x86_64::amx;
 #[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx2::linear as avx2;
+use crate::x86_64::avx2::linear::Avx2;
 #[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::linear as avx512;
+use crate::x86_64::avx512::linear::Avx512;
 
 /// `y = x·Wᵀ + b`, weight kept in PyTorch layout `[out, in]`. Any block of consecutive outputs
 /// can be computed on its own (the q, k, v blocks of an attention in-projection).
@@ -30,9 +41,9 @@ pub struct Linear {
     /// The weight rounded and packed for the AMX kernel, in bf16 only.
     #[cfg(amx)]
     bf16: Option<amx::PackedWeight>,
-    /// The weight packed for the AVX-512 f32 kernel and its AVX2 twin, made on first use.
-    #[cfg(target_arch = "x86_64")]
-    f32_packed: OnceLock<Option<avx512::PackedWeight>>,
+    /// The weight packed for the f32 kernel of [`driver`] (every level's), made on first use.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    f32_packed: OnceLock<Option<PackedWeight>>,
 }
 
 impl Linear {
@@ -47,7 +58,7 @@ impl Linear {
             isa: Isa::detected(),
             #[cfg(amx)]
             bf16: None,
-            #[cfg(target_arch = "x86_64")]
+            #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
             f32_packed: OnceLock::new(),
         }
     }
@@ -110,19 +121,20 @@ impl Linear {
         let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
         self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
         self.bias[outputs].iter_mut().for_each(scale);
-        #[cfg(target_arch = "x86_64")]
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
         {
             self.f32_packed = OnceLock::new();
         }
     }
 
-    /// The packed weight, at the `avx2` level and above and for whole vectors of outputs.
-    #[cfg(target_arch = "x86_64")]
-    fn packed_f32(&self) -> Option<&avx512::PackedWeight> {
-        if !self.isa.has(Level::Avx2) {
+    /// The packed weight, at a level with a packed kernel (`avx2` and above, `neon`) and for
+    /// whole blocks of outputs.
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    fn packed_f32(&self) -> Option<&PackedWeight> {
+        if !(self.isa.has(Level::Avx2) || self.isa.has(Level::Neon)) {
             return None;
         }
-        let packed = || avx512::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim);
+        let packed = || PackedWeight::new(&self.weight, self.out_dim(), self.in_dim);
         self.f32_packed.get_or_init(packed).as_ref()
     }
 
@@ -151,12 +163,15 @@ impl Linear {
             amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
             return;
         }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(packed) = self.packed_f32().filter(|_| avx512::takes_outputs(&outputs)) {
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        if let Some(packed) = self.packed_f32().filter(|_| takes_outputs(&outputs)) {
+            #[cfg(target_arch = "x86_64")]
             match self.isa.has(Level::Avx512) {
-                true => avx512::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
-                false => avx2::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
+                true => linear_on::<Avx512>(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
+                false => linear_on::<Avx2>(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc),
             }
+            #[cfg(target_arch = "aarch64")]
+            linear_on::<Neon>(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
             return;
         }
         for row in y.chunks_mut(y_stride).take(rows) {
@@ -200,7 +215,8 @@ mod tests {
 
     #[test]
     fn linear_blocks_match_naive_sums_at_every_level_and_after_scaling() {
-        for (out_dim, in_dim, rows) in [(48, 37, 11), (48, 1, 1), (48, 128, 7)] {
+        // Odd depths, one row, rows past one and two register blocks of 6.
+        for (out_dim, in_dim, rows) in [(48, 37, 11), (48, 1, 1), (48, 128, 7), (64, 3, 13), (48, 2, 5)] {
             let weight = noise(out_dim * in_dim, 1);
             let bias = noise(out_dim, 2);
             let x = noise(rows * in_dim, 3);

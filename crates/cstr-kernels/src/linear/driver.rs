@@ -1,0 +1,396 @@
+//! The packed f32 linear kernel `y (+)= x·Wᵀ + b` over rows of tokens, written once for every
+//! SIMD level: the weight packing, the bounds checks, the loop over register blocks of outputs
+//! and of rows (tails included) and the register-block microkernel live here, generic over a
+//! [`LinearLevel`], which contributes only its vector type (lane width), its register-block
+//! sizes and its `#[target_feature]` entry.
+//!
+//! The attention projections (`in_proj`, `out_proj`) and the fusion's 1×1 conv (`merge.0`)
+//! all have 128 inputs. Through the `gemm` crate each call repacks the weight and first copies
+//! the bias into the output; here the weight is packed once, in blocks of [`BLOCK`] = 16
+//! outputs stored input-major (`[out/16][in][16]`), and a register block of `ROWS` tokens ×
+//! `VECS` vectors of outputs runs down the inputs, adding the bias as it stores. One register
+//! block's slice of the weight stays in L1 while every token of the call goes through it.
+//!
+//! # The packing is common to the levels
+//! The 16-output blocks do not depend on the level: 16 is a whole number of 4-, 8- and 16-lane
+//! vectors, so vector `v` of a register block (outputs `v·LANES..`) is a contiguous run of one
+//! packed block at every lane width, and the one packed copy a [`crate::linear::Linear`] keeps
+//! serves whichever level its `Isa` names (changing the level never repacks). A level's
+//! register block covers a whole number of packed blocks (`VECS·LANES` a multiple of 16).
+//!
+//! # Order of the sums
+//! Each output sums its products from zero in input order (one FMA chain), then adds the bias
+//! (and, when accumulating, the old value): the order the `gemm` crate uses at these depths, and
+//! the same at every level, so every level gives the same outputs (the KITTI disparity came out
+//! bit-identical to the `gemm` path's).
+//!
+//! # Adding a level
+//! Implement [`LinearLevel`] in the level's module (`x86_64/<level>/linear.rs`,
+//! `aarch64/<level>/linear.rs`): `type V`, `ROWS` (≤ [`MAX_ROWS`]) and `VECS` (≤ [`MAX_VECS`])
+//! so that `ROWS·VECS` accumulators, `VECS` weight vectors and a broadcast fit the level's
+//! registers, `available()`, and `run`, the level's `#[target_feature]` function calling
+//! [`drive`]; then add its arm to `Linear::forward_block`'s dispatch.
+
+use std::ops::Range;
+
+use crate::gemm::Accumulate;
+use crate::simd::F32Vector;
+
+/// Outputs per packed block of the weight, at every level.
+pub const BLOCK: usize = 16;
+/// The most tokens per register block a level may ask for (the microkernel's dispatch).
+pub(crate) const MAX_ROWS: usize = 6;
+/// The most output vectors per register block a level may ask for.
+pub(crate) const MAX_VECS: usize = 4;
+
+/// Whether a call may use the packed kernel for `outputs` (whole packed blocks of outputs).
+pub fn takes_outputs(outputs: &Range<usize>) -> bool {
+    outputs.start.is_multiple_of(BLOCK) && outputs.len().is_multiple_of(BLOCK)
+}
+
+/// A `[out, in]` weight in blocks of 16 outputs, input-major: element (o, i) at
+/// `data[(o/16)·in·16 + i·16 + o%16]`.
+#[derive(Debug, Clone)]
+pub struct PackedWeight {
+    data: Vec<f32>,
+    in_dim: usize,
+    out_dim: usize,
+}
+
+impl PackedWeight {
+    /// `None` unless `out_dim` is whole blocks.
+    pub fn new(weight: &[f32], out_dim: usize, in_dim: usize) -> Option<Self> {
+        assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
+        if !out_dim.is_multiple_of(BLOCK) || in_dim == 0 {
+            return None;
+        }
+        let mut data = vec![0f32; out_dim * in_dim];
+        for (b, block) in data.chunks_exact_mut(in_dim * BLOCK).enumerate() {
+            for (i, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
+                for (lane, v) in lanes.iter_mut().enumerate() {
+                    *v = weight[(b * BLOCK + lane) * in_dim + i];
+                }
+            }
+        }
+        Some(Self { data, in_dim, out_dim })
+    }
+}
+
+/// One level's half of the packed linear kernel.
+pub(crate) trait LinearLevel {
+    /// The level's f32 vector; its lanes run along the outputs.
+    type V: F32Vector;
+    /// Tokens per register block (1 ..= [`MAX_ROWS`]).
+    const ROWS: usize;
+    /// Output vectors per register block (1 ..= [`MAX_VECS`]), `VECS·LANES` a multiple of
+    /// [`BLOCK`].
+    const VECS: usize;
+
+    /// Whether this CPU has the level's features (the soundness check of [`linear_on`]).
+    fn available() -> bool;
+
+    /// [`drive`] compiled with the level's CPU features.
+    ///
+    /// # Safety
+    /// The level's CPU features; [`drive`]'s contract.
+    unsafe fn run(call: &Call<'_>);
+}
+
+/// The checked buffers of one [`linear_on`] call.
+pub(crate) struct Call<'a> {
+    p: &'a PackedWeight,
+    /// The first packed block of the call's outputs.
+    first: usize,
+    bias: *const f32,
+    outputs: usize,
+    rows: usize,
+    x: *const f32,
+    x_stride: usize,
+    y: *mut f32,
+    y_stride: usize,
+    add: bool,
+}
+
+/// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus
+/// their `bias`) into `y` (row stride `y_stride`) at level `L`. Single-threaded.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_on<L: LinearLevel>(
+    p: &PackedWeight,
+    outputs: Range<usize>,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+) {
+    let (k, n) = (p.in_dim, outputs.len());
+    assert!(
+        L::available() && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
+        "linear kernel outputs"
+    );
+    if rows == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        x_stride >= k && y_stride >= n && x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n,
+        "linear kernel buffers"
+    );
+    let call = Call {
+        p,
+        first: outputs.start / BLOCK,
+        bias: bias.as_ptr(),
+        outputs: n,
+        rows,
+        x: x.as_ptr(),
+        x_stride,
+        y: y.as_mut_ptr(),
+        y_stride,
+        add: acc == Accumulate::Add,
+    };
+    // SAFETY: the level's features checked (`L::available`); the call's buffers were checked
+    // against its outputs and rows just above.
+    unsafe { L::run(&call) }
+}
+
+/// The loops of one call over register blocks: `VECS` output vectors outermost (the weight
+/// slice stays in L1), then `ROWS` tokens; the last blocks take what is left of each.
+///
+/// # Safety
+/// The level's CPU features (reached from its `run`); `call` as built by [`linear_on`].
+#[inline(always)]
+pub(crate) unsafe fn drive<L: LinearLevel>(call: &Call<'_>) {
+    let lanes = <L::V as F32Vector>::LANES;
+    let (k, vectors) = (call.p.in_dim, call.outputs / lanes);
+    for v0 in (0..vectors).step_by(L::VECS) {
+        let vecs = (vectors - v0).min(L::VECS);
+        // v0·LANES is a multiple of BLOCK (VECS·LANES is): the start of a packed block.
+        let w = call.p.data[(call.first + v0 * lanes / BLOCK) * k * BLOCK..].as_ptr();
+        for r0 in (0..call.rows).step_by(L::ROWS) {
+            let r = (call.rows - r0).min(L::ROWS);
+            // SAFETY: `vecs` vectors of the weight from block first + v0·LANES/16 lie inside the
+            // packed data (outputs ≤ out_dim); the bias holds them; rows r0..r0 + r of x and of
+            // y columns v0·LANES..(v0 + vecs)·LANES are inside the buffers (checked by
+            // `linear_on`); the level's features are the caller's.
+            unsafe { dispatch::<L>(call, r, vecs, w, r0, v0 * lanes) };
+        }
+    }
+}
+
+macro_rules! dispatch_rows {
+    ($r:expr, $vecs:literal, $args:tt) => {
+        match $r {
+            1 => block::<L, 1, $vecs> $args,
+            2 => block::<L, 2, $vecs> $args,
+            3 => block::<L, 3, $vecs> $args,
+            4 => block::<L, 4, $vecs> $args,
+            5 => block::<L, 5, $vecs> $args,
+            6 => block::<L, 6, $vecs> $args,
+            _ => unreachable!("register blocks hold 1 to {MAX_ROWS} rows"),
+        }
+    };
+}
+
+/// The register block of `r` rows × `vecs` vectors, with both as constants.
+///
+/// # Safety
+/// As [`block`], with `r ≤ MAX_ROWS` and `vecs ≤ MAX_VECS`.
+#[inline(always)]
+unsafe fn dispatch<L: LinearLevel>(call: &Call<'_>, r: usize, vecs: usize, w: *const f32, r0: usize, col: usize) {
+    // SAFETY: forwarded contract.
+    unsafe {
+        match vecs {
+            4 => dispatch_rows!(r, 4, (call, w, r0, col)),
+            3 => dispatch_rows!(r, 3, (call, w, r0, col)),
+            2 => dispatch_rows!(r, 2, (call, w, r0, col)),
+            1 => dispatch_rows!(r, 1, (call, w, r0, col)),
+            _ => unreachable!("register blocks hold 1 to {MAX_VECS} output vectors"),
+        }
+    }
+}
+
+/// The microkernel: rows `r0..r0 + R` × outputs `col..col + V·LANES` (of `y`, and of the
+/// call's bias); `w` points at the packed block holding output `col` of the call.
+///
+/// # Safety
+/// The level's CPU features; the weight vectors, the biases and those rows of `x` (k values)
+/// and `y` (columns `col..col + V·LANES`) must lie inside their buffers.
+#[inline(always)]
+unsafe fn block<L: LinearLevel, const R: usize, const V: usize>(call: &Call<'_>, w: *const f32, r0: usize, col: usize) {
+    let lanes = <L::V as F32Vector>::LANES;
+    let k = call.p.in_dim;
+    // Vector v of the block: outputs v·LANES.. of it, in packed block v·LANES/16 at lane
+    // offset v·LANES%16.
+    let weight_at = |v: usize, i: usize| ((v * lanes / BLOCK * k + i) * BLOCK) + v * lanes % BLOCK;
+    // SAFETY: rows r0.. of `x` and `y` (from column `col`) and biases col.. lie inside their
+    // buffers (the caller's contract), so these offsets stay inside them.
+    let (x, y, bias) =
+        unsafe { (call.x.add(r0 * call.x_stride), call.y.add(r0 * call.y_stride + col), call.bias.add(col)) };
+    // SAFETY: `bias` points at the block's V·LANES biases (the caller's contract).
+    let b: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(bias.add(v * lanes)) });
+    // SAFETY: the level's features (the caller's contract).
+    let mut acc = [[unsafe { L::V::zero() }; V]; R];
+    for i in 0..k {
+        // SAFETY: input i < k of the block's vectors, inside the packed data (the caller's
+        // contract).
+        let wv: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(w.add(weight_at(v, i))) });
+        for (r, acc) in acc.iter_mut().enumerate() {
+            // SAFETY: value i < k of row r < R of `x`, inside the buffer (the caller's contract).
+            let xb = unsafe { L::V::splat(*x.add(r * call.x_stride + i)) };
+            for (a, &wv) in acc.iter_mut().zip(&wv) {
+                // SAFETY: the level's features.
+                *a = unsafe { L::V::mul_add(xb, wv, *a) };
+            }
+        }
+    }
+    for (r, acc) in acc.iter().enumerate() {
+        for (v, &a) in acc.iter().enumerate() {
+            // SAFETY: columns col + v·LANES.. of row r < R of `y`, inside the buffer (the
+            // caller's contract); the level's features.
+            unsafe {
+                let out = y.add(r * call.y_stride + v * lanes);
+                let base = if call.add { L::V::load(out).add(b[v]) } else { b[v] };
+                base.add(a).store(out);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    /// `y (+)= x·Wᵀ + b` in f64.
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        weight: &[f32],
+        in_dim: usize,
+        outputs: Range<usize>,
+        bias: &[f32],
+        x: &[f32],
+        x_stride: usize,
+        rows: usize,
+        y: &mut [f64],
+        y_stride: usize,
+    ) {
+        for r in 0..rows {
+            for (j, o) in outputs.clone().enumerate() {
+                let dot: f64 = (0..in_dim).map(|i| x[r * x_stride + i] as f64 * weight[o * in_dim + i] as f64).sum();
+                y[r * y_stride + j] += dot + bias[j] as f64;
+            }
+        }
+    }
+
+    /// The signature of [`linear_on`] at one level.
+    pub(crate) type LinearFn =
+        fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
+
+    /// A level's kernel against the f64 naive sums on random shapes, both accumulation modes.
+    pub(crate) fn check_against_naive(linear: LinearFn) {
+        // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks of
+        // rows (1 to 6 rows left) and of output vectors (1 to 4 of 16 lanes, one 16-output
+        // block of 4 or 8 lanes), strided rows, output ranges not at 0, one input.
+        let cases = [
+            (384, 128, 0..384, 640, 0, 0),
+            (384, 128, 128..384, 13, 128, 128),
+            (128, 128, 0..128, 156, 0, 5),
+            (48, 7, 16..48, 5, 3, 0),
+            (16, 1, 0..16, 1, 0, 0),
+            (80, 33, 0..80, 7, 2, 16),
+            (32, 3, 16..32, 11, 1, 1),
+            (48, 2, 32..48, 2, 0, 0),
+            (64, 5, 0..48, 3, 1, 0),
+            (112, 9, 16..112, 4, 0, 2),
+            (16, 4, 0..16, 17, 0, 0),
+        ];
+        for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
+            let seed = seed as u64 * 10;
+            let weight = noise(out_dim * in_dim, seed);
+            let bias = noise(outputs.len(), seed + 1);
+            let (x_stride, y_stride) = (in_dim + x_pad, outputs.len() + y_pad);
+            let x = noise(rows * x_stride, seed + 2);
+            let start = noise(rows * y_stride, seed + 3);
+            let packed = PackedWeight::new(&weight, out_dim, in_dim).expect("whole blocks");
+            for acc in [Accumulate::Overwrite, Accumulate::Add] {
+                let mut got = start.clone();
+                linear(&packed, outputs.clone(), &bias, &x, x_stride, rows, &mut got, y_stride, acc);
+                let mut want: Vec<f64> = match acc {
+                    Accumulate::Add => start.iter().map(|&v| v as f64).collect(),
+                    Accumulate::Overwrite => start
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &v)| if i % y_stride < outputs.len() { 0.0 } else { v as f64 })
+                        .collect(),
+                };
+                naive(&weight, in_dim, outputs.clone(), &bias, &x, x_stride, rows, &mut want, y_stride);
+                for (i, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    // in_dim products of |x|, |w| ≤ 1 rounded in f32: ≤ in_dim · 2⁻²³ each
+                    assert!(
+                        (g as f64 - w).abs() <= 1e-6 * (in_dim as f64 + 2.0),
+                        "{out_dim}x{in_dim} {outputs:?} {acc:?}: [{i}] {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Every level of this architecture: its name, whether this CPU runs it, its kernel.
+    fn levels() -> Vec<(&'static str, bool, LinearFn)> {
+        vec![
+            #[cfg(target_arch = "x86_64")]
+            ("avx2", crate::x86_64::avx2::available(), linear_on::<crate::x86_64::avx2::linear::Avx2>),
+            #[cfg(target_arch = "x86_64")]
+            ("avx512", crate::x86_64::avx512::available(), linear_on::<crate::x86_64::avx512::linear::Avx512>),
+            #[cfg(target_arch = "aarch64")]
+            ("neon", crate::aarch64::neon::available(), linear_on::<crate::aarch64::neon::linear::Neon>),
+        ]
+    }
+
+    #[test]
+    fn every_level_matches_naive_sums_on_random_shapes() {
+        for (name, available, linear) in levels() {
+            if !available {
+                eprintln!("skipped: the {name} level (this CPU lacks it)");
+                continue;
+            }
+            check_against_naive(linear);
+        }
+    }
+
+    #[test]
+    fn every_level_gives_the_same_bits() {
+        let (out_dim, in_dim, rows) = (128, 128, 23);
+        let weight = noise(out_dim * in_dim, 91);
+        let (bias, x) = (noise(out_dim, 92), noise(rows * in_dim, 93));
+        let packed = PackedWeight::new(&weight, out_dim, in_dim).expect("whole blocks");
+        let mut first: Option<(&str, Vec<f32>)> = None;
+        for (name, _, linear) in levels().into_iter().filter(|level| level.1) {
+            let mut got = vec![0f32; rows * out_dim];
+            linear(&packed, 0..out_dim, &bias, &x, in_dim, rows, &mut got, out_dim, Accumulate::Overwrite);
+            match &first {
+                None => first = Some((name, got)),
+                Some((base, want)) => {
+                    assert!(got.iter().zip(want).all(|(g, w)| g.to_bits() == w.to_bits()), "{name} differs from {base}")
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_partial_blocks() {
+        assert!(PackedWeight::new(&[0.0; 24], 12, 2).is_none());
+        assert!(!takes_outputs(&(8..24)) && !takes_outputs(&(0..20)) && takes_outputs(&(16..48)));
+    }
+
+    #[test]
+    fn packs_blocks_input_major() {
+        let (out_dim, in_dim) = (32, 3);
+        let weight: Vec<f32> = (0..out_dim * in_dim).map(|v| v as f32).collect();
+        let p = PackedWeight::new(&weight, out_dim, in_dim).expect("whole blocks");
+        for (o, i) in (0..out_dim).flat_map(|o| (0..in_dim).map(move |i| (o, i))) {
+            assert_eq!(p.data[(o / 16) * in_dim * 16 + i * 16 + o % 16], weight[o * in_dim + i], "({o}, {i})");
+        }
+    }
+}
