@@ -28,6 +28,7 @@
 //! `available()`, and `conv3x3`, the level's `#[target_feature]` function calling [`drive`]; then
 //! add its arm to `conv3x3_padded`'s dispatch in `conv.rs`.
 
+use crate::isa::{Isa, Level};
 use crate::simd::F32Vector;
 
 /// Output channels per packed weight block, at every level.
@@ -79,8 +80,8 @@ pub(crate) trait Direct3x3Level {
     /// The level's f32 vector; its lanes run along the pixels.
     type V: F32Vector;
 
-    /// Whether this CPU has the level's features (the soundness check of [`conv3x3_on`]).
-    fn available() -> bool;
+    /// The level, whose presence on this CPU is the soundness check of [`conv3x3_on`].
+    const LEVEL: Level;
 
     /// [`drive`] with the level's register block, compiled with the level's CPU features.
     ///
@@ -104,7 +105,7 @@ pub(crate) unsafe fn conv3x3_on<L: Direct3x3Level>(
     out: *mut f32,
     out_stride: usize,
 ) {
-    assert!(L::available(), "direct 3x3 kernel: CPU check");
+    assert!(Isa::detected().has(L::LEVEL), "direct 3x3 kernel: CPU check");
     // SAFETY: the level's features checked; the rest is the caller's contract (`drive` checks
     // the input).
     unsafe { L::conv3x3(t, packed, pixels, out, out_stride) }

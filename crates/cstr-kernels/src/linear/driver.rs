@@ -34,6 +34,7 @@
 use std::ops::Range;
 
 use crate::gemm::Accumulate;
+use crate::isa::{Isa, Level};
 use crate::simd::F32Vector;
 
 /// Outputs per packed block of the weight, at every level.
@@ -86,8 +87,8 @@ pub(crate) trait LinearLevel {
     /// [`BLOCK`].
     const VECS: usize;
 
-    /// Whether this CPU has the level's features (the soundness check of [`linear_on`]).
-    fn available() -> bool;
+    /// The level, whose presence on this CPU is the soundness check of [`linear_on`].
+    const LEVEL: Level;
 
     /// [`drive`] compiled with the level's CPU features.
     ///
@@ -127,7 +128,7 @@ pub(crate) fn linear_on<L: LinearLevel>(
 ) {
     let (k, n) = (p.in_dim, outputs.len());
     assert!(
-        L::available() && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
+        Isa::detected().has(L::LEVEL) && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
         "linear kernel outputs"
     );
     if rows == 0 || n == 0 {

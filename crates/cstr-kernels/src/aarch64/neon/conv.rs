@@ -12,16 +12,14 @@
 use std::arch::aarch64::float32x4_t;
 
 use crate::conv::direct::{Direct3x3Level, Tile, drive};
+use crate::isa::Level;
 
 /// The NEON level.
 pub(crate) struct Neon;
 
 impl Direct3x3Level for Neon {
     type V = float32x4_t;
-
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Neon;
 
     unsafe fn conv3x3(t: Tile, packed: &[f32], pixels: usize, out: *mut f32, out_stride: usize) {
         // SAFETY: NEON is baseline on aarch64; the rest is the caller's contract.

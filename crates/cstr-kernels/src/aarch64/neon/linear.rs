@@ -11,6 +11,7 @@
 
 use std::arch::aarch64::float32x4_t;
 
+use crate::isa::Level;
 use crate::linear::driver::{Call, LinearLevel, drive};
 
 /// The NEON level.
@@ -18,12 +19,9 @@ pub(crate) struct Neon;
 
 impl LinearLevel for Neon {
     type V = float32x4_t;
+    const LEVEL: Level = Level::Neon;
     const ROWS: usize = 6;
     const VECS: usize = 4;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     unsafe fn run(call: &Call<'_>) {
         // SAFETY: NEON is baseline on aarch64; the rest is the caller's contract.

@@ -7,16 +7,14 @@
 use std::arch::x86_64::__m256;
 
 use crate::conv::direct::{Direct3x3Level, Tile, drive};
+use crate::isa::Level;
 
 /// The AVX2+FMA level.
 pub(crate) struct Avx2;
 
 impl Direct3x3Level for Avx2 {
     type V = __m256;
-
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Avx2;
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn conv3x3(t: Tile, packed: &[f32], pixels: usize, out: *mut f32, out_stride: usize) {

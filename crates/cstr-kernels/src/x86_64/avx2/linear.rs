@@ -5,6 +5,7 @@
 
 use std::arch::x86_64::__m256;
 
+use crate::isa::Level;
 use crate::linear::driver::{Call, LinearLevel, drive};
 
 /// The AVX2+FMA level.
@@ -12,12 +13,9 @@ pub(crate) struct Avx2;
 
 impl LinearLevel for Avx2 {
     type V = __m256;
+    const LEVEL: Level = Level::Avx2;
     const ROWS: usize = 6;
     const VECS: usize = 2;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run(call: &Call<'_>) {

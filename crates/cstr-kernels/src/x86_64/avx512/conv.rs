@@ -5,16 +5,14 @@
 use std::arch::x86_64::__m512;
 
 use crate::conv::direct::{Direct3x3Level, Tile, drive};
+use crate::isa::Level;
 
 /// The AVX-512F level.
 pub(crate) struct Avx512;
 
 impl Direct3x3Level for Avx512 {
     type V = __m512;
-
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Avx512;
 
     #[target_feature(enable = "avx512f")]
     unsafe fn conv3x3(t: Tile, packed: &[f32], pixels: usize, out: *mut f32, out_stride: usize) {

@@ -4,6 +4,7 @@
 
 use std::arch::x86_64::__m512;
 
+use crate::isa::Level;
 use crate::linear::driver::{Call, LinearLevel, drive};
 
 /// The AVX-512F level.
@@ -11,12 +12,9 @@ pub(crate) struct Avx512;
 
 impl LinearLevel for Avx512 {
     type V = __m512;
+    const LEVEL: Level = Level::Avx512;
     const ROWS: usize = 6;
     const VECS: usize = 4;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     #[target_feature(enable = "avx512f")]
     unsafe fn run(call: &Call<'_>) {
