@@ -78,7 +78,7 @@ impl PackedWeight {
 }
 
 /// One level's half of the packed linear kernel.
-pub(crate) trait LinearLevel {
+pub(crate) trait LinearLevel: Sized {
     /// The level's f32 vector; its lanes run along the outputs.
     type V: F32Vector;
     /// Tokens per register block (1 ..= [`MAX_ROWS`]).
@@ -95,6 +95,24 @@ pub(crate) trait LinearLevel {
     /// # Safety
     /// The level's CPU features; [`drive`]'s contract.
     unsafe fn run(call: &Call<'_>);
+
+    /// The products of one register block: `R` rows of `x` (`x_stride` apart) times the `V`
+    /// weight vectors of the packed block at `w` (see [`weight_offset`]), over `k` inputs, each
+    /// sum from zero in input order. The default is the generic loop [`products`]; a level
+    /// overrides it where its instructions have a better form for the same sums.
+    ///
+    /// # Safety
+    /// The level's CPU features; R rows of k values at `x`, the V vectors of k inputs at `w`.
+    #[inline(always)]
+    unsafe fn products<const R: usize, const V: usize>(
+        x: *const f32,
+        x_stride: usize,
+        w: *const f32,
+        k: usize,
+    ) -> [[Self::V; V]; R] {
+        // SAFETY: forwarded contract.
+        unsafe { products::<Self, R, V>(x, x_stride, w, k) }
+    }
 }
 
 /// The checked buffers of one [`linear_on`] call.
@@ -211,6 +229,63 @@ unsafe fn dispatch<L: LinearLevel>(call: &Call<'_>, r: usize, vecs: usize, w: *c
     }
 }
 
+/// Where input `i` of vector `v` of a register block lies, from the packed block holding the
+/// register block's first output (`k` inputs): vector v holds outputs v·LANES.. of the register
+/// block, in packed block v·LANES/16 at lane offset v·LANES%16.
+#[inline(always)]
+pub(crate) fn weight_offset<L: LinearLevel>(v: usize, i: usize, k: usize) -> usize {
+    let lanes = <L::V as F32Vector>::LANES;
+    (v * lanes / BLOCK * k + i) * BLOCK + v * lanes % BLOCK
+}
+
+/// One input `i` of a register block's products: `acc[r][v] += x[r][i] · w[v][i]`, the token
+/// value broadcast.
+///
+/// # Safety
+/// The level's CPU features; value i of R rows of `x` (`x_stride` apart) and input i of the
+/// V weight vectors at `w` (see [`weight_offset`]) inside their buffers.
+#[inline(always)]
+pub(crate) unsafe fn product_step<L: LinearLevel, const R: usize, const V: usize>(
+    acc: &mut [[L::V; V]; R],
+    x: *const f32,
+    x_stride: usize,
+    w: *const f32,
+    k: usize,
+    i: usize,
+) {
+    // SAFETY: input i of the block's vectors, inside the packed data (the caller's contract).
+    let wv: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(w.add(weight_offset::<L>(v, i, k))) });
+    for (r, acc) in acc.iter_mut().enumerate() {
+        // SAFETY: value i of row r < R of `x`, inside the buffer (the caller's contract).
+        let xb = unsafe { L::V::splat(*x.add(r * x_stride + i)) };
+        for (a, &wv) in acc.iter_mut().zip(&wv) {
+            // SAFETY: the level's features.
+            *a = unsafe { L::V::mul_add(xb, wv, *a) };
+        }
+    }
+}
+
+/// The products of a register block ([`LinearLevel::products`]'s default): from zero, one
+/// [`product_step`] per input in input order.
+///
+/// # Safety
+/// As [`LinearLevel::products`].
+#[inline(always)]
+pub(crate) unsafe fn products<L: LinearLevel, const R: usize, const V: usize>(
+    x: *const f32,
+    x_stride: usize,
+    w: *const f32,
+    k: usize,
+) -> [[L::V; V]; R] {
+    // SAFETY: the level's features (the caller's contract).
+    let mut acc = [[unsafe { L::V::zero() }; V]; R];
+    for i in 0..k {
+        // SAFETY: input i < k (the caller's contract).
+        unsafe { product_step::<L, R, V>(&mut acc, x, x_stride, w, k, i) };
+    }
+    acc
+}
+
 /// The microkernel: rows `r0..r0 + R` × outputs `col..col + V·LANES` (of `y`, and of the
 /// call's bias); `w` points at the packed block holding output `col` of the call.
 ///
@@ -220,31 +295,15 @@ unsafe fn dispatch<L: LinearLevel>(call: &Call<'_>, r: usize, vecs: usize, w: *c
 #[inline(always)]
 unsafe fn block<L: LinearLevel, const R: usize, const V: usize>(call: &Call<'_>, w: *const f32, r0: usize, col: usize) {
     let lanes = <L::V as F32Vector>::LANES;
-    let k = call.p.in_dim;
-    // Vector v of the block: outputs v·LANES.. of it, in packed block v·LANES/16 at lane
-    // offset v·LANES%16.
-    let weight_at = |v: usize, i: usize| ((v * lanes / BLOCK * k + i) * BLOCK) + v * lanes % BLOCK;
     // SAFETY: rows r0.. of `x` and `y` (from column `col`) and biases col.. lie inside their
     // buffers (the caller's contract), so these offsets stay inside them.
     let (x, y, bias) =
         unsafe { (call.x.add(r0 * call.x_stride), call.y.add(r0 * call.y_stride + col), call.bias.add(col)) };
     // SAFETY: `bias` points at the block's V·LANES biases (the caller's contract).
     let b: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(bias.add(v * lanes)) });
-    // SAFETY: the level's features (the caller's contract).
-    let mut acc = [[unsafe { L::V::zero() }; V]; R];
-    for i in 0..k {
-        // SAFETY: input i < k of the block's vectors, inside the packed data (the caller's
-        // contract).
-        let wv: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(w.add(weight_at(v, i))) });
-        for (r, acc) in acc.iter_mut().enumerate() {
-            // SAFETY: value i < k of row r < R of `x`, inside the buffer (the caller's contract).
-            let xb = unsafe { L::V::splat(*x.add(r * call.x_stride + i)) };
-            for (a, &wv) in acc.iter_mut().zip(&wv) {
-                // SAFETY: the level's features.
-                *a = unsafe { L::V::mul_add(xb, wv, *a) };
-            }
-        }
-    }
+    // SAFETY: R rows of k values of `x`, the block's V vectors of k inputs at `w` (the
+    // caller's contract); the level's features.
+    let acc = unsafe { L::products::<R, V>(x, call.x_stride, w, call.p.in_dim) };
     for (r, acc) in acc.iter().enumerate() {
         for (v, &a) in acc.iter().enumerate() {
             // SAFETY: columns col + v·LANES.. of row r < R of `y`, inside the buffer (the
