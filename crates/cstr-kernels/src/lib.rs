@@ -28,6 +28,13 @@
 //! the same signatures slots in with one `pub mod` line in `x86_64/mod.rs` and one arm per
 //! family at that dispatch point.
 //!
+//! Families on a shared driver (linear layers: [`linear::driver`]; direct 3×3 convolution:
+//! [`conv::direct`]) are written once, generic over a small per-family level trait
+//! (`LinearLevel`, `Direct3x3Level`: the level's `simd::F32Vector` type, its register block, its
+//! `#[target_feature]` entry, and optionally its own form of the register block's products);
+//! a level adds one `impl` of that trait in `x86_64/<level>/` or `aarch64/<level>/` and one
+//! arm at the family's dispatch point. Their packed layouts are common to the levels.
+//!
 //! The naive twins of the kernels (`reference` functions) are built for this crate's tests
 //! and, with the `reference` feature, for other crates' tests; they are not public API.
 #![deny(clippy::undocumented_unsafe_blocks)]
