@@ -15,8 +15,8 @@
 //! | family | safe wrapper | level kernels |
 //! |---|---|---|
 //! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
-//! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
-//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
+//! | linear layers | [`linear::Linear::forward_block`] | one driver, [`linear::driver`] (packing common to the levels); its levels' halves `x86_64::{avx2, avx512}::linear`, `aarch64::neon::linear`; `x86_64::amx` (bf16) |
+//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | direct 3×3: one driver, [`conv::direct`]; its levels' halves `x86_64::{avx2, avx512}::conv`, `aarch64::neon::conv`. Winograd: `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`; `x86_64::amx` |
 //! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
 //! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
 //! | scratch and fills | [`buffers`] | — |
@@ -27,6 +27,13 @@
 //! inner `unsafe fn` signatures are the contract: an `x86_64::avx2` module whose kernels have
 //! the same signatures slots in with one `pub mod` line in `x86_64/mod.rs` and one arm per
 //! family at that dispatch point.
+//!
+//! Families on a shared driver (linear layers: [`linear::driver`]; direct 3×3 convolution:
+//! [`conv::direct`]) are written once, generic over a small per-family level trait
+//! (`LinearLevel`, `Direct3x3Level`: the level's `simd::F32Vector` type, its register block, its
+//! `#[target_feature]` entry, and optionally its own form of the register block's products);
+//! a level adds one `impl` of that trait in `x86_64/<level>/` or `aarch64/<level>/` and one
+//! arm at the family's dispatch point. Their packed layouts are common to the levels.
 //!
 //! The naive twins of the kernels (`reference` functions) are built for this crate's tests
 //! and, with the `reference` feature, for other crates' tests; they are not public API.
