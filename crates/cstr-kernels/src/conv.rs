@@ -1,6 +1,6 @@
 //! Host convolution for the stride-1, "same"-padded k×k convolutions (k = 1 or 3): the 1×1s,
-//! the 3×3s that the Winograd kernels (`x86_64/*/winograd.rs`, `winograd_nhwc.rs`) do not take
-//! (fewer than 8 outputs, or below the `avx2` level), and the portable context adjustment path.
+//! the 3×3s that the Winograd kernels ([`winograd`], [`winograd_nhwc`]) do not take (fewer than
+//! 8 outputs, or at the portable level), and the portable context adjustment path.
 //!
 //! Output rows are cut into tiles of about `TILE_COLUMNS` pixels; each tile builds its own
 //! small im2col patch (so memory stays bounded at any resolution — a whole-image im2col of the
@@ -15,6 +15,8 @@
 pub mod layer;
 pub mod residual;
 pub mod transposed;
+pub mod winograd;
+pub mod winograd_nhwc;
 
 use rayon::prelude::*;
 

@@ -16,10 +16,20 @@
 //! |---|---|---|
 //! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
 //! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
-//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
+//! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::conv`, `x86_64::amx` |
+//! | Winograd F(2×2, 3×3), NCHW and NHWC (drivers [`conv::winograd`], [`conv::winograd_nhwc`]) | [`conv::layer::Conv`], [`conv::residual`] | `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`, `aarch64::neon::{winograd, winograd_nhwc}` |
 //! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
 //! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
 //! | scratch and fills | [`buffers`] | — |
+//!
+//! # Shared drivers
+//! A family moved onto a shared driver (so far Winograd: [`conv::winograd`],
+//! [`conv::winograd_nhwc`]) keeps its tiling, task split, bounds checks, transforms and loops
+//! in arch-neutral code generic over a small per-family trait (the vector type, behind
+//! `simd::F32Vector`, the register-block constants, the level's `#[target_feature]` entry and
+//! its register-block microkernel); a level's module only implements that trait, and the
+//! family's dispatch function (`winograd::pair_kernel`, `winograd_nhwc::kernel`) is the one
+//! place that picks a level from the `Isa`. The family's module docs say how to add a level.
 //!
 //! # Adding a level's kernels
 //! Each family's safe wrapper dispatches on its `Isa` in one place (a `match`/`if` on

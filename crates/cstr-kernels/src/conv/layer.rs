@@ -1,20 +1,13 @@
-//! A convolution layer's weights and the choice of kernel for each call: Winograd (AVX-512 or
-//! its AVX2 twin, both layouts), the direct 3×3 kernel (AVX-512 or AVX2), AMX tiles (bf16), or
-//! the portable GEMM-based tiles, by the layer's [`Isa`] and shape.
+//! A convolution layer's weights and the choice of kernel for each call: Winograd (both
+//! layouts, at `avx2`, `avx512` and `neon`), the direct 3×3 kernel (AVX-512 or AVX2), AMX tiles
+//! (bf16), or the portable GEMM-based tiles, by the layer's [`Isa`] and shape.
 
-#[cfg(target_arch = "x86_64")]
 use std::sync::OnceLock;
 
-use super::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided};
+use super::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided, winograd, winograd_nhwc};
 use crate::isa::Isa;
-#[cfg(target_arch = "x86_64")]
-use crate::isa::Level;
 #[cfg(amx)]
 use crate::x86_64::amx;
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx2::{winograd as winograd_avx2, winograd_nhwc as winograd_nhwc_avx2};
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::{winograd, winograd_nhwc};
 
 /// Shape of one convolution as PyTorch stores it: square kernel and stride, zero padding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,9 +45,8 @@ impl ConvSpec {
     }
 }
 
-/// Fewer output channels than one register block (8) would waste most of the Winograd
+/// Fewer output channels than one filter block (8) would waste most of the Winograd
 /// kernel's products; the direct kernel wastes the same, but without the transforms.
-#[cfg(target_arch = "x86_64")]
 const WINOGRAD_MIN_OUTPUTS: usize = 8;
 
 /// A 2-D convolution (PyTorch weight layout `[out, in, k, k]`) run at its [`Isa`].
@@ -69,9 +61,7 @@ pub struct Conv {
     bf16: Option<amx::PackedConv3x3>,
     /// The Winograd-transformed weight in each layout, made on first use (a convolution
     /// runs in one of them only).
-    #[cfg(target_arch = "x86_64")]
     winograd: OnceLock<winograd::Filters>,
-    #[cfg(target_arch = "x86_64")]
     winograd_nhwc: OnceLock<winograd_nhwc::Filters>,
 }
 
@@ -88,9 +78,7 @@ impl Conv {
             isa: Isa::detected(),
             #[cfg(amx)]
             bf16: None,
-            #[cfg(target_arch = "x86_64")]
             winograd: OnceLock::new(),
-            #[cfg(target_arch = "x86_64")]
             winograd_nhwc: OnceLock::new(),
         }
     }
@@ -130,10 +118,9 @@ impl Conv {
     }
 
     /// `[batch, cin, h, w]`; returns `[batch, cout, oh, ow]` and (oh, ow). The stride-1 3×3
-    /// ones run as Winograd at the `avx2` level and above where they have enough outputs.
+    /// ones run as Winograd at the levels that have it where they have enough outputs.
     pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
         let s = self.spec;
-        #[cfg(target_arch = "x86_64")]
         if let Some(filters) = self.winograd_filters() {
             let kernel = self.winograd_pair_kernel();
             return (winograd::conv2d_same(kernel, x, filters, self.bias.as_deref(), batch, h, w), h, w);
@@ -167,56 +154,42 @@ impl Conv {
             };
             return amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
         }
-        #[cfg(target_arch = "x86_64")]
-        if let Some(filters) = self.winograd_nhwc_filters() {
+        if let Some((kernel, filters)) = self.winograd_nhwc() {
             let zeros = vec![0.0; s.out_channels];
             let bias = self.bias.as_deref().unwrap_or(&zeros);
-            return match self.isa.has(Level::Avx512) {
-                true => winograd_nhwc::conv2d_same(x, filters, bias, batch, h, w, out),
-                false => winograd_nhwc_avx2::conv2d_same(x, filters, bias, batch, h, w, out),
-            };
+            return kernel(x, filters, bias, batch, h, w, out);
         }
         conv2d_same_nhwc(self.isa, x, &self.weight, self.bias.as_deref(), s.shape(batch, h, w), out);
     }
 
-    #[cfg(target_arch = "x86_64")]
     fn is_winograd_3x3(&self) -> bool {
-        self.spec.is_same() && self.spec.kernel == 3 && self.isa.has(Level::Avx2)
+        self.spec.is_same() && self.spec.kernel == 3
     }
 
     /// The Winograd-transformed weight (NCHW kernel), where this level and shape take that
-    /// path: 3×3 "same" at `avx2` and above with at least `WINOGRAD_MIN_OUTPUTS` outputs.
-    #[cfg(target_arch = "x86_64")]
+    /// path: 3×3 "same" at a level with a Winograd kernel ([`winograd::pair_kernel`]) with at
+    /// least `WINOGRAD_MIN_OUTPUTS` outputs.
     pub(crate) fn winograd_filters(&self) -> Option<&winograd::Filters> {
         let s = self.spec;
         let takes = self.is_winograd_3x3() && s.out_channels >= WINOGRAD_MIN_OUTPUTS;
+        let takes = takes && winograd::pair_kernel(self.isa).is_some();
         takes.then(|| self.winograd.get_or_init(|| winograd::Filters::new(&self.weight, s.in_channels, s.out_channels)))
     }
 
-    /// The Winograd row-pair kernel of this level (with [`Conv::winograd_filters`]): AVX-512
-    /// at `avx512` and above, its AVX2 twin at `avx2`.
-    #[cfg(target_arch = "x86_64")]
+    /// The Winograd row-pair kernel of this level (with [`Conv::winograd_filters`]).
     pub(crate) fn winograd_pair_kernel(&self) -> winograd::PairFn {
-        assert!(self.isa.has(Level::Avx2), "Winograd below the avx2 level");
-        match self.isa.has(Level::Avx512) {
-            true => winograd::conv3x3_pair,
-            false => winograd_avx2::conv3x3_pair,
-        }
+        winograd::pair_kernel(self.isa).expect("Winograd at a level without its kernel")
     }
 
-    /// The Winograd-transformed weight for the channels-last kernel, where this level's kernel
-    /// (AVX-512, or its AVX2 twin at `avx2`; the same channel multiples) takes this conv.
-    #[cfg(target_arch = "x86_64")]
-    fn winograd_nhwc_filters(&self) -> Option<&winograd_nhwc::Filters> {
+    /// The channels-last Winograd kernel of this level and its transformed weight, where that
+    /// kernel takes this convolution's channels ([`winograd_nhwc::kernel`]).
+    fn winograd_nhwc(&self) -> Option<(winograd_nhwc::ConvFn, &winograd_nhwc::Filters)> {
         let s = self.spec;
-        let takes_channels = match self.isa.has(Level::Avx512) {
-            true => winograd_nhwc::takes,
-            false => winograd_nhwc_avx2::takes,
-        };
-        let takes = self.is_winograd_3x3() && takes_channels(s.in_channels, s.out_channels);
-        takes.then(|| {
-            self.winograd_nhwc.get_or_init(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels))
-        })
+        let kernel =
+            winograd_nhwc::kernel(self.isa, s.in_channels, s.out_channels).filter(|_| self.is_winograd_3x3())?;
+        let filters =
+            self.winograd_nhwc.get_or_init(|| winograd_nhwc::Filters::new(&self.weight, s.in_channels, s.out_channels));
+        Some((kernel, filters))
     }
 }
 
@@ -230,9 +203,17 @@ mod tests {
     #[test]
     fn layers_match_the_naive_reference_at_every_level() {
         // (cin, cout, k, stride, h, w): Winograd-sized (≥ 8 outputs, 16-multiple inputs for the
-        // channels-last kernel), too few outputs, 1×1, strided, tiny and odd sizes.
-        let cases =
-            [(16, 16, 3, 1, 9, 13), (3, 4, 3, 1, 5, 7), (32, 8, 1, 1, 3, 5), (5, 6, 3, 2, 9, 11), (16, 32, 3, 1, 1, 1)];
+        // channels-last kernel at x86 levels, 4-multiple inputs and 16-multiple outputs at
+        // neon), too few outputs, 1×1, strided, tiny and odd sizes.
+        let cases = [
+            (16, 16, 3, 1, 9, 13),
+            (3, 4, 3, 1, 5, 7),
+            (32, 8, 1, 1, 3, 5),
+            (5, 6, 3, 2, 9, 11),
+            (16, 32, 3, 1, 1, 1),
+            (16, 64, 3, 1, 3, 5),
+            (4, 16, 3, 1, 2, 3),
+        ];
         for (seed, (cin, cout, k, stride, h, w)) in cases.into_iter().enumerate() {
             let seed = seed as u64 * 10;
             let spec = ConvSpec::new(cin, cout, k).stride(stride);

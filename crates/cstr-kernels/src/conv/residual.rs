@@ -1,24 +1,22 @@
 //! The context adjustment's residual block `x + conv(relu(conv([disp, x])))`, fused so that
 //! the inner activation (`[64, h, w]`, 1.5 GB at 2000×3000) never exists: the portable path
-//! tiles it by rows (with a one-row halo) in a per-thread buffer; the Winograd path (AVX-512 or
-//! AVX2) walks bands of rows keeping only four activation rows of a column strip.
+//! tiles it by rows (with a one-row halo) in a per-thread buffer; the Winograd path (at every
+//! level with a Winograd kernel, [`super::winograd::pair_kernel`]) walks bands of rows keeping
+//! only four activation rows of a column strip.
 
 use rayon::prelude::*;
 
 use super::layer::Conv;
+use super::winograd::{Filters, Workspace, with_workspace};
 use super::{ConvScratch, ConvShape, Planes, conv_rows};
 use crate::buffers;
 use crate::gemm::SharedMut;
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::winograd::{Filters, Workspace, with_workspace};
 
 /// Rows per band of the Winograd residual block: each band recomputes one activation row above
 /// and below it.
-#[cfg(target_arch = "x86_64")]
 const BAND_ROWS: usize = 32;
 /// Columns per strip of the Winograd residual block: 2·48·5 − 2, so that the inner conv's
-/// `cols + 2` outputs per row fill whole register blocks of column pairs.
-#[cfg(target_arch = "x86_64")]
+/// `cols + 2` outputs per row fill whole chunks of column pairs.
 const STRIP_COLUMNS: usize = 478;
 
 /// Output pixels per residual-block tile (whole rows, at least [`MIN_TILE_ROWS`]).
@@ -30,7 +28,6 @@ const MIN_TILE_ROWS: usize = 8;
 /// adjustment's residual block, fused, at the convolutions' level (`inner`'s).
 pub fn residual_block(inner: &Conv, outer: &Conv, x: &[f32], disp: &[f32], h: usize, w: usize) -> Vec<f32> {
     check_block(inner, outer, x, disp, h, w);
-    #[cfg(target_arch = "x86_64")]
     if let (Some(f1), Some(f2)) = (inner.winograd_filters(), outer.winograd_filters()) {
         return forward_winograd(inner, outer, f1, f2, x, disp, h, w);
     }
@@ -54,13 +51,12 @@ fn tiles(h: usize, w: usize) -> (usize, Vec<usize>) {
     (rows_per_tile, (0..h).step_by(rows_per_tile).collect())
 }
 
-/// [`residual_block`] through the Winograd kernel of the convolutions' level (AVX-512 or its
-/// AVX2 twin, [`Conv::winograd_pair_kernel`]), by bands of rows and strips of
+/// [`residual_block`] through the Winograd kernel of the convolutions' level
+/// ([`Conv::winograd_pair_kernel`]), by bands of rows and strips of
 /// columns. A band walks down its rows two at a time, keeping four rows of the input and
 /// of the 64-channel inner activation in ring buffers: each step computes two activation
 /// rows and the two output rows above them, so the activation is computed once per band
 /// (plus a halo row each side) and both rings stay in L2.
-#[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 fn forward_winograd(
     inner: &Conv,
@@ -212,7 +208,8 @@ mod tests {
         };
         // One band and strip, several of each (odd and even row counts, a one-row band, a
         // one-column strip), one-pixel-wide rows; the official 16/64 channels last.
-        // Eight channels or more take the Winograd path at the avx512 level.
+        // Eight channels or more take the Winograd path at the avx2, avx512 and neon levels;
+        // 13 and 25 columns end one column past the neon register blocks' 12 and 24 tiles.
         for (seed, (f, mid, h, w)) in [
             (8, 8, 5, 7),
             (8, 8, 70, 300),
@@ -222,6 +219,8 @@ mod tests {
             (16, 64, 36, 500),
             (3, 4, 9, 20),
             (2, 3, 1, 1),
+            (8, 8, 6, 13),
+            (12, 8, 3, 25),
         ]
         .into_iter()
         .enumerate()
@@ -234,7 +233,6 @@ mod tests {
                 inner.set_isa(isa);
                 outer.set_isa(isa);
                 let mut paths = vec![("tiled", forward_tiled(&inner, &outer, &x, &disp, h, w))];
-                #[cfg(target_arch = "x86_64")]
                 if let (Some(f1), Some(f2)) = (inner.winograd_filters(), outer.winograd_filters()) {
                     paths.push(("winograd", forward_winograd(&inner, &outer, f1, f2, &x, &disp, h, w)));
                 }

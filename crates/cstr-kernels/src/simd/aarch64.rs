@@ -116,4 +116,16 @@ impl F32Vector for float32x4_t {
         // SAFETY: NEON.
         unsafe { vmaxvq_f32(self) }
     }
+
+    #[inline(always)]
+    unsafe fn deinterleave(a: Self, b: Self) -> (Self, Self) {
+        // SAFETY: NEON (`uzp1`, `uzp2`).
+        unsafe { (vuzp1q_f32(a, b), vuzp2q_f32(a, b)) }
+    }
+
+    #[inline(always)]
+    unsafe fn interleave(a: Self, b: Self) -> (Self, Self) {
+        // SAFETY: NEON (`zip1`, `zip2`).
+        unsafe { (vzip1q_f32(a, b), vzip2q_f32(a, b)) }
+    }
 }

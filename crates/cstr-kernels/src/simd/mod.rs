@@ -75,4 +75,12 @@ pub(crate) trait F32Vector: Copy {
     unsafe fn reduce_add(self) -> f32;
     /// The largest lane.
     unsafe fn reduce_max(self) -> f32;
+
+    // Winograd family (`conv::winograd`): the lane shuffles of its NCHW transforms, where
+    // column tiles run along the lanes.
+
+    /// The even then the odd elements of the `2·LANES` consecutive values `a`, `b`.
+    unsafe fn deinterleave(a: Self, b: Self) -> (Self, Self);
+    /// `(a₀ b₀ a₁ b₁ …)`: the lanes of `a` and `b` alternated, as two vectors in order.
+    unsafe fn interleave(a: Self, b: Self) -> (Self, Self);
 }
