@@ -9,8 +9,9 @@
 //!
 //! Everything runs on host planes (NCHW, one image). Each residual block is fused, so the
 //! `[64, h, w]` inner activation — 1.5 GB at 2000×3000 — never exists: the portable path tiles
-//! it by rows (with a one-row halo) in a per-thread buffer; the AVX-512 path (Winograd, see
-//! `winograd.rs`) walks bands of rows keeping only four activation rows of a column strip.
+//! it by rows (with a one-row halo) in a per-thread buffer; the Winograd path (`avx2`, `avx512`
+//! and `neon`, see `cstr_kernels::conv::winograd`) walks bands of rows keeping only four
+//! activation rows of a column strip.
 
 use cstr_kernels::Isa;
 use cstr_kernels::conv::residual::residual_block;

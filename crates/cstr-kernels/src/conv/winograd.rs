@@ -238,8 +238,7 @@ pub(crate) trait PairKernel {
     type V: F32Vector;
     /// Output channels per register block: a divisor of [`CO_BLOCK`].
     const CO_ROWS: usize;
-    /// Vectors of tiles per full register block: 1 to 3, dividing nothing in particular (the
-    /// chunk's last block may be shorter).
+    /// Vectors of tiles per full register block, 1 to 3 (a chunk's last block may hold fewer).
     const TILE_VECS: usize;
 
     /// Whether this CPU has the level's features (the CPU check of [`conv3x3_pair_on`]).
