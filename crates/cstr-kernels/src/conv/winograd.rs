@@ -15,18 +15,18 @@
 //! rows `top ..= top + 3` into output rows `top + 1` and `top + 2`; [`conv2d_same`] walks bands
 //! of rows that way (the context adjustment chains two such walks per residual block,
 //! `conv::residual`). Column tiles (output column pairs) run along the vector lanes, in
-//! chunks of [`CHUNK_TILES`] so that the transformed input and the products stay in L1/L2.
+//! chunks of `CHUNK_TILES` so that the transformed input and the products stay in L1/L2.
 //!
-//! # A level's half ([`PairKernel`])
-//! The tiling, bounds checks, transforms (generic over [`F32Vector`], whose `deinterleave` and
+//! # A level's half (`PairKernel`)
+//! The tiling, bounds checks, transforms (generic over `F32Vector`, whose `deinterleave` and
 //! `interleave` are the level's lane shuffles) and the product loops around the register
 //! blocks are this module's. A level gives its vector type, its register block (`CO_ROWS`
 //! output channels × `TILE_VECS` vectors of tiles), the `#[target_feature]` entry that compiles
-//! [`pair_body`] with its features, and the register-block microkernel: `x86_64::avx512`
+//! `pair_body` with its features, and the register-block microkernel: `x86_64::avx512`
 //! (16 lanes, 8 × 3 vectors), `x86_64::avx2` (8 lanes, 4 × 3), `aarch64::neon` (4 lanes,
 //! 8 × 3, lane-indexed `fmla`). Every level sums each output over the input channels in the
 //! same order from zero, and the transforms are the same additions, so the x86 levels give the
-//! same bits. To add a level: implement [`PairKernel`] in its module and add its arm
+//! same bits. To add a level: implement `PairKernel` in its module and add its arm
 //! (`conv3x3_pair_on::<Level>`) to [`pair_kernel`].
 
 use rayon::prelude::*;
@@ -207,7 +207,7 @@ pub fn with_workspace<R>(f: impl FnOnce(&mut Workspace) -> R) -> R {
 /// A row-pair step: output rows `top + 1` and `top + 2` of the 3×3 "same" convolution whose
 /// input rows `top ..= top + 3` are in `ring` (zero-padded by one column each side), without
 /// bias: the `ring.len − 2` values of output row `r ∈ {0, 1}` of channel co at
-/// `out[(2·co + r)·stride..]`; returns `stride`. [`conv3x3_pair_on`] of each level.
+/// `out[(2·co + r)·stride..]`; returns `stride`. `conv3x3_pair_on` of each level.
 pub type PairFn = fn(&RowRing, isize, &Filters, &mut Scratch, &mut Vec<f32>) -> usize;
 
 /// The row-pair step of `isa`'s level, where it has a Winograd kernel (`avx2` and above on
@@ -232,27 +232,27 @@ pub fn pair_kernel(isa: Isa) -> Option<PairFn> {
 }
 
 /// One level's half of the row-pair step: its vector, register block and microkernel, and the
-/// `#[target_feature]` entry under which [`pair_body`] runs.
+/// `#[target_feature]` entry under which `pair_body` runs.
 pub(crate) trait PairKernel {
     /// The level's f32 vector; its lanes run along the column tiles.
     type V: F32Vector;
-    /// Output channels per register block: a divisor of [`CO_BLOCK`].
+    /// Output channels per register block: a divisor of `CO_BLOCK`.
     const CO_ROWS: usize;
     /// Vectors of tiles per full register block, 1 to 3 (a chunk's last block may hold fewer).
     const TILE_VECS: usize;
 
-    /// Whether this CPU has the level's features (the CPU check of [`conv3x3_pair_on`]).
+    /// Whether this CPU has the level's features (the CPU check of `conv3x3_pair_on`).
     fn available() -> bool;
 
-    /// [`pair_body`] compiled with the level's CPU features.
+    /// `pair_body` compiled with the level's CPU features.
     ///
     /// # Safety
-    /// The level's CPU features; [`pair_body`]'s contract.
+    /// The level's CPU features; `pair_body`'s contract.
     unsafe fn pair(step: Pair<'_>);
 
     /// `m[c][t] = Σ_ci u[ci][c0 + c] · v[ci][t]` for `c < CO_ROWS` and the `LANES·VECS` tiles
-    /// of one frequency: `u` is a filter block (`cin` rows of [`CO_BLOCK`]), input rows
-    /// [`CHUNK_TILES`] apart from `v`, output rows [`M_ROW`] apart from `m`. Sums over `ci`
+    /// of one frequency: `u` is a filter block (`cin` rows of `CO_BLOCK`), input rows
+    /// `CHUNK_TILES` apart from `v`, output rows [`M_ROW`] apart from `m`. Sums over `ci`
     /// in order, from zero.
     ///
     /// # Safety
@@ -261,7 +261,7 @@ pub(crate) trait PairKernel {
     unsafe fn register_block<const VECS: usize>(u: &[f32], c0: usize, v: *const f32, cin: usize, m: *mut f32);
 }
 
-/// One row-pair step's operands, as [`conv3x3_pair_on`] checked and sized them.
+/// One row-pair step's operands, as `conv3x3_pair_on` checked and sized them.
 pub(crate) struct Pair<'a> {
     ring: &'a RowRing,
     top: isize,
@@ -300,7 +300,7 @@ pub(crate) fn conv3x3_pair_on<K: PairKernel>(
 /// per filter block the products of every frequency and the output transform of its channels.
 ///
 /// # Safety
-/// The CPU features of level `K`; the operands as [`conv3x3_pair_on`] makes them.
+/// The CPU features of level `K`; the operands as `conv3x3_pair_on` makes them.
 #[inline(always)]
 pub(crate) unsafe fn pair_body<K: PairKernel>(step: Pair<'_>) {
     let Pair { ring, top, filters, tiles, stride, scratch, out } = step;
@@ -560,7 +560,7 @@ pub fn conv2d_same(
 /// at index ξ. Only adds and subtracts, the same at every level's vector width.
 ///
 /// # Safety
-/// The CPU features of `V`'s level ([`F32Vector`]).
+/// The CPU features of `V`'s level (`F32Vector`).
 #[inline(always)]
 pub(crate) unsafe fn input_transform<V: F32Vector>(d: [[V; 4]; 4]) -> [V; XI] {
     // Straight-line code through #[inline(always)] helpers: closures do not get the caller's
@@ -588,7 +588,7 @@ unsafe fn bt<V: F32Vector>([x0, x1, x2, x3]: [V; 4]) -> [V; 4] {
 /// `Aᵀ M A` of one tile's 16 frequencies: `y[r][k]` is output row r, column k of the tile.
 ///
 /// # Safety
-/// The CPU features of `V`'s level ([`F32Vector`]).
+/// The CPU features of `V`'s level (`F32Vector`).
 #[inline(always)]
 pub(crate) unsafe fn output_transform<V: F32Vector>(f: &[V; XI]) -> [[V; 2]; 2] {
     // Aᵀ over rows, column by column (straight-line, as in `input_transform`).

@@ -3,20 +3,20 @@
 //! whose products ran as nine shifted GEMMs. Same transforms (`Bᵀ d B`, `G g Gᵀ`, `Aᵀ M A`),
 //! but the vector lanes run along the channels, so no lane shuffles are needed.
 //!
-//! A task is one pair of output rows × a chunk of [`CHUNK_TILES`] column tiles: transform
+//! A task is one pair of output rows × a chunk of `CHUNK_TILES` column tiles: transform
 //! the chunk's 4×4 input patches (`[ξ][tile][cin]`), sixteen `[tiles × cin] · [cin × cout]`
 //! products in the level's register blocks (`[ξ][tile][cout]`), inverse transform into the
 //! output with the bias.
 //!
-//! # A level's half ([`Kernel`])
+//! # A level's half (`Kernel`)
 //! The task split, the transforms and the product loops around the register blocks are this
 //! module's, for every level. A level gives its vector (lanes along the channels), its
 //! register block (`TILE_ROWS` tiles × `CO_VECS` vectors of output channels), the channel
-//! multiples it takes, the `#[target_feature]` entry that compiles [`task`] with its features,
+//! multiples it takes, the `#[target_feature]` entry that compiles `task` with its features,
 //! and the register-block microkernel: `x86_64::avx512` (6 × 4 vectors of 16), `x86_64::avx2`
 //! (6 × 2 of 8; the same channel multiples as AVX-512, so both take the same convolutions and
 //! give the same bits), `aarch64::neon` (4 × 4 of 4, lane-indexed `fmla`). To add a level:
-//! implement [`Kernel`] in its module and add its arm to [`kernel`].
+//! implement `Kernel` in its module and add its arm to [`kernel`].
 
 use rayon::prelude::*;
 
@@ -46,7 +46,7 @@ impl Filters {
 }
 
 /// A level's channels-last convolution: `conv(x, filters, bias, batch, h, w, out)`, as
-/// [`conv2d_same_on`] computes it.
+/// `conv2d_same_on` computes it.
 pub type ConvFn = fn(&[f32], &Filters, &[f32], usize, usize, usize, &mut [f32]);
 
 /// The channels-last kernel of `isa`'s level where it takes `cin → cout` channels (`avx2` and
@@ -77,11 +77,11 @@ fn level_kernel<K: Kernel>(cin: usize, cout: usize) -> Option<ConvFn> {
 }
 
 /// One level's half of the channels-last kernel: its vector, register block, channel
-/// multiples and microkernel, and the `#[target_feature]` entry under which [`task`] runs.
+/// multiples and microkernel, and the `#[target_feature]` entry under which `task` runs.
 pub(crate) trait Kernel {
     /// The level's f32 vector; its lanes run along the channels.
     type V: F32Vector;
-    /// Tiles per register block: a divisor of [`CHUNK_TILES`].
+    /// Tiles per register block: a divisor of `CHUNK_TILES`.
     const TILE_ROWS: usize;
     /// Output vectors per register block.
     const CO_VECS: usize;
@@ -96,15 +96,15 @@ pub(crate) trait Kernel {
     fn available() -> bool;
 
     /// Whether this level's kernel takes these channels on this CPU (the CPU check of
-    /// [`conv2d_same_on`]).
+    /// `conv2d_same_on`).
     fn takes(cin: usize, cout: usize) -> bool {
         cin.is_multiple_of(Self::CIN_MULTIPLE) && cout.is_multiple_of(Self::COUT_MULTIPLE) && Self::available()
     }
 
-    /// [`task`] compiled with the level's CPU features.
+    /// `task` compiled with the level's CPU features.
     ///
     /// # Safety
-    /// The level's CPU features; [`task`]'s contract.
+    /// The level's CPU features; `task`'s contract.
     unsafe fn task(t: Task<'_>);
 
     /// `m[r][c] = Σ_ci v[r][ci] · u[ci][c]` for `TILE_ROWS` tiles r × `CO_BLOCK` output channels
@@ -218,7 +218,7 @@ struct Shape {
     cout: usize,
 }
 
-/// One task of [`conv2d_same_on`]: output rows r0, r0 + 1 × the `count` column tiles from t0
+/// One task of `conv2d_same_on`: output rows r0, r0 + 1 × the `count` column tiles from t0
 /// of one image (`image` `[h, w, cin]` into `out` `[h, w, cout]`), through the thread's
 /// transformed patches `v` and products `m` (frequencies `v_stride`, `m_stride` apart).
 pub(crate) struct Task<'a> {
@@ -241,7 +241,7 @@ pub(crate) struct Task<'a> {
 ///
 /// # Safety
 /// The CPU features of level `K`; `count ≤ CHUNK_TILES` a multiple of `K::TILE_ROWS`, the
-/// scratch as [`conv2d_same_on`] sizes it.
+/// scratch as `conv2d_same_on` sizes it.
 #[inline(always)]
 pub(crate) unsafe fn task<K: Kernel>(t: Task<'_>) {
     let Task { image, filters, bias, shape, r0, t0, count, v, v_stride, m, m_stride, out } = t;
@@ -312,7 +312,7 @@ unsafe fn transform_input<V: F32Vector>(
 /// `K::TILE_ROWS`), in level `K`'s register blocks.
 ///
 /// # Safety
-/// The CPU features of level `K`; `v`, `m` as in [`conv2d_same_on`].
+/// The CPU features of level `K`; `v`, `m` as in `conv2d_same_on`.
 #[inline(always)]
 unsafe fn products<K: Kernel>(f: &Filters, v: &[f32], v_stride: usize, m: &mut [f32], m_stride: usize, count: usize) {
     let (cin, cout) = (f.cin, f.cout);
@@ -351,7 +351,7 @@ unsafe fn products<K: Kernel>(f: &Filters, v: &[f32], v_stride: usize, m: &mut [
 /// where those are inside the image.
 ///
 /// # Safety
-/// The CPU features of `V`'s level; `m` as in [`conv2d_same_on`]; `out` is the image's
+/// The CPU features of `V`'s level; `m` as in `conv2d_same_on`; `out` is the image's
 /// `[h, w, cout]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
