@@ -4,6 +4,8 @@
 
 pub mod conv;
 pub mod linear;
+pub mod winograd;
+pub mod winograd_nhwc;
 
 use crate::isa::{Isa, Level};
 
