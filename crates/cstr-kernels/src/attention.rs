@@ -9,16 +9,21 @@
 //! contiguous (the keys are transposed per head into scratch), which the `gemm` crate packs
 //! with vector copies rather than scalar gathers. `reference` is the naive twin the tests
 //! compare against.
+//!
+//! Heads of 32 channels at a SIMD level run the register-blocked kernel instead ([`blocked`]:
+//! one driver for every level, each level contributing its vector, its `e^x` steps, its
+//! register blocking and its CPU-feature entry point); [`blocked_kernel`] picks the level, in
+//! this one place. With bf16 at the `amx` level they run the AMX tile kernel
+//! (`x86_64::amx::attention`).
 
+pub(crate) mod blocked;
+
+use self::blocked::{Buffers, Head, Kernel};
 use crate::fast_math::{multiversion, softmax_numerators};
 use crate::gemm::{Accumulate, Operand, matmul};
 use crate::isa::Isa;
-#[cfg(target_arch = "x86_64")]
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::isa::Level;
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx2::attention as avx2;
-#[cfg(target_arch = "x86_64")]
-use crate::x86_64::avx512::attention as avx512;
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
 /// cross-attention layer does (right index > left index cannot be a match).
@@ -85,10 +90,10 @@ pub struct Scratch {
     keys_t: Vec<f32>,
     /// `[L]`: 1 / softmax denominator of each row
     inv_sums: Vec<f32>,
-    #[cfg(target_arch = "x86_64")]
-    avx512: avx512::Buffers,
-    #[cfg(target_arch = "x86_64")]
-    avx2: avx2::Buffers,
+    /// The blocked kernel's (any level)
+    blocked: Buffers,
+    #[cfg(amx)]
+    amx: crate::x86_64::amx::attention::HeadBuffers,
 }
 
 impl Scratch {
@@ -149,25 +154,46 @@ fn head_logits(isa: Isa, s: Shape, p: &Projections, e: usize, mask: Mask, scratc
 }
 }
 
-/// Which implementation runs: the AVX-512 kernel at that level for heads of its size, else
-/// its AVX2 twin at the `avx2` level ([`use_avx2`]), else the portable GEMM-based one.
-#[cfg(target_arch = "x86_64")]
-fn use_avx512(isa: Isa, s: Shape) -> bool {
-    s.head_dim() == avx512::HEAD_DIM && isa.has(Level::Avx512)
+/// The blocked kernel's two entry points at one level.
+#[derive(Clone, Copy)]
+struct BlockedKernel {
+    attend_head: fn(&Head, &mut Buffers, &mut [f32], usize),
+    add_head_logits: fn(&Head, &mut Buffers, &mut [f32]),
 }
 
-/// Whether the AVX2 kernel runs: heads of its size at the `avx2` level where the AVX-512
-/// kernel does not run.
-#[cfg(target_arch = "x86_64")]
-fn use_avx2(isa: Isa, s: Shape) -> bool {
-    s.head_dim() == avx2::HEAD_DIM && isa.has(Level::Avx2) && !use_avx512(isa, s)
+impl BlockedKernel {
+    fn of<K: Kernel>() -> Option<Self> {
+        Some(Self { attend_head: blocked::attend_head::<K>, add_head_logits: blocked::add_head_logits::<K> })
+    }
 }
 
-/// Head `e` of one sequence as the AVX-512 and AVX2 kernels take it.
-#[cfg(target_arch = "x86_64")]
-fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> avx512::Head<'a> {
+/// Which kernel runs heads of this shape at this level: the blocked kernel of the highest SIMD
+/// level `isa` has, for heads of [`blocked::HEAD_DIM`]; `None` for the portable GEMM path.
+fn blocked_kernel(isa: Isa, s: Shape) -> Option<BlockedKernel> {
+    if s.head_dim() != blocked::HEAD_DIM {
+        return None;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::x86_64::{avx2::attention::Avx2, avx512::attention::Avx512};
+        if isa.has(Level::Avx512) {
+            return BlockedKernel::of::<Avx512>();
+        }
+        if isa.has(Level::Avx2) {
+            return BlockedKernel::of::<Avx2>();
+        }
+    }
+    #[cfg(target_arch = "aarch64")]
+    if isa.has(Level::Neon) {
+        return BlockedKernel::of::<crate::aarch64::neon::attention::Neon>();
+    }
+    None
+}
+
+/// Head `e` of one sequence as the blocked and AMX kernels take it.
+fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
     let (d, np) = (s.head_dim(), s.positions());
-    avx512::Head {
+    Head {
         len: s.len,
         q: &p.q[e * d..],
         k: &p.k[e * d..],
@@ -186,25 +212,20 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
         !bf16 || cfg!(amx) && isa.level() == crate::isa::Level::Amx,
         "bf16 attention needs the amx level, not {isa}"
     );
-    #[cfg(target_arch = "x86_64")]
-    if use_avx512(isa, s) {
-        p.check(s);
-        let d = s.head_dim();
-        for e in 0..s.heads {
-            avx512::attend_head(&head(s, p, e), &mut scratch.avx512, &mut out[e * d..], s.dim, bf16);
+    let Some(kernel) = blocked_kernel(isa, s) else {
+        return attend_portable(isa, s, p, scratch, out);
+    };
+    p.check(s);
+    let d = s.head_dim();
+    for e in 0..s.heads {
+        let (h, out) = (head(s, p, e), &mut out[e * d..]);
+        #[cfg(amx)]
+        if bf16 {
+            crate::x86_64::amx::attention::attend_head(&h, &mut scratch.amx, out, s.dim);
+            continue;
         }
-        return;
+        (kernel.attend_head)(&h, &mut scratch.blocked, out, s.dim);
     }
-    #[cfg(target_arch = "x86_64")]
-    if use_avx2(isa, s) {
-        p.check(s);
-        let d = s.head_dim();
-        for e in 0..s.heads {
-            avx2::attend_head(&head(s, p, e), &mut scratch.avx2, &mut out[e * d..], s.dim, bf16);
-        }
-        return;
-    }
-    attend_portable(isa, s, p, scratch, out);
 }
 
 /// [`attend`] on the portable GEMM path (any CPU, any head size).
@@ -228,24 +249,19 @@ pub fn attend_portable(isa: Isa, s: Shape, p: &Projections, scratch: &mut Scratc
 
 /// The masked logits of one sequence summed over heads, `[L, L]`, into `summed`.
 pub fn summed_logits(isa: Isa, s: Shape, p: &Projections, mask: Mask, scratch: &mut Scratch, summed: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if use_avx512(isa, s) || use_avx2(isa, s) {
-        let l = s.len;
-        p.check(s);
-        let summed = &mut summed[..l * l];
-        summed.fill(0.0);
-        for e in 0..s.heads {
-            match use_avx512(isa, s) {
-                true => avx512::add_head_logits(&head(s, p, e), &mut scratch.avx512, summed),
-                false => avx2::add_head_logits(&head(s, p, e), &mut scratch.avx2, summed),
-            }
-        }
-        if mask == Mask::FutureKeys {
-            mask_future_keys(summed, l);
-        }
-        return;
+    let Some(kernel) = blocked_kernel(isa, s) else {
+        return summed_logits_portable(isa, s, p, mask, scratch, summed);
+    };
+    let l = s.len;
+    p.check(s);
+    let summed = &mut summed[..l * l];
+    summed.fill(0.0);
+    for e in 0..s.heads {
+        (kernel.add_head_logits)(&head(s, p, e), &mut scratch.blocked, summed);
     }
-    summed_logits_portable(isa, s, p, mask, scratch, summed);
+    if mask == Mask::FutureKeys {
+        mask_future_keys(summed, l);
+    }
 }
 
 fn mask_future_keys(logits: &mut [f32], l: usize) {
@@ -325,8 +341,10 @@ mod tests {
     fn fused_kernel_matches_naive_reference_on_random_shapes() {
         // (len, heads, head_dim, extra row stride): strided rows as in a fused q|k|v buffer,
         // lengths below, at and across the positional block size.
-        // Heads of 32 also run the AVX-512 kernel at that level and its AVX2 twin at `avx2`,
-        // including lengths that are not multiples of their query and key blocks.
+        // Heads of 32 also run the blocked kernel of every SIMD level (AVX-512: 16 queries ×
+        // 16 keys, 8 shifts, values 8 rows; AVX2: 8 × 8, 8 shifts, values 4 rows; NEON: 16 × 4,
+        // 4 shifts, values 4 rows), with lengths around their lane widths, shifts and query
+        // blocks (1–9, 12, 13, 15–17, 20, 23, 31, 33, 35) and several blocks long.
         let shapes = [
             (1, 1, 4, 0),
             (5, 2, 3, 7),
@@ -335,11 +353,27 @@ mod tests {
             (70, 2, 8, 5),
             (33, 4, 32, 256),
             (1, 1, 32, 0),
-            (23, 2, 32, 3),
-            (64, 4, 32, 0),
+            (2, 1, 32, 0),
+            (3, 2, 32, 5),
+            (4, 1, 32, 0),
+            (5, 1, 32, 1),
+            (6, 1, 32, 0),
+            (7, 1, 32, 0),
+            (8, 1, 32, 0),
+            (9, 2, 32, 3),
+            (12, 1, 32, 0),
+            (13, 1, 32, 2),
+            (15, 1, 32, 32),
             (16, 1, 32, 0),
+            (17, 1, 32, 0),
+            (20, 1, 32, 0),
+            (23, 2, 32, 3),
+            (31, 1, 32, 0),
+            (35, 1, 32, 0),
             (47, 2, 32, 1),
-            (100, 1, 32, 0),
+            (64, 4, 32, 0),
+            (100, 1, 32, 7),
+            (157, 4, 32, 256),
         ];
         for (seed, (len, heads, head_dim, extra)) in shapes.into_iter().enumerate() {
             let s = Shape { len, dim: heads * head_dim, heads };

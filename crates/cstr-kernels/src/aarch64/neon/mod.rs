@@ -2,6 +2,8 @@
 //! register-block microkernel and lane width, 4 f32 lanes and 32 vector registers), the other
 //! halves being the x86 levels' under `x86_64/`.
 
+pub mod attention;
+
 use crate::isa::{Isa, Level};
 
 /// Whether this CPU runs these kernels: the soundness check of their safe entry points (which

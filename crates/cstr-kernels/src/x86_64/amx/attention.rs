@@ -14,6 +14,8 @@ use std::arch::asm;
 use std::arch::x86_64::*;
 
 use super::{Aligned, TileScope, round_rows, round16};
+use crate::attention::blocked::{self, Head};
+use crate::x86_64::avx512::attention::Avx512;
 
 /// Channels per head.
 pub const HEAD_DIM: usize = 32;
@@ -216,6 +218,59 @@ impl PackedHead {
                 let diag = _mm512_i32gather_ps::<4>(diagonal, r.as_ptr().add(shift).cast());
                 _mm512_mask_storeu_ps(rows.as_mut_ptr().add(row * l + j0), mask, _mm512_add_ps(sum, diag));
             }
+        }
+    }
+}
+
+/// Per-thread buffers of [`attend_head`]: one block of rows and the head in bf16 tiles.
+#[derive(Debug, Default)]
+pub struct HeadBuffers {
+    /// `[VALUE_ROWS, L]` logits, then softmax numerators
+    rows: Vec<f32>,
+    /// The head's values in bf16 tiles, for the value product
+    values: super::PackedValues,
+    value_scratch: super::ValueScratch,
+    /// The head's queries, keys and encodings in bf16 tiles, for the logits
+    head: PackedHead,
+}
+
+/// Attention output of one head with bf16 inputs to the logits and the value product:
+/// `out[i·out_stride + ch]` for query i and ch < 32 (`out` starts at the head's first output
+/// channel). The callers ask for the `amx` level (bf16 attention runs only there).
+pub(crate) fn attend_head(h: &Head, bufs: &mut HeadBuffers, out: &mut [f32], out_stride: usize) {
+    assert!(crate::x86_64::avx512::available(), "AVX-512 kernel on a CPU without AVX-512");
+    h.check();
+    assert!(out_stride >= HEAD_DIM && out.len() >= (h.len - 1) * out_stride + HEAD_DIM, "attention output rows");
+    // SAFETY: AVX-512F was checked above (the AMX tiles by `TileScope::new`); every pointer
+    // offset is bounded by the checks on `h` and `out`.
+    unsafe { attend_head_amx(h, bufs, out, out_stride) }
+}
+
+/// Logits of 16 queries at a time on tiles, the softmax in f32 (the AVX-512 level's), then 32
+/// rows of numerators, rounded to bf16, times the head's values.
+#[target_feature(enable = "avx512f")]
+fn attend_head_amx(h: &Head, bufs: &mut HeadBuffers, out: &mut [f32], out_stride: usize) {
+    const ROWS: usize = super::VALUE_ROWS;
+    const { assert!(ROWS == 2 * BLOCK && HEAD_DIM == super::HEAD_DIM && HEAD_DIM == blocked::HEAD_DIM) };
+    let l = h.len;
+    bufs.values.pack(h.v, h.stride, l);
+    bufs.head.pack(l, h.q, h.k, h.stride, h.q_r, h.k_r);
+    bufs.rows.resize(ROWS * l, 0.0);
+    let tiles = TileScope::new();
+    for i0 in (0..l).step_by(ROWS) {
+        let valid = ROWS.min(l - i0);
+        for q0 in (0..valid).step_by(BLOCK) {
+            bufs.head.logits(&tiles, i0 + q0, &mut bufs.rows[q0 * l..]);
+        }
+        let mut inv = [0f32; ROWS];
+        for (r, inv) in inv.iter_mut().enumerate().take(valid) {
+            // SAFETY: AVX-512F is enabled in this function.
+            *inv = 1.0 / unsafe { blocked::softmax_numerators::<Avx512>(&mut bufs.rows[r * l..(r + 1) * l]) };
+        }
+        let sums = super::weighted_values(&tiles, &bufs.rows, valid, &bufs.values, &mut bufs.value_scratch);
+        for (r, (row, &inv)) in sums.chunks(HEAD_DIM).zip(&inv).enumerate().take(valid) {
+            let dst = &mut out[(i0 + r) * out_stride..][..HEAD_DIM];
+            dst.iter_mut().zip(row).for_each(|(o, &x)| *o = x * inv);
         }
     }
 }

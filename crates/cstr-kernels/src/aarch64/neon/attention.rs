@@ -1,0 +1,68 @@
+//! The NEON level's half of the blocked attention kernel (`attention/blocked.rs`, which has the
+//! scheme and the driver): 4 lanes and 32 registers.
+//!
+//! # The blocking
+//! Blocks of 16 queries × 4 keys: four groups of four shifts. Per channel the block loads 4 key
+//! windows and 4 × 2 encoding vectors and broadcasts 16 queries, for 32 FMAs and 16 adds; its
+//! registers are the 16 accumulators, the 8 encodings, a key window, its sum with an encoding
+//! and a broadcast query (27 of 32). Fewer shifts per group would cost an encoding pair per
+//! group and more would cost key loads (the loads per channel are `2·GROUPS + SHIFTS`, least at
+//! 4 × 4 for 16 queries); four shifts also keep the masked blocks at the ends of a row (which
+//! copy their lanes one by one, NEON having no masked loads) to three. Eight queries would use
+//! half the registers and load more per FMA (8 vector loads for 16 FMAs rather than 12 for 32).
+//! The value product takes 4 rows × 16 channels (16 accumulators, 4 value vectors): per key,
+//! 4 vector loads and 4 broadcasts for 16 FMAs.
+//!
+//! `e^x` rounds with `frintn` and builds `2^n` in the exponent bits, 0 below −87.34 as in the
+//! portable [`crate::fast_math::exp`] (within an ulp of it: this one fuses its multiply-adds).
+
+use std::arch::aarch64::*;
+
+use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
+
+/// Queries per block of logits: [`GROUPS`] groups of [`SHIFTS`] rows.
+const QUERIES: usize = 16;
+/// Distinct key shifts of a block: rows r and r + SHIFTS read the same keys.
+const SHIFTS: usize = 4;
+const GROUPS: usize = QUERIES / SHIFTS;
+/// Queries per value block, each with [`VALUE_VECS`] accumulators (16 in all).
+const VALUE_ROWS: usize = 4;
+/// Channel vectors per value block (16 channels: two blocks per head).
+const VALUE_VECS: usize = 4;
+
+/// The NEON level of the kernel.
+pub(crate) struct Neon;
+
+type Blocks = Blocking<Neon, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>;
+
+impl Kernel for Neon {
+    type V = float32x4_t;
+    /// The smallest argument whose `2^n` is a normal f32; below, 0.
+    const EXP_FLOOR: f32 = -87.336_55;
+
+    fn available() -> bool {
+        super::available()
+    }
+
+    #[inline(always)]
+    unsafe fn round(x: float32x4_t) -> float32x4_t {
+        // SAFETY: NEON (`frintn`: to nearest, ties to even).
+        unsafe { vrndnq_f32(x) }
+    }
+
+    #[inline(always)]
+    unsafe fn scale(p: float32x4_t, n: float32x4_t, x: float32x4_t) -> float32x4_t {
+        // SAFETY: NEON.
+        unsafe {
+            let underflow = vcltq_f32(x, vdupq_n_f32(Self::EXP_FLOOR));
+            let biased = vaddq_s32(vcvtq_s32_f32(n), vdupq_n_s32(127));
+            let pow2 = vreinterpretq_f32_s32(vshlq_n_s32::<23>(biased));
+            vreinterpretq_f32_u32(vbicq_u32(vreinterpretq_u32_f32(vmulq_f32(p, pow2)), underflow))
+        }
+    }
+
+    unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
+        // SAFETY: NEON is part of the aarch64 baseline; the rest is the caller's contract.
+        unsafe { Blocks::run(h, bufs, task) }
+    }
+}
