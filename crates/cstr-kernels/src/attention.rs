@@ -10,10 +10,11 @@
 //! with vector copies rather than scalar gathers. `reference` is the naive twin the tests
 //! compare against.
 //!
-//! Heads of 32 channels at a SIMD level run the register-blocked kernel instead ([`blocked`]:
-//! one driver for every level, each level contributing its vector, its `e^x` steps, its
-//! register blocking and its CPU-feature entry point); [`blocked_kernel`] picks the level, in
-//! this one place. With bf16 at the `amx` level they run the AMX tile kernel
+//! Heads of 32 channels at a SIMD level (avx2, avx512, neon) run the register-blocked kernel
+//! instead (`attention/blocked.rs`: one driver for every level, each level contributing its
+//! vector, its `e^x` steps, its register blocking and its CPU-feature entry point, in
+//! `x86_64/<level>/attention.rs` and `aarch64/neon/attention.rs`); `blocked_kernel` picks the
+//! level, in this one place. With bf16 at the `amx` level they run the AMX tile kernel
 //! (`x86_64::amx::attention`).
 
 pub(crate) mod blocked;
@@ -66,7 +67,7 @@ pub struct Projections<'a> {
 
 impl Projections<'_> {
     /// Panics unless every row the kernel reads lies inside the slices.
-    fn check(&self, s: Shape) {
+    pub(crate) fn check(&self, s: Shape) {
         let tokens = (s.len - 1) * self.stride + s.dim;
         let positions = s.dim * s.positions();
         assert!(self.stride >= s.dim, "attention stride");
@@ -193,15 +194,15 @@ fn blocked_kernel(isa: Isa, s: Shape) -> Option<BlockedKernel> {
 /// Head `e` of one sequence as the blocked and AMX kernels take it.
 fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
     let (d, np) = (s.head_dim(), s.positions());
-    Head {
-        len: s.len,
+    let p = Projections {
         q: &p.q[e * d..],
         k: &p.k[e * d..],
         v: &p.v[e * d..],
         stride: p.stride,
         q_r: &p.q_r[e * d * np..],
         k_r: &p.k_r[e * d * np..],
-    }
+    };
+    Head { len: s.len, p }
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads

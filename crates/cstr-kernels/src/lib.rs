@@ -17,7 +17,7 @@
 //! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
 //! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
 //! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
-//! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
+//! | attention | [`attention::attend`], [`attention::summed_logits`] | one driver, `attention::blocked`; its level halves `x86_64::{avx2, avx512}::attention`, `aarch64::neon::attention`; `x86_64::amx::attention` (bf16) |
 //! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
 //! | scratch and fills | [`buffers`] | — |
 //!
@@ -27,6 +27,13 @@
 //! inner `unsafe fn` signatures are the contract: an `x86_64::avx2` module whose kernels have
 //! the same signatures slots in with one `pub mod` line in `x86_64/mod.rs` and one arm per
 //! family at that dispatch point.
+//!
+//! Families moved onto one driver (the attention's `attention::blocked`, the channels-last
+//! Winograd's `Kernel`) take the other form: the driver, generic over a small per-family trait
+//! (the level's `simd::F32Vector` type, its block constants, the few steps that differ
+//! between instruction sets, and a `#[target_feature]` entry that compiles the driver), lives
+//! once in arch-neutral code, and a level is one file implementing that trait plus one arm at
+//! the family's dispatch point.
 //!
 //! The naive twins of the kernels (`reference` functions) are built for this crate's tests
 //! and, with the `reference` feature, for other crates' tests; they are not public API.

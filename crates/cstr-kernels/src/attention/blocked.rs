@@ -33,33 +33,27 @@
 
 use std::marker::PhantomData;
 
+use super::{Projections, Shape};
 use crate::fast_math::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+use crate::isa::{Isa, Level};
 use crate::simd::F32Vector;
 
 /// Channels per head the blocked kernel is written for (CSTR's 128 channels over 4 heads).
 pub const HEAD_DIM: usize = 32;
 
-/// One head of one sequence, as slices starting at the head's first channel.
+/// One head of one sequence of `len` tokens: its projections as slices that start at the
+/// head's first channel.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Head<'a> {
     pub len: usize,
-    pub q: &'a [f32],
-    pub k: &'a [f32],
-    pub v: &'a [f32],
-    pub stride: usize,
-    pub q_r: &'a [f32],
-    pub k_r: &'a [f32],
+    pub p: Projections<'a>,
 }
 
 impl Head<'_> {
     /// Panics unless every row the kernels read lies inside the slices.
     pub(crate) fn check(&self) {
-        let (l, np) = (self.len, 2 * self.len - 1);
-        let tokens = (l - 1) * self.stride + HEAD_DIM;
-        assert!(l > 0 && self.stride >= HEAD_DIM, "attention head shape");
-        assert!(self.q.len() >= tokens && self.k.len() >= tokens && self.v.len() >= tokens, "attention head rows");
-        // channel-major encodings: the head's 32 rows of np positions
-        assert!(self.q_r.len() >= HEAD_DIM * np && self.k_r.len() >= HEAD_DIM * np, "attention head encodings");
+        assert!(self.len > 0, "attention head of no tokens");
+        self.p.check(Shape { len: self.len, dim: HEAD_DIM, heads: 1 });
     }
 }
 
@@ -87,12 +81,16 @@ pub(crate) enum Task<'a> {
 pub(crate) trait Kernel {
     /// The level's f32 vector; its lanes run along the keys (logits) and channels (values).
     type V: F32Vector;
+    /// The level this kernel needs.
+    const LEVEL: Level;
     /// Where `e^x` clamps its argument from below, so that `2^n` stays in the level's range.
     const EXP_FLOOR: f32;
 
     /// Whether this CPU has the level: the soundness check of [`attend_head`] and
     /// [`add_head_logits`].
-    fn available() -> bool;
+    fn available() -> bool {
+        Isa::detected().has(Self::LEVEL)
+    }
 
     /// Lane-wise rounding to the nearest integer, ties to even.
     ///
@@ -146,7 +144,7 @@ pub(crate) fn add_head_logits<K: Kernel>(h: &Head, bufs: &mut Buffers, summed: &
 #[inline(always)]
 pub(crate) fn copy_keys(h: &Head, from: usize, keys_t: &mut [f32]) {
     let l = h.len;
-    for (j, key) in h.k.chunks(h.stride).take(l).enumerate().skip(from) {
+    for (j, key) in h.p.k.chunks(h.p.stride).take(l).enumerate().skip(from) {
         for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
             keys_t[ch * l + j] = x;
         }
@@ -321,7 +319,7 @@ impl<
         let mut queries = [[0f32; QUERIES]; HEAD_DIM];
         for r in 0..valid {
             for (ch, q) in queries.iter_mut().enumerate() {
-                q[r] = h.q[(i0 + r) * h.stride + ch];
+                q[r] = h.p.q[(i0 + r) * h.p.stride + ch];
             }
         }
         let lanes = Self::LANES as isize;
@@ -374,15 +372,18 @@ impl<
             // contract).
             unsafe {
                 // Pointers may start before their row (masked lanes only): wrapping arithmetic.
-                let pos: [(K::V, K::V); GROUPS] = std::array::from_fn(|g| {
-                    let k_r = h.k_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
-                    let q_r = h.q_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
-                    if MASKED {
+                // (A loop rather than `array::from_fn`: NEON's masked loads are long enough
+                // that LLVM would call the closure.)
+                let mut pos = [(K::V::zero(), K::V::zero()); GROUPS];
+                for (g, pos) in pos.iter_mut().enumerate() {
+                    let k_r = h.p.k_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
+                    let q_r = h.p.q_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
+                    *pos = if MASKED {
                         (K::V::load_masked(pos_masks[g], k_r), K::V::load_masked(pos_masks[g], q_r))
                     } else {
                         (K::V::load(k_r), K::V::load(q_r))
-                    }
-                });
+                    };
+                }
                 let keys = keys_t.as_ptr().wrapping_offset(ch as isize * l + j0);
                 for s in 0..SHIFTS {
                     let key = if MASKED {
@@ -437,7 +438,7 @@ impl<
             // SAFETY: value row j < L, channels c0..c0+VALUE_VECS·LANES ≤ 32 (checked head);
             // rows[r·L + j] with r < VALUE_ROWS is inside `rows`.
             unsafe {
-                let v = h.v.as_ptr().add(j * h.stride + c0);
+                let v = h.p.v.as_ptr().add(j * h.p.stride + c0);
                 let vs: [K::V; VALUE_VECS] = std::array::from_fn(|k| K::V::load(v.add(k * lanes)));
                 for r in 0..VALUE_ROWS {
                     let p = K::V::splat(*rows.get_unchecked(r * l + j));

@@ -19,6 +19,7 @@
 use std::arch::aarch64::*;
 
 use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
+use crate::isa::Level;
 
 /// Queries per block of logits: [`GROUPS`] groups of [`SHIFTS`] rows.
 const QUERIES: usize = 16;
@@ -38,11 +39,8 @@ type Blocks = Blocking<Neon, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>;
 impl Kernel for Neon {
     type V = float32x4_t;
     /// The smallest argument whose `2^n` is a normal f32; below, 0.
+    const LEVEL: Level = Level::Neon;
     const EXP_FLOOR: f32 = -87.336_55;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     #[inline(always)]
     unsafe fn round(x: float32x4_t) -> float32x4_t {

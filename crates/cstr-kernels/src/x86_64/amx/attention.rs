@@ -222,7 +222,7 @@ impl PackedHead {
     }
 }
 
-/// Per-thread buffers of [`attend_head`]: one block of rows and the head in bf16 tiles.
+/// Per-thread buffers of `attend_head`: one block of rows and the head in bf16 tiles.
 #[derive(Debug, Default)]
 pub struct HeadBuffers {
     /// `[VALUE_ROWS, L]` logits, then softmax numerators
@@ -253,8 +253,8 @@ fn attend_head_amx(h: &Head, bufs: &mut HeadBuffers, out: &mut [f32], out_stride
     const ROWS: usize = super::VALUE_ROWS;
     const { assert!(ROWS == 2 * BLOCK && HEAD_DIM == super::HEAD_DIM && HEAD_DIM == blocked::HEAD_DIM) };
     let l = h.len;
-    bufs.values.pack(h.v, h.stride, l);
-    bufs.head.pack(l, h.q, h.k, h.stride, h.q_r, h.k_r);
+    bufs.values.pack(h.p.v, h.p.stride, l);
+    bufs.head.pack(l, h.p.q, h.p.k, h.p.stride, h.p.q_r, h.p.k_r);
     bufs.rows.resize(ROWS * l, 0.0);
     let tiles = TileScope::new();
     for i0 in (0..l).step_by(ROWS) {

@@ -11,6 +11,7 @@
 use std::arch::x86_64::*;
 
 use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
+use crate::isa::Level;
 
 /// Queries per block of logits (8 accumulators), each with its own key shift.
 const QUERIES: usize = 8;
@@ -27,11 +28,8 @@ type Blocks = Blocking<Avx2, QUERIES, QUERIES, 1, VALUE_ROWS, VALUE_VECS>;
 impl Kernel for Avx2 {
     type V = __m256;
     /// The smallest argument whose `2^n` is a normal f32; below, 0.
+    const LEVEL: Level = Level::Avx2;
     const EXP_FLOOR: f32 = -87.336_55;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     #[inline(always)]
     unsafe fn round(x: __m256) -> __m256 {

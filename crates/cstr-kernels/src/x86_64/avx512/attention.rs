@@ -11,6 +11,7 @@
 use std::arch::x86_64::*;
 
 use crate::attention::blocked::{Blocking, Buffers, HEAD_DIM, Head, Kernel, Task, copy_keys};
+use crate::isa::Level;
 
 /// Queries per block of logits: two groups of [`SHIFTS`] rows that share their key loads.
 const QUERIES: usize = 16;
@@ -31,11 +32,8 @@ type Blocks = Blocking<Avx512, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>;
 impl Kernel for Avx512 {
     type V = __m512;
     /// `vscalefps` gives the subnormals down to here, and 0 below.
+    const LEVEL: Level = Level::Avx512;
     const EXP_FLOOR: f32 = -104.0;
-
-    fn available() -> bool {
-        super::available()
-    }
 
     #[inline(always)]
     unsafe fn round(x: __m512) -> __m512 {
@@ -54,9 +52,9 @@ impl Kernel for Avx512 {
     unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32]) {
         let (l, full) = (h.len, h.len / LANES * LANES);
         assert!(keys_t.len() >= HEAD_DIM * l, "key transpose bounds");
-        let stride = i32::try_from(h.stride).expect("attention stride fits i32");
+        let stride = i32::try_from(h.p.stride).expect("attention stride fits i32");
         // SAFETY: AVX-512F (the trait's contract); the gather reads k[(j0 + lane)·stride + ch]
-        // for keys < full ≤ L, inside `h.k` (checked head); the store writes
+        // for keys < full ≤ L, inside `h.p.k` (checked head); the store writes
         // keys_t[ch·L + j0..+16] < 32·L.
         unsafe {
             let offsets = _mm512_mullo_epi32(
@@ -65,7 +63,7 @@ impl Kernel for Avx512 {
             );
             for j0 in (0..full).step_by(LANES) {
                 for ch in 0..HEAD_DIM {
-                    let column = _mm512_i32gather_ps::<4>(offsets, h.k.as_ptr().add(j0 * h.stride + ch).cast());
+                    let column = _mm512_i32gather_ps::<4>(offsets, h.p.k.as_ptr().add(j0 * h.p.stride + ch).cast());
                     _mm512_storeu_ps(keys_t.as_mut_ptr().add(ch * l + j0), column);
                 }
             }
