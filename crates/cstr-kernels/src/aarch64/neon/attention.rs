@@ -21,20 +21,13 @@ use std::arch::aarch64::*;
 use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
 use crate::isa::Level;
 
-/// Queries per block of logits: [`GROUPS`] groups of [`SHIFTS`] rows.
-const QUERIES: usize = 16;
-/// Distinct key shifts of a block: rows r and r + SHIFTS read the same keys.
-const SHIFTS: usize = 4;
-const GROUPS: usize = QUERIES / SHIFTS;
-/// Queries per value block, each with [`VALUE_VECS`] accumulators (16 in all).
-const VALUE_ROWS: usize = 4;
-/// Channel vectors per value block (16 channels: two blocks per head).
-const VALUE_VECS: usize = 4;
-
 /// The NEON level of the kernel.
 pub(crate) struct Neon;
 
-type Blocks = Blocking<Neon, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>;
+/// Its blocking (`QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS`, see the module docs): 16
+/// queries per block of logits in 4 groups of 4 key shifts (rows r, r + 4, r + 8, r + 12 read
+/// the same keys); values in blocks of 4 rows × 4 vectors (16 channels, two blocks per head).
+type Blocks = Blocking<Neon, 16, 4, 4, 4, 4>;
 
 impl Kernel for Neon {
     type V = float32x4_t;

@@ -13,17 +13,13 @@ use std::arch::x86_64::*;
 use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
 use crate::isa::Level;
 
-/// Queries per block of logits (8 accumulators), each with its own key shift.
-const QUERIES: usize = 8;
-/// Queries per value block (8 accumulators of 16 channels).
-const VALUE_ROWS: usize = 4;
-/// Channel vectors per value block.
-const VALUE_VECS: usize = 2;
-
 /// The AVX2+FMA level of the kernel.
 pub(crate) struct Avx2;
 
-type Blocks = Blocking<Avx2, QUERIES, QUERIES, 1, VALUE_ROWS, VALUE_VECS>;
+/// Its blocking (`QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS`): 8 queries per block of
+/// logits, each with its own key shift (one group); values in blocks of 4 rows × 2 vectors (16
+/// channels, two blocks per head).
+type Blocks = Blocking<Avx2, 8, 8, 1, 4, 2>;
 
 impl Kernel for Avx2 {
     type V = __m256;

@@ -13,21 +13,15 @@ use std::arch::x86_64::*;
 use crate::attention::blocked::{Blocking, Buffers, HEAD_DIM, Head, Kernel, Task, copy_keys};
 use crate::isa::Level;
 
-/// Queries per block of logits: two groups of [`SHIFTS`] rows that share their key loads.
-const QUERIES: usize = 16;
-/// Distinct key shifts of a block: rows r and r + SHIFTS read the same keys.
-const SHIFTS: usize = 8;
-const GROUPS: usize = QUERIES / SHIFTS;
-/// Queries per value block, each with [`VALUE_VECS`] accumulators (16 in all).
-const VALUE_ROWS: usize = 8;
-/// Channel vectors per value block: the whole head.
-const VALUE_VECS: usize = 2;
 const LANES: usize = 16;
 
 /// The AVX-512F level of the kernel.
 pub(crate) struct Avx512;
 
-type Blocks = Blocking<Avx512, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>;
+/// Its blocking (`QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS`): 16 queries per block of
+/// logits in 2 groups of 8 key shifts (rows r and r + 8 read the same keys); values in blocks of
+/// 8 rows × 2 vectors, the whole head.
+type Blocks = Blocking<Avx512, 16, 8, 2, 8, 2>;
 
 impl Kernel for Avx512 {
     type V = __m512;
