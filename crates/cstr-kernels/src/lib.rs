@@ -2,48 +2,39 @@
 //! instruction-set switch.
 //!
 //! Every kernel takes an [`Isa`], a level this CPU is known to have (see [`isa`]): `portable`,
-//! `avx2`, `avx512` or `amx`. The model code (`cstr-core`) says what is computed and calls
-//! these; this crate says how. Its entry points take slices or small view types and check
-//! them against the shapes they are given (a mismatch panics with the sizes), so that no
-//! caller needs `unsafe`.
+//! `avx2`, `avx512` or `amx` on x86-64, `portable` or `neon` on aarch64. The model code
+//! (`cstr-core`) says what is computed and calls these; this crate says how. Its entry points
+//! take slices or small view types and check them against the shapes they are given (a
+//! mismatch panics with the sizes), so that no caller needs `unsafe`.
 //!
 //! # Layout
-//! One module per kernel family at the crate root, each with its safe wrapper and its
-//! portable code; the instruction-set-specific kernels below `x86_64/<level>/` (and, later,
-//! `aarch64/`), compiled only for their architecture:
+//! One module per kernel family at the crate root, each with its safe wrapper, its portable
+//! code and, for the SIMD families, its shared driver; the levels' halves below
+//! `x86_64/<level>/` and `aarch64/<level>/`, compiled only for their architecture:
 //!
-//! | family | safe wrapper | level kernels |
-//! |---|---|---|
-//! | GEMM | [`gemm::matmul`] | `gemm` crate per level (see [`gemm`]) |
-//! | linear layers | [`linear::Linear::forward_block`] | one driver, [`linear::driver`] (packing common to the levels); its levels' halves `x86_64::{avx2, avx512}::linear`, `aarch64::neon::linear`; `x86_64::amx` (bf16) |
-//! | direct 3×3 convolution | [`conv`] | one driver, [`conv::direct`]; its levels' halves `x86_64::{avx2, avx512}::conv`, `aarch64::neon::conv`; `x86_64::amx` (bf16) |
-//! | Winograd F(2×2, 3×3), NCHW and NHWC (drivers [`conv::winograd`], [`conv::winograd_nhwc`]) | [`conv::layer::Conv`], [`conv::residual`] | `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`, `aarch64::neon::{winograd, winograd_nhwc}` |
-//! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
-//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
-//! | scratch and fills | [`buffers`] | — |
+//! | family | safe wrapper | shared driver | levels' halves |
+//! |---|---|---|---|
+//! | GEMM | [`gemm::matmul`] | — (the `gemm` crate per level, see [`gemm`]) | — |
+//! | linear layers | [`linear::Linear::forward_block`] | [`linear::driver`] (packing common to the levels) | `x86_64::{avx2, avx512}::linear`, `aarch64::neon::linear`; `x86_64::amx` (bf16) |
+//! | direct 3×3 convolution | [`conv`] | [`conv::direct`] | `x86_64::{avx2, avx512}::conv`, `aarch64::neon::conv` |
+//! | Winograd F(2×2, 3×3), NCHW and NHWC, and the context adjustment's band walk | [`conv::layer::Conv`], [`conv::residual`] | [`conv::winograd`], [`conv::winograd_nhwc`] | `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`, `aarch64::neon::{winograd, winograd_nhwc}`; `x86_64::amx` (bf16) |
+//! | strided and transposed convolutions | [`conv`] | — (im2col + GEMM) | — |
+//! | attention | [`attention::attend`], [`attention::summed_logits`] | `attention::blocked` | `x86_64::{avx2, avx512}::attention`, `aarch64::neon::attention`; `x86_64::amx::attention` (bf16) |
+//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | one body, compiled per level by `multiversion!` | — |
+//! | scratch and fills | [`buffers`] | — | — |
 //!
-//! # Shared drivers
-//! A family moved onto a shared driver (so far Winograd: [`conv::winograd`],
-//! [`conv::winograd_nhwc`]) keeps its tiling, task split, bounds checks, transforms and loops
-//! in arch-neutral code generic over a small per-family trait (the vector type, behind
-//! `simd::F32Vector`, the register-block constants, the level's `#[target_feature]` entry and
-//! its register-block microkernel); a level's module only implements that trait, and the
-//! family's dispatch function (`winograd::pair_kernel`, `winograd_nhwc::kernel`) is the one
-//! place that picks a level from the `Isa`. The family's module docs say how to add a level.
-//!
-//! # Adding a level's kernels
-//! Each family's safe wrapper dispatches on its `Isa` in one place (a `match`/`if` on
-//! `isa.has(Level::…)`) to `x86_64::avx512::…` or to the portable code. The AVX-512 kernels'
-//! inner `unsafe fn` signatures are the contract: an `x86_64::avx2` module whose kernels have
-//! the same signatures slots in with one `pub mod` line in `x86_64/mod.rs` and one arm per
-//! family at that dispatch point.
-//!
-//! Families on a shared driver (linear layers: [`linear::driver`]; direct 3×3 convolution:
-//! [`conv::direct`]) are written once, generic over a small per-family level trait
-//! (`LinearLevel`, `Direct3x3Level`: the level's `simd::F32Vector` type, its register block, its
-//! `#[target_feature]` entry, and optionally its own form of the register block's products);
-//! a level adds one `impl` of that trait in `x86_64/<level>/` or `aarch64/<level>/` and one
-//! arm at the family's dispatch point. Their packed layouts are common to the levels.
+//! # Shared drivers, and adding a level
+//! A SIMD family's tiling, task split, bounds checks, transforms, tails and loops are written
+//! once, in arch-neutral code generic over a small per-family level trait (`LinearLevel`,
+//! `Direct3x3Level`, `winograd::PairKernel`, `winograd_nhwc::Kernel`, `attention::blocked`'s
+//! `Kernel`): the level's vector type behind `simd::F32Vector` (one intrinsic per method, so the
+//! generic code compiles to the instructions a hand-written kernel would have, in the same
+//! order), its register-block constants, the few steps that differ between instruction sets
+//! (an `exp` rounding, a gather, a lane-indexed product), and a `#[target_feature]` entry that
+//! compiles the driver for the level. A level is then one file per family implementing that
+//! trait, one `pub mod` line, and one arm at the family's dispatch point (the one place that
+//! reads the `Isa`). `simd/mod.rs` says why this is `std::arch` behind the crate's own trait
+//! rather than pulp or macerator.
 //!
 //! The naive twins of the kernels (`reference` functions) are built for this crate's tests
 //! and, with the `reference` feature, for other crates' tests; they are not public API.

@@ -2,6 +2,7 @@
 //! register-block microkernel and lane width, 4 f32 lanes and 32 vector registers), the other
 //! halves being the x86 levels' under `x86_64/`.
 
+pub mod attention;
 pub mod conv;
 pub mod linear;
 pub mod winograd;
