@@ -4,6 +4,7 @@
 //! Exit codes: 0 success, 2 bad input or usage (the one line on stderr names the file and the
 //! problem), 1 internal error.
 
+mod allocator;
 mod commands;
 mod failure;
 mod progress;
@@ -11,12 +12,6 @@ mod progress;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
-
-/// The burn engine allocates every op's output afresh; with glibc's malloc each large block goes
-/// back to the OS on free and the next op faults its pages in again (at KITTI size on flex that
-/// was about 40 % of the forward pass). mimalloc keeps freed memory for reuse a little while.
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
 #[command(name = "cstr-cli", version, about = "CSTR stereo depth: predict, evaluate, convert and inspect weights")]

@@ -94,6 +94,7 @@ impl ModelArgs {
         }
         let weights = self.weights_path()?;
         let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
+        crate::allocator::tune_for(self.backend);
         // Weights errors from the model name tensors, not the file: add it.
         let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
         let model = match self.isa {

@@ -1,0 +1,94 @@
+//! The process allocator (mimalloc) and the one setting that differs between the engines.
+//!
+//! The burn engine allocates every op's output afresh; with glibc's malloc each large block goes
+//! back to the OS on free and the next op faults its pages in again (at KITTI size on flex that
+//! was about 40 % of the forward pass). mimalloc keeps freed memory for reuse a while (its purge
+//! delay, 1 s by default in mimalloc 3), which is what the burn engine gains from it.
+//!
+//! The native engine keeps its own scratch buffers from call to call and gains nothing from that
+//! retention; it only pays for it in resident memory (issue 22: KITTI 264–277 MB → 310–345 MB,
+//! 188×621 113 MB → 183–203 MB). Most of that is transparent huge pages: mimalloc advises its
+//! arenas `MADV_HUGEPAGE`, so a touched byte makes a 2 MiB page resident; the rest is the purge
+//! delay. For the native engine the CLI turns THP off for the process (what mimalloc's own
+//! `allow_thp=0` does at start-up, which is too early to know the engine) and asks mimalloc to
+//! purge freed memory at once, which gives the pre-mimalloc footprint back at the same speed.
+
+use std::ffi::{c_int, c_long};
+
+use cstr_core::Backend;
+
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// mimalloc 3's option numbers (`mi_option_t` in `mimalloc.h` of the bundled v3 sources; the
+/// `libmimalloc-sys` crate does not export them). The test below checks them against the
+/// options' defaults, which differ from those of their neighbours.
+const PURGE_DELAY: c_int = 15;
+const ALLOW_THP: c_int = 43;
+
+unsafe extern "C" {
+    // Both are thread-safe reads/writes of an option slot; the symbols come from the mimalloc
+    // library that the `mimalloc` crate links into every binary of this crate.
+    fn mi_option_get(option: c_int) -> c_long;
+    fn mi_option_set(option: c_int, value: c_long);
+}
+
+fn option(index: c_int) -> c_long {
+    // SAFETY: `mi_option_get` takes any option number below `_mi_option_last` (both used here
+    // are) and only reads the option table.
+    unsafe { mi_option_get(index) }
+}
+
+fn set_option(index: c_int, value: c_long) {
+    // SAFETY: as in `option`; setting an option is allowed at any time (mimalloc reads them at
+    // each use: the purge delay when a page is freed, the eager commit when an arena is reserved).
+    unsafe { mi_option_set(index, value) }
+}
+
+/// Whether transparent huge pages are off for this process.
+fn huge_pages_disabled() -> bool {
+    // SAFETY: PR_GET_THP_DISABLE takes no pointer and only reads the process's flag.
+    unsafe { libc::prctl(libc::PR_GET_THP_DISABLE, 0, 0, 0, 0) == 1 }
+}
+
+/// Turns transparent huge pages off for this process (pages faulted in from now on are 4 KiB).
+fn disable_huge_pages() {
+    // SAFETY: PR_SET_THP_DISABLE takes no pointer; it sets a flag of the calling process. A
+    // kernel without it returns an error, which leaves THP as it was (only the footprint differs).
+    unsafe {
+        libc::prctl(libc::PR_SET_THP_DISABLE, 1, 0, 0, 0);
+    }
+}
+
+/// Sets the allocator up for `backend` before its model is loaded: the native engine gets 4 KiB
+/// pages and freed memory purged at once; the burn engine keeps mimalloc's defaults.
+pub fn tune_for(backend: Backend) {
+    if backend == Backend::Native {
+        disable_huge_pages();
+        set_option(ALLOW_THP, 0);
+        set_option(PURGE_DELAY, 0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn option_numbers_name_the_options_they_mean() {
+        // The tuning test below runs in the same process: run both in one test, in order.
+        if std::env::vars().any(|(k, _)| k.starts_with("MIMALLOC_")) {
+            eprintln!("skipped: a MIMALLOC_* variable is set, so the options do not hold their defaults");
+            return;
+        }
+        // Defaults of mimalloc 3 on Linux: purge delay 1000 ms (its neighbours 1 and 0), THP
+        // allowed, 1 (its neighbours: minimal purge size 0, page cross-thread reclaim 32).
+        assert_eq!([PURGE_DELAY - 1, PURGE_DELAY, PURGE_DELAY + 1].map(option), [1, 1000, 0]);
+        assert_eq!([ALLOW_THP - 1, ALLOW_THP, ALLOW_THP + 1].map(option), [32, 1, 0]);
+        assert!(!huge_pages_disabled(), "THP is off before any tuning");
+        tune_for(Backend::Flex);
+        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (1000, 1, false));
+        tune_for(Backend::Native);
+        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (0, 0, true));
+    }
+}
