@@ -2,6 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
+pub mod peak;
+
 pub use cstr_core::testing::noise;
 use cstr_core::{NormalizedImage, StateDict};
 

@@ -29,10 +29,12 @@ const ALLOW_THP: c_int = 43;
 unsafe extern "C" {
     // Both are thread-safe reads/writes of an option slot; the symbols come from the mimalloc
     // library that the `mimalloc` crate links into every binary of this crate.
+    #[cfg(test)]
     fn mi_option_get(option: c_int) -> c_long;
     fn mi_option_set(option: c_int, value: c_long);
 }
 
+#[cfg(test)]
 fn option(index: c_int) -> c_long {
     // SAFETY: `mi_option_get` takes any option number below `_mi_option_last` (both used here
     // are) and only reads the option table.
@@ -46,6 +48,7 @@ fn set_option(index: c_int, value: c_long) {
 }
 
 /// Whether transparent huge pages are off for this process.
+#[cfg(test)]
 fn huge_pages_disabled() -> bool {
     // SAFETY: PR_GET_THP_DISABLE takes no pointer and only reads the process's flag.
     unsafe { libc::prctl(libc::PR_GET_THP_DISABLE, 0, 0, 0, 0) == 1 }

@@ -13,10 +13,15 @@ pub mod attention;
 pub mod backbone;
 pub mod blocks;
 pub mod context_adjustment;
+pub mod flops;
 pub mod position_encoding;
+pub mod profile;
 pub mod regression_head;
 pub mod tokenizer;
 pub mod transformer;
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 use cstr_kernels::{Isa, buffers};
 use rayon::prelude::*;
@@ -25,6 +30,8 @@ use self::backbone::SppBackbone;
 use self::blocks::{FeatureMap, resize_nearest};
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{context_encoding_width, relative_sine_encoding};
+use self::profile::StageClock;
+pub use self::profile::{Profile, Stage};
 use self::regression_head::{RegressionHead, SCALE, assemble, convex_upsample, regress_logits_row};
 use self::tokenizer::Tokenizer;
 use self::transformer::{Encodings, PairFeatures, Transformer};
@@ -170,13 +177,43 @@ impl Cstr {
     }
 
     /// One pair of normalised images, `[3, h, w]` each (h, w ≥ [`MIN_INPUT_SIZE`]).
-    pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize, mut trace: Option<&mut Trace>) -> RawOutput {
+    pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize, trace: Option<&mut Trace>) -> RawOutput {
+        self.run(left, right, h, w, trace, StageClock::off())
+    }
+
+    /// [`Self::forward`], recording the wall time of each [`Stage`] into `profile` (added to
+    /// what it holds). The regression rows run on the pool's threads interleaved with the last
+    /// layer's attention: their summed thread time divided by the pool's thread count is
+    /// charged to [`Stage::Regression`] and taken off the last layer.
+    pub fn forward_profiled(
+        &self,
+        left: &[f32],
+        right: &[f32],
+        h: usize,
+        w: usize,
+        profile: &mut Profile,
+    ) -> RawOutput {
+        self.run(left, right, h, w, None, StageClock::on(profile))
+    }
+
+    fn run(
+        &self,
+        left: &[f32],
+        right: &[f32],
+        h: usize,
+        w: usize,
+        mut trace: Option<&mut Trace>,
+        mut clock: StageClock,
+    ) -> RawOutput {
         debug_assert!(h >= MIN_INPUT_SIZE && w >= MIN_INPUT_SIZE);
         let image = |data: &[f32]| FeatureMap { data: data.to_vec(), h, w };
         let features = self.backbone.forward([image(left), image(right)]);
+        clock.lap(Stage::Backbone);
         let tokens = self.tokenizer.forward(&features);
+        clock.lap(Stage::Tokenizer);
         let (h4, w4) = (tokens.main[0].h, tokens.main[0].w);
         let (enc, pos) = self.encodings(h4, w4);
+        clock.lap(Stage::PositionEncodings);
         if let Some(t) = trace.as_deref_mut() {
             t.backbone = [&features.quarter, &features.eighth, &features.sixteenth]
                 .map(|[l, r]| [l.data.as_slice(), &r.data].concat())
@@ -187,18 +224,34 @@ impl Cstr {
         }
         drop(features);
         let mask = self.regression_head.upsample_mask(&tokens.main[0]);
+        clock.lap(Stage::Upsampling);
         let (main, context) = (channels_last(&tokens.main), channels_last(&tokens.context));
         drop(tokens);
+        clock.lap(Stage::Tokenizer);
         // Rows are independent from the last cross-attention on: each row's logits go through
         // OT and regression as soon as they exist, so no [h4, w4, w4] tensor is ever held.
         let (phi, keep, isa) = (self.regression_head.phi, trace.is_some(), self.isa);
-        let rows =
-            self.transformer.forward(main, context, &enc, |_, logits| regress_logits_row(isa, logits, w4, phi, keep));
+        let (timed, regression_nanos) = (clock.is_on(), AtomicU64::new(0));
+        let regress = |_, logits: &[f32]| {
+            let start = timed.then(Instant::now);
+            let row = regress_logits_row(isa, logits, w4, phi, keep);
+            if let Some(start) = start {
+                regression_nanos.fetch_add(start.elapsed().as_nanos() as u64, Ordering::Relaxed);
+            }
+            row
+        };
+        let rows = self.transformer.forward(main, context, &enc, &mut clock, regress);
+        let last = Stage::Attention(self.transformer.num_layers() - 1);
+        let threads = rayon::current_num_threads().max(1) as u64;
+        clock.reassign(last, Stage::Regression, Duration::from_nanos(regression_nanos.into_inner() / threads));
         let low = assemble(rows, w4);
+        clock.lap(Stage::Regression);
         let up = convex_upsample(&mask, &low.disparity, h4, w4);
         let disparity = resize_nearest(&up, SCALE * h4, SCALE * w4, h, w);
         let occlusion = resize_nearest(&low.occlusion, h4, w4, h, w);
+        clock.lap(Stage::Upsampling);
         let (disparity, occlusion) = self.cal.forward(&disparity, &occlusion, left, h, w);
+        clock.lap(Stage::ContextAdjustment);
         if let Some(t) = trace {
             t.attn_raw = low.logits.unwrap_or_default();
             t.attn_ot = low.plans.unwrap_or_default();

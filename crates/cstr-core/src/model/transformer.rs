@@ -20,6 +20,7 @@
 
 use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
 use super::blocks::{Conv2d, ConvSpec, LayerNorm, Linear, linear_taps};
+use super::profile::{Stage, StageClock};
 use cstr_kernels::gemm::Accumulate;
 use cstr_kernels::{Isa, buffers};
 
@@ -241,9 +242,10 @@ impl TransformerCrossAttnLayer {
         self.norm1.forward_into(right, right_n);
     }
 
-    /// The full layer on the main features; `ctx` (the context path after its self-attention)
-    /// is only read: its cross-attended copy feeds the fusion, the path itself carries on.
-    fn forward(&self, feat: &mut PairFeatures, ctx: &PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+    /// The layer's cross-attentions on the main features and on a copy of `ctx` (the context
+    /// path after its self-attention, only read: its cross-attended copy, left in `ws.tmp`,
+    /// feeds [`Self::fuse`], the path itself carries on).
+    fn attend(&self, feat: &mut PairFeatures, ctx: &PairFeatures, enc: &Encodings, ws: &mut Workspace) {
         let half = feat.image_len();
         self.update_right(feat, enc, ws);
         let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
@@ -261,7 +263,12 @@ impl TransformerCrossAttnLayer {
         cross_update(&self.cross_attn1, ctx_rows, ctx_right_n, ctx_left_n, &enc.x_context_flipped, ctx_right);
         // Quirk: the context left update attends to the right features before their update.
         cross_update(&self.cross_attn1, ctx_rows, ctx_left_n, ctx_right_n, &enc.x_context, ctx_left);
+    }
 
+    /// The path fusion: the main features become `merge(cross-attended context in ws.tmp,
+    /// main)`.
+    fn fuse(&self, feat: &mut PairFeatures, ctx: &PairFeatures, ws: &mut Workspace) {
+        let ctx_half = ctx.image_len();
         // Buffers reused: merge.0 into `normed`, then merge.1 over the main features, which
         // are dead once merge.0 has read them.
         let merged = sized(&mut ws.normed, feat.data.len());
@@ -348,12 +355,14 @@ impl Transformer {
 
     /// `main`, `context`: the tokenizer's features of both images. The last layer's masked
     /// cross-attention logits summed over heads (`[w, w]`, left × right, per image row) go to
-    /// `per_row(row, logits)` one row at a time; returns its results in row order.
-    pub fn forward<R: Send>(
+    /// `per_row(row, logits)` one row at a time; returns its results in row order. `clock`
+    /// charges each layer's attentions and its fusion (the last layer: with `per_row`).
+    pub(crate) fn forward<R: Send>(
         &self,
         mut feat: PairFeatures,
         mut ctx: PairFeatures,
         enc: &Encodings,
+        clock: &mut StageClock,
         per_row: impl Fn(usize, &[f32]) -> R + Sync,
     ) -> Vec<R> {
         let mut ws = Workspace::default();
@@ -361,10 +370,15 @@ impl Transformer {
         for (i, (self_layer, cross_layer)) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate() {
             self_layer.forward_main(&mut feat, enc, &mut ws);
             if i == last {
-                return cross_layer.forward_last(&mut feat, enc, &mut ws, per_row);
+                let rows = cross_layer.forward_last(&mut feat, enc, &mut ws, per_row);
+                clock.lap(Stage::Attention(i));
+                return rows;
             }
             self_layer.forward_context(&mut ctx, enc, &mut ws);
-            cross_layer.forward(&mut feat, &ctx, enc, &mut ws);
+            cross_layer.attend(&mut feat, &ctx, enc, &mut ws);
+            clock.lap(Stage::Attention(i));
+            cross_layer.fuse(&mut feat, &ctx, &mut ws);
+            clock.lap(Stage::PathFusion);
         }
         unreachable!("a transformer has at least one layer")
     }

@@ -1,0 +1,140 @@
+//! The roofline: in one run, this machine's peak f32 FMA rate at each instruction-set level it
+//! has (`cstr_benches::peak`), then the native forward pass (6 layers, f32) at KITTI half and
+//! full size at each of those levels, and per stage and in total: the stage's FLOPs (the count
+//! of `cstr_core::model::flops`), its time, its GFLOP/s and its share of the same-run peak of
+//! its level.
+//!
+//! `cargo bench -p cstr-benches --bench roofline`. Levels, sizes and the peaks alternate within
+//! each repetition, so that a neighbour's load on a shared machine falls on all of them; each
+//! figure is the best repetition's (the forward pass: the repetition with the least total time).
+//! `CSTR_ROOFLINE_REPS` (default 3) sets the repetitions; `CSTR_ROOFLINE_SIZES` (e.g. `188x621`)
+//! the sizes; `CSTR_ISA` caps the levels as everywhere. The weights are random (the committed
+//! fixture's layers repeated to six, as the other benches): the time does not depend on them.
+
+use std::time::Duration;
+
+use cstr_benches::peak::{self, Peak};
+use cstr_benches::{six_layer_weights, synthetic_pair};
+use cstr_core::model::flops::stage_flops;
+use cstr_core::model::{Cstr, Profile, Stage};
+use cstr_core::{Isa, Level};
+
+const LAYERS: usize = 6;
+const DEFAULT_SIZES: [(usize, usize); 2] = [(188, 621), (375, 1242)];
+
+/// `CSTR_ROOFLINE_SIZES=HxW,HxW`, else KITTI half and full size.
+fn sizes() -> Vec<(usize, usize)> {
+    let Ok(text) = std::env::var("CSTR_ROOFLINE_SIZES") else { return DEFAULT_SIZES.to_vec() };
+    let parse = |s: &str| {
+        let (h, w) = s.trim().split_once('x')?;
+        Some((h.parse().ok()?, w.parse().ok()?))
+    };
+    text.split(',').map(|s| parse(s).unwrap_or_else(|| panic!("CSTR_ROOFLINE_SIZES: `{s}` is not HxW"))).collect()
+}
+
+fn repetitions() -> usize {
+    std::env::var("CSTR_ROOFLINE_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3).max(1)
+}
+
+fn cpu_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = info.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')));
+    name.map_or_else(|| "unknown CPU".into(), |(_, n)| n.trim().to_string())
+}
+
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map_or_else(|_| "?".into(), |l| l.split(' ').take(3).collect::<Vec<_>>().join(" "))
+}
+
+/// The best forward pass of one level at one size.
+struct Timing {
+    level: Level,
+    h: usize,
+    w: usize,
+    profile: Profile,
+}
+
+fn gflops(flops: u64) -> f64 {
+    flops as f64 * 1e-9
+}
+
+fn print_table(timing: &Timing, peak: &Peak) {
+    let (h, w) = (timing.h, timing.w);
+    let peak_gflops = peak.flops_per_second * 1e-9;
+    println!();
+    println!("{h}x{w}, {}: peak {peak_gflops:.0} GFLOP/s on {} threads", timing.level.name(), peak.threads);
+    println!("| stage | GFLOP | ms | GFLOP/s | share of peak |");
+    println!("|---|---:|---:|---:|---:|");
+    let row = |name: &str, flops: u64, time: Duration| {
+        let (ms, rate) = (time.as_secs_f64() * 1e3, gflops(flops) / time.as_secs_f64().max(1e-9));
+        let share = if flops == 0 { "–".to_string() } else { format!("{:.1} %", 100.0 * rate / peak_gflops) };
+        let rate = if flops == 0 { "–".to_string() } else { format!("{rate:.0}") };
+        println!("| {name} | {:.1} | {ms:.0} | {rate} | {share} |", gflops(flops));
+    };
+    let mut total = 0;
+    for stage in Stage::all(LAYERS) {
+        let flops = stage_flops(stage, h, w, LAYERS);
+        total += flops;
+        row(&stage.name(), flops, timing.profile.time(stage));
+    }
+    row("**total**", total, timing.profile.total());
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; a `cargo test --benches` run passes nothing else either:
+    // only a plain `cargo bench` run (or a direct one) measures.
+    if std::env::args().any(|a| a == "--list" || a == "--test") {
+        return;
+    }
+    let levels = peak::levels();
+    let (sizes, reps) = (sizes(), repetitions());
+    println!(
+        "roofline: {} · {} rayon threads · load {} (start)",
+        cpu_name(),
+        rayon::current_num_threads(),
+        load_average()
+    );
+    if levels.is_empty() {
+        println!("no instruction-set level with an FMA loop here (avx2, avx512): nothing to measure");
+        return;
+    }
+    let mut model = Cstr::from_state_dict(&six_layer_weights(), Isa::detected()).expect("model");
+    let inputs: Vec<_> = sizes.iter().map(|&(h, w)| ((h, w), synthetic_pair(h, w, 9))).collect();
+    let mut peaks: Vec<Peak> = Vec::new();
+    let mut best: Vec<Timing> = Vec::new();
+    for rep in 0..reps {
+        for &level in &levels {
+            let p = peak::measure(level, 3, 0.25).expect("a level with a loop");
+            match peaks.iter_mut().find(|q| q.level == level) {
+                Some(q) if q.flops_per_second >= p.flops_per_second => {}
+                Some(q) => *q = p,
+                None => peaks.push(p),
+            }
+        }
+        for ((h, w), (left, right)) in &inputs {
+            for &level in &levels {
+                model.set_isa(Isa::new(level).expect("available level"));
+                let mut profile = Profile::default();
+                std::hint::black_box(model.forward_profiled(&left.data, &right.data, *h, *w, &mut profile));
+                eprintln!("rep {rep}: {h}x{w} {} {:.2} s", level.name(), profile.total().as_secs_f64());
+                let slot = best.iter_mut().find(|t| t.level == level && (t.h, t.w) == (*h, *w));
+                match slot {
+                    Some(t) if t.profile.total() <= profile.total() => {}
+                    Some(t) => t.profile = profile,
+                    None => best.push(Timing { level, h: *h, w: *w, profile }),
+                }
+            }
+        }
+    }
+    println!("peaks (best of {reps}×3 runs of {:.2} s):", 0.25);
+    for p in &peaks {
+        println!("  {}: {:.0} GFLOP/s ({} threads)", p.level.name(), p.flops_per_second * 1e-9, p.threads);
+    }
+    for timing in &best {
+        let peak = peaks.iter().find(|p| p.level == timing.level).expect("peak of the level");
+        print_table(timing, peak);
+    }
+    println!();
+    println!("load {} (end)", load_average());
+}

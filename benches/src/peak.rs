@@ -1,0 +1,160 @@
+//! This machine's peak f32 FMA rate at an instruction-set level, measured the way
+//! `peakperf`/likwid-bench do it: a register-only loop of independent fused multiply-adds on
+//! every thread of the rayon pool (the pool the forward pass runs on), best of a few runs.
+//!
+//! Each loop keeps more independent accumulators than FMA latency × FMA ports needs (4 cycles ×
+//! 2 ports = 8 on current x86 cores), so it runs at the FMA units' throughput: 16 of the 32
+//! AVX-512 registers, 12 of the 16 AVX2 ones (the other registers hold the constants).
+
+use std::time::Instant;
+
+use cstr_core::{Isa, Level};
+
+/// The measured peak of one level.
+#[derive(Debug, Clone, Copy)]
+pub struct Peak {
+    pub level: Level,
+    pub threads: usize,
+    /// FLOPs per second, all threads together (one FMA = 2 FLOPs).
+    pub flops_per_second: f64,
+}
+
+/// The levels with an FMA loop here: those with vector FMA of their own. `portable` has none
+/// (its products run in the `gemm` crate, which picks its own kernels at run time) and `amx`'s
+/// f32 work runs on its AVX-512 units.
+pub fn levels() -> Vec<Level> {
+    Isa::available().into_iter().map(|isa| isa.level()).filter(|&level| FmaLoop::of(level).is_some()).collect()
+}
+
+/// One level's loop: FLOPs per iteration and the loop itself (iterations → a value to keep).
+#[derive(Clone, Copy)]
+struct FmaLoop {
+    flops_per_iteration: u64,
+    run: fn(u64) -> f32,
+}
+
+impl FmaLoop {
+    fn of(level: Level) -> Option<FmaLoop> {
+        // An `Isa` of the level exists only where the CPU has its features (cstr-kernels' isa.rs
+        // is the one place that asks the CPU), which is what the loops' `unsafe` needs.
+        Isa::new(level).ok()?;
+        match level {
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => Some(FmaLoop { flops_per_iteration: 2 * 16 * x86::AVX512_ACCUMULATORS, run: x86::avx512 }),
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2 => Some(FmaLoop { flops_per_iteration: 2 * 8 * x86::AVX2_ACCUMULATORS, run: x86::avx2 }),
+            _ => None,
+        }
+    }
+}
+
+/// Runs `iterations` of the loop on every thread of the pool; returns the seconds it took.
+fn run_on_every_thread(fma: FmaLoop, iterations: u64) -> f64 {
+    let start = Instant::now();
+    let kept = rayon::broadcast(|_| (fma.run)(iterations));
+    let seconds = start.elapsed().as_secs_f64();
+    std::hint::black_box(kept);
+    seconds
+}
+
+/// The peak of `level` (`None` for a level without a loop): the best of `repetitions` runs of
+/// about `seconds` each.
+pub fn measure(level: Level, repetitions: usize, seconds: f64) -> Option<Peak> {
+    let fma = FmaLoop::of(level)?;
+    // Size the run from a short one (which also wakes the pool and the FMA units).
+    let mut iterations = 1u64 << 16;
+    while run_on_every_thread(fma, iterations) < 0.02 {
+        iterations *= 2;
+    }
+    let elapsed = run_on_every_thread(fma, iterations);
+    let iterations = ((iterations as f64 * seconds / elapsed) as u64).max(1);
+    let threads = rayon::current_num_threads();
+    let best = (0..repetitions.max(1)).map(|_| run_on_every_thread(fma, iterations)).fold(f64::INFINITY, f64::min);
+    let flops = (threads as u64 * iterations * fma.flops_per_iteration) as f64;
+    Some(Peak { level, threads, flops_per_second: flops / best })
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    pub const AVX512_ACCUMULATORS: u64 = 16;
+    pub const AVX2_ACCUMULATORS: u64 = 12;
+
+    /// `acc = acc·a + b` on 16 zmm accumulators; `a` just below 1 keeps the values finite.
+    pub fn avx512(iterations: u64) -> f32 {
+        // SAFETY: only reached through `FmaLoop::of(Level::Avx512)`, which requires an `Isa` of
+        // that level, i.e. a CPU with AVX-512 F.
+        unsafe { avx512_loop(iterations) }
+    }
+
+    #[target_feature(enable = "avx512f")]
+    fn avx512_loop(iterations: u64) -> f32 {
+        let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-6));
+        let mut acc: [__m512; AVX512_ACCUMULATORS as usize] = std::array::from_fn(|i| _mm512_set1_ps(i as f32));
+        for _ in 0..iterations {
+            for v in &mut acc {
+                *v = _mm512_fmadd_ps(*v, a, b);
+            }
+        }
+        _mm512_reduce_add_ps(acc.into_iter().fold(_mm512_setzero_ps(), |s, v| _mm512_add_ps(s, v)))
+    }
+
+    /// The same on 12 ymm accumulators.
+    pub fn avx2(iterations: u64) -> f32 {
+        // SAFETY: only reached through `FmaLoop::of(Level::Avx2)`, which requires an `Isa` of
+        // that level, i.e. a CPU with AVX2 and FMA.
+        unsafe { avx2_loop(iterations) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    fn avx2_loop(iterations: u64) -> f32 {
+        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-6));
+        let mut acc: [__m256; AVX2_ACCUMULATORS as usize] = std::array::from_fn(|i| _mm256_set1_ps(i as f32));
+        for _ in 0..iterations {
+            for v in &mut acc {
+                *v = _mm256_fmadd_ps(*v, a, b);
+            }
+        }
+        let sum = acc.into_iter().fold(_mm256_setzero_ps(), |s, v| _mm256_add_ps(s, v));
+        let halves = _mm_add_ps(_mm256_castps256_ps128(sum), _mm256_extractf128_ps::<1>(sum));
+        let pairs = _mm_hadd_ps(halves, halves);
+        _mm_cvtss_f32(_mm_hadd_ps(pairs, pairs))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_fma_level_has_a_positive_peak_and_wider_vectors_run_more() {
+        let peaks: Vec<Peak> = levels().into_iter().filter_map(|l| measure(l, 1, 0.02)).collect();
+        if peaks.is_empty() {
+            eprintln!("skipped: this CPU has no level with an FMA loop (avx2, avx512)");
+            return;
+        }
+        assert!(peaks.iter().all(|p| p.flops_per_second > 1e8 && p.threads == rayon::current_num_threads()));
+        // AVX-512 has twice AVX2's lanes: at least as fast, even on a core that splits it.
+        if let [avx2, avx512] = peaks.as_slice() {
+            assert!(avx512.flops_per_second > 0.8 * avx2.flops_per_second, "{peaks:?}");
+        }
+    }
+
+    #[test]
+    fn the_loops_compute_what_they_say() {
+        // acc_i after n steps of acc·a + b, summed over accumulators and lanes.
+        for level in levels() {
+            let fma = FmaLoop::of(level).expect("loop");
+            let (lanes, accs) = match level {
+                Level::Avx512 => (16.0, 16),
+                _ => (8.0, 12),
+            };
+            let want: f64 = (0..accs)
+                .map(|i| (0..3).fold(i as f64, |v, _| (v as f32).mul_add(0.999_999, 1e-6) as f64) * lanes)
+                .sum();
+            let got = (fma.run)(3) as f64;
+            assert!((got - want).abs() < 1e-3 * want, "{level:?}: {got} vs {want}");
+        }
+    }
+}
