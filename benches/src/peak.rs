@@ -74,14 +74,80 @@ pub fn measure(level: Level, repetitions: usize, seconds: f64) -> Option<Peak> {
     Some(Peak { level, threads, flops_per_second: flops / best })
 }
 
+/// A vector register's worth of f32 lanes, for the one loop body both x86 levels share. Its
+/// methods are one intrinsic each, and only run inside that level's `#[target_feature]` entry
+/// (they are inlined into it).
+#[cfg(target_arch = "x86_64")]
+trait Lanes: Copy {
+    fn splat(v: f32) -> Self;
+    fn mul_add(self, a: Self, b: Self) -> Self;
+    fn add(self, other: Self) -> Self;
+    fn sum(self) -> f32;
+}
+
+/// `acc = acc·a + b` on `N` independent accumulators, `iterations` times; `a` just below 1 keeps
+/// the values finite. Returns the sum of every lane (so that nothing is optimised away).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn fma_loop<V: Lanes, const N: usize>(iterations: u64) -> f32 {
+    let (a, b) = (V::splat(0.999_999), V::splat(1e-6));
+    let mut acc: [V; N] = std::array::from_fn(|i| V::splat(i as f32));
+    for _ in 0..iterations {
+        for v in &mut acc {
+            *v = v.mul_add(a, b);
+        }
+    }
+    acc.into_iter().fold(V::splat(0.0), V::add).sum()
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
+    use super::{Lanes, fma_loop};
     use std::arch::x86_64::*;
 
     pub const AVX512_ACCUMULATORS: u64 = 16;
     pub const AVX2_ACCUMULATORS: u64 = 12;
 
-    /// `acc = acc·a + b` on 16 zmm accumulators; `a` just below 1 keeps the values finite.
+    /// `Lanes` for a vector type from its four intrinsics.
+    macro_rules! lanes {
+        ($vector:ty, $splat:ident, $mul_add:ident, $add:ident, $sum:path) => {
+            // SAFETY (each block): these methods are reached only from `avx512_loop` /
+            // `avx2_loop`, which enable the features the intrinsics need, and are inlined there.
+            impl Lanes for $vector {
+                #[inline(always)]
+                fn splat(v: f32) -> Self {
+                    unsafe { $splat(v) }
+                }
+                #[inline(always)]
+                fn mul_add(self, a: Self, b: Self) -> Self {
+                    unsafe { $mul_add(self, a, b) }
+                }
+                #[inline(always)]
+                fn add(self, other: Self) -> Self {
+                    unsafe { $add(self, other) }
+                }
+                #[inline(always)]
+                fn sum(self) -> f32 {
+                    unsafe { $sum(self) }
+                }
+            }
+        };
+    }
+    lanes!(__m512, _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps, _mm512_reduce_add_ps);
+    lanes!(__m256, _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, reduce_add_256);
+
+    /// The sum of the 8 lanes (AVX2 has no reduction instruction).
+    #[inline(always)]
+    unsafe fn reduce_add_256(v: __m256) -> f32 {
+        // SAFETY: as the `lanes!` methods: inlined into `avx2_loop` only.
+        unsafe {
+            let halves = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+            let pairs = _mm_hadd_ps(halves, halves);
+            _mm_cvtss_f32(_mm_hadd_ps(pairs, pairs))
+        }
+    }
+
+    /// The loop on 16 zmm accumulators.
     pub fn avx512(iterations: u64) -> f32 {
         // SAFETY: only reached through `FmaLoop::of(Level::Avx512)`, which requires an `Isa` of
         // that level, i.e. a CPU with AVX-512 F.
@@ -90,17 +156,10 @@ mod x86 {
 
     #[target_feature(enable = "avx512f")]
     fn avx512_loop(iterations: u64) -> f32 {
-        let (a, b) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-6));
-        let mut acc: [__m512; AVX512_ACCUMULATORS as usize] = std::array::from_fn(|i| _mm512_set1_ps(i as f32));
-        for _ in 0..iterations {
-            for v in &mut acc {
-                *v = _mm512_fmadd_ps(*v, a, b);
-            }
-        }
-        _mm512_reduce_add_ps(acc.into_iter().fold(_mm512_setzero_ps(), |s, v| _mm512_add_ps(s, v)))
+        fma_loop::<__m512, { AVX512_ACCUMULATORS as usize }>(iterations)
     }
 
-    /// The same on 12 ymm accumulators.
+    /// The loop on 12 ymm accumulators.
     pub fn avx2(iterations: u64) -> f32 {
         // SAFETY: only reached through `FmaLoop::of(Level::Avx2)`, which requires an `Isa` of
         // that level, i.e. a CPU with AVX2 and FMA.
@@ -109,17 +168,7 @@ mod x86 {
 
     #[target_feature(enable = "avx2,fma")]
     fn avx2_loop(iterations: u64) -> f32 {
-        let (a, b) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-6));
-        let mut acc: [__m256; AVX2_ACCUMULATORS as usize] = std::array::from_fn(|i| _mm256_set1_ps(i as f32));
-        for _ in 0..iterations {
-            for v in &mut acc {
-                *v = _mm256_fmadd_ps(*v, a, b);
-            }
-        }
-        let sum = acc.into_iter().fold(_mm256_setzero_ps(), |s, v| _mm256_add_ps(s, v));
-        let halves = _mm_add_ps(_mm256_castps256_ps128(sum), _mm256_extractf128_ps::<1>(sum));
-        let pairs = _mm_hadd_ps(halves, halves);
-        _mm_cvtss_f32(_mm_hadd_ps(pairs, pairs))
+        fma_loop::<__m256, { AVX2_ACCUMULATORS as usize }>(iterations)
     }
 }
 

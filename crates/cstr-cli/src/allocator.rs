@@ -10,8 +10,8 @@
 //! 188×621 113 MB → 183–203 MB). Most of that is transparent huge pages: mimalloc advises its
 //! arenas `MADV_HUGEPAGE`, so a touched byte makes a 2 MiB page resident; the rest is the purge
 //! delay. For the native engine the CLI turns THP off for the process (what mimalloc's own
-//! `allow_thp=0` does at start-up, which is too early to know the engine) and asks mimalloc to
-//! purge freed memory at once, which gives the pre-mimalloc footprint back at the same speed.
+//! `allow_thp=0` does at start-up, which is too early to know the engine) and shortens the
+//! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back.
 
 use std::ffi::{c_int, c_long};
 
@@ -25,6 +25,12 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// options' defaults, which differ from those of their neighbours.
 const PURGE_DELAY: c_int = 15;
 const ALLOW_THP: c_int = 43;
+
+/// The native engine's purge delay. KITTI, 2 threads, THP off (`MIMALLOC_PURGE_DELAY`, one run
+/// each on a loaded machine): 0 ms gives 209 MB but 0.94 s of system time (each freed page is
+/// handed back and faulted in again by the next buffer), 25 ms 218 MB and 0.34 s, 250 ms 244 MB
+/// and 0.25 s; mimalloc's 1000 ms with THP on, 294 MB and 1.03 s (zeroing huge pages).
+const NATIVE_PURGE_DELAY_MS: c_long = 25;
 
 unsafe extern "C" {
     // Both are thread-safe reads/writes of an option slot; the symbols come from the mimalloc
@@ -64,12 +70,12 @@ fn disable_huge_pages() {
 }
 
 /// Sets the allocator up for `backend` before its model is loaded: the native engine gets 4 KiB
-/// pages and freed memory purged at once; the burn engine keeps mimalloc's defaults.
+/// pages and a short purge delay; the burn engine keeps mimalloc's defaults.
 pub fn tune_for(backend: Backend) {
     if backend == Backend::Native {
         disable_huge_pages();
         set_option(ALLOW_THP, 0);
-        set_option(PURGE_DELAY, 0);
+        set_option(PURGE_DELAY, NATIVE_PURGE_DELAY_MS);
     }
 }
 
@@ -92,6 +98,6 @@ mod tests {
         tune_for(Backend::Flex);
         assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (1000, 1, false));
         tune_for(Backend::Native);
-        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (0, 0, true));
+        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (NATIVE_PURGE_DELAY_MS, 0, true));
     }
 }
