@@ -82,9 +82,10 @@ fn print_table(timing: &Timing, peak: &Peak) {
 }
 
 fn main() {
-    // `cargo bench` passes `--bench`; a `cargo test --benches` run passes nothing else either:
-    // only a plain `cargo bench` run (or a direct one) measures.
-    if std::env::args().any(|a| a == "--list" || a == "--test") {
+    // `cargo bench` passes `--bench`; `cargo test --benches` does not, and a test run should
+    // not spend minutes measuring.
+    if !std::env::args().any(|a| a == "--bench") {
+        println!("roofline: nothing measured (run it with `cargo bench`, which passes --bench)");
         return;
     }
     let levels = peak::levels();
