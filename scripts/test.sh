@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite: formatting, the Rust crates (golden parity on every engine and at the
 # instruction-set levels this CPU has, formats, CLI), the benchmarks' build, the Python wheel
-# with its ray extra in a fresh venv (Ray tests on a local cluster), one compiled burn, clippy.
+# with its ray extra in a fresh venv (Ray tests on a local cluster), one compiled burn, aarch64
+# under QEMU (scripts/test-aarch64.sh), clippy.
 # Run from anywhere.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,13 +19,10 @@ if [ -f scripts/python-test.sh ]; then
 fi
 # The CLI, the tests, the benches and the wheel must have shared one compiled burn.
 bash scripts/check-one-build.sh
-# Other architectures compile the portable level only (every x86 kernel is cfg-gated): the kernel
-# crate is checked for aarch64 where rustup has its standard library.
-if rustup target list --installed 2>/dev/null | grep -qx aarch64-unknown-linux-gnu; then
-    cargo clippy --locked --target aarch64-unknown-linux-gnu -p cstr-kernels --all-targets -- -D warnings
-else
-    echo "test.sh: no aarch64 standard library (rustup target add aarch64-unknown-linux-gnu): cross-check skipped"
-fi
+# aarch64: the native engine (kernels, core, CLI; without burn) cross-built once and run under
+# QEMU at every aarch64 level (portable, neon): kernel tests, golden sets, `cstr-cli predict`,
+# then clippy for aarch64. It installs Debian's cross toolchain and qemu-user where missing.
+bash scripts/test-aarch64.sh
 # Clippy with warnings as errors, in the release profile so that it reuses the build scripts and
 # proc-macros the tests compiled.
 cargo clippy --release --locked --workspace --all-targets -- -D warnings

@@ -70,7 +70,10 @@ fn a_misspelt_level_is_refused_listing_the_valid_ones() {
     let out = predict(&disp, &["--isa", "avx3"], &[]);
     assert_bad_input(&out, "valid: portable, avx2, avx512, amx");
     let out = predict(&disp, &[], &[("CSTR_ISA", "avx-2")]);
-    assert_bad_input(&out, "CSTR_ISA=`avx-2` is not an instruction-set level (valid: portable, avx2, avx512, amx)");
+    assert_bad_input(
+        &out,
+        "CSTR_ISA=`avx-2` is not an instruction-set level (valid: portable, avx2, avx512, amx, neon)",
+    );
     assert!(files_in(&out_dir).is_empty());
 }
 
@@ -87,7 +90,32 @@ fn a_level_this_cpu_lacks_is_refused_naming_what_is_missing() {
     assert!(files_in(&out_dir).is_empty());
 }
 
+/// A level of the other architecture's ladder and what the error says it needs: `neon` on
+/// x86-64, `avx2` on aarch64.
+fn foreign_level() -> (&'static str, &'static str) {
+    match cfg!(target_arch = "aarch64") {
+        true => ("avx2", "an x86-64 CPU"),
+        false => ("neon", "an aarch64 CPU with NEON"),
+    }
+}
+
 #[test]
+fn a_level_of_another_architecture_is_refused_naming_it() {
+    let (level, needs) = foreign_level();
+    let wanted = format!("instruction-set level {level} needs {needs}, which this machine lacks");
+    let out_dir = scratch("isa-foreign");
+    let disp = out_dir.join("d.npy");
+    let out = predict(&disp, &["--isa", level], &[]);
+    assert_bad_input(&out, &wanted);
+    let out = predict(&disp, &[], &[("CSTR_ISA", level)]);
+    assert_bad_input(&out, &wanted);
+    let out = cli(&["info", &weights(), "--isa", level]);
+    assert_bad_input(&out, &wanted);
+    assert!(files_in(&out_dir).is_empty());
+}
+
+#[test]
+#[cfg(feature = "burn")]
 fn a_level_on_a_burn_backend_is_refused() {
     let out_dir = scratch("isa-flex");
     let disp = out_dir.join("d.npy");

@@ -31,6 +31,7 @@ fn pfm_and_npy_outputs_match_the_reference() {
 }
 
 #[test]
+#[cfg(feature = "burn")]
 fn ndarray_backend_with_threads_matches_the_reference() {
     let out_dir = scratch("ndarray");
     let disp = out_dir.join("disp.npy");
@@ -56,6 +57,19 @@ fn bf16_precision_runs_where_supported_and_is_refused_elsewhere() {
     assert!(mean > 0.0 && mean < 3.0, "bf16 disparity mean |Δ| {mean} px");
 }
 
+/// A build without the burn engine refuses its backends, naming the feature, and writes nothing.
+#[test]
+#[cfg(not(feature = "burn"))]
+fn burn_backends_without_the_feature_are_refused() {
+    for backend in ["flex", "ndarray"] {
+        let out_dir = scratch(&format!("{backend}-missing"));
+        let out = predict(&["--backend", backend, "--disparity", path(&out_dir.join("d.pfm"))]);
+        assert_bad_input(&out, &format!("the {backend} backend is not in this build"));
+        assert_bad_input(&out, "rebuild with the `burn` cargo feature");
+        assert!(files_in(&out_dir).is_empty());
+    }
+}
+
 #[test]
 #[cfg(not(feature = "wgpu"))]
 fn wgpu_backend_without_the_feature_is_refused() {
@@ -66,6 +80,7 @@ fn wgpu_backend_without_the_feature_is_refused() {
 }
 
 #[test]
+#[cfg(feature = "burn")]
 fn bf16_on_a_burn_backend_is_refused() {
     let out_dir = scratch("bf16-flex");
     let out = predict(&["--backend", "flex", "--precision", "bf16", "--disparity", path(&out_dir.join("d.pfm"))]);
@@ -242,7 +257,8 @@ fn every_golden_set_reproduces_the_float64_outputs_on_every_cpu_engine() {
     }
     for dir in sets {
         let (want_disp, want_occ) = reference(&dir);
-        for backend in ["native", "flex", "ndarray"] {
+        let backends: &[&str] = if cfg!(feature = "burn") { &["native", "flex", "ndarray"] } else { &["native"] };
+        for &backend in backends {
             let out_dir = scratch(&format!("golden-{backend}"));
             let (disp, occ) = (out_dir.join("d.pfm"), out_dir.join("o.pfm"));
             let weights = dir.join("weights.safetensors");

@@ -21,6 +21,25 @@ fn info_reports_layers_parameters_dtype_and_size() {
     assert!(text.contains(&format!("{size} bytes")), "{text}");
 }
 
+/// `info` lists every engine, and says which ones this build lacks and the feature each needs.
+#[test]
+fn info_lists_the_engines_and_which_are_not_built() {
+    let out = cli(&["info", path(&fixture().join("weights.safetensors"))]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let line = |name: &str| {
+        let found = text.lines().find(|l| l.trim_start().starts_with(&format!("{name} ")));
+        found.unwrap_or_else(|| panic!("no `{name}` engine line: {text}")).to_string()
+    };
+    assert!(!line("native").contains("not in this build"), "{text}");
+    for burn in ["flex", "ndarray"] {
+        let refused = line(burn).contains("not in this build (rebuild with --features burn)");
+        assert_eq!(refused, !cfg!(feature = "burn"), "{text}");
+    }
+    let refused = line("wgpu").contains("not in this build (rebuild with --features wgpu)");
+    assert_eq!(refused, !cfg!(feature = "wgpu"), "{text}");
+}
+
 #[test]
 fn info_on_a_non_weights_file_exits_2() {
     let out = cli(&["info", path(&fixture().join("left.png"))]);

@@ -3,6 +3,7 @@
 use std::fmt;
 use std::str::FromStr;
 
+#[cfg(feature = "burn")]
 use burn::tensor::Device;
 
 use crate::error::{Error, Result};
@@ -10,7 +11,7 @@ use crate::error::{Error, Result};
 /// The engine (and, for burn, the device) the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// The host kernels (AVX-512, AVX2+FMA, AMX, portable GEMM): the fastest and the default.
+    /// The host kernels (AVX-512, AVX2+FMA, AMX, NEON, portable GEMM): the fastest and the default.
     #[default]
     Native,
     /// The burn engine (`cstr_core::burn_engine`) on burn-flex, burn's maintained CPU backend.
@@ -25,9 +26,36 @@ pub enum Backend {
 impl Backend {
     pub const ALL: [Backend; 4] = [Backend::Native, Backend::Flex, Backend::NdArray, Backend::Wgpu];
 
-    /// Whether this build can run the backend (wgpu needs the `wgpu` cargo feature).
+    /// Whether this build can run the backend (flex and ndarray need the `burn` cargo feature,
+    /// wgpu the `wgpu` one).
     pub fn is_built(self) -> bool {
-        self != Backend::Wgpu || cfg!(feature = "wgpu")
+        self.missing_feature().is_none()
+    }
+
+    /// The cargo feature this build lacks for the backend, `None` where it is built.
+    pub fn missing_feature(self) -> Option<&'static str> {
+        match self {
+            Backend::Native => None,
+            Backend::Flex | Backend::NdArray if !cfg!(feature = "burn") => Some("burn"),
+            Backend::Flex | Backend::NdArray => None,
+            Backend::Wgpu if !cfg!(feature = "wgpu") => Some("wgpu"),
+            Backend::Wgpu => None,
+        }
+    }
+
+    /// An error naming the missing cargo feature where this build cannot run the backend.
+    pub fn check_built(self) -> Result<()> {
+        match self.missing_feature() {
+            None => Ok(()),
+            Some(feature) => Err(self.not_built(feature)),
+        }
+    }
+
+    fn not_built(self, feature: &str) -> Error {
+        Error::InvalidInput(format!(
+            "the {self} backend is not in this build: rebuild with the `{feature}` cargo feature \
+             (cargo build --release --features {feature})"
+        ))
     }
 
     /// Whether the backend runs the burn engine (the others run the host kernels).
@@ -37,6 +65,7 @@ impl Backend {
 
     /// The burn device of a burn backend; `None` for the native engine. An error for wgpu in a
     /// build without the `wgpu` feature.
+    #[cfg(feature = "burn")]
     pub fn burn_device(self) -> Result<Option<Device>> {
         Ok(match self {
             Backend::Native => None,
@@ -50,7 +79,7 @@ impl Backend {
     /// What the backend runs on, for `cstr-cli info`.
     pub fn description(self) -> &'static str {
         match self {
-            Backend::Native => "native engine: host kernels (AVX-512, AVX2+FMA, AMX for bf16, portable GEMM)",
+            Backend::Native => "native engine: host kernels (AVX-512, AVX2+FMA, AMX for bf16, NEON, portable GEMM)",
             Backend::Flex => "burn engine on burn-flex (CPU)",
             Backend::NdArray => "burn engine on burn-ndarray (CPU)",
             Backend::Wgpu => "burn engine on burn-wgpu (Vulkan/Metal/DX12, default adapter)",
@@ -94,13 +123,9 @@ fn wgpu_device() -> Result<Device> {
     Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
 }
 
-#[cfg(not(feature = "wgpu"))]
+#[cfg(all(feature = "burn", not(feature = "wgpu")))]
 fn wgpu_device() -> Result<Device> {
-    Err(Error::InvalidInput(
-        "the wgpu backend is not in this build: rebuild with the `wgpu` cargo feature \
-         (cargo build --release --features wgpu)"
-            .into(),
-    ))
+    Err(Backend::Wgpu.not_built("wgpu"))
 }
 
 /// Sizes the process-wide rayon pool that both backends and the host-side kernels use.

@@ -13,6 +13,8 @@
 
 pub mod backend;
 pub mod batch;
+/// The burn engine (in builds with the `burn` cargo feature, the default).
+#[cfg(feature = "burn")]
 pub mod burn_engine;
 pub mod convert;
 pub mod default_weights;

@@ -2,11 +2,13 @@
 
 use std::path::Path;
 
+#[cfg(feature = "burn")]
 use burn::tensor::Device;
 use cstr_kernels::{Isa, Level};
 use image::DynamicImage;
 
 use crate::backend::Backend;
+#[cfg(feature = "burn")]
 use crate::burn_engine;
 use crate::error::{Error, Result};
 use crate::input::{NormalizedImage, check_pair, crop, padded_size};
@@ -32,11 +34,30 @@ pub struct Prediction {
     pub engine: Backend,
 }
 
-/// The network a [`Model`] runs: the native engine's or the burn engine's on a burn device.
+/// The network a [`Model`] runs: the native engine's or the burn engine's on a burn device
+/// (in builds with the `burn` feature).
 #[derive(Debug, Clone)]
 enum Engine {
     Native(Box<Cstr>),
+    #[cfg(feature = "burn")]
     Burn(Box<burn_engine::Cstr>, Device),
+}
+
+impl Engine {
+    #[cfg(feature = "burn")]
+    fn new(dict: &StateDict, backend: Backend, isa: Isa) -> Result<Self> {
+        Ok(match backend.burn_device()? {
+            None => Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)),
+            Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
+        })
+    }
+
+    /// The native engine: a build without the `burn` feature refuses every other backend.
+    #[cfg(not(feature = "burn"))]
+    fn new(dict: &StateDict, backend: Backend, isa: Isa) -> Result<Self> {
+        backend.check_built()?;
+        Ok(Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)))
+    }
 }
 
 /// A loaded CSTR model on one backend.
@@ -67,22 +88,22 @@ pub fn estimate_peak_bytes(h: usize, w: usize) -> u64 {
 impl Model {
     /// Loads a `.safetensors` file with the official state-dict names. The kernels run at the
     /// highest instruction-set level this CPU has, capped by `CSTR_ISA` (see [`Model::with_isa`]).
+    /// An error naming the missing cargo feature where this build lacks `backend`
+    /// ([`Backend::is_built`]).
     pub fn load(path: impl AsRef<Path>, backend: Backend) -> Result<Self> {
-        let dict = match backend.is_burn() {
+        backend.check_built()?;
+        #[cfg(feature = "burn")]
+        if backend.is_burn() {
             // The burn engine reads weights through burn-store.
-            true => burn_engine::load::read_safetensors(path.as_ref())?,
-            false => StateDict::from_safetensors_file(path.as_ref())?,
-        };
-        Self::from_state_dict(&dict, backend)
+            return Self::from_state_dict(&burn_engine::load::read_safetensors(path.as_ref())?, backend);
+        }
+        Self::from_state_dict(&StateDict::from_safetensors_file(path.as_ref())?, backend)
     }
 
     pub fn from_state_dict(dict: &StateDict, backend: Backend) -> Result<Self> {
         // A misspelt or unavailable CSTR_ISA is an error on every engine, not only where it is read.
         let isa = Isa::from_env()?;
-        let engine = match backend.burn_device()? {
-            None => Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)),
-            Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
-        };
+        let engine = Engine::new(dict, backend, isa)?;
         Ok(Self { engine, backend, precision: Precision::F32, max_memory: None })
     }
 
@@ -101,7 +122,7 @@ impl Model {
                 needs: "a CPU with AMX-BF16 (Intel Sapphire Rapids or later) and Linux",
             });
         }
-        if let Engine::Native(net) = &mut self.engine {
+        if let Some(net) = self.native_mut() {
             if !precision.runs_at(net.isa()) {
                 return Err(Error::UnsupportedPrecision {
                     precision: precision.name(),
@@ -124,23 +145,34 @@ impl Model {
     /// burn engine, whose device runs its own code.
     pub fn with_isa(mut self, level: Level) -> Result<Self> {
         let isa = Isa::new(level)?;
-        let Engine::Native(net) = &mut self.engine else {
-            return Err(Error::InvalidInput(format!(
-                "an instruction-set level selects the native engine's kernels; the {} backend runs the burn engine",
-                self.backend
-            )));
-        };
+        // A burn engine runs f32 only (see `with_precision`), which runs at every level.
         if !self.precision.runs_at(isa) {
             return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
         }
+        let backend = self.backend;
+        let Some(net) = self.native_mut() else {
+            return Err(Error::InvalidInput(format!(
+                "an instruction-set level selects the native engine's kernels; the {backend} backend runs the burn engine"
+            )));
+        };
         net.set_isa(isa);
         Ok(self)
+    }
+
+    /// The native engine's network; `None` on a burn engine.
+    fn native_mut(&mut self) -> Option<&mut Cstr> {
+        match &mut self.engine {
+            Engine::Native(net) => Some(net),
+            #[cfg(feature = "burn")]
+            Engine::Burn(..) => None,
+        }
     }
 
     /// The instruction-set level the native engine's kernels run at; `None` on a burn engine.
     pub fn isa(&self) -> Option<Isa> {
         match &self.engine {
             Engine::Native(net) => Some(net.isa()),
+            #[cfg(feature = "burn")]
             Engine::Burn(..) => None,
         }
     }
@@ -148,9 +180,10 @@ impl Model {
     /// Refuses inputs whose estimated peak memory ([`estimate_peak_bytes`]) is over `bytes`,
     /// before any work starts. `None` removes the limit.
     /// On the burn engine the limit also sizes the chunks of rows and bands it computes at once
-    /// ([`burn_engine::chunk_budget_for_limit`]).
+    /// (`burn_engine::chunk_budget_for_limit`).
     pub fn with_max_memory(mut self, bytes: Option<u64>) -> Self {
         self.max_memory = bytes;
+        #[cfg(feature = "burn")]
         if let Engine::Burn(net, device) = self.engine {
             let net = net.with_chunk_budget(burn_engine::chunk_budget_for_limit(bytes));
             self.engine = Engine::Burn(Box::new(net), device);
@@ -166,6 +199,7 @@ impl Model {
     pub fn estimate_peak_bytes(&self, h: usize, w: usize) -> u64 {
         match &self.engine {
             Engine::Native(_) => estimate_peak_bytes(h, w),
+            #[cfg(feature = "burn")]
             Engine::Burn(net, _) => {
                 let (ph, pw) = padded_size(h, w);
                 burn_engine::estimate_peak_bytes(ph, pw, net.chunk_budget())
@@ -193,6 +227,7 @@ impl Model {
     pub fn num_layers(&self) -> usize {
         match &self.engine {
             Engine::Native(net) => net.config().num_attn_layers,
+            #[cfg(feature = "burn")]
             Engine::Burn(net, _) => net.num_layers(),
         }
     }
@@ -233,6 +268,7 @@ impl Model {
         let (left_p, right_p) = (left.pad_to(ph, pw), right.pad_to(ph, pw));
         let out = match &self.engine {
             Engine::Native(net) => net.forward(&left_p.data, &right_p.data, ph, pw, trace),
+            #[cfg(feature = "burn")]
             Engine::Burn(net, device) => {
                 let image = |img: NormalizedImage| burn_engine::load::tensor(img.data, [1, 3, ph, pw], device);
                 let out = net.forward_pair(image(left_p), image(right_p), trace);
@@ -248,6 +284,7 @@ impl Model {
         };
         let engine = match self.engine {
             Engine::Native(_) => Backend::Native,
+            #[cfg(feature = "burn")]
             Engine::Burn(..) => self.backend,
         };
         Ok(crop_prediction(out, ph, pw, h, w, engine))

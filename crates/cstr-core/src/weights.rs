@@ -186,7 +186,8 @@ impl<'a> WeightTaker<'a> {
         Self { dict, official_key, requested: Vec::new(), taken: BTreeSet::new(), missing: Vec::new() }
     }
 
-    /// Every name asked for so far, as asked.
+    /// Every name asked for so far, as asked (the burn engine maps them to its module paths).
+    #[cfg(feature = "burn")]
     pub(crate) fn requested(&self) -> &[String] {
         &self.requested
     }

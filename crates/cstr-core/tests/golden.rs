@@ -166,6 +166,7 @@ fn golden_sets_match_official_on_native() {
 }
 
 #[test]
+#[cfg(feature = "burn")]
 fn golden_sets_match_official_on_flex() {
     for dir in fixture_sets() {
         check_set(&dir, Backend::Flex, None);
@@ -173,6 +174,7 @@ fn golden_sets_match_official_on_flex() {
 }
 
 #[test]
+#[cfg(feature = "burn")]
 fn golden_sets_match_official_on_ndarray() {
     for dir in fixture_sets() {
         check_set(&dir, Backend::NdArray, None);
@@ -228,6 +230,7 @@ fn bf16_precision_stays_close_to_official_outputs() {
 /// budget so small that every row of the last layer is its own OT chunk and the context
 /// adjustment runs in bands of 18 rows: the same outputs, held to the same bars.
 #[test]
+#[cfg(feature = "burn")]
 fn burn_engine_on_its_own_in_the_smallest_chunks_matches_official() {
     use burn::tensor::{Device, Tensor, TensorData};
     use cstr_core::burn_engine::Cstr;

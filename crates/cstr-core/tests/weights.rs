@@ -14,16 +14,36 @@ fn dict() -> StateDict {
     StateDict::from_safetensors_file(&fixture_weights()).unwrap()
 }
 
-/// Loads `d` on the native engine and on the burn engine; the two must agree on the outcome.
+/// Loads `d` on the native engine and, in builds with the burn engine, on it too; the two must
+/// agree on the outcome.
 fn load(d: &StateDict) -> Result<Model, Error> {
     let native = Model::from_state_dict(d, Backend::Native);
-    let burn = Model::from_state_dict(d, Backend::Flex);
-    match (&native, &burn) {
-        (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string(), "native and burn loaders disagree"),
-        (Ok(a), Ok(b)) => assert_eq!(a.num_layers(), b.num_layers()),
-        _ => panic!("native loader gave {:?}, burn loader {:?}", native.as_ref().err(), burn.as_ref().err()),
+    #[cfg(feature = "burn")]
+    {
+        let burn = Model::from_state_dict(d, Backend::Flex);
+        match (&native, &burn) {
+            (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string(), "native and burn loaders disagree"),
+            (Ok(a), Ok(b)) => assert_eq!(a.num_layers(), b.num_layers()),
+            _ => panic!("native loader gave {:?}, burn loader {:?}", native.as_ref().err(), burn.as_ref().err()),
+        }
     }
     native
+}
+
+/// Without the `burn` feature the burn backends are refused, naming the feature, before the
+/// file is read; the native engine loads.
+#[test]
+#[cfg(not(feature = "burn"))]
+fn a_build_without_burn_refuses_its_backends_naming_the_feature() {
+    for backend in [Backend::Flex, Backend::NdArray] {
+        assert!(!backend.is_built() && backend.missing_feature() == Some("burn"));
+        let message = Model::load("no such file.safetensors", backend).unwrap_err().to_string();
+        assert!(message.contains(&format!("the {backend} backend is not in this build")), "{message}");
+        assert!(message.contains("`burn` cargo feature"), "{message}");
+        assert!(Model::from_state_dict(&dict(), backend).is_err());
+    }
+    assert!(Backend::Native.is_built() && !Backend::Wgpu.is_built());
+    assert!(Model::load(fixture_weights(), Backend::Native).is_ok());
 }
 
 #[test]

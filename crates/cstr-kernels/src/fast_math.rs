@@ -1,6 +1,17 @@
 //! Vectorisable elementwise maths for the hot loops: an `exp` that the compiler can inline and
-//! vectorise (libm's `expf` is a scalar call), and a dispatch macro that compiles a loop nest a
-//! second time with AVX-512 enabled and picks that copy at run time where the CPU has it.
+//! vectorise (libm's `expf` is a scalar call), and a dispatch macro that compiles a loop nest
+//! once per level and picks the copy of the level in use at run time.
+//!
+//! The family (exp, softmax numerators, [`crate::layer_norm`], [`crate::sinkhorn`]) has no
+//! hand-written kernels: one plain-Rust body per operation, written with fixed 16-lane
+//! accumulators and branch-free selects so that the compiler vectorises it, compiled per level
+//! by `multiversion!`. On x86-64 that is three copies (AVX-512, AVX2+FMA, the SSE2 baseline).
+//! On aarch64 NEON is part of the baseline, so the one baseline copy already is the `neon`
+//! copy: its loops compile to 4-lane `.4s` instructions (`fmul`, `fadd`, `fmax`/`fcmgt`+`bsl`,
+//! `shl`/`add` for the exponent; counted in docs/aarch64-evidence/math.md), and `portable`
+//! runs the same code. Rust never contracts a multiply and an add into an FMA, so every copy,
+//! on either architecture, computes the same f32 operations in the same order and gives the
+//! same bits; the wider ones are only faster.
 
 /// `ln 2` split for the Cody–Waite reduction `r = x − n·ln2` (the high part is exact in f32).
 pub const EXP_LN2_HI: f32 = 0.693_359_4;
@@ -33,10 +44,11 @@ pub fn exp(x: f32) -> f32 {
 
 /// Defines `pub fn $name(isa: Isa, args) -> ret` (the definition names its `isa: Isa` first
 /// argument, which `$body` may use) that runs `$body` compiled for the highest
-/// level `isa` allows: with AVX-512 (F, VL, DQ, BW), with AVX2 and FMA, or the baseline build.
-/// Rust never contracts a multiply and an add into an FMA, so every copy gives the same bits;
-/// the wider ones are only faster. Helpers the body calls should be `#[inline(always)]` so that
-/// they are compiled into each copy.
+/// level `isa` allows: on x86-64 with AVX-512 (F, VL, DQ, BW), with AVX2 and FMA, or the
+/// baseline build; on aarch64 the baseline build, which has NEON (so `neon` and `portable`
+/// run one copy). Rust never contracts a multiply and an add into an FMA, so every copy gives
+/// the same bits; the wider ones are only faster. Helpers the body calls should be
+/// `#[inline(always)]` so that they are compiled into each copy.
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($isa:ident: Isa $(, $arg:ident: $ty:ty)* $(,)?) $(-> $ret:ty)? $body:block) => {
         $(#[$meta])*
@@ -63,6 +75,8 @@ macro_rules! multiversion {
                     return unsafe { avx2($isa, $($arg),*) };
                 }
             }
+            // aarch64: NEON is baseline, so this copy is the `neon` one (and `portable`'s): a
+            // second copy compiled with `target_feature(enable = "neon")` would be the same code.
             body($isa, $($arg),*)
         }
     };

@@ -351,9 +351,11 @@ mod tests {
         assert!(available.windows(2).all(|w| w[0] < w[1]));
         for level in Level::ALL {
             match Isa::new(level) {
-                Ok(isa) => assert!(isa <= Isa::detected() && isa.level() == level),
+                // Ladder-aware: on aarch64 `neon` is detected and the x86 levels (below it in
+                // the enum's order) are missing.
+                Ok(isa) => assert!(Isa::detected().has(level) && isa.level() == level),
                 Err(IsaError::Missing { level: l, features }) => {
-                    assert!(l == level && level > Isa::detected().level() && !features.is_empty());
+                    assert!(l == level && !Isa::detected().has(level) && !features.is_empty());
                     let message = IsaError::Missing { level: l, features: features.clone() }.to_string();
                     assert!(message.contains(features[0]), "{message}");
                 }

@@ -2,7 +2,7 @@
 //! instruction-set switch.
 //!
 //! Every kernel takes an [`Isa`], a level this CPU is known to have (see [`isa`]): `portable`,
-//! `avx2`, `avx512` or `amx`. The model code (`cstr-core`) says what is computed and calls
+//! `avx2`, `avx512` or `amx` on x86-64, `portable` or `neon` on aarch64. The model code (`cstr-core`) says what is computed and calls
 //! these; this crate says how. Its entry points take slices or small view types and check
 //! them against the shapes they are given (a mismatch panics with the sizes), so that no
 //! caller needs `unsafe`.
@@ -18,7 +18,7 @@
 //! | linear layers | [`linear::Linear::forward_block`] | `x86_64::{avx2, avx512}::linear`, `x86_64::amx` |
 //! | convolutions (NCHW, NHWC, strided, transposed) | [`conv`] | `x86_64::{avx2, avx512}::{conv, winograd, winograd_nhwc}`, `x86_64::amx` |
 //! | attention | [`attention::attend`], [`attention::summed_logits`] | `x86_64::{avx2, avx512}::attention`, `x86_64::amx::attention` |
-//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | compiled per level by `multiversion!` |
+//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | one auto-vectorised body compiled per level by `multiversion!` (x86-64: AVX-512, AVX2+FMA, baseline copies; aarch64: the baseline copy is the NEON one) |
 //! | scratch and fills | [`buffers`] | — |
 //!
 //! # Adding a level's kernels

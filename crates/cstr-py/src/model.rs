@@ -34,9 +34,10 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
 ///         above this, before any work starts; ``None`` (default) sets no limit.
-///     isa: instruction-set level of the kernels, ``"portable"``, ``"avx2"``, ``"avx512"`` or
-///         ``"amx"``; ``None`` (default) takes the highest this CPU has, capped by
-///         ``CSTR_ISA``. A level the CPU lacks is a ``ValueError`` naming what is missing.
+///     isa: instruction-set level of the kernels: ``"portable"``, ``"avx2"``, ``"avx512"`` or
+///         ``"amx"`` on x86-64, ``"portable"`` or ``"neon"`` on aarch64; ``None`` (default)
+///         takes the highest this CPU has, capped by ``CSTR_ISA``. A level the CPU lacks (or
+///         one of the other architecture) is a ``ValueError`` naming what is missing.
 ///
 /// Example:
 ///     >>> import numpy as np, cstr_rs

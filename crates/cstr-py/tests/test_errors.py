@@ -1,5 +1,6 @@
 """Every failure surfaces as a Python exception of the right type, never a crash."""
 
+import platform
 import subprocess
 import sys
 
@@ -177,6 +178,27 @@ def test_isa_the_cpu_lacks_is_value_error_naming_what_is_missing():
         pytest.skip("this CPU has every level up to amx, so none can be refused")
     with pytest.raises(ValueError, match=rf"instruction-set level {lacking[0]} needs .*which this machine lacks"):
         cstr_rs.Model(WEIGHTS, isa=lacking[0])
+
+
+def _foreign_level():
+    """A level of the other architecture's ladder, and what the error says it needs."""
+    if platform.machine().lower() in ("aarch64", "arm64"):
+        return "avx2", "an x86-64 CPU"
+    return "neon", "an aarch64 CPU with NEON"
+
+
+def test_a_level_of_another_architecture_is_value_error_naming_it():
+    level, needs = _foreign_level()
+    with pytest.raises(ValueError, match=rf"instruction-set level {level} needs {needs}, which this machine lacks"):
+        cstr_rs.Model(WEIGHTS, isa=level)
+    assert level not in cstr_rs.isa_levels()
+
+
+def test_cstr_isa_of_another_architecture_is_value_error_naming_it(monkeypatch):
+    level, needs = _foreign_level()
+    monkeypatch.setenv("CSTR_ISA", level)
+    with pytest.raises(ValueError, match=rf"instruction-set level {level} needs {needs}"):
+        cstr_rs.Model(WEIGHTS)
 
 
 def test_isa_on_a_burn_backend_is_value_error():

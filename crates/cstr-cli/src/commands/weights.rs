@@ -103,7 +103,10 @@ pub fn info(args: InfoArgs) -> Result<()> {
 fn print_engines() {
     println!("engines (--backend):");
     for backend in Backend::ALL {
-        let built = if backend.is_built() { "" } else { " — not in this build (rebuild with --features wgpu)" };
+        let built = match backend.missing_feature() {
+            None => String::new(),
+            Some(feature) => format!(" — not in this build (rebuild with --features {feature})"),
+        };
         println!("  {:<8} {}{built}", backend.name(), backend.description());
     }
 }

@@ -56,9 +56,19 @@ pub fn cli(args: &[&str]) -> Output {
     cli_with_env(args, &[])
 }
 
-/// `cstr-cli` with extra environment variables set for the child only.
+/// `cstr-cli` with extra environment variables set for the child only. Where `CSTR_CLI_RUNNER`
+/// names a program (`qemu-aarch64`, set by scripts/test-aarch64.sh: a cross-built test runs
+/// under QEMU, and the host cannot start an aarch64 binary by itself), the binary runs through it.
 pub fn cli_with_env(args: &[&str], env: &[(&str, &str)]) -> Output {
-    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_cstr-cli"));
+    let binary = env!("CARGO_BIN_EXE_cstr-cli");
+    let mut command = match std::env::var_os("CSTR_CLI_RUNNER").filter(|runner| !runner.is_empty()) {
+        Some(runner) => {
+            let mut command = std::process::Command::new(runner);
+            command.arg(binary);
+            command
+        }
+        None => std::process::Command::new(binary),
+    };
     command.args(args).envs(env.iter().copied());
     command.output().expect("run cstr-cli")
 }

@@ -1,0 +1,156 @@
+#!/usr/bin/env bash
+# aarch64 in every test run: cross-builds the native engine once (kernels, core, CLI; without the
+# burn engine, whose cross-build alone takes ~15 min on 2 cores) and runs it under QEMU:
+#   1. the kernel tests, every kernel against its naive twin at every aarch64 level
+#      (portable, neon: the tests iterate `Isa::available()`);
+#   2. the native golden sets (the committed fixture and the three in ../shared/golden, the 1e-5
+#      bars) at every aarch64 level;
+#   3. `cstr-cli predict` on the committed fixture writing disparity PFM, occlusion PNG and
+#      colour PNG; `cstr-cli info` shows the neon level; `--isa avx2` exits 2 naming x86-64;
+#      the CLI's `--isa` tests (every level reproduces the float64 reference);
+#   4. clippy -D warnings for aarch64 over the crates built.
+# It installs what it needs first (Debian 12: multiarch arm64, Debian's newer rustc with the
+# arm64 std, the cross linker, qemu-user), saying what it installs. Any failure stops it with a
+# non-zero exit. Run from anywhere; QEMU time says nothing about ARM speed.
+#
+# Env: CSTR_AARCH64_TARGET_DIR  its cargo target dir (default: <repo>/target/aarch64)
+set -Eeuo pipefail
+repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$repo"
+
+triple=aarch64-unknown-linux-gnu
+target_dir="${CSTR_AARCH64_TARGET_DIR:-$repo/target/aarch64}"
+fixture="$repo/crates/cstr-core/tests/fixtures/syn-136x212-L2"
+# The crates this script builds and checks, without burn (`--no-default-features`).
+crates=(-p cstr-kernels -p cstr-core -p cstr-cli)
+cargo_args=(--release --locked --no-default-features --target "$triple" --target-dir "$target_dir")
+
+step=setup
+timings=()
+started=$SECONDS
+step_started=$SECONDS
+trap 'echo "test-aarch64.sh: FAILED in step \"$step\" (exit $?)" >&2' ERR
+
+begin() {
+    timings+=("$step: $((SECONDS - step_started)) s")
+    step="$1"
+    step_started=$SECONDS
+    echo "== aarch64: $step"
+}
+
+# --- 1. what it needs ---------------------------------------------------------------------------
+packages=(rustc-web cargo-web rust-web-clippy libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu
+    libc6-dev-arm64-cross qemu-user)
+as_root() { if [[ $(id -u) == 0 ]]; then "$@"; else sudo "$@"; fi; }
+installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'install ok installed'; }
+
+step="install"
+echo "== aarch64: $step"
+command -v dpkg >/dev/null || { echo "test-aarch64.sh: needs a Debian/Ubuntu machine (dpkg, apt-get)" >&2; exit 1; }
+need_update=0
+if ! dpkg --print-foreign-architectures | grep -qx arm64; then
+    echo "adding the arm64 architecture (dpkg --add-architecture arm64)"
+    as_root dpkg --add-architecture arm64
+    need_update=1
+fi
+missing=()
+for package in "${packages[@]}"; do
+    if installed "$package"; then echo "already installed: $package"; else missing+=("$package"); fi
+done
+if ((${#missing[@]})); then
+    echo "installing: ${missing[*]}"
+    need_update=1
+fi
+if ((need_update)); then
+    as_root apt-get update
+fi
+if ((${#missing[@]})); then
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${missing[@]}"
+fi
+
+# Debian's cargo, rustc, rustdoc and cargo-clippy (they have the arm64 std; rustup's have not)
+# come first; the plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs
+# as soon as a program starts a thread).
+export PATH="/usr/bin:$PATH"
+export RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER=qemu-aarch64
+# Neither CSTR_ISA nor a thread count from the caller: every level runs, on both cores.
+unset CSTR_ISA
+/usr/bin/cargo --version
+/usr/bin/rustc --version
+
+# --- 2. one build -------------------------------------------------------------------------------
+# One cargo invocation for everything: a `cargo test -p <one crate>` later would resolve the
+# shared dependencies' features for that crate alone and compile gemm and its kin again. The
+# test binaries run straight from the list this build prints.
+begin "cross-build (kernels, core, CLI; tests included; no burn)"
+binaries="$target_dir/test-binaries.tsv"
+mkdir -p "$target_dir"
+cargo test "${cargo_args[@]}" "${crates[@]}" --no-run --message-format=json-render-diagnostics |
+    python3 -c '
+import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["profile"]["test"]:
+        package = m["package_id"].split("#")[0].rsplit("/", 1)[-1]
+        print(package, m["target"]["name"], m["executable"], sep="\t")
+' >"$binaries"
+cat "$binaries"
+cli="$target_dir/$triple/release/cstr-cli"
+# ELF e_machine 0xb7 is aarch64.
+[[ $(od -An -j18 -N2 -tx2 "$cli" | tr -d ' ') == 00b7 ]] || { echo "$cli is not an aarch64 executable" >&2; false; }
+
+# --- 3. under QEMU ------------------------------------------------------------------------------
+# `run_tests <package dir> <test target> [args]`: that test binary under QEMU, from its package's
+# folder (as cargo runs it).
+run_tests() {
+    local package="$1" name="$2"
+    shift 2
+    local binary
+    binary="$(awk -F'\t' -v p="$package" -v n="$name" '$1 ~ "^"p"([@#]|$)" && $2 == n {print $3}' "$binaries")"
+    [[ -n $binary && $(wc -l <<<"$binary") == 1 ]] || { echo "no single test binary $package/$name" >&2; false; }
+    echo "-- $package $name: qemu-aarch64 ${binary#"$repo"/} $*"
+    (cd "$repo/crates/$package" && qemu-aarch64 "$binary" "$@")
+}
+
+begin "kernel tests under QEMU (every aarch64 level)"
+run_tests cstr-kernels cstr_kernels
+
+begin "core tests under QEMU (unit tests, golden sets at every aarch64 level, weights, converter)"
+if [[ ! -d "$repo/../shared/golden" ]]; then
+    echo "note: $repo/../shared/golden not found: the golden sets there are skipped, the committed fixture runs"
+fi
+for test in cstr_core golden weights convert; do
+    run_tests cstr-core "$test"
+done
+
+begin "cstr-cli under QEMU (predict writes its three files, info, --isa)"
+out="$target_dir/cli-out"
+rm -rf "$out" && mkdir -p "$out"
+qemu-aarch64 "$cli" predict --weights "$fixture/weights.safetensors" "$fixture/left.png" "$fixture/right.png" \
+    --disparity "$out/disp.pfm" --occlusion "$out/occ.png" --color "$out/color.png"
+for file in disp.pfm occ.png color.png; do
+    [[ -s "$out/$file" ]] || { echo "cstr-cli predict did not write $out/$file" >&2; false; }
+    echo "written: $out/$file ($(stat -c %s "$out/$file") bytes)"
+done
+info="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors")"
+echo "$info"
+grep -qx 'isa detected:     neon' <<<"$info" || { echo "info does not show the neon level" >&2; false; }
+grep -qx 'isa in use:       neon' <<<"$info" || { echo "info does not run at the neon level" >&2; false; }
+status=0
+refusal="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors" --isa avx2 2>&1)" || status=$?
+echo "--isa avx2: exit $status: $refusal"
+[[ $status == 2 && $refusal == *"avx2 needs an x86-64 CPU"* ]] || { echo "--isa avx2 must exit 2 naming x86-64" >&2; false; }
+# The CLI's own tests of the levels (disparity against the float64 reference at every level,
+# CSTR_ISA caps, refusals); the test binary starts cstr-cli through QEMU.
+CSTR_CLI_RUNNER=qemu-aarch64 run_tests cstr-cli isa
+
+# --- 4. clippy ----------------------------------------------------------------------------------
+begin "clippy -D warnings for aarch64"
+cargo clippy "${cargo_args[@]}" "${crates[@]}" --all-targets -- -D warnings
+
+begin done
+trap - ERR
+echo "== aarch64: passed in $((SECONDS - started)) s"
+printf '   %s\n' "${timings[@]}"
