@@ -134,6 +134,27 @@ for file in disp.pfm occ.png color.png; do
     [[ -s "$out/$file" ]] || { echo "cstr-cli predict did not write $out/$file" >&2; false; }
     echo "written: $out/$file ($(stat -c %s "$out/$file") bytes)"
 done
+# The disparity against the float64 reference, at the CLI tests' bar (max |Δ| ≤ 1e-5 × max |ref|).
+python3 - "$out/disp.pfm" "$fixture/io.safetensors" <<'PY'
+import array, json, struct, sys
+def pfm(path):  # grey PFM: header lines, then float32 rows bottom-up (little-endian if scale < 0)
+    _, size, scale, data = open(path, "rb").read().split(b"\n", 3)
+    w, h = map(int, size.split())
+    a = array.array("f", data[: 4 * w * h])
+    if float(scale) > 0:
+        a.byteswap()
+    return [v for r in reversed(range(h)) for v in a[r * w : (r + 1) * w]]
+def tensor(path, key):  # safetensors: u64 header length, JSON header, raw little-endian data
+    b = open(path, "rb").read()
+    n = struct.unpack("<Q", b[:8])[0]
+    start, end = json.loads(b[8 : 8 + n])[key]["data_offsets"]
+    return array.array("f", b[8 + n + start : 8 + n + end])
+got, want = pfm(sys.argv[1]), tensor(sys.argv[2], "disp_pred_f64")
+assert len(got) == len(want), f"disparity has {len(got)} values, the reference {len(want)}"
+diff, scale = max(abs(g - w) for g, w in zip(got, want)), max(abs(w) for w in want)
+print(f"disparity against the reference: max|Δ| {diff:.3e}, max|ref| {scale:.3e}, ratio {diff / scale:.2e}")
+sys.exit(0 if diff <= 1e-5 * scale else "disparity is over the 1e-5 bar")
+PY
 info="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors")"
 echo "$info"
 grep -qx 'isa detected:     neon' <<<"$info" || { echo "info does not show the neon level" >&2; false; }
