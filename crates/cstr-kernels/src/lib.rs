@@ -20,7 +20,7 @@
 //! | Winograd F(2×2, 3×3), NCHW and NHWC, and the context adjustment's band walk | [`conv::layer::Conv`], [`conv::residual`] | [`conv::winograd`], [`conv::winograd_nhwc`] | `x86_64::{avx2, avx512}::{winograd, winograd_nhwc}`, `aarch64::neon::{winograd, winograd_nhwc}`; `x86_64::amx` (bf16) |
 //! | strided and transposed convolutions | [`conv`] | — (im2col + GEMM) | — |
 //! | attention | [`attention::attend`], [`attention::summed_logits`] | `attention::blocked` | `x86_64::{avx2, avx512}::attention`, `aarch64::neon::attention`; `x86_64::amx::attention` (bf16) |
-//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | one body, compiled per level by `multiversion!` | — |
+//! | exp, softmax, LayerNorm, Sinkhorn | [`fast_math`], [`layer_norm`], [`sinkhorn`] | one auto-vectorised body, compiled per level by `multiversion!` (x86-64: AVX-512, AVX2+FMA and baseline copies; aarch64: the baseline copy is the NEON one; LayerNorm's mean pass has a NEON form) | — |
 //! | scratch and fills | [`buffers`] | — | — |
 //!
 //! # Shared drivers, and adding a level
