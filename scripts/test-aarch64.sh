@@ -7,7 +7,7 @@
 #      bars) at every aarch64 level;
 #   3. `cstr-cli predict` on the committed fixture writing disparity PFM, occlusion PNG and
 #      colour PNG; `cstr-cli info` shows the neon level; `--isa avx2` exits 2 naming x86-64;
-#      the CLI's `--isa` tests (every level reproduces the float64 reference);
+#      the CLI's `--isa` tests (caps, `info`, refusals);
 #   4. clippy -D warnings for aarch64 over the crates built.
 # It installs what it needs first (Debian 12: multiarch arm64, Debian's newer rustc with the
 # arm64 std, the cross linker, qemu-user), saying what it installs. Any failure stops it with a
@@ -163,9 +163,11 @@ status=0
 refusal="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors" --isa avx2 2>&1)" || status=$?
 echo "--isa avx2: exit $status: $refusal"
 [[ $status == 2 && $refusal == *"avx2 needs an x86-64 CPU"* ]] || { echo "--isa avx2 must exit 2 naming x86-64" >&2; false; }
-# The CLI's own tests of the levels (disparity against the float64 reference at every level,
-# CSTR_ISA caps, refusals); the test binary starts cstr-cli through QEMU.
-CSTR_CLI_RUNNER=qemu-aarch64 run_tests cstr-cli isa
+# The CLI's own tests of the levels (CSTR_ISA caps, `info`, refusals); the test binary starts
+# cstr-cli through QEMU. Its test of every level against the float64 reference is left out
+# here: the golden sets above run every aarch64 level, the predict above checks the CLI's
+# output, and under QEMU each of its forward passes costs a minute or more.
+CSTR_CLI_RUNNER=qemu-aarch64 run_tests cstr-cli isa --skip every_level_this_cpu_has_reproduces_the_reference
 
 # --- 4. clippy ----------------------------------------------------------------------------------
 begin "clippy -D warnings for aarch64"

@@ -125,7 +125,17 @@ fn check_stages(set: &str, g: &Golden, t: &Trace) {
 }
 
 /// One set on `backend`, its kernels at `isa` (`None`: the default level).
-fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>) {
+/// Whether [`check_set`] also runs the pass from the PNGs: once per set and engine is enough
+/// (the PNGs' normalisation is checked against the official inputs at every level, and the
+/// levels' kernels are checked by the pass from the official tensors), and under QEMU each
+/// forward pass costs minutes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum FromPng {
+    Also,
+    Skip,
+}
+
+fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>, from_png: FromPng) {
     let level = isa.map_or(String::new(), |isa| format!(" {isa}"));
     let set = format!("{}[{backend}{level}]", dir.file_name().unwrap().to_string_lossy());
     let g = Golden::load(dir);
@@ -149,6 +159,9 @@ fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>) {
     assert_rel(&set, "disp_pred", &pred.disparity, g.get("disp_pred_f64"), OUTPUT_REL_TOL);
     assert_abs(&set, "occ_pred", &pred.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 
+    if from_png == FromPng::Skip {
+        return;
+    }
     // End to end from the PNGs gives the same result as from the official tensors.
     let from_png = model.predict_normalized(&left_png, &right_png).unwrap();
     assert_rel(&set, "disp_pred (png)", &from_png.disparity, g.get("disp_pred_f64"), OUTPUT_REL_TOL);
@@ -158,9 +171,10 @@ fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>) {
 /// At every instruction-set level this CPU has (capped by `CSTR_ISA`).
 #[test]
 fn golden_sets_match_official_on_native() {
-    for isa in Isa::available() {
+    for (i, isa) in Isa::available().into_iter().enumerate() {
+        let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
         for dir in fixture_sets() {
-            check_set(&dir, Backend::Native, Some(isa));
+            check_set(&dir, Backend::Native, Some(isa), from_png);
         }
     }
 }
@@ -169,7 +183,7 @@ fn golden_sets_match_official_on_native() {
 #[cfg(feature = "burn")]
 fn golden_sets_match_official_on_flex() {
     for dir in fixture_sets() {
-        check_set(&dir, Backend::Flex, None);
+        check_set(&dir, Backend::Flex, None, FromPng::Also);
     }
 }
 
@@ -177,7 +191,7 @@ fn golden_sets_match_official_on_flex() {
 #[cfg(feature = "burn")]
 fn golden_sets_match_official_on_ndarray() {
     for dir in fixture_sets() {
-        check_set(&dir, Backend::NdArray, None);
+        check_set(&dir, Backend::NdArray, None, FromPng::Also);
     }
 }
 
