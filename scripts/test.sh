@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The whole test suite: formatting, the Rust crates (golden parity on every engine and at the
-# instruction-set levels this CPU has, formats, CLI), the benchmarks' build, the Python wheel
-# with its ray extra in a fresh venv (Ray tests on a local cluster), one compiled burn, clippy.
+# instruction-set levels this CPU has, formats, CLI, the README's Rust examples), the benchmarks'
+# build, the manylinux wheel (auditwheel) with its ray extra in a fresh venv (Ray tests on a
+# local cluster), every command block of the README, the sdist installed from source, one
+# compiled burn per build folder, clippy.
 # Run from anywhere.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,7 +18,8 @@ cargo bench --locked --no-run
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
 fi
-# The CLI, the tests, the benches and the wheel must have shared one compiled burn.
+# The CLI, the tests, the benches and the sdist must have shared one compiled burn (the
+# manylinux wheel has its own build folder, with one of its own).
 bash scripts/check-one-build.sh
 # Other architectures compile the portable level only (every x86 kernel is cfg-gated): the kernel
 # crate is checked for aarch64 where rustup has its standard library.

@@ -10,7 +10,8 @@ mod progress;
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+use cstr_core::Backend;
 
 /// The burn engine allocates every op's output afresh; with glibc's malloc each large block goes
 /// back to the OS on free and the next op faults its pages in again (at KITTI size on flex that
@@ -42,9 +43,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
+/// What `--version` prints after the name: the version, the commit built from (build.rs) and
+/// what was compiled in. The run-time side (the CPU's instruction-set levels) is `info`'s.
+fn long_version() -> String {
+    let engines: Vec<&str> = Backend::ALL.iter().filter(|b| b.is_built()).map(|b| b.name()).collect();
+    let wgpu = if cfg!(feature = "wgpu") { "on" } else { "off" };
+    format!(
+        "{}\ncommit:   {}\nengines:  {}\nfeatures: wgpu {wgpu}\n(the instruction-set levels this CPU runs: `cstr-cli info WEIGHTS`)",
+        env!("CARGO_PKG_VERSION"),
+        env!("CSTR_GIT_COMMIT"),
+        engines.join(", "),
+    )
+}
+
 fn main() -> ExitCode {
-    // clap prints usage errors itself and exits with 2
-    let cli = Cli::parse();
+    // clap prints usage errors itself and exits with 2. The long version is built at run time
+    // (the engines of the build) and lives as long as the process: leaking it is what clap asks.
+    let command = Cli::command().long_version(&*Box::leak(long_version().into_boxed_str()));
+    let cli = Cli::from_arg_matches(&command.get_matches()).unwrap_or_else(|e| e.exit());
     // A panic is a bug: report it on one line and exit 1 rather than Rust's 101.
     std::panic::set_hook(Box::new(|info| eprintln!("error: internal error: {}", info.to_string().replace('\n', " "))));
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {

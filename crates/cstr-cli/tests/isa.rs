@@ -70,7 +70,10 @@ fn a_misspelt_level_is_refused_listing_the_valid_ones() {
     let out = predict(&disp, &["--isa", "avx3"], &[]);
     assert_bad_input(&out, "valid: portable, avx2, avx512, amx");
     let out = predict(&disp, &[], &[("CSTR_ISA", "avx-2")]);
-    assert_bad_input(&out, "CSTR_ISA=`avx-2` is not an instruction-set level (valid: portable, avx2, avx512, amx)");
+    assert_bad_input(
+        &out,
+        "CSTR_ISA=`avx-2` is not an instruction-set level (valid: portable, avx2, avx512, amx, neon)",
+    );
     assert!(files_in(&out_dir).is_empty());
 }
 

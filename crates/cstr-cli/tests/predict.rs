@@ -139,7 +139,8 @@ fn depth_and_point_cloud_from_focal_and_baseline() {
 
 fn assert_bad_input(out: &std::process::Output, needle: &str) {
     assert_eq!(out.status.code(), Some(2), "stderr: {}", stderr(out));
-    let err = stderr(out);
+    // The fixture's weights are marked random: that warning is a line of its own, before the error.
+    let err = stderr(out).lines().filter(|l| !is_random_weights_warning(l)).collect::<Vec<_>>().join("\n");
     assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
     assert!(err.contains(needle), "`{needle}` not in: {err}");
 }

@@ -46,6 +46,7 @@ pub struct Model {
     backend: Backend,
     precision: Precision,
     max_memory: Option<u64>,
+    random_weights: Option<String>,
 }
 
 /// Fixed part of the peak memory: weights, code, per-thread scratch.
@@ -83,7 +84,8 @@ impl Model {
             None => Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)),
             Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
         };
-        Ok(Self { engine, backend, precision: Precision::F32, max_memory: None })
+        let random_weights = dict.random_weights().map(str::to_owned);
+        Ok(Self { engine, backend, precision: Precision::F32, max_memory: None, random_weights })
     }
 
     /// Runs the forward pass in `precision` (f32 on loading). An error, and no change, where
@@ -116,6 +118,12 @@ impl Model {
 
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// The random-weights marker of the weights' file ([`crate::weights::RANDOM_WEIGHTS_KEY`]):
+    /// `Some` means the outputs check the pipeline and are not depth. Callers warn with it.
+    pub fn random_weights(&self) -> Option<&str> {
+        self.random_weights.as_deref()
     }
 
     /// Runs the native engine's kernels at instruction-set `level` (for this model only, as

@@ -32,12 +32,37 @@ fn is_ignored(key: &str) -> bool {
     key.ends_with(".num_batches_tracked") || key == "transformer.norm.weight" || key == "transformer.norm.bias"
 }
 
+/// The safetensors metadata key (`__metadata__`) that marks weights of random values, such as
+/// the committed test fixture's: its value says where they come from. Loading such weights
+/// warns (CLI on stderr, Python through `warnings`), so that nobody takes their output for
+/// depth. Nothing in this crate writes it: converted checkpoints never carry it.
+pub const RANDOM_WEIGHTS_KEY: &str = "cstr_rs.random_weights";
+
+/// The text of the random-weights marker in a safetensors file's metadata, if it has one.
+/// `None` too for bytes that are not safetensors: reading them reports that error elsewhere.
+pub fn random_weights_marker(bytes: &[u8]) -> Option<String> {
+    let (_, metadata) = SafeTensors::read_metadata(bytes).ok()?;
+    metadata.metadata().as_ref()?.get(RANDOM_WEIGHTS_KEY).cloned()
+}
+
+/// The one-line warning the CLI (on stderr) and the wheel (through `warnings`) give for weights
+/// that carry the random-weights marker.
+pub fn random_weights_warning(path: &Path, marker: &str) -> String {
+    format!(
+        "{}: these weights are random ({RANDOM_WEIGHTS_KEY}: {marker}): the outputs check the pipeline, \
+         they are not depth; get real weights with `cstr-cli convert` from the official checkpoint",
+        path.display()
+    )
+}
+
 /// A state dict: float tensors (converted to f32 on load) plus the names, dtypes and shapes of
-/// the non-float ones (only `num_batches_tracked` is expected among those).
+/// the non-float ones (only `num_batches_tracked` is expected among those), and the
+/// random-weights marker of the file it came from.
 #[derive(Debug, Clone, Default)]
 pub struct StateDict {
     tensors: BTreeMap<String, HostTensor>,
     non_float: BTreeMap<String, (String, Vec<usize>)>,
+    random_weights: Option<String>,
 }
 
 impl StateDict {
@@ -71,6 +96,15 @@ impl StateDict {
 
     pub fn len(&self) -> usize {
         self.tensors.len() + self.non_float.len()
+    }
+
+    /// The marker's text when the file said its weights are random ([`RANDOM_WEIGHTS_KEY`]).
+    pub fn random_weights(&self) -> Option<&str> {
+        self.random_weights.as_deref()
+    }
+
+    pub fn set_random_weights(&mut self, marker: Option<String>) {
+        self.random_weights = marker;
     }
 
     pub fn is_empty(&self) -> bool {
@@ -119,11 +153,13 @@ impl StateDict {
                 None => dict.insert_non_float(name, format!("{:?}", view.dtype()), shape),
             }
         }
+        dict.set_random_weights(random_weights_marker(bytes));
         Ok(dict)
     }
 
     /// Serialises the float tensors (as f32) to safetensors bytes. Non-float tensors and the
-    /// ignored ones are left out: they carry nothing inference needs.
+    /// ignored ones are left out: they carry nothing inference needs. No metadata is written,
+    /// the random-weights marker least of all: what this writes are real weights converted.
     pub fn to_safetensors_bytes(&self) -> Result<Vec<u8>> {
         let raw: Vec<(String, Vec<usize>, Vec<u8>)> = self
             .tensors

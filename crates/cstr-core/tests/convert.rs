@@ -49,6 +49,8 @@ fn official_training_checkpoint_converts_and_reproduces_golden_outputs() {
     // Same parameters as the official state dict in safetensors form.
     let official = StateDict::from_safetensors_file(&set.join("weights.safetensors")).unwrap();
     let converted = StateDict::from_safetensors_file(&out).unwrap();
+    // Converted weights are real weights: the converter never writes the random-weights marker.
+    assert_eq!(converted.random_weights(), None);
     assert_eq!(report.num_parameters, official.num_parameters());
     assert_eq!(converted.num_parameters(), official.num_parameters());
     for (key, tensor) in converted.tensors() {

@@ -152,3 +152,25 @@ fn garbage_and_truncated_files_are_not_safetensors() {
     assert!(matches!(err, Error::Io { .. }) && err.to_string().contains("missing.safetensors"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn the_fixture_is_marked_random_on_both_loaders_and_a_rewrite_drops_the_marker() {
+    let marker = cstr_core::weights::random_weights_marker(&std::fs::read(fixture_weights()).unwrap());
+    let marker = marker.expect("the committed fixture carries the random-weights marker");
+    assert!(marker.contains("syn-136x212-L2"), "{marker}");
+    for backend in [Backend::Native, Backend::Flex] {
+        let model = Model::load(fixture_weights(), backend).unwrap();
+        assert_eq!(model.random_weights(), Some(marker.as_str()), "{backend}");
+    }
+    // The converter's writer: same tensors, no marker, and models of it say nothing.
+    let bytes = dict().to_safetensors_bytes().unwrap();
+    assert_eq!(cstr_core::weights::random_weights_marker(&bytes), None);
+    let rewritten = StateDict::from_safetensors_bytes(&bytes, Path::new("rewritten")).unwrap();
+    assert_eq!(rewritten.random_weights(), None);
+    let original = dict();
+    assert!(rewritten.tensors().count() > 300, "the model's tensors are all kept");
+    for (key, tensor) in rewritten.tensors() {
+        assert_eq!(original.get(key), Some(tensor), "{key}");
+    }
+    assert_eq!(Model::from_state_dict(&rewritten, Backend::Native).unwrap().random_weights(), None);
+}

@@ -7,7 +7,7 @@
 use std::path::Path;
 
 use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyOSError, PyValueError};
+use pyo3::exceptions::{PyException, PyOSError, PyUserWarning, PyValueError};
 use pyo3::prelude::*;
 
 create_exception!(
@@ -17,6 +17,22 @@ create_exception!(
     "Raised for errors of the CSTR engine that are not bad arguments or missing files: \
      weights that are not a CSTR state dict, corrupt PFM/image files, and the like."
 );
+
+create_exception!(
+    cstr_rs,
+    RandomWeightsWarning,
+    PyUserWarning,
+    "Warned when a model loads weights whose file marks them random (the committed test \
+     fixture's): its outputs check the pipeline and are not depth."
+);
+
+/// Warns with `RandomWeightsWarning` when the weights' file carries the random-weights marker.
+pub fn warn_if_random(py: Python<'_>, path: &Path, marker: Option<&str>) -> PyResult<()> {
+    let Some(marker) = marker else { return Ok(()) };
+    let text = cstr_core::weights::random_weights_warning(path, marker).replace('\0', " ");
+    let message = std::ffi::CString::new(text).expect("NULs replaced above");
+    PyErr::warn(py, &py.get_type::<RandomWeightsWarning>(), &message, 1)
+}
 
 /// The Python exception for a core error.
 pub fn to_py(err: cstr_core::Error) -> PyErr {

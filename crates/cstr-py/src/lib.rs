@@ -22,6 +22,7 @@ mod model;
 fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("CstrError", m.py().get_type::<errors::CstrError>())?;
+    m.add("RandomWeightsWarning", m.py().get_type::<errors::RandomWeightsWarning>())?;
     m.add_class::<model::PyModel>()?;
     m.add_class::<model::PyPrediction>()?;
     m.add_class::<batch::PyOutputSpec>()?;

@@ -82,6 +82,7 @@ impl PyModel {
             })
             .map_err(to_py)?
             .with_max_memory(max_memory);
+        crate::errors::warn_if_random(py, &path, inner.random_weights())?;
         Ok(Self { inner, path })
     }
 

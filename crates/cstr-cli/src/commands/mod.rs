@@ -26,7 +26,7 @@ pub struct ModelArgs {
     /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
     #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
     pub precision: Precision,
-    /// Instruction-set level of the kernels: portable, avx2, avx512 or amx (default: the
+    /// Instruction-set level of the kernels: portable, avx2, avx512, amx or neon (default: the
     /// highest this CPU has, capped by $CSTR_ISA)
     #[arg(long, value_name = "LEVEL", value_parser = parse_isa)]
     pub isa: Option<Level>,
@@ -96,6 +96,7 @@ impl ModelArgs {
         let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
         // Weights errors from the model name tensors, not the file: add it.
         let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
+        warn_if_random(&weights, model.random_weights());
         let model = match self.isa {
             Some(level) => model.with_isa(level)?,
             None => model,
@@ -109,6 +110,14 @@ impl ModelArgs {
             Some(path) => Ok(path.clone()),
             None => Ok(cstr_core::find_weights()?),
         }
+    }
+}
+
+/// One line on stderr when the weights' file says they are random (the committed fixture's):
+/// their maps look like depth and are not.
+pub fn warn_if_random(weights: &std::path::Path, marker: Option<&str>) {
+    if let Some(marker) = marker {
+        eprintln!("warning: {}", cstr_core::weights::random_weights_warning(weights, marker));
     }
 }
 

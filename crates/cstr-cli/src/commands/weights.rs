@@ -76,6 +76,7 @@ pub fn info(args: InfoArgs) -> Result<()> {
     let path = &args.weights;
     let bytes = std::fs::read(path).map_err(|e| cstr_core::Error::Io { path: path.clone(), source: e })?;
     let dict = StateDict::from_safetensors_bytes(&bytes, path)?;
+    super::warn_if_random(path, dict.random_weights());
     let dtypes = dtype_counts(&bytes, path)?;
     let model = Model::from_state_dict(&dict, Backend::default()).with_context(|| format!("{}", path.display()))?;
     let model = match args.isa {
@@ -90,6 +91,7 @@ pub fn info(args: InfoArgs) -> Result<()> {
     println!("parameters:       {}", dict.num_parameters());
     println!("tensors:          {}", dict.len());
     println!("dtype:            {}", dtype_text.join(", "));
+    println!("random weights:   {}", dict.random_weights().unwrap_or("not marked random"));
     println!("isa detected:     {}", cstr_core::Isa::detected());
     match model.isa() {
         Some(isa) => println!("isa in use:       {isa}"),

@@ -67,6 +67,12 @@ pub fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// The warning line for weights marked random (the committed fixture's), which precedes a run's
+/// own output on stderr.
+pub fn is_random_weights_warning(line: &str) -> bool {
+    line.starts_with("warning: ") && line.contains(": these weights are random (")
+}
+
 pub fn stdout(out: &Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }

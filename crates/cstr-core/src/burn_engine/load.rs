@@ -12,7 +12,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use burn_store::{ModuleStore, SafetensorsStore, bridge};
 
 use crate::error::{Error, Result};
-use crate::weights::{HostTensor, StateDict, WeightTaker};
+use crate::weights::{HostTensor, StateDict, WeightTaker, random_weights_marker};
 
 pub use crate::model::blocks::NORM_EPS;
 use crate::model::blocks::{batch_norm_scale_shift, take_weight_norm};
@@ -51,6 +51,10 @@ pub fn read_safetensors(path: &Path) -> Result<StateDict> {
             .map_err(|e| Error::NotSafetensors { path: path.to_path_buf(), reason: format!("`{name}`: {e:?}") })?;
         dict.insert(name.clone(), HostTensor::new(shape, data));
     }
+    // burn-store does not hand out the file's metadata: read the header for the marker (the
+    // file is in the page cache by now, and small beside a forward pass).
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    dict.set_random_weights(random_weights_marker(&bytes));
     Ok(dict)
 }
 

@@ -16,6 +16,10 @@ class CstrError(Exception):
     """An engine error that is not a bad argument or a missing file: weights that are not a
     CSTR state dict, a corrupt PFM file, and the like."""
 
+class RandomWeightsWarning(UserWarning):
+    """Warned by ``Model(...)`` when the weights' file marks them random (the committed test
+    fixture's): the outputs check the pipeline and are not depth."""
+
 class Prediction:
     """What the model predicts for one pair. Dict-like: ``pred["disparity"]``, ``pred.keys()``,
     ``dict(pred)``.
@@ -67,6 +71,9 @@ class Model:
         CstrError: the file is not CSTR weights.
         ValueError: unknown backend, precision or isa, bf16 on a CPU without AMX-BF16 or at
             an isa other than ``"amx"``, an isa this CPU lacks, or bad thread count.
+
+    Warns:
+        RandomWeightsWarning: the file's metadata marks its weights random.
 
     Example:
         >>> import numpy as np, cstr_rs
