@@ -148,5 +148,4 @@ def test_the_readme_python_example_runs(tmp_path, monkeypatch):
     scope: dict = {}
     exec(compile(block, "README.md", "exec"), scope)
     assert scope["pred"].disparity.shape == (136, 212)
-    assert scope["scores"]["n_valid"] > 0
-    assert len(scope["preds"]) == 2
+    assert np.array_equal(scope["gt"], scope["pred"].disparity), "the PFM it writes reads back"
