@@ -116,6 +116,10 @@ sdist=("$sdists"/cstr_rs-*.tar.gz)
 # The target folder is shared, so that cargo reuses the release build of the dependencies
 # (only the project's own crates compile, from the unpacked sdist).
 CARGO_TARGET_DIR="$target" pip_install "$sdist_venv/bin/python" "${sdist[0]}"
+# maturin leaves the wheel it built from the sdist in $CARGO_TARGET_DIR/wheels too (tagged
+# linux_x86_64): remove it, so that the README's `pip install target/wheels/cstr_rs-*.whl`
+# still finds the one manylinux wheel.
+rm -f "$target"/wheels/cstr_rs-*-linux_x86_64.whl
 (cd "$sdist_venv" && "$sdist_venv/bin/python" - "$repo/crates/cstr-core/tests/fixtures/syn-136x212-L2" <<'EOF'
 import json, struct, sys, warnings
 import numpy as np
