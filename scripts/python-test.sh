@@ -67,7 +67,9 @@ report="$("$build_venv/bin/auditwheel" show "$wheel")"
 echo "$report"
 # auditwheel names the oldest policy the wheel is consistent with; a library outside the
 # policies, or a symbol too new, would make it a plain linux tag.
-policy="$(grep -o 'consistent with the following platform tag: "manylinux_2_[0-9]*_x86_64"' <<<"$report" \
+# (auditwheel wraps its lines: join them before matching.)
+policy="$(tr -s ' \n' '  ' <<<"$report" \
+    | grep -o 'consistent with the following platform tag: "manylinux_2_[0-9]*_x86_64"' \
     | grep -o '2_[0-9]*' | head -1 || true)"
 if [[ -z "$policy" || "${policy#2_}" -gt 28 ]]; then
     echo "auditwheel: the wheel is not manylinux_2_28 or older" >&2
