@@ -51,7 +51,8 @@ echo "== building the manylinux_2_28 wheel (release, zig)"
 wheels="$repo/target/wheels"
 mkdir -p "$wheels"
 rm -f "$wheels"/cstr_rs-*.whl # exactly one wheel to install below
-"$build_venv/bin/maturin" build --release --zig --compatibility manylinux_2_28 \
+# maturin finds zig as `python3 -m ziglang` on PATH: the build venv's python3, which has it.
+PATH="$build_venv/bin:$PATH" "$build_venv/bin/maturin" build --release --zig --compatibility manylinux_2_28 \
     -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
 shopt -s nullglob
 built=("$wheels"/cstr_rs-*.whl)

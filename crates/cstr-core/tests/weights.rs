@@ -178,7 +178,8 @@ fn the_fixture_is_marked_random_on_both_loaders_and_a_rewrite_drops_the_marker()
     let marker = cstr_core::weights::random_weights_marker(&std::fs::read(fixture_weights()).unwrap());
     let marker = marker.expect("the committed fixture carries the random-weights marker");
     assert!(marker.contains("syn-136x212-L2"), "{marker}");
-    for backend in [Backend::Native, Backend::Flex] {
+    // Both loaders where the build has the burn engine (the aarch64 step builds without it).
+    for backend in [Backend::Native, Backend::Flex].into_iter().filter(|b| b.is_built()) {
         let model = Model::load(fixture_weights(), backend).unwrap();
         assert_eq!(model.random_weights(), Some(marker.as_str()), "{backend}");
     }
