@@ -168,7 +168,7 @@ pub(crate) fn linear_on<L: LinearLevel>(
         y_stride,
         add: acc == Accumulate::Add,
     };
-    // SAFETY: the level's features checked (`L::available`); the call's buffers were checked
+    // SAFETY: the level's features checked (`Isa::detected().has(L::LEVEL)`); the call's buffers were checked
     // against its outputs and rows just above.
     unsafe { L::run(&call) }
 }
