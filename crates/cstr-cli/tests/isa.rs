@@ -114,12 +114,13 @@ fn a_level_of_another_architecture_is_refused_naming_it() {
     assert!(files_in(&out_dir).is_empty());
 }
 
+/// On flex the level caps the host kernels of the burn engine's custom operations.
 #[test]
 #[cfg(feature = "burn")]
-fn a_level_on_a_burn_backend_is_refused() {
+fn a_level_on_flex_runs_its_host_kernels_at_that_level() {
     let out_dir = scratch("isa-flex");
     let disp = out_dir.join("d.npy");
     let out = predict(&disp, &["--backend", "flex", "--isa", "portable"], &[]);
-    assert_bad_input(&out, "the flex backend runs the burn engine");
-    assert!(files_in(&out_dir).is_empty());
+    assert!(out.status.success(), "--backend flex --isa portable: {}", stderr(&out));
+    assert_disparity_close(&npy::read(&disp).unwrap().data, &reference(&fixture()).0);
 }

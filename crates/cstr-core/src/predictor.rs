@@ -9,7 +9,7 @@ use image::DynamicImage;
 
 use crate::backend::Backend;
 #[cfg(feature = "burn")]
-use crate::burn_engine;
+use crate::burn_engine::{self, ops::CustomOps};
 use crate::error::{Error, Result};
 use crate::input::{NormalizedImage, check_pair, crop, padded_size};
 use crate::model::{Cstr, RawOutput, Trace};
@@ -48,7 +48,11 @@ impl Engine {
     fn new(dict: &StateDict, backend: Backend, isa: Isa) -> Result<Self> {
         Ok(match backend.burn_device()? {
             None => Engine::Native(Box::new(Cstr::from_state_dict(dict, isa)?)),
-            Some(device) => Engine::Burn(Box::new(burn_engine::Cstr::from_state_dict(dict, &device)?), device),
+            Some(device) => {
+                // The custom operations run the host kernels at the model's level on a CPU device.
+                let net = burn_engine::Cstr::from_state_dict(dict, &device)?.with_custom_ops(CustomOps::Host(isa));
+                Engine::Burn(Box::new(net), device)
+            }
         })
     }
 
@@ -147,10 +151,11 @@ impl Model {
         self.random_weights.as_deref()
     }
 
-    /// Runs the native engine's kernels at instruction-set `level` (for this model only, as
-    /// `CSTR_ISA` caps it for all). An error, and no change, where this CPU lacks the level
-    /// (naming what is missing), where bf16 precision is set and `level` is not `amx`, or on a
-    /// burn engine, whose device runs its own code.
+    /// Runs the host kernels at instruction-set `level` (for this model only, as `CSTR_ISA`
+    /// caps it for all): the native engine's, or the burn engine's custom operations on a CPU
+    /// device. An error, and no change, where this CPU lacks the level (naming what is missing),
+    /// where bf16 precision is set and `level` is not `amx`, or on a burn device that runs no
+    /// host kernels (wgpu).
     pub fn with_isa(mut self, level: Level) -> Result<Self> {
         let isa = Isa::new(level)?;
         // A burn engine runs f32 only (see `with_precision`), which runs at every level.
@@ -158,12 +163,38 @@ impl Model {
             return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
         }
         let backend = self.backend;
-        let Some(net) = self.native_mut() else {
-            return Err(Error::InvalidInput(format!(
-                "an instruction-set level selects the native engine's kernels; the {backend} backend runs the burn engine"
-            )));
-        };
-        net.set_isa(isa);
+        match &mut self.engine {
+            Engine::Native(net) => net.set_isa(isa),
+            #[cfg(feature = "burn")]
+            Engine::Burn(net, _) => {
+                if !matches!(net.custom_ops(), CustomOps::Host(_)) {
+                    return Err(Error::InvalidInput(format!(
+                        "an instruction-set level selects the host kernels; the {backend} backend runs burn ops on its device"
+                    )));
+                }
+                net.set_custom_ops(CustomOps::Host(isa));
+            }
+        }
+        Ok(self)
+    }
+
+    /// Where the burn engine's custom operations run ([`burn_engine::ops`]):
+    /// [`CustomOps::BurnOps`] keeps every step in burn operations (what every non-CPU device
+    /// runs), [`CustomOps::Host`] runs the fused host kernels on a CPU device (the default
+    /// there). An error on the native engine, which has no burn operations.
+    #[cfg(feature = "burn")]
+    pub fn with_custom_ops(mut self, ops: CustomOps) -> Result<Self> {
+        if let CustomOps::Host(isa) = ops {
+            self = self.with_isa(isa.level())?;
+        }
+        match &mut self.engine {
+            Engine::Burn(net, _) => net.set_custom_ops(ops),
+            Engine::Native(_) => {
+                return Err(Error::InvalidInput(
+                    "custom operations belong to the burn engine, not the native one".into(),
+                ));
+            }
+        }
         Ok(self)
     }
 
@@ -176,12 +207,16 @@ impl Model {
         }
     }
 
-    /// The instruction-set level the native engine's kernels run at; `None` on a burn engine.
+    /// The instruction-set level the host kernels run at: the native engine's, or the burn
+    /// engine's custom operations' on a CPU device; `None` on a burn device that runs none.
     pub fn isa(&self) -> Option<Isa> {
         match &self.engine {
             Engine::Native(net) => Some(net.isa()),
             #[cfg(feature = "burn")]
-            Engine::Burn(..) => None,
+            Engine::Burn(net, _) => match net.custom_ops() {
+                CustomOps::Host(isa) => Some(isa),
+                CustomOps::BurnOps => None,
+            },
         }
     }
 

@@ -138,12 +138,18 @@ enum FromPng {
 fn check_set(dir: &Path, backend: Backend, isa: Option<Isa>, from_png: FromPng) {
     let level = isa.map_or(String::new(), |isa| format!(" {isa}"));
     let set = format!("{}[{backend}{level}]", dir.file_name().unwrap().to_string_lossy());
-    let g = Golden::load(dir);
     let model = Model::load(dir.join("weights.safetensors"), backend).expect("weights load");
     let model = match isa {
         Some(isa) => model.with_isa(isa.level()).expect("an available level"),
         None => model,
     };
+    check_model(dir, &set, &model, from_png);
+}
+
+/// One set through a loaded `model`, named `set` in the messages.
+fn check_model(dir: &Path, set: &str, model: &Model, from_png: FromPng) {
+    let (set, backend) = (set.to_string(), model.backend());
+    let g = Golden::load(dir);
 
     // The PNGs normalise to the official input tensors.
     let left_png = NormalizedImage::from_image(&image::open(dir.join("left.png")).unwrap());
@@ -179,12 +185,23 @@ fn golden_sets_match_official_on_native() {
     }
 }
 
+/// The burn engine's custom operations on the host kernels at every level this CPU has.
 #[test]
 #[cfg(feature = "burn")]
 fn golden_sets_match_official_on_flex() {
-    for dir in fixture_sets() {
-        check_set(&dir, Backend::Flex, None, FromPng::Also);
+    for (i, isa) in Isa::available().into_iter().enumerate() {
+        let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
+        for dir in fixture_sets() {
+            check_set(&dir, Backend::Flex, Some(isa), from_png);
+        }
     }
+}
+
+/// Every step in burn operations: what the burn engine runs on a device without host kernels.
+#[test]
+#[cfg(feature = "burn")]
+fn golden_sets_match_official_on_flex_with_burn_ops_only() {
+    check_burn_ops_only(Backend::Flex);
 }
 
 #[test]
@@ -192,6 +209,24 @@ fn golden_sets_match_official_on_flex() {
 fn golden_sets_match_official_on_ndarray() {
     for dir in fixture_sets() {
         check_set(&dir, Backend::NdArray, None, FromPng::Also);
+    }
+}
+
+#[test]
+#[cfg(feature = "burn")]
+fn golden_sets_match_official_on_ndarray_with_burn_ops_only() {
+    check_burn_ops_only(Backend::NdArray);
+}
+
+#[cfg(feature = "burn")]
+fn check_burn_ops_only(backend: Backend) {
+    use cstr_core::burn_engine::ops::CustomOps;
+    for dir in fixture_sets() {
+        let set = format!("{}[{backend}, burn ops only]", dir.file_name().unwrap().to_string_lossy());
+        let model = Model::load(dir.join("weights.safetensors"), backend).unwrap();
+        let model = model.with_custom_ops(CustomOps::BurnOps).unwrap();
+        assert_eq!(model.isa(), None, "{set}: burn ops only run no host kernel");
+        check_model(&dir, &set, &model, FromPng::Skip);
     }
 }
 
@@ -252,7 +287,11 @@ fn burn_engine_on_its_own_in_the_smallest_chunks_matches_official() {
     let dir = fixture_sets().remove(0);
     let g = Golden::load(&dir);
     let device = Device::flex();
-    let model = Cstr::load(dir.join("weights.safetensors"), &device).unwrap().with_chunk_budget(1);
+    // The chunks bound the burn ops' logits: burn ops only.
+    let model = Cstr::load(dir.join("weights.safetensors"), &device)
+        .unwrap()
+        .with_chunk_budget(1)
+        .with_custom_ops(cstr_core::burn_engine::ops::CustomOps::BurnOps);
     let image = |key: &str| {
         let s = g.shape(key);
         Tensor::<4>::from_data(TensorData::new(g.get(key).to_vec(), [s[0], s[1], s[2], s[3]]), &device)

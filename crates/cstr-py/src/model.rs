@@ -34,7 +34,8 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
 ///         above this, before any work starts; ``None`` (default) sets no limit.
-///     isa: instruction-set level of the kernels: ``"portable"``, ``"avx2"``, ``"avx512"`` or
+///     isa: instruction-set level of the host kernels (on flex and ndarray, those of the burn
+///         engine's custom operations): ``"portable"``, ``"avx2"``, ``"avx512"`` or
 ///         ``"amx"`` on x86-64, ``"portable"`` or ``"neon"`` on aarch64; ``None`` (default)
 ///         takes the highest this CPU has, capped by ``CSTR_ISA``. A level the CPU lacks (or
 ///         one of the other architecture) is a ``ValueError`` naming what is missing.
@@ -152,7 +153,8 @@ impl PyModel {
         self.inner.precision().name()
     }
 
-    /// The instruction-set level the native engine's kernels run at; ``None`` on a burn engine.
+    /// The instruction-set level the host kernels run at (the native engine's, or the burn
+    /// engine's custom operations' on flex and ndarray); ``None`` where none run (wgpu).
     #[getter]
     fn isa(&self) -> Option<&'static str> {
         self.inner.isa().map(|isa| isa.name())

@@ -201,7 +201,7 @@ def test_cstr_isa_of_another_architecture_is_value_error_naming_it(monkeypatch):
         cstr_rs.Model(WEIGHTS)
 
 
-def test_isa_on_a_burn_backend_is_value_error():
-    with pytest.raises(ValueError, match="the flex backend runs the burn engine"):
-        cstr_rs.Model(WEIGHTS, backend="flex", isa="portable")
-    assert cstr_rs.Model(WEIGHTS, backend="flex").isa is None
+def test_isa_on_flex_caps_the_burn_engines_host_kernels():
+    # On a CPU device the burn engine's custom operations run the host kernels at that level.
+    assert cstr_rs.Model(WEIGHTS, backend="flex", isa="portable").isa == "portable"
+    assert cstr_rs.Model(WEIGHTS, backend="flex").isa == cstr_rs.isa_levels()[-1]

@@ -95,7 +95,7 @@ pub fn info(args: InfoArgs) -> Result<()> {
     println!("isa detected:     {}", cstr_core::Isa::detected());
     match model.isa() {
         Some(isa) => println!("isa in use:       {isa}"),
-        None => println!("isa in use:       none (the {} backend runs the burn engine)", model.backend()),
+        None => println!("isa in use:       none (the {} backend runs burn ops on its device)", model.backend()),
     }
     print_engines();
     Ok(())

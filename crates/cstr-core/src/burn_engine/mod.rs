@@ -25,6 +25,7 @@ pub mod backbone;
 pub mod context_adjustment;
 pub mod keys;
 pub mod load;
+pub mod ops;
 pub mod position_encoding;
 pub mod regression_head;
 pub mod tokenizer;
@@ -34,11 +35,12 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
+use cstr_kernels::Isa;
 
-use self::attention::attention_bytes_per_sequence;
 use self::backbone::SppBackbone;
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::load::to_vec;
+use self::ops::{CustomOps, attention_bytes_per_sequence};
 use self::position_encoding::Encodings;
 use self::regression_head::{RegressionHead, SCALE, convex_upsample, optimal_transport, regress};
 use self::tokenizer::Tokenizer;
@@ -100,6 +102,9 @@ pub struct Cstr {
     cal: ContextAdjustmentLayer,
     /// Bytes of attention logits and transport plans held at once (rows go in chunks).
     chunk_budget: usize,
+    /// Where the custom operations run: the host kernels on the CPU devices unless told.
+    #[module(skip)]
+    ops: CustomOps,
 }
 
 impl Cstr {
@@ -127,6 +132,7 @@ impl Cstr {
             regression_head: RegressionHead::load(&mut w, CHANNEL_DIM, device)?,
             cal: ContextAdjustmentLayer::load(&mut w, CalConfig::default(), device)?,
             chunk_budget: DEFAULT_CHUNK_BUDGET,
+            ops: CustomOps::for_device(device, Isa::detected()),
         };
         let requested = w.requested().to_vec();
         w.finish()?;
@@ -146,6 +152,28 @@ impl Cstr {
 
     pub fn chunk_budget(&self) -> usize {
         self.chunk_budget
+    }
+
+    /// Runs the custom operations ([`ops`]) as `ops` says: [`CustomOps::BurnOps`] keeps every
+    /// step in burn operations on any device; [`CustomOps::Host`] runs the fused host kernels at
+    /// that level on a CPU device's tensors (the default there, at the detected level).
+    /// `Host` on a device whose tensors are not in host memory is ignored: burn ops run there.
+    pub fn with_custom_ops(mut self, ops: CustomOps) -> Self {
+        self.set_custom_ops(ops);
+        self
+    }
+
+    /// [`Cstr::with_custom_ops`] in place.
+    pub fn set_custom_ops(&mut self, ops: CustomOps) {
+        let on_host = |isa| self.devices().iter().all(|d| CustomOps::for_device(d, isa) == CustomOps::Host(isa));
+        self.ops = match ops {
+            CustomOps::Host(isa) if on_host(isa) => ops,
+            _ => CustomOps::BurnOps,
+        };
+    }
+
+    pub fn custom_ops(&self) -> CustomOps {
+        self.ops
     }
 
     /// Normalised image pairs `[B, 3, H, W]` (H, W ≥ 121) → disparity and occlusion. Each pair is
@@ -199,8 +227,8 @@ impl Cstr {
         }
         drop(features);
         let mask = self.regression_head.upsample_mask(tokens.main.clone().narrow(0, 0, 1));
-        let last = self.transformer.forward(tokens.main, tokens.context, &enc, self.chunk_budget);
-        let positions = self.transformer.last_positions(&enc, w4);
+        let last = self.transformer.forward(tokens.main, tokens.context, &enc, self.chunk_budget, self.ops);
+        let positions = self.transformer.last_positions(&enc, w4, self.ops);
 
         // Rows are independent from the last layer's logits on: a chunk of rows goes through
         // OT and regression before the next chunk's logits exist.
@@ -208,7 +236,7 @@ impl Cstr {
         let (mut disparities, mut occlusions) = (Vec::new(), Vec::new());
         for start in (0..h4).step_by(chunk) {
             let n = chunk.min(h4 - start);
-            let logits = self.transformer.last_logits(&last, &positions, start, n);
+            let logits = self.transformer.last_logits(&last, &positions, start, n, self.ops);
             let plans = optimal_transport(logits.clone(), self.regression_head.phi);
             if let Some(t) = trace.as_deref_mut() {
                 t.attn_raw.extend(to_vec(logits));

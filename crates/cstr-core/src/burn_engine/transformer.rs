@@ -26,8 +26,9 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
-use super::attention::{Mask, MultiheadAttentionRelative, PositionProjections};
+use super::attention::MultiheadAttentionRelative;
 use super::load::{ConvSpec, conv, layer_norm};
+use super::ops::{CustomOps, Mask, PositionProjections};
 use super::position_encoding::Encodings;
 use crate::error::Result;
 use crate::weights::WeightTaker;
@@ -62,14 +63,15 @@ fn axial_attention(
     pos_x: Tensor<2>,
     pos_y: Tensor<2>,
     budget: usize,
+    ops: CustomOps,
 ) -> Tensor<4> {
     let [n, h, w, c] = x.dims();
     // [n, h, w, C] → [n·w, h, C]: one sequence per column
     let cols = x.swap_dims(1, 2).reshape([n * w, h, c]);
-    let cols = column.forward(cols.clone(), cols, pos_y, budget);
+    let cols = column.forward(cols.clone(), cols, pos_y, budget, ops);
     // back to [n, h, w, C], then [n·h, w, C]: one sequence per row
     let rows = cols.reshape([n, w, h, c]).swap_dims(1, 2).reshape([n * h, w, c]);
-    row.forward(rows.clone(), rows, pos_x, budget).reshape([n, h, w, c])
+    row.forward(rows.clone(), rows, pos_x, budget, ops).reshape([n, h, w, c])
 }
 
 impl TransformerSelfAttnLayer {
@@ -86,14 +88,22 @@ impl TransformerSelfAttnLayer {
         })
     }
 
-    fn forward_main(&self, feat: Tensor<4>, enc: &Encodings, budget: usize) -> Tensor<4> {
+    fn forward_main(&self, feat: Tensor<4>, enc: &Encodings, budget: usize, ops: CustomOps) -> Tensor<4> {
         let normed = self.norm1.forward(feat.clone());
-        feat + axial_attention(normed, &self.self_attn2, &self.self_attn1, enc.x.clone(), enc.y.clone(), budget)
+        feat + axial_attention(normed, &self.self_attn2, &self.self_attn1, enc.x.clone(), enc.y.clone(), budget, ops)
     }
 
-    fn forward_context(&self, ctx: Tensor<4>, enc: &Encodings, budget: usize) -> Tensor<4> {
+    fn forward_context(&self, ctx: Tensor<4>, enc: &Encodings, budget: usize, ops: CustomOps) -> Tensor<4> {
         let normed = self.norm2.forward(ctx.clone());
-        ctx + axial_attention(normed, &self.self_attn4, &self.self_attn3, enc.x_context.clone(), enc.y.clone(), budget)
+        ctx + axial_attention(
+            normed,
+            &self.self_attn4,
+            &self.self_attn3,
+            enc.x_context.clone(),
+            enc.y.clone(),
+            budget,
+            ops,
+        )
     }
 }
 
@@ -130,32 +140,44 @@ impl TransformerCrossAttnLayer {
     }
 
     /// The right update of the main path: returns (left, normalised left, updated right).
-    fn update_right(&self, feat: Tensor<4>, enc: &Encodings, budget: usize) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
+    fn update_right(
+        &self,
+        feat: Tensor<4>,
+        enc: &Encodings,
+        budget: usize,
+        ops: CustomOps,
+    ) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
         let (left, right) = split_pair(feat);
         let left_n = self.norm1.forward(left.clone());
         let right_n = self.norm1.forward(right.clone());
-        let right = right + self.cross_attn.forward(right_n, left_n.clone(), enc.x_flipped.clone(), budget);
+        let right = right + self.cross_attn.forward(right_n, left_n.clone(), enc.x_flipped.clone(), budget, ops);
         (left, left_n, right)
     }
 
-    fn forward(&self, feat: Tensor<4>, ctx: Tensor<4>, enc: &Encodings, budget: usize) -> Tensor<4> {
-        let (left, left_n, right) = self.update_right(feat, enc, budget);
+    fn forward(&self, feat: Tensor<4>, ctx: Tensor<4>, enc: &Encodings, budget: usize, ops: CustomOps) -> Tensor<4> {
+        let (left, left_n, right) = self.update_right(feat, enc, budget, ops);
         let right_n = self.norm1.forward(right.clone());
-        let left = left + self.cross_attn.forward(left_n, right_n, enc.x.clone(), budget);
+        let left = left + self.cross_attn.forward(left_n, right_n, enc.x.clone(), budget, ops);
 
         let (ctx_left, ctx_right) = split_pair(ctx);
         let ctx_left_n = self.norm2.forward(ctx_left.clone());
         let ctx_right_n = self.norm2.forward(ctx_right.clone());
         let ctx_right = ctx_right
-            + self.cross_attn1.forward(ctx_right_n.clone(), ctx_left_n.clone(), enc.x_context_flipped.clone(), budget);
+            + self.cross_attn1.forward(
+                ctx_right_n.clone(),
+                ctx_left_n.clone(),
+                enc.x_context_flipped.clone(),
+                budget,
+                ops,
+            );
         // Quirk: the context left update attends to the right features before their update.
-        let ctx_left = ctx_left + self.cross_attn1.forward(ctx_left_n, ctx_right_n, enc.x_context.clone(), budget);
+        let ctx_left = ctx_left + self.cross_attn1.forward(ctx_left_n, ctx_right_n, enc.x_context.clone(), budget, ops);
 
         self.fuse(join_pair(left, right), join_pair(ctx_left, ctx_right))
     }
 
-    fn forward_last(&self, feat: Tensor<4>, enc: &Encodings, budget: usize) -> LastLayerInputs {
-        let (_, left_n, right) = self.update_right(feat, enc, budget);
+    fn forward_last(&self, feat: Tensor<4>, enc: &Encodings, budget: usize, ops: CustomOps) -> LastLayerInputs {
+        let (_, left_n, right) = self.update_right(feat, enc, budget, ops);
         LastLayerInputs { query: left_n, kv: self.norm1.forward(right) }
     }
 
@@ -206,22 +228,29 @@ impl Transformer {
     /// `main`: `[2, C, h, w]`, `context`: `[2, C, h, wc]` (left, right). Runs every layer up to
     /// the inputs of the last layer's masked left update. Attention chunks keep their logits
     /// within `budget` bytes.
-    pub fn forward(&self, main: Tensor<4>, context: Tensor<4>, enc: &Encodings, budget: usize) -> LastLayerInputs {
+    pub fn forward(
+        &self,
+        main: Tensor<4>,
+        context: Tensor<4>,
+        enc: &Encodings,
+        budget: usize,
+        ops: CustomOps,
+    ) -> LastLayerInputs {
         let mut feat = main.permute([0, 2, 3, 1]);
         let mut ctx = context.permute([0, 2, 3, 1]);
         let last = self.num_layers() - 1;
         for (self_layer, cross_layer) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).take(last) {
-            feat = self_layer.forward_main(feat, enc, budget);
-            ctx = self_layer.forward_context(ctx, enc, budget);
-            feat = cross_layer.forward(feat, ctx.clone(), enc, budget);
+            feat = self_layer.forward_main(feat, enc, budget, ops);
+            ctx = self_layer.forward_context(ctx, enc, budget, ops);
+            feat = cross_layer.forward(feat, ctx.clone(), enc, budget, ops);
         }
-        feat = self.self_attn_layers[last].forward_main(feat, enc, budget);
-        self.cross_attn_layers[last].forward_last(feat, enc, budget)
+        feat = self.self_attn_layers[last].forward_main(feat, enc, budget, ops);
+        self.cross_attn_layers[last].forward_last(feat, enc, budget, ops)
     }
 
     /// The last layer's relative positions (the unflipped x encoding).
-    pub fn last_positions(&self, enc: &Encodings, width: usize) -> PositionProjections {
-        self.last_attention().project_positions(enc.x.clone(), width)
+    pub fn last_positions(&self, enc: &Encodings, width: usize, ops: CustomOps) -> PositionProjections {
+        self.last_attention().project_positions(enc.x.clone(), width, ops)
     }
 
     /// The last layer's masked logits summed over heads for rows `start .. start + n`:
@@ -232,9 +261,10 @@ impl Transformer {
         pos: &PositionProjections,
         start: usize,
         n: usize,
+        ops: CustomOps,
     ) -> Tensor<3> {
         let rows = |t: &Tensor<3>| t.clone().narrow(0, start, n);
-        self.last_attention().raw_logits(rows(&inputs.query), rows(&inputs.kv), pos, Mask::FutureKeys)
+        self.last_attention().raw_logits(rows(&inputs.query), rows(&inputs.kv), pos, Mask::FutureKeys, ops)
     }
 
     fn last_attention(&self) -> &MultiheadAttentionRelative {

@@ -62,8 +62,9 @@ class Model:
             with AMX-BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
-        isa: instruction-set level of the kernels; ``None`` takes the highest this CPU has,
-            capped by the ``CSTR_ISA`` environment variable.
+        isa: instruction-set level of the host kernels (the native engine's, and on flex and
+            ndarray the burn engine's custom operations'); ``None`` takes the highest this CPU
+            has, capped by the ``CSTR_ISA`` environment variable.
 
     Raises:
         FileNotFoundError: ``path`` does not exist, or none was given and none was found
@@ -103,8 +104,9 @@ class Model:
         """``"f32"`` or ``"bf16"``."""
     @property
     def isa(self) -> Optional[str]:
-        """The native engine's instruction-set level: ``"portable"``, ``"avx2"``, ``"avx512"``
-        or ``"amx"``; ``None`` on a burn engine (flex, ndarray, wgpu), whose device runs its own code."""
+        """The host kernels' instruction-set level: ``"portable"``, ``"avx2"``, ``"avx512"``,
+        ``"amx"`` or ``"neon"``, for the native engine and for the burn engine's custom
+        operations on flex and ndarray; ``None`` on a device that runs no host kernels (wgpu)."""
     def predict(self, left: _Image, right: _Image) -> Prediction:
         """Predicts one rectified pair: ``(H, W, 3)`` RGB or ``(H, W)`` grayscale, ``uint8``
         (0-255) or ``float32`` (0-1), both of one size. Runs without the GIL.
