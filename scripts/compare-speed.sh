@@ -13,13 +13,15 @@
 #
 # Prints one line per run (seconds, peak RSS) and, at the end, each configuration's range and
 # its ratio to the official code's time in the same round. THREADS (default 2) sets every engine's threads;
-# ENGINES (default "native flex") picks the engines; LEVELS (default: every level the CPU has)
+# ENGINES (default "native flex") picks the engines (a burn engine as ENGINE:LEVEL, e.g. flex:avx2,
+# runs its host kernels at that level); MAX_RATIO (e.g. "flex=0.9 ndarray=1.2") makes it exit 1 where a
+# configuration's time in some round is over that multiple of the official time; LEVELS (default: every level the CPU has)
 # the native engine's levels; CLI names the cstr-cli binary (default target/release/cstr-cli,
 # built if missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-[ $# -ge 3 ] || { sed -n '2,18p' "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,20p' "$0"; exit 2; }
 weights=$1 left=$2 right=$3 rounds=${4:-2}
 threads=${THREADS:-2}
 engines=${ENGINES:-native flex}
@@ -75,15 +77,18 @@ for round in $(seq 1 "$rounds"); do
                     "$left" "$right" --disparity "$out/d.pfm"
             done
         else
-            timed "$engine" "$cli" predict --threads "$threads" --backend "$engine" --weights "$weights" \
-                "$left" "$right" --disparity "$out/d.pfm"
+            # ENGINE or ENGINE:LEVEL (the level of the burn engine's host kernels on a CPU device).
+            backend=${engine%%:*} isa=()
+            [ "$backend" = "$engine" ] || isa=(--isa "${engine#*:}")
+            timed "$engine" "$cli" predict --threads "$threads" --backend "$backend" "${isa[@]}" \
+                --weights "$weights" "$left" "$right" --disparity "$out/d.pfm"
         fi
     done
 done
 
 echo "== summary (min–max over rounds; ratios of runs in the same round, min–max)"
-python3 - "$results" <<'EOF'
-import collections, sys
+MAX_RATIO=${MAX_RATIO:-} python3 - "$results" <<'EOF'
+import collections, os, sys
 runs = collections.defaultdict(list)
 rss = collections.defaultdict(list)
 for line in open(sys.argv[1]):
@@ -97,4 +102,17 @@ for name, times in runs.items():
         ratios = [t / o for t, o in zip(times, base)]
         ratio = f"  {min(ratios):.2f}–{max(ratios):.2f}× the official time"
     print(f"{name:<18} {min(times):8.2f}–{max(times):.2f} s  peak RSS {max(rss[name]):.0f} MB{ratio}")
+# MAX_RATIO="flex=0.9 ndarray=1.2": every round's ratio of that configuration must be at most that.
+over = []
+for target in os.environ["MAX_RATIO"].split():
+    name, limit = target.split("=")
+    if not base or name not in runs:
+        sys.exit(f"MAX_RATIO names {name}, but this run has no official time or no {name} run")
+    worst = max(t / o for t, o in zip(runs[name], base))
+    verdict = "ok" if worst <= float(limit) else "OVER"
+    print(f"target {name} <= {limit}x the official time: worst round {worst:.2f}x, {verdict}")
+    if worst > float(limit):
+        over.append(name)
+if over:
+    sys.exit(f"over target: {' '.join(over)}")
 EOF

@@ -8,7 +8,9 @@
 //! each repetition, so that a neighbour's load on a shared machine falls on all of them; each
 //! figure is the best repetition's (the forward pass: the repetition with the least total time).
 //! `CSTR_ROOFLINE_REPS` (default 3) sets the repetitions; `CSTR_ROOFLINE_SIZES` (e.g. `188x621`)
-//! the sizes; `CSTR_ISA` caps the levels as everywhere. The weights are random (the committed
+//! the sizes; `CSTR_ISA` caps the levels as everywhere. `CSTR_ROOFLINE_MIN_SHARE=60` turns it
+//! into a check: it exits 1, naming them, where a total falls below that share of its peak
+//! (issue 22's target: `CSTR_ROOFLINE_SIZES=375x1242 CSTR_ROOFLINE_MIN_SHARE=60`). The weights are random (the committed
 //! fixture's layers repeated to six, as the other benches): the time does not depend on them.
 
 use std::time::Duration;
@@ -55,11 +57,18 @@ struct Timing {
     profile: Profile,
 }
 
+/// `CSTR_ROOFLINE_MIN_SHARE`, in percent of the peak; `None` when unset.
+fn min_share() -> Option<f64> {
+    let text = std::env::var("CSTR_ROOFLINE_MIN_SHARE").ok()?;
+    Some(text.parse().unwrap_or_else(|_| panic!("CSTR_ROOFLINE_MIN_SHARE must be a percentage, not {text:?}")))
+}
+
 fn gflops(flops: u64) -> f64 {
     flops as f64 * 1e-9
 }
 
-fn print_table(timing: &Timing, peak: &Peak) {
+/// Prints one size and level's table; returns the total's share of the peak, in percent.
+fn print_table(timing: &Timing, peak: &Peak) -> f64 {
     let (h, w) = (timing.h, timing.w);
     let peak_gflops = peak.flops_per_second * 1e-9;
     println!();
@@ -79,6 +88,7 @@ fn print_table(timing: &Timing, peak: &Peak) {
         row(&stage.name(), flops, timing.profile.time(stage));
     }
     row("**total**", total, timing.profile.total());
+    100.0 * gflops(total) / timing.profile.total().as_secs_f64().max(1e-9) / peak_gflops
 }
 
 fn main() {
@@ -89,7 +99,7 @@ fn main() {
         return;
     }
     let levels = peak::levels();
-    let (sizes, reps) = (sizes(), repetitions());
+    let (sizes, reps, min) = (sizes(), repetitions(), min_share());
     println!(
         "roofline: {} · {} rayon threads · load {} (start)",
         cpu_name(),
@@ -132,10 +142,21 @@ fn main() {
     for p in &peaks {
         println!("  {}: {:.0} GFLOP/s ({} threads)", p.level.name(), p.flops_per_second * 1e-9, p.threads);
     }
+    let mut below = Vec::new();
     for timing in &best {
         let peak = peaks.iter().find(|p| p.level == timing.level).expect("peak of the level");
-        print_table(timing, peak);
+        let share = print_table(timing, peak);
+        if min.is_some_and(|min| share < min) {
+            below.push(format!("{}x{} {} at {share:.1} %", timing.h, timing.w, timing.level.name()));
+        }
     }
     println!();
     println!("load {} (end)", load_average());
+    if let Some(min) = min {
+        if !below.is_empty() {
+            println!("below {min} % of the peak: {}", below.join(", "));
+            std::process::exit(1);
+        }
+        println!("every total at or above {min} % of its peak");
+    }
 }

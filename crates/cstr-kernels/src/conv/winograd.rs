@@ -241,8 +241,13 @@ pub(crate) trait PairKernel {
     /// Vectors of tiles per full register block, 1 to 3 (a chunk's last block may hold fewer).
     const TILE_VECS: usize;
 
-    /// Whether this CPU has the level's features (the CPU check of `conv3x3_pair_on`).
-    fn available() -> bool;
+    /// The level, whose presence on this CPU is the soundness check of `conv3x3_pair_on`.
+    const LEVEL: Level;
+
+    /// Whether this CPU has the level's features.
+    fn available() -> bool {
+        Isa::detected().has(Self::LEVEL)
+    }
 
     /// `pair_body` compiled with the level's CPU features.
     ///

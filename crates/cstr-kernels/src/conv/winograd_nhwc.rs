@@ -92,8 +92,13 @@ pub(crate) trait Kernel {
     /// Output channels the level takes: multiples of this (of `CO_BLOCK` at least).
     const COUT_MULTIPLE: usize;
 
+    /// The level, whose presence on this CPU is the soundness check of `conv2d_same_on`.
+    const LEVEL: Level;
+
     /// Whether this CPU has the level's features.
-    fn available() -> bool;
+    fn available() -> bool {
+        Isa::detected().has(Self::LEVEL)
+    }
 
     /// Whether this level's kernel takes these channels on this CPU (the CPU check of
     /// `conv2d_same_on`).

@@ -12,8 +12,7 @@
 use std::arch::aarch64::*;
 
 use crate::conv::winograd::{CHUNK_TILES, CO_BLOCK, M_ROW, Pair, PairKernel, pair_body};
-
-use super::available;
+use crate::isa::Level;
 
 /// The NEON level: 4 tiles per vector, 8 channels × 12 tiles per register block.
 pub(crate) struct Neon;
@@ -23,9 +22,7 @@ impl PairKernel for Neon {
     const CO_ROWS: usize = CO_BLOCK;
     const TILE_VECS: usize = 3;
 
-    fn available() -> bool {
-        available()
-    }
+    const LEVEL: Level = Level::Neon;
 
     unsafe fn pair(step: Pair<'_>) {
         // SAFETY: NEON is the target's baseline; the rest is the caller's contract.

@@ -12,6 +12,7 @@
 use std::arch::aarch64::*;
 
 use crate::conv::winograd_nhwc::{Kernel, Task, task};
+use crate::isa::Level;
 
 /// Tiles per register block.
 const TILE_ROWS: usize = 4;
@@ -28,9 +29,7 @@ impl Kernel for Neon {
     const CIN_MULTIPLE: usize = 4;
     const COUT_MULTIPLE: usize = 16;
 
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Neon;
 
     unsafe fn task(t: Task<'_>) {
         // SAFETY: NEON is the target's baseline; the rest is the caller's contract.

@@ -7,8 +7,7 @@
 use std::arch::x86_64::__m256;
 
 use crate::conv::winograd::{Pair, PairKernel, broadcast_block, pair_body};
-
-use super::available;
+use crate::isa::Level;
 
 /// Output channels per register block: half of a filter block.
 const CO_ROWS: usize = 4;
@@ -21,9 +20,7 @@ impl PairKernel for Avx2 {
     const CO_ROWS: usize = CO_ROWS;
     const TILE_VECS: usize = 3;
 
-    fn available() -> bool {
-        available()
-    }
+    const LEVEL: Level = Level::Avx2;
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn pair(step: Pair<'_>) {

@@ -8,6 +8,7 @@
 use std::arch::x86_64::__m256;
 
 use crate::conv::winograd_nhwc::{Kernel, Task, broadcast_block, task};
+use crate::isa::Level;
 
 /// Tiles per register block.
 const TILE_ROWS: usize = 6;
@@ -24,9 +25,7 @@ impl Kernel for Avx2 {
     const CIN_MULTIPLE: usize = 16;
     const COUT_MULTIPLE: usize = 64;
 
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Avx2;
 
     #[target_feature(enable = "avx2,fma")]
     unsafe fn task(t: Task<'_>) {

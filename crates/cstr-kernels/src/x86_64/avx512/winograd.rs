@@ -6,8 +6,7 @@
 use std::arch::x86_64::__m512;
 
 use crate::conv::winograd::{CO_BLOCK, Pair, PairKernel, broadcast_block, pair_body};
-
-use super::available;
+use crate::isa::Level;
 
 /// The AVX-512 level: 16 tiles per vector, 8 channels × 48 tiles per register block.
 pub(crate) struct Avx512;
@@ -17,9 +16,7 @@ impl PairKernel for Avx512 {
     const CO_ROWS: usize = CO_BLOCK;
     const TILE_VECS: usize = 3;
 
-    fn available() -> bool {
-        available()
-    }
+    const LEVEL: Level = Level::Avx512;
 
     #[target_feature(enable = "avx512f")]
     unsafe fn pair(step: Pair<'_>) {

@@ -6,6 +6,7 @@
 use std::arch::x86_64::__m512;
 
 use crate::conv::winograd_nhwc::{Kernel, Task, broadcast_block, task};
+use crate::isa::Level;
 
 /// Tiles per register block.
 const TILE_ROWS: usize = 6;
@@ -22,9 +23,7 @@ impl Kernel for Avx512 {
     const CIN_MULTIPLE: usize = 16;
     const COUT_MULTIPLE: usize = 64;
 
-    fn available() -> bool {
-        super::available()
-    }
+    const LEVEL: Level = Level::Avx512;
 
     #[target_feature(enable = "avx512f")]
     unsafe fn task(t: Task<'_>) {
