@@ -283,28 +283,30 @@ fn bf16_precision_stays_close_to_official_outputs() {
 fn burn_engine_on_its_own_in_the_smallest_chunks_matches_official() {
     use burn::tensor::{Device, Tensor, TensorData};
     use cstr_core::burn_engine::Cstr;
+    use cstr_core::burn_engine::ops::CustomOps;
 
     let dir = fixture_sets().remove(0);
     let g = Golden::load(&dir);
     let device = Device::flex();
-    // The chunks bound the burn ops' logits: burn ops only.
-    let model = Cstr::load(dir.join("weights.safetensors"), &device)
-        .unwrap()
-        .with_chunk_budget(1)
-        .with_custom_ops(cstr_core::burn_engine::ops::CustomOps::BurnOps);
-    let image = |key: &str| {
-        let s = g.shape(key);
-        Tensor::<4>::from_data(TensorData::new(g.get(key).to_vec(), [s[0], s[1], s[2], s[3]]), &device)
-    };
-    let out = model.forward(image("left"), image("right")).unwrap();
-    let (h, w) = (g.shape("left")[2], g.shape("left")[3]);
-    assert_eq!(out.disparity.dims(), [1, h, w]);
-    assert_eq!(out.occlusion.dims(), [1, h, w]);
-    assert_eq!(out.disparity_low_res.dims(), [1, h.div_ceil(4), w.div_ceil(4)]);
-    let host = |t: Tensor<3>| t.into_data().try_into_vec::<f32>().unwrap();
-    let set = "syn-136x212-L2[burn, 1-byte budget]";
-    let low = host(out.disparity_low_res);
-    assert_rel(set, "disp_pred_low_res", &low, g.get("disp_pred_low_res_f64"), OUTPUT_REL_TOL);
-    assert_rel(set, "disp_pred", &host(out.disparity), g.get("disp_pred_f64"), OUTPUT_REL_TOL);
-    assert_abs(set, "occ_pred", &host(out.occlusion), g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
+    // The chunks bound the burn ops' logits and the host kernels' token buffers: both forms.
+    for ops in [CustomOps::BurnOps, CustomOps::Host(Isa::detected())] {
+        let model =
+            Cstr::load(dir.join("weights.safetensors"), &device).unwrap().with_chunk_budget(1).with_custom_ops(ops);
+        assert_eq!(model.custom_ops(), ops);
+        let image = |key: &str| {
+            let s = g.shape(key);
+            Tensor::<4>::from_data(TensorData::new(g.get(key).to_vec(), [s[0], s[1], s[2], s[3]]), &device)
+        };
+        let out = model.forward(image("left"), image("right")).unwrap();
+        let (h, w) = (g.shape("left")[2], g.shape("left")[3]);
+        assert_eq!(out.disparity.dims(), [1, h, w]);
+        assert_eq!(out.occlusion.dims(), [1, h, w]);
+        assert_eq!(out.disparity_low_res.dims(), [1, h.div_ceil(4), w.div_ceil(4)]);
+        let host = |t: Tensor<3>| t.into_data().try_into_vec::<f32>().unwrap();
+        let set = format!("syn-136x212-L2[burn, {ops:?}, 1-byte budget]");
+        let low = host(out.disparity_low_res);
+        assert_rel(&set, "disp_pred_low_res", &low, g.get("disp_pred_low_res_f64"), OUTPUT_REL_TOL);
+        assert_rel(&set, "disp_pred", &host(out.disparity), g.get("disp_pred_f64"), OUTPUT_REL_TOL);
+        assert_abs(&set, "occ_pred", &host(out.occlusion), g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
+    }
 }

@@ -16,7 +16,7 @@ use burn::nn::Linear;
 use burn::tensor::{Device, Tensor};
 
 use super::load::linear;
-use super::ops::{self, CustomOps, Mask, PositionProjections, attention_bytes_per_sequence};
+use super::ops::{self, CustomOps, Mask, PositionProjections, attention_bytes_per_sequence, host_bytes_per_sequence};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -71,9 +71,9 @@ impl MultiheadAttentionRelative {
     }
 
     /// Attention output `[B, L, C]` for queries `query` over keys/values `kv` (both `[B, L, C]`),
-    /// with relative encodings `pos` (`[≥2L−1, C]`, row `(L−1−i)+j` for query i, key j). On
-    /// burn ops the sequences go in chunks whose logits fit in `budget_bytes`; the host kernels
-    /// form no logits tensor and take them all at once.
+    /// with relative encodings `pos` (`[≥2L−1, C]`, row `(L−1−i)+j` for query i, key j). The
+    /// sequences go in chunks that fit in `budget_bytes`: on burn ops their logits, on the host
+    /// kernels (which form no logits tensor) their token buffers.
     pub fn forward(
         &self,
         query: Tensor<3>,
@@ -82,12 +82,13 @@ impl MultiheadAttentionRelative {
         budget_bytes: usize,
         ops: CustomOps,
     ) -> Tensor<3> {
-        let [b, len, _] = query.dims();
+        let [b, len, c] = query.dims();
         let pos = self.project_positions(pos, len, ops);
-        let chunk = match ops {
-            CustomOps::BurnOps => sequences_per_chunk(b, len, self.num_heads, budget_bytes),
-            CustomOps::Host(_) => b.max(1),
+        let per_sequence = match ops {
+            CustomOps::BurnOps => attention_bytes_per_sequence(len, self.num_heads),
+            CustomOps::Host(_) => host_bytes_per_sequence(len, c),
         };
+        let chunk = sequences_per_chunk(b, per_sequence, budget_bytes);
         let outputs = (0..b)
             .step_by(chunk)
             .map(|start| {
@@ -116,7 +117,8 @@ impl MultiheadAttentionRelative {
     }
 }
 
-/// Sequences per chunk so that a chunk's logits stay within the budget (at least one).
-fn sequences_per_chunk(batch: usize, len: usize, heads: usize, budget_bytes: usize) -> usize {
-    (budget_bytes / attention_bytes_per_sequence(len, heads).max(1)).clamp(1, batch.max(1))
+/// Sequences per chunk so that a chunk of `per_sequence` bytes each stays within the budget (at
+/// least one).
+fn sequences_per_chunk(batch: usize, per_sequence: usize, budget_bytes: usize) -> usize {
+    (budget_bytes / per_sequence.max(1)).clamp(1, batch.max(1))
 }

@@ -103,9 +103,15 @@ pub fn summed_logits(
 
 /// Bytes that the burn form holds per sequence of length `len` at its peak: the `[E, L, 2L−1]`
 /// position products and the `[E, L, L]` bias with their temporaries, about four such tensors.
-/// The host form holds one head's logits per thread and needs no chunks.
 pub fn attention_bytes_per_sequence(len: usize, heads: usize) -> usize {
     4 * heads * len * (2 * len) * std::mem::size_of::<f32>()
+}
+
+/// Bytes that the host form holds per sequence of `len` tokens of `dim` channels: no logits
+/// (one head's live in each thread's scratch), but q, k, v and the output both as tensors and as
+/// host copies, eight `[L, C]` buffers.
+pub fn host_bytes_per_sequence(len: usize, dim: usize) -> usize {
+    8 * len * dim * std::mem::size_of::<f32>()
 }
 
 mod host {
@@ -117,21 +123,19 @@ mod host {
         static SCRATCH: RefCell<Scratch> = RefCell::default();
     }
 
-    /// Runs `f` on each sequence of `[n, L, C]` tensors' data, in parallel, writing
-    /// `out_per_seq` values per sequence.
+    /// Runs `f` on each sequence of `[n, L, C]` tensors' data (C = `heads` heads), in parallel,
+    /// each writing its `out_per_seq` values of the result.
     fn per_sequence(
-        q: Tensor<3>,
-        k: Tensor<3>,
-        v: Option<Tensor<3>>,
+        (q, k, v): (Tensor<3>, Tensor<3>, Option<Tensor<3>>),
+        heads: usize,
         out_per_seq: usize,
         f: impl Fn(&mut Scratch, Shape, [&[f32]; 3], &mut [f32]) + Sync,
-        heads: usize,
     ) -> (Vec<f32>, [usize; 3], Device) {
         let ([n, len, dim], device) = (q.dims(), q.device());
         let shape = Shape { len, dim, heads };
         let (q, k) = (to_vec(q), to_vec(k));
         let v = v.map(to_vec);
-        let mut out = vec![0.0; n * out_per_seq];
+        let mut out = cstr_kernels::buffers::zeros(n * out_per_seq);
         let tokens = len * dim;
         fn sequence(t: &[f32], i: usize, tokens: usize) -> &[f32] {
             &t[i * tokens..(i + 1) * tokens]
@@ -154,17 +158,10 @@ mod host {
         heads: usize,
     ) -> Tensor<3> {
         let [_, len, dim] = q.dims();
-        let (out, shape, device) = per_sequence(
-            q,
-            k,
-            Some(v),
-            len * dim,
-            |scratch, s, [q, k, v], out| {
-                let p = Projections { q, k, v, stride: s.dim, q_r, k_r };
-                kernel::attend(isa, s, &p, false, scratch, out);
-            },
-            heads,
-        );
+        let (out, shape, device) = per_sequence((q, k, Some(v)), heads, len * dim, |scratch, s, [q, k, v], out| {
+            let p = Projections { q, k, v, stride: s.dim, q_r, k_r };
+            kernel::attend(isa, s, &p, false, scratch, out);
+        });
         tensor(out, shape, &device)
     }
 
@@ -178,18 +175,11 @@ mod host {
         mask: Mask,
     ) -> Tensor<3> {
         let [_, len, _] = q.dims();
-        let (out, [n, ..], device) = per_sequence(
-            q,
-            k,
-            None,
-            len * len,
-            |scratch, s, [q, k, _], out| {
-                // The logits never read the values.
-                let p = Projections { q, k, v: k, stride: s.dim, q_r, k_r };
-                kernel::summed_logits(isa, s, &p, mask, scratch, out);
-            },
-            heads,
-        );
+        let (out, [n, ..], device) = per_sequence((q, k, None), heads, len * len, |scratch, s, [q, k, _], out| {
+            // The logits never read the values.
+            let p = Projections { q, k, v: k, stride: s.dim, q_r, k_r };
+            kernel::summed_logits(isa, s, &p, mask, scratch, out);
+        });
         tensor(out, [n, len, len], &device)
     }
 }
