@@ -174,27 +174,27 @@ fn check_model(dir: &Path, set: &str, model: &Model, from_png: FromPng) {
     assert_abs(&set, "occ_pred (png)", &from_png.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 }
 
-/// At every instruction-set level this CPU has (capped by `CSTR_ISA`).
-#[test]
-fn golden_sets_match_official_on_native() {
+/// Every set on `backend` with its host kernels at every instruction-set level this CPU has
+/// (capped by `CSTR_ISA`), the pass from the PNGs at the first.
+fn check_every_level(backend: Backend) {
     for (i, isa) in Isa::available().into_iter().enumerate() {
         let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
         for dir in fixture_sets() {
-            check_set(&dir, Backend::Native, Some(isa), from_png);
+            check_set(&dir, backend, Some(isa), from_png);
         }
     }
+}
+
+#[test]
+fn golden_sets_match_official_on_native() {
+    check_every_level(Backend::Native);
 }
 
 /// The burn engine's custom operations on the host kernels at every level this CPU has.
 #[test]
 #[cfg(feature = "burn")]
 fn golden_sets_match_official_on_flex() {
-    for (i, isa) in Isa::available().into_iter().enumerate() {
-        let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
-        for dir in fixture_sets() {
-            check_set(&dir, Backend::Flex, Some(isa), from_png);
-        }
-    }
+    check_every_level(Backend::Flex);
 }
 
 /// Every step in burn operations: what the burn engine runs on a device without host kernels.
