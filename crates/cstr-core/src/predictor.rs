@@ -169,7 +169,7 @@ impl Model {
             Engine::Burn(net, _) => {
                 if !matches!(net.custom_ops(), CustomOps::Host(_)) {
                     return Err(Error::InvalidInput(format!(
-                        "an instruction-set level selects the host kernels; the {backend} backend runs burn ops on its device"
+                        "an instruction-set level selects the host kernels; this {backend} model runs burn ops only"
                     )));
                 }
                 net.set_custom_ops(CustomOps::Host(isa));
@@ -184,10 +184,8 @@ impl Model {
     /// there). An error on the native engine, which has no burn operations.
     #[cfg(feature = "burn")]
     pub fn with_custom_ops(mut self, ops: CustomOps) -> Result<Self> {
-        if let CustomOps::Host(isa) = ops {
-            self = self.with_isa(isa.level())?;
-        }
         match &mut self.engine {
+            // An `Isa` value exists only where this CPU has its level; the burn engine runs f32.
             Engine::Burn(net, _) => net.set_custom_ops(ops),
             Engine::Native(_) => {
                 return Err(Error::InvalidInput(

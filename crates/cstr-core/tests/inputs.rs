@@ -154,3 +154,26 @@ fn jpeg_inputs_give_a_result() {
     assert!(out.disparity.iter().all(|v| v.is_finite()));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The burn engine's custom operations: which form runs, and what `isa` and `with_isa` say of it.
+#[test]
+#[cfg(feature = "burn")]
+fn custom_ops_choose_the_host_kernels_or_burn_ops_on_flex() {
+    use cstr_core::burn_engine::ops::CustomOps;
+    use cstr_core::{Isa, Level};
+
+    let weights = fixture("weights.safetensors");
+    let flex = Model::load(&weights, Backend::Flex).unwrap();
+    assert_eq!(flex.isa(), Some(Isa::from_env().unwrap()), "host kernels by default, at the default level");
+    let burn_ops = flex.with_custom_ops(CustomOps::BurnOps).unwrap();
+    assert_eq!(burn_ops.isa(), None);
+    let err = burn_ops.clone().with_isa(Level::Portable).unwrap_err();
+    assert!(err.to_string().contains("runs burn ops only"), "{err}");
+    let portable = Isa::new(Level::Portable).unwrap();
+    let host = burn_ops.with_custom_ops(CustomOps::Host(portable)).unwrap();
+    assert_eq!(host.isa(), Some(portable));
+
+    let native = Model::load(&weights, Backend::Native).unwrap();
+    let err = native.with_custom_ops(CustomOps::BurnOps).unwrap_err();
+    assert!(matches!(err, Error::InvalidInput(_)), "{err}");
+}
