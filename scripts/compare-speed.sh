@@ -14,14 +14,16 @@
 # Prints one line per run (seconds, peak RSS) and, at the end, each configuration's range and
 # its ratio to the official code's time in the same round. THREADS (default 2) sets every engine's threads;
 # ENGINES (default "native flex") picks the engines (a burn engine as ENGINE:LEVEL, e.g. flex:avx2,
-# runs its host kernels at that level); MAX_RATIO (e.g. "flex=0.9 ndarray=1.2") makes it exit 1 where a
-# configuration's time in some round is over that multiple of the official time; LEVELS (default: every level the CPU has)
-# the native engine's levels; CLI names the cstr-cli binary (default target/release/cstr-cli,
+# runs its host kernels at that level); MAX_RATIO (e.g. "flex=0.9 ndarray=1.2", or
+# "native-amx-bf16/native-amx=0.55" against another configuration) makes it exit 1 where a
+# configuration's time in some round is over that multiple of the official time (or the other's);
+# LEVELS (default: every level the CPU has) the native engine's levels, amx-bf16 for amx with
+# --precision bf16; CLI names the cstr-cli binary (default target/release/cstr-cli,
 # built if missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-[ $# -ge 3 ] || { sed -n '2,20p' "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,22p' "$0"; exit 2; }
 weights=$1 left=$2 right=$3 rounds=${4:-2}
 threads=${THREADS:-2}
 engines=${ENGINES:-native flex}
@@ -73,8 +75,11 @@ for round in $(seq 1 "$rounds"); do
     for engine in $engines; do
         if [ "$engine" = native ]; then
             for level in $available; do
-                timed "native-$level" "$cli" predict --threads "$threads" --isa "$level" --weights "$weights" \
-                    "$left" "$right" --disparity "$out/d.pfm"
+                # LEVEL, or amx-bf16: the amx level with --precision bf16.
+                precision=()
+                [ "$level" = amx-bf16 ] && precision=(--precision bf16)
+                timed "native-$level" "$cli" predict --threads "$threads" --isa "${level%-bf16}" "${precision[@]}" \
+                    --weights "$weights" "$left" "$right" --disparity "$out/d.pfm"
             done
         else
             # ENGINE or ENGINE:LEVEL (the level of the burn engine's host kernels on a CPU device).
@@ -102,17 +107,20 @@ for name, times in runs.items():
         ratios = [t / o for t, o in zip(times, base)]
         ratio = f"  {min(ratios):.2f}–{max(ratios):.2f}× the official time"
     print(f"{name:<18} {min(times):8.2f}–{max(times):.2f} s  peak RSS {max(rss[name]):.0f} MB{ratio}")
-# MAX_RATIO="flex=0.9 ndarray=1.2": every round's ratio of that configuration must be at most that.
+# MAX_RATIO="flex=0.9 native-amx-bf16/native-amx=0.55": every round's time of that configuration
+# over the official one's (or over the one after the slash) must be at most the limit.
 over = []
 for target in os.environ["MAX_RATIO"].split():
-    name, limit = target.split("=")
-    if not base or name not in runs:
-        sys.exit(f"MAX_RATIO names {name}, but this run has no official time or no {name} run")
-    worst = max(t / o for t, o in zip(runs[name], base))
+    names, limit = target.split("=")
+    name, _, over_name = names.partition("/")
+    over_name = over_name or "official"
+    if name not in runs or over_name not in runs:
+        sys.exit(f"MAX_RATIO names {names}, but this run has no {name if name not in runs else over_name} time")
+    worst = max(t / o for t, o in zip(runs[name], runs[over_name]))
     verdict = "ok" if worst <= float(limit) else "OVER"
-    print(f"target {name} <= {limit}x the official time: worst round {worst:.2f}x, {verdict}")
+    print(f"target {name} <= {limit}x the {over_name} time: worst round {worst:.2f}x, {verdict}")
     if worst > float(limit):
-        over.append(name)
+        over.append(names)
 if over:
     sys.exit(f"over target: {' '.join(over)}")
 EOF
