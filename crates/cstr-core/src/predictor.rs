@@ -162,14 +162,14 @@ impl Model {
         if !self.precision.runs_at(isa) {
             return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
         }
-        let backend = self.backend;
         match &mut self.engine {
             Engine::Native(net) => net.set_isa(isa),
             #[cfg(feature = "burn")]
             Engine::Burn(net, _) => {
                 if !matches!(net.custom_ops(), CustomOps::Host(_)) {
                     return Err(Error::InvalidInput(format!(
-                        "an instruction-set level selects the host kernels; this {backend} model runs burn ops only"
+                        "an instruction-set level selects the host kernels; this {} model runs burn ops only",
+                        self.backend
                     )));
                 }
                 net.set_custom_ops(CustomOps::Host(isa));
