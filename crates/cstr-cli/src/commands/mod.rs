@@ -26,7 +26,8 @@ pub struct ModelArgs {
     /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
     #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
     pub precision: Precision,
-    /// Instruction-set level of the kernels: portable, avx2, avx512, amx or neon (default: the
+    /// Instruction-set level of the host kernels (the native engine's; on flex and ndarray the
+    /// burn engine's custom operations'): portable, avx2, avx512, amx or neon (default: the
     /// highest this CPU has, capped by $CSTR_ISA)
     #[arg(long, value_name = "LEVEL", value_parser = parse_isa)]
     pub isa: Option<Level>,
