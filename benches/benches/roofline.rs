@@ -75,11 +75,14 @@ fn print_table(timing: &Timing, peak: &Peak) -> f64 {
     println!("{h}x{w}, {}: peak {peak_gflops:.0} GFLOP/s on {} threads", timing.level.name(), peak.threads);
     println!("| stage | GFLOP | ms | GFLOP/s | share of peak |");
     println!("|---|---:|---:|---:|---:|");
+    // Prints one row; returns its share of the peak, in percent.
     let row = |name: &str, flops: u64, time: Duration| {
         let (ms, rate) = (time.as_secs_f64() * 1e3, gflops(flops) / time.as_secs_f64().max(1e-9));
-        let share = if flops == 0 { "–".to_string() } else { format!("{:.1} %", 100.0 * rate / peak_gflops) };
+        let share = 100.0 * rate / peak_gflops;
+        let shown = if flops == 0 { "–".to_string() } else { format!("{share:.1} %") };
         let rate = if flops == 0 { "–".to_string() } else { format!("{rate:.0}") };
-        println!("| {name} | {:.1} | {ms:.0} | {rate} | {share} |", gflops(flops));
+        println!("| {name} | {:.1} | {ms:.0} | {rate} | {shown} |", gflops(flops));
+        share
     };
     let mut total = 0;
     for stage in Stage::all(LAYERS) {
@@ -87,8 +90,7 @@ fn print_table(timing: &Timing, peak: &Peak) -> f64 {
         total += flops;
         row(&stage.name(), flops, timing.profile.time(stage));
     }
-    row("**total**", total, timing.profile.total());
-    100.0 * gflops(total) / timing.profile.total().as_secs_f64().max(1e-9) / peak_gflops
+    row("**total**", total, timing.profile.total())
 }
 
 fn main() {

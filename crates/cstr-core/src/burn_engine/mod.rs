@@ -165,11 +165,8 @@ impl Cstr {
 
     /// [`Cstr::with_custom_ops`] in place.
     pub fn set_custom_ops(&mut self, ops: CustomOps) {
-        let on_host = |isa| self.devices().iter().all(|d| CustomOps::for_device(d, isa) == CustomOps::Host(isa));
-        self.ops = match ops {
-            CustomOps::Host(isa) if on_host(isa) => ops,
-            _ => CustomOps::BurnOps,
-        };
+        let on_host = self.devices().iter().all(ops::keeps_tensors_on_host);
+        self.ops = if on_host { ops } else { CustomOps::BurnOps };
     }
 
     pub fn custom_ops(&self) -> CustomOps {

@@ -40,11 +40,17 @@ impl CustomOps {
     /// The host kernels (at `isa`) where `device` keeps its tensors in this process's memory
     /// (flex, ndarray); burn ops elsewhere (wgpu and every other device).
     pub fn for_device(device: &Device, isa: Isa) -> Self {
-        match device.as_dispatch() {
-            DispatchDevice::Flex(_) | DispatchDevice::NdArray(_) => CustomOps::Host(isa),
-            #[allow(unreachable_patterns)] // with only the CPU backends built
-            _ => CustomOps::BurnOps,
-        }
+        if keeps_tensors_on_host(device) { CustomOps::Host(isa) } else { CustomOps::BurnOps }
+    }
+}
+
+/// Whether `device`'s tensors live in this process's memory (flex, ndarray), where the host
+/// kernels can read them.
+pub fn keeps_tensors_on_host(device: &Device) -> bool {
+    match device.as_dispatch() {
+        DispatchDevice::Flex(_) | DispatchDevice::NdArray(_) => true,
+        #[allow(unreachable_patterns)] // with only the CPU backends built
+        _ => false,
     }
 }
 
