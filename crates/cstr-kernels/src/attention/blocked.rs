@@ -7,17 +7,24 @@
 //! are transposed per head) and `LANES` consecutive encodings (they are channel-major), so the
 //! skew costs nothing and no `[L, 2L−1]` product is formed: row `r = g·SHIFTS + s` of a block
 //! takes the keys shifted by `s`, so that the `SHIFTS` rows of group `g` share one load of each
-//! encoding and the `GROUPS` groups share each key load. Blocks inside the sequence run
-//! unmasked; those at its ends, and the last block of queries, mask their lanes. The block's
-//! softmax then runs on its `[QUERIES, L]` rows in L1, and the value product accumulates
-//! `VALUE_ROWS × VALUE_VECS` vectors of outputs at a time in registers.
+//! encoding and the `GROUPS` groups share each key load. The transposed keys and the block's
+//! rows of logits have margins of [`Blocking::PAD`] lanes on both sides, so that the blocks at
+//! the sequence's ends and the last block of queries load keys and store logits unmasked like
+//! every other: their lanes outside the sequence read whatever the key margins hold and land
+//! in the logits' margins, which nothing reads. Only the encodings are loaded masked, in the
+//! corner blocks whose positions leave `0..2L−1`. (Masked loads and stores were what the ends
+//! cost: on a Zen 3 core, by `perf` samples, a masked block took about twice an inner one's
+//! time.) The block's softmax then runs on its `[QUERIES, L]` rows in L1, and the value
+//! product accumulates `VALUE_ROWS × VALUE_VECS` vectors of outputs at a time in registers.
 //!
 //! # The interface a level implements
 //! A level contributes only its half, the [`Kernel`] trait: its vector type ([`F32Vector`]),
 //! the two steps of `e^x` that differ between instruction sets (rounding to an integer and
 //! scaling by `2^n`, with its underflow), optionally its key transpose (AVX-512 gathers), and
 //! its entry point [`Kernel::run`], which compiles [`Blocking::run`] with the level's CPU
-//! features and its register blocking (the [`Blocking`] type's constants). The levels:
+//! features and its register blocking (the [`Blocking`] type's constants), and optionally its
+//! own instruction stream for a block's products ([`Kernel::own_diagonal`]; AVX2 has one in
+//! assembly, tested bit for bit against the driver's loop). The levels:
 //! `x86_64::avx512::attention` (16 lanes, 16 queries = 2 groups × 8 shifts, values 8 rows × 2
 //! vectors), `x86_64::avx2::attention` (8 lanes, 8 queries = 1 × 8, values 4 × 2) and
 //! `aarch64::neon::attention` (4 lanes, 16 queries = 4 × 4, values 4 × 4). A new level is one
@@ -57,12 +64,13 @@ impl Head<'_> {
     }
 }
 
-/// Per-thread buffers: the transposed keys of one head and the rows of one query block.
+/// Per-thread buffers: the transposed keys of one head and the rows of one query block, each
+/// row with margins of [`Blocking::PAD`] lanes on both sides.
 #[derive(Debug, Default)]
 pub struct Buffers {
-    /// `[32, L]`
+    /// `[32, PAD + L + PAD]`
     keys_t: Vec<f32>,
-    /// `[QUERIES, L]`
+    /// `[QUERIES, PAD + L + PAD]`
     rows: Vec<f32>,
 }
 
@@ -105,12 +113,13 @@ pub(crate) trait Kernel {
     /// The level's CPU features.
     unsafe fn scale(p: Self::V, n: Self::V, x: Self::V) -> Self::V;
 
-    /// `keys_t[ch·L + j] = k[j·stride + ch]`, `keys_t` `[32, L]`.
+    /// `keys_t[ch·row + j] = k[j·stride + ch]` for `j < L`, `row ≥ L`, `keys_t` holding
+    /// `31·row + L` values.
     ///
     /// # Safety
     /// The level's CPU features; `h` checked.
-    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32]) {
-        copy_keys(h, 0, keys_t);
+    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32], row: usize) {
+        copy_keys(h, 0, keys_t, row);
     }
 
     /// [`Blocking::run`] with the level's CPU features and blocking.
@@ -119,6 +128,37 @@ pub(crate) trait Kernel {
     /// The level's CPU features; `h` checked, the task's output checked for `h` (as
     /// [`attend_head`] and [`add_head_logits`] do).
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>);
+
+    /// The logits of one diagonal block in the unmasked form, by the level's own instruction
+    /// stream for the driver's operations (the same FMAs in the same order: the same bits), or
+    /// `None` where it has none for this blocking and [`Blocking`]'s loop runs (the default).
+    ///
+    /// # Safety
+    /// The level's CPU features; every load `d` describes inside its buffer.
+    #[inline(always)]
+    unsafe fn own_diagonal<const QUERIES: usize, const SHIFTS: usize, const GROUPS: usize>(
+        d: &Diagonal<'_, QUERIES>,
+    ) -> Option<[Self::V; QUERIES]> {
+        let _ = d;
+        None
+    }
+}
+
+/// What one diagonal block's products read ([`Blocking::diagonal_block`], and a level's
+/// [`Kernel::own_diagonal`]), for a blocking of `QUERIES = GROUPS · SHIFTS`: channel ch's key
+/// window of shift s at `keys + ch·key_row + s` (s < SHIFTS); group g's encodings at
+/// `k_r`/`q_r` `+ ch·positions + t0 − g·SHIFTS`
+/// (`k_r`, `q_r` at the head's first channel and position 0; `t0` may be negative, in the
+/// masked form only); query row r's value of channel ch at `queries[ch][r]`.
+pub(crate) struct Diagonal<'a, const QUERIES: usize> {
+    pub keys: *const f32,
+    pub key_row: usize,
+    pub k_r: *const f32,
+    pub q_r: *const f32,
+    /// Positions per channel, 2L − 1.
+    pub positions: usize,
+    pub t0: isize,
+    pub queries: &'a [[f32; QUERIES]; HEAD_DIM],
 }
 
 /// Attention output of one head at level `K`: `out[i·out_stride + ch]` for query i and ch < 32.
@@ -139,14 +179,13 @@ pub(crate) fn add_head_logits<K: Kernel>(h: &Head, bufs: &mut Buffers, summed: &
     unsafe { K::run(h, bufs, Task::AddLogits { summed }) }
 }
 
-/// `keys_t[ch·L + j] = k[j·stride + ch]` for the keys `j ≥ from` (`h` checked, `keys_t`
-/// `[32, L]`).
+/// `keys_t[ch·row + j] = k[j·stride + ch]` for the keys `j ≥ from` (`h` checked, `keys_t`
+/// holding `31·row + L` values).
 #[inline(always)]
-pub(crate) fn copy_keys(h: &Head, from: usize, keys_t: &mut [f32]) {
-    let l = h.len;
-    for (j, key) in h.p.k.chunks(h.p.stride).take(l).enumerate().skip(from) {
+pub(crate) fn copy_keys(h: &Head, from: usize, keys_t: &mut [f32], row: usize) {
+    for (j, key) in h.p.k.chunks(h.p.stride).take(h.len).enumerate().skip(from) {
         for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
-            keys_t[ch * l + j] = x;
+            keys_t[ch * row + j] = x;
         }
     }
 }
@@ -234,6 +273,10 @@ impl<
 > Blocking<K, QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS>
 {
     const LANES: usize = K::V::LANES;
+    /// The margin before and after each row of the transposed keys and of the logits: a
+    /// block's lanes reach from `SHIFTS − 1` keys before the sequence to `SHIFTS + LANES − 2`
+    /// after it.
+    pub(crate) const PAD: usize = SHIFTS + K::V::LANES;
     const SHAPE_OK: () = assert!(
         QUERIES == GROUPS * SHIFTS
             && QUERIES.is_multiple_of(VALUE_ROWS)
@@ -249,11 +292,12 @@ impl<
     #[inline(always)]
     pub(crate) unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         let () = Self::SHAPE_OK;
-        let l = h.len;
-        bufs.keys_t.resize(HEAD_DIM * l, 0.0);
-        bufs.rows.resize(QUERIES * l, 0.0);
-        // SAFETY: the level's features, `h` checked (this function's contract).
-        unsafe { K::transpose_keys(h, &mut bufs.keys_t) };
+        let row = Self::row(h.len);
+        bufs.keys_t.resize(HEAD_DIM * row, 0.0);
+        bufs.rows.resize(QUERIES * row, 0.0);
+        // SAFETY: the level's features, `h` checked (this function's contract); from the first
+        // margin on, `keys_t` holds 31·row + L values.
+        unsafe { K::transpose_keys(h, &mut bufs.keys_t[Self::PAD..], row) };
         match task {
             // SAFETY: `out` checked for `h` (this function's contract).
             Task::Attend { out, out_stride } => unsafe { Self::attend(h, bufs, out, out_stride) },
@@ -262,11 +306,22 @@ impl<
         }
     }
 
+    /// The length of a row of the transposed keys and of the logits: the sequence and its
+    /// margins.
+    fn row(len: usize) -> usize {
+        Self::PAD + len + Self::PAD
+    }
+
+    /// Row r's logits of the block in `rows`.
+    fn logits_row(rows: &mut [f32], len: usize, r: usize) -> &mut [f32] {
+        &mut rows[r * Self::row(len) + Self::PAD..][..len]
+    }
+
     /// # Safety
-    /// As [`Self::run`], with the keys transposed and `rows` `[QUERIES, L]`.
+    /// As [`Self::run`], with the keys transposed and `rows` `[QUERIES, PAD + L + PAD]`.
     #[inline(always)]
     unsafe fn attend(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
-        let l = h.len;
+        let (l, row) = (h.len, Self::row(h.len));
         for i0 in (0..l).step_by(QUERIES) {
             let valid = QUERIES.min(l - i0);
             // SAFETY: see `logits_block`.
@@ -274,10 +329,10 @@ impl<
             let mut inv = [0f32; QUERIES];
             for (r, inv) in inv.iter_mut().enumerate().take(valid) {
                 // SAFETY: the level's features (this function's contract).
-                *inv = 1.0 / unsafe { softmax_numerators::<K>(&mut bufs.rows[r * l..(r + 1) * l]) };
+                *inv = 1.0 / unsafe { softmax_numerators::<K>(Self::logits_row(&mut bufs.rows, l, r)) };
             }
             for r0 in (0..valid).step_by(VALUE_ROWS) {
-                let rows = &bufs.rows[r0 * l..(r0 + VALUE_ROWS) * l];
+                let rows = &bufs.rows[r0 * row + Self::PAD..][..(VALUE_ROWS - 1) * row + l];
                 let inv: &[f32; VALUE_ROWS] = inv[r0..r0 + VALUE_ROWS].try_into().expect("value block rows");
                 for c0 in (0..HEAD_DIM).step_by(VALUE_VECS * Self::LANES) {
                     let block = ValueBlock { i0: i0 + r0, valid: VALUE_ROWS.min(valid - r0), c0 };
@@ -298,38 +353,43 @@ impl<
             unsafe { Self::logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
             for r in 0..QUERIES.min(l - i0) {
                 let dst = &mut summed[(i0 + r) * l..(i0 + r + 1) * l];
-                dst.iter_mut().zip(&bufs.rows[r * l..(r + 1) * l]).for_each(|(o, x)| *o += x);
+                dst.iter_mut().zip(Self::logits_row(&mut bufs.rows, l, r)).for_each(|(o, x)| *o += *x);
             }
         }
     }
 
-    /// Logits of queries `i0..i0+QUERIES` against every key, into `rows` (`[QUERIES, L]`), by
-    /// diagonals: row r = g·SHIFTS + s takes the keys `j0+s .. j0+s+LANES`, so that the rows of
-    /// group g all read the encodings `t = L−1−i0−g·SHIFTS+j0+lane` (one load of k_r and one of
-    /// q_r per channel and group) and the groups share each key window. Blocks inside the
-    /// sequence run unmasked; those at its ends, and the last block of queries, mask their
-    /// lanes. Rows past the sequence are left as they were; the callers ignore them.
+    /// Logits of queries `i0..i0+QUERIES` against every key, into `rows`
+    /// (`[QUERIES, PAD + L + PAD]`, from lane PAD), by diagonals: row r = g·SHIFTS + s takes the keys `j0+s ..
+    /// j0+s+LANES`, so that the rows of group g all read the encodings `t =
+    /// L−1−i0−g·SHIFTS+j0+lane` (one load of k_r and one of q_r per channel and group) and the
+    /// groups share each key window. Keys and logits are never masked (the margins take the
+    /// lanes outside the sequence); the encodings are, in the blocks whose positions leave
+    /// `0..2L−1`. Rows past the sequence (zero queries) are written too; the callers ignore them.
     ///
     /// # Safety
-    /// The level's features; `h` checked, `keys_t` `[32, L]`, `rows` `[QUERIES, L]`.
+    /// The level's features; `h` checked.
     #[inline(always)]
     unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
-        let l = h.len as isize;
-        let valid = QUERIES.min(h.len - i0);
+        let row = Self::row(h.len);
+        assert!(keys_t.len() >= HEAD_DIM * row && rows.len() >= QUERIES * row, "logits block buffers");
+        let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
         let mut queries = [[0f32; QUERIES]; HEAD_DIM];
-        for r in 0..valid {
+        for r in 0..QUERIES.min(h.len - i0) {
             for (ch, q) in queries.iter_mut().enumerate() {
                 q[r] = h.p.q[(i0 + r) * h.p.stride + ch];
             }
         }
         let lanes = Self::LANES as isize;
-        let last_shift = SHIFTS as isize - 1;
-        let mut j0 = -last_shift;
+        let mut j0 = 1 - SHIFTS as isize;
         while j0 < l {
-            let block = DiagonalBlock { i0, valid, j0 };
-            if valid == QUERIES && j0 >= 0 && j0 + last_shift + lanes <= l {
-                // SAFETY: the unmasked form's condition (all rows valid, the window inside 0..L)
-                // holds, and `h`, `keys_t` and `rows` are as `diagonal_block` needs (this contract).
+            // The positions of the block's groups run from its last group's first lane to its
+            // first group's last one.
+            let first = l - 1 - i0 as isize + j0 - ((GROUPS - 1) * SHIFTS) as isize;
+            let last = l - 1 - i0 as isize + j0 + lanes - 1;
+            let block = DiagonalBlock { i0, j0 };
+            if first >= 0 && last < np {
+                // SAFETY: every position the block reads lies inside 0..2L−1, and `h`, `keys_t`
+                // and `rows` are as `diagonal_block` needs (this function's contract).
                 unsafe { Self::diagonal_block::<false>(h, keys_t, &queries, block, rows) };
             } else {
                 // SAFETY: the masked form needs only this function's contract.
@@ -340,35 +400,70 @@ impl<
     }
 
     /// One diagonal block of [`Self::logits_block`]: row r, lane λ is query i0+r and key
-    /// j0 + (r mod SHIFTS) + λ, for the `valid` rows that are queries. `MASKED` when some lane
-    /// or row lies outside the sequence.
+    /// j0 + (r mod SHIFTS) + λ. `MASKED_POSITIONS` when some lane's position lies outside
+    /// 0..2L−1; otherwise the level's own form of the products runs where it has one.
     ///
     /// # Safety
-    /// As [`Self::logits_block`]. Every load and store of a lane outside the sequence (key < 0
-    /// or ≥ L, position outside 0..2L−1, row ≥ valid) is masked off; unmasked only when all rows
-    /// are valid, `0 ≤ j0` and `j0+SHIFTS−1+LANES ≤ L`.
+    /// As [`Self::logits_block`], with `keys_t` `[32, PAD + L + PAD]` and `rows`
+    /// `[QUERIES, PAD + L + PAD]` (checked there) and `1 − SHIFTS ≤ j0 < L`, so that every key
+    /// and logit lane lies in its row or its margins. Every encoding load of a position outside
+    /// 0..2L−1 is masked off; unmasked only when there is none.
     #[inline(always)]
-    // The shift s and the row r also place the loads and the accumulators: indices read clearer.
-    #[allow(clippy::needless_range_loop)]
-    unsafe fn diagonal_block<const MASKED: bool>(
+    unsafe fn diagonal_block<const MASKED_POSITIONS: bool>(
         h: &Head,
         keys_t: &[f32],
         queries: &[[f32; QUERIES]; HEAD_DIM],
-        DiagonalBlock { i0, valid, j0 }: DiagonalBlock,
+        DiagonalBlock { i0, j0 }: DiagonalBlock,
         rows: &mut [f32],
     ) {
-        let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
-        // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
-        let t0: [isize; GROUPS] = std::array::from_fn(|g| l - 1 - i0 as isize + j0 - (g * SHIFTS) as isize);
-        // SAFETY: the level's features (this function's contract).
-        let (pos_masks, window_masks, mut acc) = unsafe {
-            let pos: [_; GROUPS] = std::array::from_fn(|g| K::V::range_mask(t0[g], np));
-            let window: [_; SHIFTS] = std::array::from_fn(|s| K::V::range_mask(j0 + s as isize, l));
-            (pos, window, [K::V::zero(); QUERIES])
+        let (l, row, pad) = (h.len as isize, Self::row(h.len), Self::PAD as isize);
+        let d = Diagonal {
+            keys: keys_t.as_ptr().wrapping_offset(pad + j0),
+            key_row: row,
+            k_r: h.p.k_r.as_ptr(),
+            q_r: h.p.q_r.as_ptr(),
+            positions: 2 * h.len - 1,
+            t0: l - 1 - i0 as isize + j0,
+            queries,
         };
-        for (ch, q) in queries.iter().enumerate() {
-            // SAFETY: every lane outside the positions 0..2L−1 or the keys 0..L is masked off in
-            // the masked form, and the unmasked form runs only where none is (this function's
+        // SAFETY: the form's loads lie inside their buffers (this function's contract); the
+        // level's features.
+        let acc = unsafe {
+            match if MASKED_POSITIONS { None } else { K::own_diagonal::<QUERIES, SHIFTS, GROUPS>(&d) } {
+                Some(acc) => acc,
+                None => Self::diagonal_products::<MASKED_POSITIONS>(&d),
+            }
+        };
+        for (r, acc) in acc.iter().enumerate() {
+            let dst = rows.as_mut_ptr().wrapping_offset(r as isize * row as isize + pad + j0 + (r % SHIFTS) as isize);
+            // SAFETY: lanes j0 + (r mod SHIFTS) .. + LANES of row r < QUERIES of `rows` lie in
+            // the row or its margins (as the keys).
+            unsafe { acc.store(dst) };
+        }
+    }
+
+    /// The products of [`Self::diagonal_block`] by the driver's loop: per channel, the
+    /// groups' encodings (masked to 0..2L−1 in the `MASKED_POSITIONS` form), then per shift
+    /// one key window shared by the groups.
+    ///
+    /// # Safety
+    /// As [`Self::diagonal_block`], whose block `d` describes.
+    #[inline(always)]
+    // The shift s and the row r also place the loads and the accumulators: indices read clearer.
+    #[allow(clippy::needless_range_loop)]
+    pub(crate) unsafe fn diagonal_products<const MASKED_POSITIONS: bool>(d: &Diagonal<'_, QUERIES>) -> [K::V; QUERIES] {
+        let np = d.positions as isize;
+        // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
+        let t0: [isize; GROUPS] = std::array::from_fn(|g| d.t0 - (g * SHIFTS) as isize);
+        // SAFETY: the level's features (this function's contract).
+        let (pos_masks, mut acc) = unsafe {
+            let pos: [_; GROUPS] = std::array::from_fn(|g| K::V::range_mask(t0[g], np));
+            (pos, [K::V::zero(); QUERIES])
+        };
+        for (ch, q) in d.queries.iter().enumerate() {
+            // SAFETY: every encoding lane outside the positions 0..2L−1 is masked off in the
+            // masked form, and the unmasked form runs only where none is; key lanes
+            // j0+s .. j0+s+LANES lie in keys_t's row ch or its margins (this function's
             // contract).
             unsafe {
                 // Pointers may start before their row (masked lanes only): wrapping arithmetic.
@@ -376,21 +471,17 @@ impl<
                 // that LLVM would call the closure.)
                 let mut pos = [(K::V::zero(), K::V::zero()); GROUPS];
                 for (g, pos) in pos.iter_mut().enumerate() {
-                    let k_r = h.p.k_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
-                    let q_r = h.p.q_r.as_ptr().wrapping_offset(ch as isize * np + t0[g]);
-                    *pos = if MASKED {
+                    let k_r = d.k_r.wrapping_offset(ch as isize * np + t0[g]);
+                    let q_r = d.q_r.wrapping_offset(ch as isize * np + t0[g]);
+                    *pos = if MASKED_POSITIONS {
                         (K::V::load_masked(pos_masks[g], k_r), K::V::load_masked(pos_masks[g], q_r))
                     } else {
                         (K::V::load(k_r), K::V::load(q_r))
                     };
                 }
-                let keys = keys_t.as_ptr().wrapping_offset(ch as isize * l + j0);
+                let keys = d.keys.wrapping_add(ch * d.key_row);
                 for s in 0..SHIFTS {
-                    let key = if MASKED {
-                        K::V::load_masked(window_masks[s], keys.wrapping_add(s))
-                    } else {
-                        K::V::load(keys.add(s))
-                    };
+                    let key = K::V::load(keys.wrapping_add(s));
                     for (g, &(kr, qr)) in pos.iter().enumerate() {
                         let r = g * SHIFTS + s;
                         let qi = K::V::splat(q[r]);
@@ -400,26 +491,16 @@ impl<
                 }
             }
         }
-        for (r, acc) in acc.iter().enumerate().take(valid) {
-            let dst = rows.as_mut_ptr().wrapping_offset(r as isize * l + j0 + (r % SHIFTS) as isize);
-            // SAFETY: row r < valid of `rows` (`[QUERIES, L]`); lanes outside the row's keys are
-            // masked off unless the unmasked form's condition holds.
-            unsafe {
-                if MASKED {
-                    acc.store_masked(window_masks[r % SHIFTS], dst);
-                } else {
-                    acc.store(dst);
-                }
-            }
-        }
+        acc
     }
 
-    /// `out[i, c0..] = inv[r] · Σ_j rows[r, j] · v[j, c0..]` for the `valid` queries i = i0 + r,
-    /// `VALUE_VECS` vectors of channels from c0.
+    /// `out[i, c0..] = inv[r] · Σ_j rows[r·row + j] · v[j, c0..]` for the `valid` queries
+    /// i = i0 + r, `VALUE_VECS` vectors of channels from c0; `rows` starts at the first row's
+    /// first logit and `row` is [`Self::row`].
     ///
     /// # Safety
-    /// The level's features; `h` checked, `rows` `[VALUE_ROWS, L]`, `c0 + VALUE_VECS·LANES ≤ 32`,
-    /// `out` checked for L rows at `out_stride`.
+    /// The level's features; `h` checked, `c0 + VALUE_VECS·LANES ≤ 32`, `out` checked for L
+    /// rows at `out_stride`.
     #[inline(always)]
     // Row r also offsets the probabilities it reads.
     #[allow(clippy::needless_range_loop)]
@@ -431,17 +512,18 @@ impl<
         out: &mut [f32],
         out_stride: usize,
     ) {
-        let (l, lanes) = (h.len, Self::LANES);
+        let (l, row, lanes) = (h.len, Self::row(h.len), Self::LANES);
+        assert!(rows.len() >= (VALUE_ROWS - 1) * row + l, "value block rows");
         // SAFETY: the level's features (this function's contract).
         let mut acc = [[unsafe { K::V::zero() }; VALUE_VECS]; VALUE_ROWS];
         for j in 0..l {
             // SAFETY: value row j < L, channels c0..c0+VALUE_VECS·LANES ≤ 32 (checked head);
-            // rows[r·L + j] with r < VALUE_ROWS is inside `rows`.
+            // rows[r·row + j] with r < VALUE_ROWS is inside `rows` (asserted above).
             unsafe {
                 let v = h.p.v.as_ptr().add(j * h.p.stride + c0);
                 let vs: [K::V; VALUE_VECS] = std::array::from_fn(|k| K::V::load(v.add(k * lanes)));
                 for r in 0..VALUE_ROWS {
-                    let p = K::V::splat(*rows.get_unchecked(r * l + j));
+                    let p = K::V::splat(*rows.get_unchecked(r * row + j));
                     for k in 0..VALUE_VECS {
                         acc[r][k] = K::V::mul_add(p, vs[k], acc[r][k]);
                     }
@@ -462,12 +544,11 @@ impl<
     }
 }
 
-/// Where a diagonal block of logits lies: queries from `i0` (`valid` of them inside the
-/// sequence), keys from `j0` (may be negative: the first blocks start before the sequence).
+/// Where a diagonal block of logits lies: queries from `i0`, keys from `j0` (may be negative:
+/// the first blocks start before the sequence).
 #[derive(Clone, Copy)]
 struct DiagonalBlock {
     i0: usize,
-    valid: usize,
     j0: isize,
 }
 

@@ -5,12 +5,14 @@
 //! (every row shares the two encoding loads of a channel); the value product accumulates
 //! 4 rows × 16 channels (8 accumulators). Each logit is summed over the channels in the AVX-512
 //! level's order; the softmax sums 8 lanes instead of 16. `e^x` builds `2^n` in the exponent
-//! bits and gives 0 below −87.34, where `2^n` would leave f32's normal range. Only compiled for
-//! x86-64.
+//! bits and gives 0 below −87.34, where `2^n` would leave f32's normal range. A block's
+//! products over the channels, where no encoding is masked, run as assembly (the driver's
+//! operations in its order: the same bits, checked by this file's test), so that the 8
+//! accumulators stay in registers. Only compiled for x86-64.
 
-use std::arch::x86_64::*;
+use std::arch::{asm, x86_64::*};
 
-use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
+use crate::attention::blocked::{Blocking, Buffers, Diagonal, HEAD_DIM, Head, Kernel, Task};
 use crate::isa::Level;
 
 /// The AVX2+FMA level of the kernel.
@@ -48,5 +50,168 @@ impl Kernel for Avx2 {
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         // SAFETY: AVX2 and FMA are enabled here; the rest is the caller's contract.
         unsafe { Blocks::run(h, bufs, task) }
+    }
+
+    /// The 8 × 8 block of one group in assembly: LLVM's schedule of the driver's loop hoists
+    /// the key loads until the 16 registers run out and spills an accumulator, which puts a
+    /// store and a reload on the chain of FMAs each channel waits for.
+    #[inline(always)]
+    unsafe fn own_diagonal<const QUERIES: usize, const SHIFTS: usize, const GROUPS: usize>(
+        d: &Diagonal<'_, QUERIES>,
+    ) -> Option<[__m256; QUERIES]> {
+        if (QUERIES, SHIFTS, GROUPS) != (8, 8, 1) {
+            return None;
+        }
+        // SAFETY: the blocking is one group of 8 shifts and 8 rows; the loads lie inside their
+        // buffers (the caller's contract).
+        let acc = unsafe { diagonal_8x8(d) };
+        Some(std::array::from_fn(|r| acc[r]))
+    }
+}
+
+/// `acc[s] = Σ_ch fma(q[ch][s], key_s + k_r, ·) then fma(key_s, q_r, ·)` over the 32 channels,
+/// key_s the window of shift s: the driver's operations in its order (the same bits), with the
+/// 8 accumulators, both encodings, and two sets of key, sum and broadcast in the 16 registers.
+///
+/// # Safety
+/// AVX2 and FMA; `d` is a block of one group of 8 shifts and 8 queries whose loads lie inside
+/// their buffers (its encodings from position `t0 ≥ 0`).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn diagonal_8x8<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m256; 8] {
+    let t0 = d.t0 as usize;
+    let mut a = [_mm256_setzero_ps(); 8];
+    // SAFETY: AVX2 and FMA (the caller's contract). Each channel reads 8 keys windows at
+    // `keys + s` (s < 8), 8 lanes of k_r and q_r at its position t0, and 8 query values; the
+    // pointers then step one channel on (key_row, positions floats, 8 floats), 32 times, all
+    // inside the buffers (the caller's contract).
+    unsafe {
+        asm!(
+            "2:",
+            "vmovups {kr}, ymmword ptr [{k_r}]",
+            "vmovups {qr}, ymmword ptr [{q_r}]",
+            "vmovups {k0}, ymmword ptr [{keys}]",
+            "vaddps {t0}, {k0}, {kr}",
+            "vbroadcastss {b0}, dword ptr [{q}]",
+            "vfmadd231ps {a0}, {b0}, {t0}",
+            "vfmadd231ps {a0}, {k0}, {qr}",
+            "vmovups {k1}, ymmword ptr [{keys} + 4]",
+            "vaddps {t1}, {k1}, {kr}",
+            "vbroadcastss {b1}, dword ptr [{q} + 4]",
+            "vfmadd231ps {a1}, {b1}, {t1}",
+            "vfmadd231ps {a1}, {k1}, {qr}",
+            "vmovups {k0}, ymmword ptr [{keys} + 8]",
+            "vaddps {t0}, {k0}, {kr}",
+            "vbroadcastss {b0}, dword ptr [{q} + 8]",
+            "vfmadd231ps {a2}, {b0}, {t0}",
+            "vfmadd231ps {a2}, {k0}, {qr}",
+            "vmovups {k1}, ymmword ptr [{keys} + 12]",
+            "vaddps {t1}, {k1}, {kr}",
+            "vbroadcastss {b1}, dword ptr [{q} + 12]",
+            "vfmadd231ps {a3}, {b1}, {t1}",
+            "vfmadd231ps {a3}, {k1}, {qr}",
+            "vmovups {k0}, ymmword ptr [{keys} + 16]",
+            "vaddps {t0}, {k0}, {kr}",
+            "vbroadcastss {b0}, dword ptr [{q} + 16]",
+            "vfmadd231ps {a4}, {b0}, {t0}",
+            "vfmadd231ps {a4}, {k0}, {qr}",
+            "vmovups {k1}, ymmword ptr [{keys} + 20]",
+            "vaddps {t1}, {k1}, {kr}",
+            "vbroadcastss {b1}, dword ptr [{q} + 20]",
+            "vfmadd231ps {a5}, {b1}, {t1}",
+            "vfmadd231ps {a5}, {k1}, {qr}",
+            "vmovups {k0}, ymmword ptr [{keys} + 24]",
+            "vaddps {t0}, {k0}, {kr}",
+            "vbroadcastss {b0}, dword ptr [{q} + 24]",
+            "vfmadd231ps {a6}, {b0}, {t0}",
+            "vfmadd231ps {a6}, {k0}, {qr}",
+            "vmovups {k1}, ymmword ptr [{keys} + 28]",
+            "vaddps {t1}, {k1}, {kr}",
+            "vbroadcastss {b1}, dword ptr [{q} + 28]",
+            "vfmadd231ps {a7}, {b1}, {t1}",
+            "vfmadd231ps {a7}, {k1}, {qr}",
+            "add {keys}, {key_step}",
+            "add {k_r}, {pos_step}",
+            "add {q_r}, {pos_step}",
+            "add {q}, 32",
+            "dec {n}",
+            "jnz 2b",
+            keys = inout(reg) d.keys => _,
+            k_r = inout(reg) d.k_r.add(t0) => _,
+            q_r = inout(reg) d.q_r.add(t0) => _,
+            q = inout(reg) d.queries.as_ptr().cast::<f32>() => _,
+            n = inout(reg) HEAD_DIM => _,
+            key_step = in(reg) d.key_row * 4,
+            pos_step = in(reg) d.positions * 4,
+            a0 = inout(ymm_reg) a[0],
+            a1 = inout(ymm_reg) a[1],
+            a2 = inout(ymm_reg) a[2],
+            a3 = inout(ymm_reg) a[3],
+            a4 = inout(ymm_reg) a[4],
+            a5 = inout(ymm_reg) a[5],
+            a6 = inout(ymm_reg) a[6],
+            a7 = inout(ymm_reg) a[7],
+            kr = out(ymm_reg) _,
+            qr = out(ymm_reg) _,
+            k0 = out(ymm_reg) _,
+            t0 = out(ymm_reg) _,
+            b0 = out(ymm_reg) _,
+            k1 = out(ymm_reg) _,
+            t1 = out(ymm_reg) _,
+            b1 = out(ymm_reg) _,
+            options(nostack, readonly),
+        );
+    }
+    a
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::noise;
+
+    /// The assembly block against the driver's loop it stands for: the same bits, on blocks
+    /// at the start, inside and at the end of the buffers it reads.
+    #[test]
+    fn assembly_block_gives_the_driver_loops_bits() {
+        if !crate::x86_64::avx2::available() {
+            eprintln!("skipped: this CPU has no AVX2+FMA");
+            return;
+        }
+        let (len, row) = (45, 45 + Blocks::PAD * 2);
+        let positions = 2 * len - 1;
+        let keys = noise(HEAD_DIM * row, 1);
+        let (k_r, q_r) = (noise(HEAD_DIM * positions, 2), noise(HEAD_DIM * positions, 3));
+        let mut queries = [[0f32; 8]; HEAD_DIM];
+        for (q, values) in queries.iter_mut().zip(noise(HEAD_DIM * 8, 4).chunks(8)) {
+            q.copy_from_slice(values);
+        }
+        // (first key window, first position): the lowest and highest the buffers allow.
+        for (start, t0) in [(0, 0), (9, 17), (row - 15, positions - 8)] {
+            let d = Diagonal {
+                keys: keys[start..].as_ptr(),
+                key_row: row,
+                k_r: k_r.as_ptr(),
+                q_r: q_r.as_ptr(),
+                positions,
+                t0: t0 as isize,
+                queries: &queries,
+            };
+            // SAFETY: AVX2 and FMA checked above; windows start..start+15 of every key row and
+            // positions t0..t0+8 of every encoding row lie inside the buffers.
+            let (own, driver) = unsafe {
+                (Avx2::own_diagonal::<8, 8, 1>(&d).expect("the 8 × 8 blocking"), Blocks::diagonal_products::<false>(&d))
+            };
+            for (r, (o, w)) in own.iter().zip(&driver).enumerate() {
+                let (mut o_lanes, mut w_lanes) = ([0f32; 8], [0f32; 8]);
+                // SAFETY: AVX; 8 lanes each.
+                unsafe {
+                    _mm256_storeu_ps(o_lanes.as_mut_ptr(), *o);
+                    _mm256_storeu_ps(w_lanes.as_mut_ptr(), *w);
+                }
+                assert_eq!(o_lanes.map(f32::to_bits), w_lanes.map(f32::to_bits), "row {r} at ({start}, {t0})");
+                assert!(o_lanes.iter().any(|&x| x != 0.0), "row {r}: no products");
+            }
+        }
     }
 }

@@ -43,13 +43,13 @@ impl Kernel for Avx512 {
 
     /// Blocks of 16 keys of one channel per gather, the last keys one by one.
     #[inline(always)]
-    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32]) {
+    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32], row: usize) {
         let (l, full) = (h.len, h.len / LANES * LANES);
-        assert!(keys_t.len() >= HEAD_DIM * l, "key transpose bounds");
+        assert!(row >= l && keys_t.len() >= (HEAD_DIM - 1) * row + l, "key transpose bounds");
         let stride = i32::try_from(h.p.stride).expect("attention stride fits i32");
         // SAFETY: AVX-512F (the trait's contract); the gather reads k[(j0 + lane)·stride + ch]
         // for keys < full ≤ L, inside `h.p.k` (checked head); the store writes
-        // keys_t[ch·L + j0..+16] < 32·L.
+        // keys_t[ch·row + j0..+16] < 31·row + L.
         unsafe {
             let offsets = _mm512_mullo_epi32(
                 _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
@@ -58,11 +58,11 @@ impl Kernel for Avx512 {
             for j0 in (0..full).step_by(LANES) {
                 for ch in 0..HEAD_DIM {
                     let column = _mm512_i32gather_ps::<4>(offsets, h.p.k.as_ptr().add(j0 * h.p.stride + ch).cast());
-                    _mm512_storeu_ps(keys_t.as_mut_ptr().add(ch * l + j0), column);
+                    _mm512_storeu_ps(keys_t.as_mut_ptr().add(ch * row + j0), column);
                 }
             }
         }
-        copy_keys(h, full, keys_t);
+        copy_keys(h, full, keys_t, row);
     }
 
     #[target_feature(enable = "avx512f")]
