@@ -3,8 +3,9 @@
 # burn engine, whose cross-build alone takes ~15 min on 2 cores) and runs it under QEMU:
 #   1. the kernel tests, every kernel against its naive twin at every aarch64 level
 #      (portable, neon: the tests iterate `Isa::available()`);
-#   2. the native golden sets (the committed fixture and the three in ../shared/golden, the 1e-5
-#      bars) at every aarch64 level;
+#   2. the native golden sets (the committed fixture and the others in ../shared/golden, the 1e-5
+#      bars) at `neon`, and the committed fixture at `portable` (the portable kernels are the
+#      same source the x86 run checks on every set; under QEMU each set costs minutes);
 #   3. `cstr-cli predict` on the committed fixture writing disparity PFM, occlusion PNG and
 #      colour PNG; `cstr-cli info` shows the neon level; `--isa avx2` exits 2 naming x86-64;
 #      the CLI's `--isa` tests (caps, `info`, refusals);
@@ -117,12 +118,12 @@ run_tests() {
 begin "kernel tests under QEMU (every aarch64 level)"
 run_tests cstr-kernels cstr_kernels
 
-begin "core tests under QEMU (unit tests, golden sets at every aarch64 level, weights, converter)"
+begin "core tests under QEMU (unit tests, golden sets at neon and the fixture at portable, weights, converter)"
 if [[ ! -d "$repo/../shared/golden" ]]; then
     echo "note: $repo/../shared/golden not found: the golden sets there are skipped, the committed fixture runs"
 fi
 for test in cstr_core golden weights convert; do
-    run_tests cstr-core "$test"
+    CSTR_GOLDEN_FIXTURE_ONLY_AT=portable run_tests cstr-core "$test"
 done
 
 begin "cstr-cli under QEMU (predict writes its three files, info, --isa)"

@@ -22,7 +22,8 @@ fi
 # manylinux wheel has its own build folder, with one of its own).
 bash scripts/check-one-build.sh
 # aarch64: the native engine (kernels, core, CLI; without burn) cross-built once and run under
-# QEMU at every aarch64 level (portable, neon): kernel tests, golden sets, `cstr-cli predict`,
+# QEMU at every aarch64 level (portable, neon): kernel tests, golden sets (every set at neon,
+# the committed fixture at portable), `cstr-cli predict`,
 # then clippy for aarch64. It installs Debian's cross toolchain and qemu-user where missing.
 bash scripts/test-aarch64.sh
 # Clippy with warnings as errors, in the release profile so that it reuses the build scripts and

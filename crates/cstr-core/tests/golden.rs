@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use cstr_core::model::Trace;
-use cstr_core::{Backend, Isa, Model, NormalizedImage, Precision, StateDict};
+use cstr_core::{Backend, Isa, Level, Model, NormalizedImage, Precision, StateDict};
 
 const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
@@ -174,12 +174,30 @@ fn check_model(dir: &Path, set: &str, model: &Model, from_png: FromPng) {
     assert_abs(&set, "occ_pred (png)", &from_png.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 }
 
+/// The levels named in `CSTR_GOLDEN_FIXTURE_ONLY_AT` (comma-separated) check the committed
+/// fixture alone. `scripts/test-aarch64.sh` names `portable` there: under QEMU a forward pass
+/// costs minutes, and the portable kernels are the same source that every x86 run checks on
+/// every set, while `neon`, the code only aarch64 runs, still checks them all. A name that is
+/// not a level fails the test rather than quietly checking less.
+fn fixture_only_levels() -> Vec<Level> {
+    const VAR: &str = "CSTR_GOLDEN_FIXTURE_ONLY_AT";
+    let value = std::env::var(VAR).unwrap_or_default();
+    let names = value.split(',').map(str::trim).filter(|name| !name.is_empty());
+    names.map(|name| name.parse().unwrap_or_else(|e| panic!("{VAR}={value}: {e}"))).collect()
+}
+
 /// Every set on `backend` with its host kernels at every instruction-set level this CPU has
 /// (capped by `CSTR_ISA`), the pass from the PNGs at the first.
 fn check_every_level(backend: Backend) {
+    let fixture_only = fixture_only_levels();
     for (i, isa) in Isa::available().into_iter().enumerate() {
         let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
-        for dir in fixture_sets() {
+        let mut sets = fixture_sets();
+        if fixture_only.contains(&isa.level()) {
+            eprintln!("note: {backend} {isa}: the committed fixture only (CSTR_GOLDEN_FIXTURE_ONLY_AT)");
+            sets.truncate(1);
+        }
+        for dir in sets {
             check_set(&dir, backend, Some(isa), from_png);
         }
     }
