@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Checks that the builds made so far share one compiled burn per build folder: every build of
 # burn-core with other features or flags leaves another libburn_core-*.rlib in its folder.
-# - <target>/release: the CLI, the tests and benches, the sdist's install (scripts/test.sh).
-# - <target>/<triple>/release: the manylinux wheel (`maturin build --zig` passes an explicit
-#   --target, so cargo keeps that build in a folder of its own; it is built there once).
+# - <target>/release: the CLI, the tests and benches, the wheel, the sdist's install
+#   (scripts/test.sh).
+# - <target>/<triple>/release: the manylinux wheel (CSTR_WHEEL=manylinux_2_28 scripts/python-test.sh:
+#   `maturin build --zig` passes an explicit --target, so cargo keeps that build in a folder of
+#   its own; it is built there once).
 # Run after scripts/test.sh has built everything (it calls this at its end).
 # Env: CARGO_TARGET_DIR  the cargo target (default: <repo>/target)
 set -euo pipefail

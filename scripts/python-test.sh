@@ -2,9 +2,13 @@
 # Builds the cstr_rs wheel as users get it, checks it, tests it in a fresh virtual environment,
 # builds and installs the sdist, and runs every command block of the README.
 #
-# 1. The wheel for an old glibc baseline (manylinux_2_28: RHEL 8, Debian 10, Ubuntu 20.04 and
-#    later): `maturin build --zig` links against zig's glibc 2.28 stubs. `auditwheel show` must
-#    find it consistent with manylinux_2_28 or older (no library outside the policy).
+# 1. The wheel. By default (CI, and the README's command) `maturin build --release` with the
+#    host's toolchain, on the release build the tests made (only the binding crate compiles);
+#    `auditwheel show` reports the platform tag it is consistent with. With
+#    CSTR_WHEEL=manylinux_2_28 (before handing wheels to other machines) the portable wheel
+#    instead: `maturin build --zig` links against zig's glibc 2.28 stubs (RHEL 8, Debian 10,
+#    Ubuntu 20.04 and later), a second full build in a folder of its own (about 20 minutes on
+#    2 cores), and `auditwheel show` must find it consistent with manylinux_2_28 or older.
 # 2. That wheel, with its `ray` extra, in a fresh venv: the pytest suite (the Ray tests on a
 #    local Ray cluster).
 # 3. The README's shell and Python blocks (scripts/readme-test.py), in that venv.
@@ -12,10 +16,11 @@
 #    and one prediction on the committed fixture.
 #
 # Usage: scripts/python-test.sh [pytest args...]
-# Env:   CARGO_TARGET_DIR  shared cargo target (default: <repo>/target). The sdist build reuses
-#                          the release build of the dependencies there; the zig build has its
-#                          own folder there (<target>/x86_64-unknown-linux-gnu: maturin passes
-#                          an explicit --target), reused from run to run.
+# Env:   CARGO_TARGET_DIR  shared cargo target (default: <repo>/target). The wheel and the sdist
+#                          reuse the release build of the dependencies there; the zig build has
+#                          its own folder there (<target>/x86_64-unknown-linux-gnu: maturin
+#                          passes an explicit --target), reused from run to run.
+#        CSTR_WHEEL        `native` (default) or `manylinux_2_28` (step 1)
 #        PYTHON            interpreter for the venvs (default: python3)
 #        KEEP_VENV=1       keep the test venv (<target>/cstr-py-venv) afterwards
 #        SKIP_SDIST=1      leave out step 4
@@ -45,15 +50,26 @@ mkdir -p "$target"
 rm -rf "$build_venv" "$venv" "$sdist_venv"
 "${PYTHON:-python3}" -m venv "$build_venv"
 bpy="$build_venv/bin/python"
-pip_install "$bpy" "maturin>=1.9,<2" ziglang auditwheel
+wheel_kind="${CSTR_WHEEL:-native}"
+case "$wheel_kind" in
+    native) pip_install "$bpy" "maturin>=1.9,<2" auditwheel ;;
+    manylinux_2_28) pip_install "$bpy" "maturin>=1.9,<2" ziglang auditwheel ;;
+    *) echo "CSTR_WHEEL=$wheel_kind: expected native or manylinux_2_28" >&2; exit 2 ;;
+esac
 
-echo "== building the manylinux_2_28 wheel (release, zig)"
 wheels="$repo/target/wheels"
 mkdir -p "$wheels"
 rm -f "$wheels"/cstr_rs-*.whl # exactly one wheel to install below
-# maturin finds zig as `python3 -m ziglang` on PATH: the build venv's python3, which has it.
-PATH="$build_venv/bin:$PATH" "$build_venv/bin/maturin" build --release --zig --compatibility manylinux_2_28 \
-    -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
+if [[ "$wheel_kind" == native ]]; then
+    echo "== building the wheel (release, this machine's toolchain, on the tests' build)"
+    CARGO_TARGET_DIR="$target" "$build_venv/bin/maturin" build --release \
+        -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
+else
+    echo "== building the manylinux_2_28 wheel (release, zig)"
+    # maturin finds zig as `python3 -m ziglang` on PATH: the build venv's python3, which has it.
+    PATH="$build_venv/bin:$PATH" CARGO_TARGET_DIR="$target" "$build_venv/bin/maturin" build --release \
+        --zig --compatibility manylinux_2_28 -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
+fi
 shopt -s nullglob
 built=("$wheels"/cstr_rs-*.whl)
 if [[ ${#built[@]} -ne 1 ]]; then
@@ -72,13 +88,16 @@ echo "$report"
 policy="$(tr -s ' \n' '  ' <<<"$report" \
     | grep -o 'consistent with the following platform tag: "manylinux_2_[0-9]*_x86_64"' \
     | grep -o '2_[0-9]*' | head -1 || true)"
-if [[ -z "$policy" || "${policy#2_}" -gt 28 ]]; then
-    echo "auditwheel: the wheel is not manylinux_2_28 or older" >&2
-    exit 1
-fi
-if [[ "$(basename "$wheel")" != *manylinux_2_28_x86_64*.whl ]]; then
-    echo "the wheel is not tagged manylinux_2_28_x86_64: $(basename "$wheel")" >&2
-    exit 1
+echo "auditwheel: consistent with manylinux_${policy:-(none)}"
+if [[ "$wheel_kind" == manylinux_2_28 ]]; then
+    if [[ -z "$policy" || "${policy#2_}" -gt 28 ]]; then
+        echo "auditwheel: the wheel is not manylinux_2_28 or older" >&2
+        exit 1
+    fi
+    if [[ "$(basename "$wheel")" != *manylinux_2_28_x86_64*.whl ]]; then
+        echo "the wheel is not tagged manylinux_2_28_x86_64: $(basename "$wheel")" >&2
+        exit 1
+    fi
 fi
 step_done "auditwheel"
 
@@ -121,8 +140,10 @@ sdist=("$sdists"/cstr_rs-*.tar.gz)
 CARGO_TARGET_DIR="$target" pip_install "$sdist_venv/bin/python" "${sdist[0]}"
 # maturin leaves the wheel it built from the sdist in $CARGO_TARGET_DIR/wheels too (tagged
 # linux_x86_64): remove it, so that the README's `pip install target/wheels/cstr_rs-*.whl`
-# still finds the one manylinux wheel.
-rm -f "$target"/wheels/cstr_rs-*-linux_x86_64.whl
+# still finds the one wheel of step 1.
+for other in "$target"/wheels/cstr_rs-*-linux_x86_64.whl; do
+    [[ "$other" -ef "$wheel" ]] || rm -f "$other"
+done
 (cd "$sdist_venv" && "$sdist_venv/bin/python" - "$repo/crates/cstr-core/tests/fixtures/syn-136x212-L2" <<'EOF'
 import json, struct, sys, warnings
 import numpy as np

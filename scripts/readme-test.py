@@ -3,7 +3,7 @@
 written fails the suite.
 
 Usage: scripts/readme-test.py   (with the python of a venv that has the wheel installed with
-its ray extra, maturin and ziglang: scripts/python-test.sh runs it so, after `cargo test
+its ray extra: scripts/python-test.sh runs it so, after `cargo test
 --release` has built target/release/cstr-cli and the README examples)
 
 - ```sh / ```bash blocks run in bash (`set -euo pipefail`) from the repository root, with the

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The whole test suite: formatting, the Rust crates (golden parity on every engine and at the
 # instruction-set levels this CPU has, formats, CLI, the README's Rust examples), the benchmarks'
-# build, the manylinux wheel (auditwheel) with its ray extra in a fresh venv (Ray tests on a
-# local cluster), every command block of the README, the sdist installed from source, one
-# compiled burn per build folder, aarch64 under QEMU (scripts/test-aarch64.sh), clippy.
+# build, the wheel (on the tests' build; auditwheel) with its ray extra in a fresh venv (Ray
+# tests on a local cluster), every command block of the README, the sdist installed from
+# source, one compiled burn per build folder, aarch64 under QEMU (scripts/test-aarch64.sh), clippy.
 # Run from anywhere.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,8 +18,8 @@ cargo bench --locked --no-run
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
 fi
-# The CLI, the tests, the benches and the sdist must have shared one compiled burn (the
-# manylinux wheel has its own build folder, with one of its own).
+# The CLI, the tests, the benches, the wheel and the sdist must have shared one compiled burn
+# (a manylinux wheel, CSTR_WHEEL=manylinux_2_28, has its own build folder, with one of its own).
 bash scripts/check-one-build.sh
 # aarch64: the native engine (kernels, core, CLI; without burn) cross-built once and run under
 # QEMU at every aarch64 level (portable, neon): kernel tests, golden sets (every set at neon,

@@ -175,10 +175,10 @@ fn check_model(dir: &Path, set: &str, model: &Model, from_png: FromPng) {
 }
 
 /// The levels named in `CSTR_GOLDEN_FIXTURE_ONLY_AT` (comma-separated) check the committed
-/// fixture alone. `scripts/test-aarch64.sh` names `portable` there: under QEMU a forward pass
-/// costs minutes, and the portable kernels are the same source that every x86 run checks on
-/// every set, while `neon`, the code only aarch64 runs, still checks them all. A name that is
-/// not a level fails the test rather than quietly checking less.
+/// fixture alone, from the official tensors only. `scripts/test-aarch64.sh` names `portable`
+/// there: under QEMU a forward pass costs minutes, and the portable kernels are the same source
+/// that every x86 run checks on every set, while `neon`, the code only aarch64 runs, still
+/// checks them all. A name that is not a level fails the test rather than quietly checking less.
 fn fixture_only_levels() -> Vec<Level> {
     const VAR: &str = "CSTR_GOLDEN_FIXTURE_ONLY_AT";
     let value = std::env::var(VAR).unwrap_or_default();
@@ -191,11 +191,14 @@ fn fixture_only_levels() -> Vec<Level> {
 fn check_every_level(backend: Backend) {
     let fixture_only = fixture_only_levels();
     for (i, isa) in Isa::available().into_iter().enumerate() {
-        let from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
+        let mut from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
         let mut sets = fixture_sets();
         if fixture_only.contains(&isa.level()) {
-            eprintln!("note: {backend} {isa}: the committed fixture only (CSTR_GOLDEN_FIXTURE_ONLY_AT)");
+            eprintln!(
+                "note: {backend} {isa}: the committed fixture only, from the official tensors (CSTR_GOLDEN_FIXTURE_ONLY_AT)"
+            );
             sets.truncate(1);
+            from_png = FromPng::Skip;
         }
         for dir in sets {
             check_set(&dir, backend, Some(isa), from_png);
