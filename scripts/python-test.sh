@@ -52,24 +52,19 @@ rm -rf "$build_venv" "$venv" "$sdist_venv"
 bpy="$build_venv/bin/python"
 wheel_kind="${CSTR_WHEEL:-native}"
 case "$wheel_kind" in
-    native) pip_install "$bpy" "maturin>=1.9,<2" auditwheel ;;
-    manylinux_2_28) pip_install "$bpy" "maturin>=1.9,<2" ziglang auditwheel ;;
+    native) zig=() zig_package=() how="on the tests' build" ;;
+    manylinux_2_28) zig=(--zig --compatibility manylinux_2_28) zig_package=(ziglang) how="zig, in a folder of its own" ;;
     *) echo "CSTR_WHEEL=$wheel_kind: expected native or manylinux_2_28" >&2; exit 2 ;;
 esac
+pip_install "$bpy" "maturin>=1.9,<2" auditwheel "${zig_package[@]}"
 
+echo "== building the $wheel_kind wheel (release, $how)"
 wheels="$repo/target/wheels"
 mkdir -p "$wheels"
 rm -f "$wheels"/cstr_rs-*.whl # exactly one wheel to install below
-if [[ "$wheel_kind" == native ]]; then
-    echo "== building the wheel (release, this machine's toolchain, on the tests' build)"
-    CARGO_TARGET_DIR="$target" "$build_venv/bin/maturin" build --release \
-        -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
-else
-    echo "== building the manylinux_2_28 wheel (release, zig)"
-    # maturin finds zig as `python3 -m ziglang` on PATH: the build venv's python3, which has it.
-    PATH="$build_venv/bin:$PATH" CARGO_TARGET_DIR="$target" "$build_venv/bin/maturin" build --release \
-        --zig --compatibility manylinux_2_28 -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
-fi
+# maturin finds zig as `python3 -m ziglang` on PATH: the build venv's python3, which has it.
+PATH="$build_venv/bin:$PATH" CARGO_TARGET_DIR="$target" "$build_venv/bin/maturin" build --release \
+    "${zig[@]}" -m crates/cstr-py/Cargo.toml -o "$wheels" -i "$bpy"
 shopt -s nullglob
 built=("$wheels"/cstr_rs-*.whl)
 if [[ ${#built[@]} -ne 1 ]]; then
