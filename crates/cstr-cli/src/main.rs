@@ -4,7 +4,6 @@
 //! Exit codes: 0 success, 2 bad input or usage (the one line on stderr names the file and the
 //! problem), 1 internal error.
 
-mod allocator;
 mod commands;
 mod failure;
 mod progress;

@@ -5,10 +5,9 @@
 
 use pyo3::prelude::*;
 
-/// The allocator of the extension's own allocations (the interpreter keeps its own): mimalloc,
-/// as in the CLI, which see.
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// The extension's own allocations (the interpreter keeps its own) go to mimalloc, the global
+// allocator of `cstr-alloc`, as in the CLI.
+use cstr_alloc as _;
 
 mod arrays;
 mod batch;

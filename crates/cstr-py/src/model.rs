@@ -73,6 +73,10 @@ impl PyModel {
         if let Some(threads) = threads {
             cstr_core::set_num_threads(threads).map_err(to_py)?;
         }
+        if backend == Backend::Native {
+            // mimalloc's options only: the process's other libraries keep their pages.
+            cstr_alloc::tune_for_native(cstr_alloc::Scope::Allocator);
+        }
         let inner = py
             .detach(|| {
                 let model = Model::load(&path, backend)?;

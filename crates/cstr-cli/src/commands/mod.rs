@@ -95,7 +95,9 @@ impl ModelArgs {
         }
         let weights = self.weights_path()?;
         let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
-        crate::allocator::tune_for(self.backend);
+        if self.backend == cstr_core::Backend::Native {
+            cstr_alloc::tune_for_native(cstr_alloc::Scope::Process);
+        }
         // Weights errors from the model name tensors, not the file: add it.
         let model = Model::load(&weights, self.backend).with_context(|| weights.display().to_string())?;
         warn_if_random(&weights, model.random_weights());

@@ -1,4 +1,6 @@
-//! The process allocator (mimalloc) and the one setting that differs between the engines.
+//! The allocator of cstr-rs's programs and of its Python extension (mimalloc: a crate that
+//! links this one gets it as its global allocator), and the one setting that differs between
+//! the engines.
 //!
 //! The burn engine allocates every op's output afresh; with glibc's malloc each large block goes
 //! back to the OS on free and the next op faults its pages in again (at KITTI size on flex that
@@ -12,10 +14,14 @@
 //! delay. For the native engine the CLI turns THP off for the process (what mimalloc's own
 //! `allow_thp=0` does at start-up, which is too early to know the engine) and shortens the
 //! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back.
+//!
+//! The wheel lives in the user's Python process, whose other libraries' pages are not ours to
+//! change: there the native engine sets only mimalloc's options ([`Scope::Allocator`]). With
+//! `allow_thp` off mimalloc stops advising the regions it maps from then on `MADV_HUGEPAGE`, so
+//! on the usual `madvise` THP setting they get 4 KiB pages; under THP `always` they still get
+//! huge ones (the process switch is what would stop that).
 
 use std::ffi::{c_int, c_long};
-
-use cstr_core::Backend;
 
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -69,14 +75,24 @@ fn disable_huge_pages() {
     }
 }
 
-/// Sets the allocator up for `backend` before its model is loaded: the native engine gets 4 KiB
-/// pages and a short purge delay; the burn engine keeps mimalloc's defaults.
-pub fn tune_for(backend: Backend) {
-    if backend == Backend::Native {
+/// How far [`tune_for_native`] reaches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// The whole process, for a program of ours (the CLI): THP off for it, and mimalloc's
+    /// options.
+    Process,
+    /// mimalloc's options only, for a library in someone else's process (the wheel).
+    Allocator,
+}
+
+/// Sets the allocator up for the native engine before its model is loaded: no huge pages and a
+/// short purge delay (the burn engine keeps mimalloc's defaults: call nothing for it).
+pub fn tune_for_native(scope: Scope) {
+    if scope == Scope::Process {
         disable_huge_pages();
-        set_option(ALLOW_THP, 0);
-        set_option(PURGE_DELAY, NATIVE_PURGE_DELAY_MS);
     }
+    set_option(ALLOW_THP, 0);
+    set_option(PURGE_DELAY, NATIVE_PURGE_DELAY_MS);
 }
 
 #[cfg(test)]
@@ -95,9 +111,10 @@ mod tests {
         assert_eq!([PURGE_DELAY - 1, PURGE_DELAY, PURGE_DELAY + 1].map(option), [1, 1000, 0]);
         assert_eq!([ALLOW_THP - 1, ALLOW_THP, ALLOW_THP + 1].map(option), [32, 1, 0]);
         assert!(!huge_pages_disabled(), "THP is off before any tuning");
-        tune_for(Backend::Flex);
-        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (1000, 1, false));
-        tune_for(Backend::Native);
+        // The wheel's scope leaves the process's switch alone; the CLI's turns it off.
+        tune_for_native(Scope::Allocator);
+        assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (NATIVE_PURGE_DELAY_MS, 0, false));
+        tune_for_native(Scope::Process);
         assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (NATIVE_PURGE_DELAY_MS, 0, true));
     }
 }
