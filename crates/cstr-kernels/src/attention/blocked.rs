@@ -26,7 +26,7 @@
 //! own instruction stream for a block's products ([`Kernel::own_diagonal`]; AVX2 has one in
 //! assembly, tested bit for bit against the driver's loop). The levels:
 //! `x86_64::avx512::attention` (16 lanes, 16 queries = 2 groups × 8 shifts, values 8 rows × 2
-//! vectors), `x86_64::avx2::attention` (8 lanes, 8 queries = 1 × 8, values 4 × 2) and
+//! vectors), `x86_64::avx2::attention` (8 lanes, 8 queries = 2 groups × 4 shifts, values 4 × 2) and
 //! `aarch64::neon::attention` (4 lanes, 16 queries = 4 × 4, values 4 × 4). A new level is one
 //! such file and one arm in `attention::blocked_kernel`.
 //!
@@ -65,13 +65,16 @@ impl Head<'_> {
 }
 
 /// Per-thread buffers: the transposed keys of one head and the rows of one query block, each
-/// row with margins of [`Blocking::PAD`] lanes on both sides.
+/// row with margins of [`Blocking::PAD`] lanes on both sides, and (for a level with
+/// [`Kernel::SPLAT_QUERIES`]) the block's query values repeated over a vector each.
 #[derive(Debug, Default)]
 pub struct Buffers {
     /// `[32, PAD + L + PAD]`
     keys_t: Vec<f32>,
     /// `[QUERIES, PAD + L + PAD]`
     rows: Vec<f32>,
+    /// `[32, QUERIES, LANES]`, empty unless the level asks for it
+    splats: Vec<f32>,
 }
 
 /// What [`Kernel::run`] computes for one head.
@@ -93,6 +96,10 @@ pub(crate) trait Kernel {
     const LEVEL: Level;
     /// Where `e^x` clamps its argument from below, so that `2^n` stays in the level's range.
     const EXP_FLOOR: f32;
+    /// Whether the level's [`Kernel::own_diagonal`] reads each query value as a vector of
+    /// copies ([`Diagonal::splats`], made once per block of queries) rather than broadcasting
+    /// it in every block.
+    const SPLAT_QUERIES: bool = false;
 
     /// Whether this CPU has the level: the soundness check of [`attend_head`] and
     /// [`add_head_logits`].
@@ -149,7 +156,9 @@ pub(crate) trait Kernel {
 /// window of shift s at `keys + ch·key_row + s` (s < SHIFTS); group g's encodings at
 /// `k_r`/`q_r` `+ ch·positions + t0 − g·SHIFTS`
 /// (`k_r`, `q_r` at the head's first channel and position 0; `t0` may be negative, in the
-/// masked form only); query row r's value of channel ch at `queries[ch][r]`.
+/// masked form only); query row r's value of channel ch at `queries[ch][r]`, and, for a level
+/// with [`Kernel::SPLAT_QUERIES`], repeated over the `LANES` values from
+/// `splats[(ch·QUERIES + r)·LANES]`.
 pub(crate) struct Diagonal<'a, const QUERIES: usize> {
     pub keys: *const f32,
     pub key_row: usize,
@@ -159,6 +168,8 @@ pub(crate) struct Diagonal<'a, const QUERIES: usize> {
     pub positions: usize,
     pub t0: isize,
     pub queries: &'a [[f32; QUERIES]; HEAD_DIM],
+    /// `[32, QUERIES, LANES]`; empty unless the level has [`Kernel::SPLAT_QUERIES`].
+    pub splats: &'a [f32],
 }
 
 /// Attention output of one head at level `K`: `out[i·out_stride + ch]` for query i and ch < 32.
@@ -325,7 +336,7 @@ impl<
         for i0 in (0..l).step_by(QUERIES) {
             let valid = QUERIES.min(l - i0);
             // SAFETY: see `logits_block`.
-            unsafe { Self::logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
+            unsafe { Self::logits_block(h, &bufs.keys_t, &mut bufs.splats, i0, &mut bufs.rows) };
             let mut inv = [0f32; QUERIES];
             for (r, inv) in inv.iter_mut().enumerate().take(valid) {
                 // SAFETY: the level's features (this function's contract).
@@ -350,7 +361,7 @@ impl<
         let l = h.len;
         for i0 in (0..l).step_by(QUERIES) {
             // SAFETY: see `logits_block`.
-            unsafe { Self::logits_block(h, &bufs.keys_t, i0, &mut bufs.rows) };
+            unsafe { Self::logits_block(h, &bufs.keys_t, &mut bufs.splats, i0, &mut bufs.rows) };
             for r in 0..QUERIES.min(l - i0) {
                 let dst = &mut summed[(i0 + r) * l..(i0 + r + 1) * l];
                 dst.iter_mut().zip(Self::logits_row(&mut bufs.rows, l, r)).for_each(|(o, x)| *o += *x);
@@ -369,7 +380,7 @@ impl<
     /// # Safety
     /// The level's features; `h` checked.
     #[inline(always)]
-    unsafe fn logits_block(h: &Head, keys_t: &[f32], i0: usize, rows: &mut [f32]) {
+    unsafe fn logits_block(h: &Head, keys_t: &[f32], splats: &mut Vec<f32>, i0: usize, rows: &mut [f32]) {
         let row = Self::row(h.len);
         assert!(keys_t.len() >= HEAD_DIM * row && rows.len() >= QUERIES * row, "logits block buffers");
         let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
@@ -379,6 +390,11 @@ impl<
                 q[r] = h.p.q[(i0 + r) * h.p.stride + ch];
             }
         }
+        if K::SPLAT_QUERIES {
+            // SAFETY: the level's features (this function's contract).
+            unsafe { Self::splat_queries(&queries, splats) };
+        }
+        let splats = &splats[..];
         let lanes = Self::LANES as isize;
         let mut j0 = 1 - SHIFTS as isize;
         while j0 < l {
@@ -390,12 +406,26 @@ impl<
             if first >= 0 && last < np {
                 // SAFETY: every position the block reads lies inside 0..2L−1, and `h`, `keys_t`
                 // and `rows` are as `diagonal_block` needs (this function's contract).
-                unsafe { Self::diagonal_block::<false>(h, keys_t, &queries, block, rows) };
+                unsafe { Self::diagonal_block::<false>(h, keys_t, (&queries, splats), block, rows) };
             } else {
                 // SAFETY: the masked form needs only this function's contract.
-                unsafe { Self::diagonal_block::<true>(h, keys_t, &queries, block, rows) };
+                unsafe { Self::diagonal_block::<true>(h, keys_t, (&queries, splats), block, rows) };
             }
             j0 += lanes;
+        }
+    }
+
+    /// `splats[(ch·QUERIES + r)·LANES + λ] = queries[ch][r]` for every lane λ.
+    ///
+    /// # Safety
+    /// The level's features.
+    #[inline(always)]
+    pub(crate) unsafe fn splat_queries(queries: &[[f32; QUERIES]; HEAD_DIM], splats: &mut Vec<f32>) {
+        splats.resize(HEAD_DIM * QUERIES * Self::LANES, 0.0);
+        for (i, &q) in queries.iter().flatten().enumerate() {
+            // SAFETY: i < 32·QUERIES, so lanes i·LANES .. (i + 1)·LANES lie in `splats`; the
+            // level's features (this function's contract).
+            unsafe { K::V::splat(q).store(splats.as_mut_ptr().add(i * Self::LANES)) };
         }
     }
 
@@ -412,7 +442,7 @@ impl<
     unsafe fn diagonal_block<const MASKED_POSITIONS: bool>(
         h: &Head,
         keys_t: &[f32],
-        queries: &[[f32; QUERIES]; HEAD_DIM],
+        (queries, splats): (&[[f32; QUERIES]; HEAD_DIM], &[f32]),
         DiagonalBlock { i0, j0 }: DiagonalBlock,
         rows: &mut [f32],
     ) {
@@ -425,6 +455,7 @@ impl<
             positions: 2 * h.len - 1,
             t0: l - 1 - i0 as isize + j0,
             queries,
+            splats,
         };
         // SAFETY: the form's loads lie inside their buffers (this function's contract); the
         // level's features.

@@ -1,14 +1,19 @@
 //! The AVX2+FMA level's half of the blocked attention kernel (`attention/blocked.rs`, which has
 //! the scheme and the driver), for CPUs without AVX-512: 8 lanes and 16 registers.
 //!
-//! Blocks of 8 queries × 8 keys keep their logits in 8 accumulators, one group of 8 shifts
-//! (every row shares the two encoding loads of a channel); the value product accumulates
-//! 4 rows × 16 channels (8 accumulators). Each logit is summed over the channels in the AVX-512
-//! level's order; the softmax sums 8 lanes instead of 16. `e^x` builds `2^n` in the exponent
-//! bits and gives 0 below −87.34, where `2^n` would leave f32's normal range. A block's
-//! products over the channels, where no encoding is masked, run as assembly (the driver's
-//! operations in its order: the same bits, checked by this file's test), so that the 8
-//! accumulators stay in registers. Only compiled for x86-64.
+//! Blocks of 8 queries × 8 keys keep their logits in 8 accumulators, two groups of 4 shifts
+//! (rows r and r + 4 share each key window; the rows of a group share its two encoding loads):
+//! per channel 4 key windows, 4 encoding vectors and 8 query vectors are loaded for 16 FMAs,
+//! where one group of 8 shifts loaded 8 windows, 2 encodings and broadcast 8 queries (on a Zen
+//! 3 the shifted key windows were what bounded the loop). The value product accumulates 4 rows
+//! × 16 channels (8 accumulators). Each logit is summed over the channels in the AVX-512
+//! level's order whatever the blocking; the softmax sums 8 lanes instead of 16. `e^x` builds
+//! `2^n` in the exponent bits and gives 0 below −87.34, where `2^n` would leave f32's normal
+//! range. A block's products over the channels, where no encoding is masked, run as assembly
+//! (the driver's operations in its order: the same bits, checked by this file's test), so that
+//! the 8 accumulators stay in registers; its query values are vectors of copies made once per
+//! block of queries ([`Kernel::SPLAT_QUERIES`]), the memory operands of their FMAs. Only
+//! compiled for x86-64.
 
 use std::arch::{asm, x86_64::*};
 
@@ -19,15 +24,17 @@ use crate::isa::Level;
 pub(crate) struct Avx2;
 
 /// Its blocking (`QUERIES, SHIFTS, GROUPS, VALUE_ROWS, VALUE_VECS`): 8 queries per block of
-/// logits, each with its own key shift (one group); values in blocks of 4 rows × 2 vectors (16
-/// channels, two blocks per head).
-type Blocks = Blocking<Avx2, 8, 8, 1, 4, 2>;
+/// logits in two groups of 4 key shifts (rows r and r + 4 share each key window); values in
+/// blocks of 4 rows × 2 vectors (16 channels, two blocks per head).
+type Blocks = Blocking<Avx2, 8, 4, 2, 4, 2>;
 
 impl Kernel for Avx2 {
     type V = __m256;
     /// The smallest argument whose `2^n` is a normal f32; below, 0.
     const LEVEL: Level = Level::Avx2;
     const EXP_FLOOR: f32 = -87.336_55;
+    /// The assembly block reads its query values as FMA memory operands.
+    const SPLAT_QUERIES: bool = true;
 
     #[inline(always)]
     unsafe fn round(x: __m256) -> __m256 {
@@ -52,94 +59,87 @@ impl Kernel for Avx2 {
         unsafe { Blocks::run(h, bufs, task) }
     }
 
-    /// The 8 × 8 block of one group in assembly: LLVM's schedule of the driver's loop hoists
-    /// the key loads until the 16 registers run out and spills an accumulator, which puts a
-    /// store and a reload on the chain of FMAs each channel waits for.
+    /// The block of two groups of 4 shifts in assembly: LLVM's schedule of the driver's loop
+    /// hoists the key loads until the 16 registers run out and spills an accumulator, which
+    /// puts a store and a reload on the chain of FMAs each channel waits for.
     #[inline(always)]
     unsafe fn own_diagonal<const QUERIES: usize, const SHIFTS: usize, const GROUPS: usize>(
         d: &Diagonal<'_, QUERIES>,
     ) -> Option<[__m256; QUERIES]> {
-        if (QUERIES, SHIFTS, GROUPS) != (8, 8, 1) {
+        if (QUERIES, SHIFTS, GROUPS) != (8, 4, 2) {
             return None;
         }
-        // SAFETY: the blocking is one group of 8 shifts and 8 rows; the loads lie inside their
-        // buffers (the caller's contract).
-        let acc = unsafe { diagonal_8x8(d) };
+        assert!(d.splats.len() >= HEAD_DIM * 8 * 8, "the block's query splats");
+        // SAFETY: the blocking is two groups of 4 shifts; the loads lie inside their buffers
+        // (the caller's contract).
+        let acc = unsafe { diagonal_2x4(d) };
         Some(std::array::from_fn(|r| acc[r]))
     }
 }
 
-/// `acc[s] = Σ_ch fma(q[ch][s], key_s + k_r, ·) then fma(key_s, q_r, ·)` over the 32 channels,
-/// key_s the window of shift s: the driver's operations in its order (the same bits), with the
-/// 8 accumulators, both encodings, and two sets of key, sum and broadcast in the 16 registers.
+/// `acc[r] = Σ_ch fma(key_s + k_r[g], q[ch][r], ·) then fma(key_s, q_r[g], ·)` over the 32
+/// channels for row r = 4g + s, key_s the window of shift s and k_r[g], q_r[g] group g's
+/// encodings: the driver's operations in its order (the same bits). The 8 accumulators, both
+/// groups' encodings and a key and its sum take 14 registers; each query value is the memory
+/// operand of its FMA, read from the splats (no broadcast in the loop).
 ///
 /// # Safety
-/// AVX2 and FMA; `d` is a block of one group of 8 shifts and 8 queries whose loads lie inside
-/// their buffers (its encodings from position `t0 ≥ 0`).
+/// AVX2 and FMA; `d` is a block of two groups of 4 shifts whose loads lie inside their buffers
+/// (its encodings from position `t0 − 4 ≥ 0`, its splats `[32, 8, 8]`).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn diagonal_8x8<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m256; 8] {
+unsafe fn diagonal_2x4<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m256; 8] {
     let t0 = d.t0 as usize;
     let mut a = [_mm256_setzero_ps(); 8];
-    // SAFETY: AVX2 and FMA (the caller's contract). Each channel reads 8 keys windows at
-    // `keys + s` (s < 8), 8 lanes of k_r and q_r at its position t0, and 8 query values; the
-    // pointers then step one channel on (key_row, positions floats, 8 floats), 32 times, all
-    // inside the buffers (the caller's contract).
+    // SAFETY: AVX2 and FMA (the caller's contract). Each channel reads 4 key windows at
+    // `keys + s` (s < 4), 8 lanes of k_r and q_r at positions t0 and t0 − 4, and the 8 vectors
+    // of its query splats; the pointers then step one channel on (key_row, positions, 64
+    // floats), 32 times, all inside the buffers (the caller's contract).
     unsafe {
         asm!(
             "2:",
-            "vmovups {kr}, ymmword ptr [{k_r}]",
-            "vmovups {qr}, ymmword ptr [{q_r}]",
-            "vmovups {k0}, ymmword ptr [{keys}]",
-            "vaddps {t0}, {k0}, {kr}",
-            "vbroadcastss {b0}, dword ptr [{q}]",
-            "vfmadd231ps {a0}, {b0}, {t0}",
-            "vfmadd231ps {a0}, {k0}, {qr}",
-            "vmovups {k1}, ymmword ptr [{keys} + 4]",
-            "vaddps {t1}, {k1}, {kr}",
-            "vbroadcastss {b1}, dword ptr [{q} + 4]",
-            "vfmadd231ps {a1}, {b1}, {t1}",
-            "vfmadd231ps {a1}, {k1}, {qr}",
-            "vmovups {k0}, ymmword ptr [{keys} + 8]",
-            "vaddps {t0}, {k0}, {kr}",
-            "vbroadcastss {b0}, dword ptr [{q} + 8]",
-            "vfmadd231ps {a2}, {b0}, {t0}",
-            "vfmadd231ps {a2}, {k0}, {qr}",
-            "vmovups {k1}, ymmword ptr [{keys} + 12]",
-            "vaddps {t1}, {k1}, {kr}",
-            "vbroadcastss {b1}, dword ptr [{q} + 12]",
-            "vfmadd231ps {a3}, {b1}, {t1}",
-            "vfmadd231ps {a3}, {k1}, {qr}",
-            "vmovups {k0}, ymmword ptr [{keys} + 16]",
-            "vaddps {t0}, {k0}, {kr}",
-            "vbroadcastss {b0}, dword ptr [{q} + 16]",
-            "vfmadd231ps {a4}, {b0}, {t0}",
-            "vfmadd231ps {a4}, {k0}, {qr}",
-            "vmovups {k1}, ymmword ptr [{keys} + 20]",
-            "vaddps {t1}, {k1}, {kr}",
-            "vbroadcastss {b1}, dword ptr [{q} + 20]",
-            "vfmadd231ps {a5}, {b1}, {t1}",
-            "vfmadd231ps {a5}, {k1}, {qr}",
-            "vmovups {k0}, ymmword ptr [{keys} + 24]",
-            "vaddps {t0}, {k0}, {kr}",
-            "vbroadcastss {b0}, dword ptr [{q} + 24]",
-            "vfmadd231ps {a6}, {b0}, {t0}",
-            "vfmadd231ps {a6}, {k0}, {qr}",
-            "vmovups {k1}, ymmword ptr [{keys} + 28]",
-            "vaddps {t1}, {k1}, {kr}",
-            "vbroadcastss {b1}, dword ptr [{q} + 28]",
-            "vfmadd231ps {a7}, {b1}, {t1}",
-            "vfmadd231ps {a7}, {k1}, {qr}",
+            "vmovups {kr0}, ymmword ptr [{k_r}]",
+            "vmovups {qr0}, ymmword ptr [{q_r}]",
+            "vmovups {kr1}, ymmword ptr [{k_r} - 16]",
+            "vmovups {qr1}, ymmword ptr [{q_r} - 16]",
+            "vmovups {k}, ymmword ptr [{keys}]",
+            "vaddps {t}, {k}, {kr0}",
+            "vfmadd231ps {a0}, {t}, ymmword ptr [{q}]",
+            "vfmadd231ps {a0}, {k}, {qr0}",
+            "vaddps {t}, {k}, {kr1}",
+            "vfmadd231ps {a4}, {t}, ymmword ptr [{q} + 128]",
+            "vfmadd231ps {a4}, {k}, {qr1}",
+            "vmovups {k}, ymmword ptr [{keys} + 4]",
+            "vaddps {t}, {k}, {kr0}",
+            "vfmadd231ps {a1}, {t}, ymmword ptr [{q} + 32]",
+            "vfmadd231ps {a1}, {k}, {qr0}",
+            "vaddps {t}, {k}, {kr1}",
+            "vfmadd231ps {a5}, {t}, ymmword ptr [{q} + 160]",
+            "vfmadd231ps {a5}, {k}, {qr1}",
+            "vmovups {k}, ymmword ptr [{keys} + 8]",
+            "vaddps {t}, {k}, {kr0}",
+            "vfmadd231ps {a2}, {t}, ymmword ptr [{q} + 64]",
+            "vfmadd231ps {a2}, {k}, {qr0}",
+            "vaddps {t}, {k}, {kr1}",
+            "vfmadd231ps {a6}, {t}, ymmword ptr [{q} + 192]",
+            "vfmadd231ps {a6}, {k}, {qr1}",
+            "vmovups {k}, ymmword ptr [{keys} + 12]",
+            "vaddps {t}, {k}, {kr0}",
+            "vfmadd231ps {a3}, {t}, ymmword ptr [{q} + 96]",
+            "vfmadd231ps {a3}, {k}, {qr0}",
+            "vaddps {t}, {k}, {kr1}",
+            "vfmadd231ps {a7}, {t}, ymmword ptr [{q} + 224]",
+            "vfmadd231ps {a7}, {k}, {qr1}",
             "add {keys}, {key_step}",
             "add {k_r}, {pos_step}",
             "add {q_r}, {pos_step}",
-            "add {q}, 32",
+            "add {q}, 256",
             "dec {n}",
             "jnz 2b",
             keys = inout(reg) d.keys => _,
             k_r = inout(reg) d.k_r.add(t0) => _,
             q_r = inout(reg) d.q_r.add(t0) => _,
-            q = inout(reg) d.queries.as_ptr().cast::<f32>() => _,
+            q = inout(reg) d.splats.as_ptr() => _,
             n = inout(reg) HEAD_DIM => _,
             key_step = in(reg) d.key_row * 4,
             pos_step = in(reg) d.positions * 4,
@@ -151,14 +151,12 @@ unsafe fn diagonal_8x8<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m2
             a5 = inout(ymm_reg) a[5],
             a6 = inout(ymm_reg) a[6],
             a7 = inout(ymm_reg) a[7],
-            kr = out(ymm_reg) _,
-            qr = out(ymm_reg) _,
-            k0 = out(ymm_reg) _,
-            t0 = out(ymm_reg) _,
-            b0 = out(ymm_reg) _,
-            k1 = out(ymm_reg) _,
-            t1 = out(ymm_reg) _,
-            b1 = out(ymm_reg) _,
+            kr0 = out(ymm_reg) _,
+            qr0 = out(ymm_reg) _,
+            kr1 = out(ymm_reg) _,
+            qr1 = out(ymm_reg) _,
+            k = out(ymm_reg) _,
+            t = out(ymm_reg) _,
             options(nostack, readonly),
         );
     }
@@ -171,7 +169,8 @@ mod tests {
     use crate::testing::noise;
 
     /// The assembly block against the driver's loop it stands for: the same bits, on blocks
-    /// at the start, inside and at the end of the buffers it reads.
+    /// at the start, inside and at the end of the buffers it reads (its queries from the
+    /// driver's splats, the loop's from the plain values).
     #[test]
     fn assembly_block_gives_the_driver_loops_bits() {
         if !crate::x86_64::avx2::available() {
@@ -186,8 +185,12 @@ mod tests {
         for (q, values) in queries.iter_mut().zip(noise(HEAD_DIM * 8, 4).chunks(8)) {
             q.copy_from_slice(values);
         }
-        // (first key window, first position): the lowest and highest the buffers allow.
-        for (start, t0) in [(0, 0), (9, 17), (row - 15, positions - 8)] {
+        let mut splats = Vec::new();
+        // SAFETY: AVX2 checked above.
+        unsafe { Blocks::splat_queries(&queries, &mut splats) };
+        // (first key window, first position): the lowest and highest the buffers allow (the
+        // second group's encodings start 4 positions before t0).
+        for (start, t0) in [(0, 4), (9, 17), (row - 11, positions - 8)] {
             let d = Diagonal {
                 keys: keys[start..].as_ptr(),
                 key_row: row,
@@ -196,11 +199,12 @@ mod tests {
                 positions,
                 t0: t0 as isize,
                 queries: &queries,
+                splats: &splats,
             };
-            // SAFETY: AVX2 and FMA checked above; windows start..start+15 of every key row and
-            // positions t0..t0+8 of every encoding row lie inside the buffers.
+            // SAFETY: AVX2 and FMA checked above; windows start..start+11 of every key row and
+            // positions t0−4..t0+8 of every encoding row lie inside the buffers.
             let (own, driver) = unsafe {
-                (Avx2::own_diagonal::<8, 8, 1>(&d).expect("the 8 × 8 blocking"), Blocks::diagonal_products::<false>(&d))
+                (Avx2::own_diagonal::<8, 4, 2>(&d).expect("the 2 × 4 blocking"), Blocks::diagonal_products::<false>(&d))
             };
             for (r, (o, w)) in own.iter().zip(&driver).enumerate() {
                 let (mut o_lanes, mut w_lanes) = ([0f32; 8], [0f32; 8]);
