@@ -18,7 +18,7 @@ use std::time::Duration;
 use cstr_benches::peak::{self, Peak};
 use cstr_benches::{six_layer_weights, synthetic_pair};
 use cstr_core::model::flops::stage_flops;
-use cstr_core::model::{Cstr, Profile, Stage};
+use cstr_core::model::{Cstr, MIN_INPUT_SIZE, Profile, Stage};
 use cstr_core::{Isa, Level};
 
 const LAYERS: usize = 6;
@@ -31,7 +31,16 @@ fn sizes() -> Vec<(usize, usize)> {
         let (h, w) = s.trim().split_once('x')?;
         Some((h.parse().ok()?, w.parse().ok()?))
     };
-    text.split(',').map(|s| parse(s).unwrap_or_else(|| panic!("CSTR_ROOFLINE_SIZES: `{s}` is not HxW"))).collect()
+    let size = |s: &str| {
+        let (h, w) = parse(s).unwrap_or_else(|| panic!("CSTR_ROOFLINE_SIZES: `{s}` is not HxW"));
+        // The forward pass takes no smaller input (`predict` pads such images up to it).
+        assert!(
+            h >= MIN_INPUT_SIZE && w >= MIN_INPUT_SIZE,
+            "CSTR_ROOFLINE_SIZES: {h}x{w} is below the model's smallest input, {MIN_INPUT_SIZE}x{MIN_INPUT_SIZE}"
+        );
+        (h, w)
+    };
+    text.split(',').map(size).collect()
 }
 
 fn repetitions() -> usize {

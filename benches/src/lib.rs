@@ -7,9 +7,9 @@ pub mod peak;
 pub use cstr_core::testing::noise;
 use cstr_core::{NormalizedImage, StateDict};
 
-// Every bench binary links this crate: they run on the CLI's allocator (see `cstr-cli`).
-#[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// Every bench binary links this crate, and so `cstr-alloc`'s global allocator (mimalloc, the
+// CLI's), at mimalloc's defaults: no engine tuning, the same for every bench.
+use cstr_alloc as _;
 
 /// The committed two-layer fixture's weights.
 pub fn fixture_weights() -> PathBuf {
