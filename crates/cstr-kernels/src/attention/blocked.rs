@@ -169,6 +169,7 @@ pub(crate) struct Diagonal<'a, const QUERIES: usize> {
     pub t0: isize,
     pub queries: &'a [[f32; QUERIES]; HEAD_DIM],
     /// `[32, QUERIES, LANES]`; empty unless the level has [`Kernel::SPLAT_QUERIES`].
+    #[cfg_attr(not(target_arch = "x86_64"), expect(dead_code, reason = "only the AVX2 assembly reads it"))]
     pub splats: &'a [f32],
 }
 
