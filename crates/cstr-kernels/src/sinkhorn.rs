@@ -186,7 +186,8 @@ fn sinkhorn(isa: Isa, logits: &[f32], w: usize, phi: f32, iterations: usize, liv
     let mut shifted = vec![0f32; n];
     let mut staging = vec![0f32; n];
     for _ in 0..iterations {
-        // v_j = log ν_j − LSE_i(S_ij + u_i): column reductions, done row by row for locality.
+        // v_j = log ν_j − LSE_i(S_ij + u_i): the maxima a chunk of columns at a time, the sums
+        // row by row (for locality).
         column_max(&mut col_max, &s, &u, &live);
         col_sum.fill(0.0);
         for ((row, &ui), live) in s.chunks_exact(n).zip(&u).zip(&live) {
