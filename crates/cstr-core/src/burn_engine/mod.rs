@@ -40,9 +40,9 @@ use cstr_kernels::Isa;
 use self::backbone::SppBackbone;
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::load::to_vec;
-use self::ops::{CustomOps, attention_bytes_per_sequence};
+use self::ops::{CustomOps, attention_bytes_per_sequence, optimal_transport};
 use self::position_encoding::Encodings;
-use self::regression_head::{RegressionHead, SCALE, convex_upsample, optimal_transport, regress};
+use self::regression_head::{RegressionHead, SCALE, convex_upsample, regress};
 use self::tokenizer::Tokenizer;
 use self::transformer::Transformer;
 use crate::error::{Error, Result};
@@ -234,7 +234,7 @@ impl Cstr {
         for start in (0..h4).step_by(chunk) {
             let n = chunk.min(h4 - start);
             let logits = self.transformer.last_logits(&last, &positions, start, n, self.ops);
-            let plans = optimal_transport(logits.clone(), self.regression_head.phi);
+            let plans = optimal_transport(self.ops, logits.clone(), self.regression_head.phi);
             if let Some(t) = trace.as_deref_mut() {
                 t.attn_raw.extend(to_vec(logits));
                 t.attn_ot.extend(to_vec(plans.clone()));

@@ -1,19 +1,23 @@
-//! The burn engine's named custom operations: the relative-position attention and the last
-//! layer's summed logits, the two fused steps burn has no operation for.
+//! The burn engine's named custom operations: the relative-position attention, the last
+//! layer's summed logits and the regression head's optimal transport, the fused steps burn has
+//! no operation for.
 //!
 //! Each has two forms that compute the same thing:
 //! - **burn ops** (every device): the relative-position terms as products, a skew (a strided
 //!   view) and adds, handed as an additive bias to burn's fused `attention`; the logits of one
-//!   chunk of sequences at a time;
-//! - **host** (the CPU devices, flex and ndarray): the tensors' data through the fused kernel of
-//!   `cstr_kernels::attention`, one sequence per task, which forms no bias or logits tensor at
-//!   all; the same kernel as the native engine's, at the level the model was given.
+//!   chunk of sequences at a time; the Sinkhorn rounds as `logsumexp`s over whole
+//!   `[n, w+1, w+1]` tensors;
+//! - **host** (the CPU devices, flex and ndarray): the tensors' data through the native engine's
+//!   kernels at the level the model was given: the fused kernel of `cstr_kernels::attention`, one
+//!   sequence per task, which forms no bias or logits tensor at all, and
+//!   `cstr_kernels::sinkhorn`, one image row per task.
 //!
 //! [`CustomOps::for_device`] picks the host form where the device's tensors live in this
 //! process's memory. Both forms are tested against each other below and against the golden sets
 //! (`tests/golden.rs`). They differ by the order of the sums (the kernel accumulates the three
-//! logit terms and the value product in register blocks, burn in its GEMM's order): a few f32
-//! ulps of the logits, far inside the golden bars.
+//! logit terms and the value product in register blocks, burn in its GEMM's order; the host
+//! Sinkhorn sums its exponentials in f64, burn in f32) and by the `exp` (the kernels' own,
+//! within 2 ulp): a few f32 ulps of the logits and plans, far inside the golden bars.
 
 use std::cell::RefCell;
 
@@ -21,11 +25,12 @@ use burn::backend::DispatchDevice;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 use burn::tensor::{Device, Tensor};
-use cstr_kernels::Isa;
 use cstr_kernels::attention::{self as kernel, Projections, Scratch, Shape};
+use cstr_kernels::{Isa, sinkhorn};
 use rayon::prelude::*;
 
 use super::load::{tensor, to_vec};
+use super::regression_head::{self, SINKHORN_ITERATIONS};
 
 /// Where the burn engine's custom operations run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -104,6 +109,15 @@ pub fn summed_logits(
     match (ops, &pos.host) {
         (CustomOps::Host(isa), Some((q_r, k_r))) => host::summed_logits(isa, q, k, q_r, k_r, heads, mask),
         _ => burn_ops::summed_logits(q, k, pos, heads, mask),
+    }
+}
+
+/// Log-domain Sinkhorn with dustbins over `n` rows of `[w, w]` logits (left × right): the
+/// transport plans `[n, w+1, w+1]`, as [`super::regression_head::optimal_transport`] defines them.
+pub fn optimal_transport(ops: CustomOps, logits: Tensor<3>, phi: f32) -> Tensor<3> {
+    match ops {
+        CustomOps::Host(isa) => host::optimal_transport(isa, logits, phi),
+        CustomOps::BurnOps => regression_head::optimal_transport(logits, phi),
     }
 }
 
@@ -187,6 +201,16 @@ mod host {
             kernel::summed_logits(isa, s, &p, mask, scratch, out);
         });
         tensor(out, [n, len, len], &device)
+    }
+
+    pub fn optimal_transport(isa: Isa, logits: Tensor<3>, phi: f32) -> Tensor<3> {
+        let ([n, w, _], device) = (logits.dims(), logits.device());
+        let logits = to_vec(logits);
+        let plans = logits
+            .par_chunks(w * w)
+            .flat_map_iter(|row| sinkhorn::optimal_transport(isa, row, w, phi, SINKHORN_ITERATIONS))
+            .collect();
+        tensor(plans, [n, w + 1, w + 1], &device)
     }
 }
 
@@ -323,6 +347,32 @@ mod tests {
                     // −inf where masked, in both: equal, so no difference.
                     let diff = max_abs_diff(got, want);
                     assert!(diff < 1e-4, "summed logits {mask:?}, {what}: {diff}");
+                }
+            }
+        }
+    }
+
+    /// Rows of logits as the last layer gives them (future keys `−inf` in the odd rows) and
+    /// unmasked ones, at lengths below, at and past the kernel's 16-lane chunks: the host plans
+    /// against the burn form's on the same device.
+    #[test]
+    fn host_transport_matches_burn_form_at_every_level() {
+        let device = Device::flex();
+        for (n, w) in [(2, 1), (3, 7), (2, 40)] {
+            let mut data: Vec<f32> = noise(n * w * w, 3 + w as u64).into_iter().map(|v| v * 4.0).collect();
+            for (k, x) in data.iter_mut().enumerate() {
+                let (row, i, j) = (k / (w * w), k / w % w, k % w);
+                if row % 2 == 1 && j > i {
+                    *x = f32::NEG_INFINITY;
+                }
+            }
+            let logits = tensor(data, [n, w, w], &device);
+            let want = to_vec(optimal_transport(CustomOps::BurnOps, logits.clone(), 0.37));
+            for isa in Isa::available() {
+                let got = optimal_transport(CustomOps::Host(isa), logits.clone(), 0.37);
+                assert_eq!(got.dims(), [n, w + 1, w + 1], "{isa}, n {n}, w {w}");
+                for (idx, (g, r)) in to_vec(got).iter().zip(&want).enumerate() {
+                    assert!((g - r).abs() <= 1e-4 * (1.0 + r.abs()), "{isa}, n {n}, w {w}, [{idx}]: {g} vs {r}");
                 }
             }
         }
