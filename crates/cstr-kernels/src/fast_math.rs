@@ -119,14 +119,28 @@ fn exp_shifted(row: &mut [f32]) -> f32 {
 /// The maximum of a slice (`−inf` when empty), in 16 independent lanes so that it vectorises.
 #[inline(always)]
 pub fn max_of(values: &[f32]) -> f32 {
+    max_of_parts([values])
+}
+
+/// The maximum over `parts` taken as one row with gaps (`−inf` when all are empty), in the lanes
+/// of [`max_of`] over that row: value k of each part's chunks of 16 goes to lane k, and what is
+/// left past a part's last whole chunk is folded in beside the lanes. With every part but the
+/// last a whole number of chunks long, and each starting on a chunk boundary of the row, the
+/// result is [`max_of`] of the row with the gaps' values left out (the same bits, when the gaps
+/// hold nothing larger).
+#[inline(always)]
+pub fn max_of_parts<const N: usize>(parts: [&[f32]; N]) -> f32 {
     let mut lanes = [f32::NEG_INFINITY; 16];
-    let mut chunks = values.chunks_exact(16);
-    for chunk in &mut chunks {
-        for (lane, &x) in lanes.iter_mut().zip(chunk) {
-            *lane = if x > *lane { x } else { *lane };
+    let mut rest = f32::NEG_INFINITY;
+    for part in parts {
+        let mut chunks = part.chunks_exact(16);
+        for chunk in &mut chunks {
+            for (lane, &x) in lanes.iter_mut().zip(chunk) {
+                *lane = if x > *lane { x } else { *lane };
+            }
         }
+        rest = chunks.remainder().iter().copied().fold(rest, f32::max);
     }
-    let rest = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
     lanes.iter().copied().fold(rest, f32::max)
 }
 

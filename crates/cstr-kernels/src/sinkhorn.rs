@@ -9,10 +9,11 @@
 
 use std::ops::Range;
 
-use crate::fast_math::{exp, multiversion};
+use crate::fast_math::{exp, max_of_parts, multiversion};
 use crate::isa::Isa;
 
-/// Lanes of the reductions (and the granularity of the skipped `−inf` runs).
+/// Lanes of the reductions, as in [`max_of_parts`] (and the granularity of the skipped `−inf`
+/// runs).
 const LANES: usize = 16;
 
 /// The entries of one row of the bordered `[w+1, w+1]` matrix that can carry mass: all of them
@@ -59,24 +60,6 @@ fn live_rows(logits: &[f32], w: usize, phi: f32) -> Vec<Live> {
         *live = Live::after(len, w);
     }
     live
-}
-
-/// The maximum of the live parts of a row, in the lanes of a plain 16-lane maximum over the
-/// whole row (`−inf` when nothing is finite).
-#[inline(always)]
-fn max_of_live(parts: [&[f32]; 2]) -> f32 {
-    let mut lanes = [f32::NEG_INFINITY; LANES];
-    let mut rest = f32::NEG_INFINITY;
-    for part in parts {
-        let mut chunks = part.chunks_exact(LANES);
-        for chunk in &mut chunks {
-            for (lane, &x) in lanes.iter_mut().zip(chunk) {
-                *lane = if x > *lane { x } else { *lane };
-            }
-        }
-        rest = chunks.remainder().iter().copied().fold(rest, f32::max);
-    }
-    lanes.iter().copied().fold(rest, f32::max)
 }
 
 /// `max[j] = max_i (s_ij + u_i)` over the live entries of `s` (`[n, n]`, `n = max.len()`), one
@@ -142,7 +125,7 @@ fn sum_exp_live(parts: [&[f32]; 2], shift: f32, staging: &mut [f32]) -> f64 {
 /// Log-sum-exp of a row's live parts; `−inf` when nothing is finite.
 #[inline(always)]
 fn log_sum_exp_live(parts: [&[f32]; 2], staging: &mut [f32]) -> f32 {
-    let max = max_of_live(parts);
+    let max = max_of_parts(parts);
     if max == f32::NEG_INFINITY {
         return f32::NEG_INFINITY;
     }
