@@ -43,7 +43,12 @@ impl Live {
     /// The live parts of `row`: the head is a whole number of chunks from 0 and the tail starts
     /// on a chunk boundary, so chunk k of either part is chunk k of the row.
     fn parts(self, row: &[f32]) -> [&[f32]; 2] {
-        [&row[..self.head_end], &row[self.tail_start..]]
+        self.ranges(row.len()).map(|r| &row[r])
+    }
+
+    /// Whether the columns `start..end` lie wholly in the skipped run.
+    fn skips(self, start: usize, end: usize) -> bool {
+        self.head_end <= start && end <= self.tail_start
     }
 }
 
@@ -74,7 +79,7 @@ fn column_max(max: &mut [f32], s: &[f32], u: &[f32], live: &[Live]) {
         let (start, end) = (c * LANES, (c + 1) * LANES);
         let mut lanes = [f32::NEG_INFINITY; LANES];
         for ((row, &ui), live) in s.chunks_exact(n).zip(u).zip(live) {
-            if live.head_end <= start && end <= live.tail_start {
+            if live.skips(start, end) {
                 continue;
             }
             for (lane, &x) in lanes.iter_mut().zip(&row[start..end]) {
@@ -289,6 +294,9 @@ mod tests {
         assert_eq!(live[16], Live::ALL);
         assert_eq!(live[w], Live::ALL);
         assert_eq!(Live { head_end: 16, tail_start: 32 }.ranges(w + 1), [0..16, 32..41]);
+        let skipped = Live { head_end: 16, tail_start: 32 };
+        assert_eq!([(0, 16), (16, 32), (32, 48)].map(|(a, b)| skipped.skips(a, b)), [false, true, false]);
+        assert!(!Live::ALL.skips(0, 16));
         // Nothing is skipped where skipping would not be exact.
         assert!(live_rows(&logits, w, f32::NEG_INFINITY).iter().all(|&l| l == Live::ALL));
         let mut with_nan = logits.clone();
