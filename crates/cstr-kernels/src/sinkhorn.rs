@@ -237,16 +237,9 @@ pub fn reference(logits: &[f32], w: usize, phi: f32, iterations: usize) -> Vec<f
 #[cfg(test)]
 mod tests {
     use super::*;
+    // Logits as the last layer hands them over: right positions after the left one are `−inf`.
+    use crate::attention::mask_future_keys;
     use crate::testing::noise;
-
-    /// Logits as the last layer hands them over: right positions after the left one are `−inf`.
-    fn future_masked(logits: &mut [f32], w: usize) {
-        for (k, x) in logits.iter_mut().enumerate() {
-            if k % w > k / w {
-                *x = f32::NEG_INFINITY;
-            }
-        }
-    }
 
     fn check_against_the_twin(logits: &[f32], w: usize) {
         let want = reference(logits, w, 0.37, 10);
@@ -276,7 +269,7 @@ mod tests {
     fn masked_plans_match_the_f64_twin_at_every_level() {
         for (seed, w) in [1, 6, 17, 40, 70].into_iter().enumerate() {
             let mut logits: Vec<f32> = noise(w * w, 10 + seed as u64).into_iter().map(|v| v * 4.0).collect();
-            future_masked(&mut logits, w);
+            mask_future_keys(&mut logits, w);
             check_against_the_twin(&logits, w);
         }
     }
@@ -285,7 +278,7 @@ mod tests {
     fn dead_chunks_are_the_whole_chunks_of_the_masked_tail() {
         let w = 40;
         let mut logits = noise(w * w, 3);
-        future_masked(&mut logits, w);
+        mask_future_keys(&mut logits, w);
         let live = live_rows(&logits, w, 0.37);
         // Row 0 is finite at j = 0 only: chunk 1 (16..32) is dead, chunk 2 holds the dustbin.
         assert_eq!(live[0], Live { head_end: 16, tail_start: 32 });
@@ -308,7 +301,7 @@ mod tests {
     fn skipping_dead_chunks_keeps_every_bit_at_every_level() {
         for (seed, w) in [17, 40, 70, 311].into_iter().enumerate() {
             let mut logits: Vec<f32> = noise(w * w, 20 + seed as u64).into_iter().map(|v| v * 6.0).collect();
-            future_masked(&mut logits, w);
+            mask_future_keys(&mut logits, w);
             // a row that is −inf everywhere, and a few −inf entries inside live chunks
             logits[(w / 2) * w..(w / 2 + 1) * w].fill(f32::NEG_INFINITY);
             logits[w - 1] = 1.0;
