@@ -17,13 +17,14 @@
 # runs its host kernels at that level); MAX_RATIO (e.g. "flex=0.9 ndarray=1.2", or
 # "native-amx-bf16/native-amx=0.55" against another configuration) makes it exit 1 where a
 # configuration's time in some round is over that multiple of the official time (or the other's);
-# LEVELS (default: every level the CPU has) the native engine's levels, amx-bf16 for amx with
-# --precision bf16; CLI names the cstr-cli binary (default target/release/cstr-cli,
-# built if missing).
+# MAX_RSS (e.g. "native-avx2=280 flex=1536") makes it exit 1 where a configuration's peak RSS in
+# some round is over that many MB; LEVELS (default: every level the CPU has) the native engine's
+# levels, amx-bf16 for amx with --precision bf16; CLI names the cstr-cli binary (default
+# target/release/cstr-cli, built if missing).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-[ $# -ge 3 ] || { sed -n '2,22p' "$0"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,23p' "$0"; exit 2; }
 weights=$1 left=$2 right=$3 rounds=${4:-2}
 threads=${THREADS:-2}
 engines=${ENGINES:-native flex}
@@ -92,7 +93,7 @@ for round in $(seq 1 "$rounds"); do
 done
 
 echo "== summary (min–max over rounds; ratios of runs in the same round, min–max)"
-MAX_RATIO=${MAX_RATIO:-} python3 - "$results" <<'EOF'
+MAX_RATIO=${MAX_RATIO:-} MAX_RSS=${MAX_RSS:-} python3 - "$results" <<'EOF'
 import collections, os, sys
 runs = collections.defaultdict(list)
 rss = collections.defaultdict(list)
@@ -121,6 +122,16 @@ for target in os.environ["MAX_RATIO"].split():
     print(f"target {name} <= {limit}x the {over_name} time: worst round {worst:.2f}x, {verdict}")
     if worst > float(limit):
         over.append(names)
+# MAX_RSS="native-avx2=280": every round's peak RSS of that configuration at most that many MB.
+for target in os.environ["MAX_RSS"].split():
+    name, limit = target.split("=")
+    if name not in rss:
+        sys.exit(f"MAX_RSS names {name}, but this run has no {name} run")
+    worst = max(rss[name])
+    verdict = "ok" if worst <= float(limit) else "OVER"
+    print(f"target {name} peak RSS <= {limit} MB: worst round {worst:.0f} MB, {verdict}")
+    if worst > float(limit):
+        over.append(f"{name} (RSS)")
 if over:
     sys.exit(f"over target: {' '.join(over)}")
 EOF
