@@ -108,9 +108,15 @@ for name, times in runs.items():
         ratios = [t / o for t, o in zip(times, base)]
         ratio = f"  {min(ratios):.2f}–{max(ratios):.2f}× the official time"
     print(f"{name:<18} {min(times):8.2f}–{max(times):.2f} s  peak RSS {max(rss[name]):.0f} MB{ratio}")
+over = []
+def check(target, worst, limit, shown):
+    """Prints the verdict of one target; notes it when the worst round is over the limit."""
+    verdict = "ok" if worst <= float(limit) else "OVER"
+    print(f"target {target}: worst round {shown}, {verdict}")
+    if verdict == "OVER":
+        over.append(target)
 # MAX_RATIO="flex=0.9 native-amx-bf16/native-amx=0.55": every round's time of that configuration
 # over the official one's (or over the one after the slash) must be at most the limit.
-over = []
 for target in os.environ["MAX_RATIO"].split():
     names, limit = target.split("=")
     name, _, over_name = names.partition("/")
@@ -118,20 +124,14 @@ for target in os.environ["MAX_RATIO"].split():
     if name not in runs or over_name not in runs:
         sys.exit(f"MAX_RATIO names {names}, but this run has no {name if name not in runs else over_name} time")
     worst = max(t / o for t, o in zip(runs[name], runs[over_name]))
-    verdict = "ok" if worst <= float(limit) else "OVER"
-    print(f"target {name} <= {limit}x the {over_name} time: worst round {worst:.2f}x, {verdict}")
-    if worst > float(limit):
-        over.append(names)
+    check(f"{name} <= {limit}x the {over_name} time", worst, limit, f"{worst:.2f}x")
 # MAX_RSS="native-avx2=280": every round's peak RSS of that configuration at most that many MB.
 for target in os.environ["MAX_RSS"].split():
     name, limit = target.split("=")
     if name not in rss:
         sys.exit(f"MAX_RSS names {name}, but this run has no {name} run")
     worst = max(rss[name])
-    verdict = "ok" if worst <= float(limit) else "OVER"
-    print(f"target {name} peak RSS <= {limit} MB: worst round {worst:.0f} MB, {verdict}")
-    if worst > float(limit):
-        over.append(f"{name} (RSS)")
+    check(f"{name} peak RSS <= {limit} MB", worst, limit, f"{worst:.0f} MB")
 if over:
-    sys.exit(f"over target: {' '.join(over)}")
+    sys.exit("over target: " + "; ".join(over))
 EOF

@@ -58,7 +58,8 @@ fn limits_fail_a_run_over_them() {
         text.contains("target native-portable <= 0.5x the native-portable time: worst round 1.00x, OVER"),
         "{text}"
     );
-    assert!(errors.contains("over target: native-portable/native-portable native-portable (RSS)"), "{errors}");
+    let over = "over target: native-portable <= 0.5x the native-portable time; native-portable peak RSS <= 1 MB";
+    assert!(errors.contains(over), "{errors}");
 }
 
 #[test]
