@@ -266,7 +266,7 @@ pub fn summed_logits(isa: Isa, s: Shape, p: &Projections, mask: Mask, scratch: &
 }
 
 /// `−inf` where the key (column) is after the query (row) in an `[l, l]` block of logits.
-pub(crate) fn mask_future_keys(logits: &mut [f32], l: usize) {
+pub fn mask_future_keys(logits: &mut [f32], l: usize) {
     for i in 0..l {
         logits[i * l + i + 1..(i + 1) * l].fill(f32::NEG_INFINITY);
     }

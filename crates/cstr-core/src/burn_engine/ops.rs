@@ -360,11 +360,8 @@ mod tests {
         let device = Device::flex();
         for (n, w) in [(2, 1), (3, 7), (2, 40)] {
             let mut data: Vec<f32> = noise(n * w * w, 3 + w as u64).into_iter().map(|v| v * 4.0).collect();
-            for (k, x) in data.iter_mut().enumerate() {
-                let (row, i, j) = (k / (w * w), k / w % w, k % w);
-                if row % 2 == 1 && j > i {
-                    *x = f32::NEG_INFINITY;
-                }
+            for row in data.chunks_exact_mut(w * w).skip(1).step_by(2) {
+                kernel::mask_future_keys(row, w);
             }
             let logits = tensor(data, [n, w, w], &device);
             let want = to_vec(optimal_transport(CustomOps::BurnOps, logits.clone(), 0.37));
