@@ -26,48 +26,16 @@ fixture="$repo/crates/cstr-core/tests/fixtures/syn-136x212-L2"
 crates=(-p cstr-kernels -p cstr-core -p cstr-cli)
 cargo_args=(--release --locked --no-default-features --target "$triple" --target-dir "$target_dir")
 
-step=setup
-timings=()
-started=$SECONDS
-step_started=$SECONDS
-trap 'echo "test-aarch64.sh: FAILED in step \"$step\" (exit $?)" >&2' ERR
-
-begin() {
-    timings+=("$step: $((SECONDS - step_started)) s")
-    step="$1"
-    step_started=$SECONDS
-    echo "== aarch64: $step"
-}
+label=aarch64
+# shellcheck source=scripts/aarch64-common.sh
+source "$repo/scripts/aarch64-common.sh"
 
 # --- 1. what it needs ---------------------------------------------------------------------------
 packages=(rustc-web cargo-web rust-web-clippy libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu
     libc6-dev-arm64-cross qemu-user)
-as_root() { if [[ $(id -u) == 0 ]]; then "$@"; else sudo "$@"; fi; }
-installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'install ok installed'; }
-
 step="install"
-echo "== aarch64: $step"
-command -v dpkg >/dev/null || { echo "test-aarch64.sh: needs a Debian/Ubuntu machine (dpkg, apt-get)" >&2; exit 1; }
-need_update=0
-if ! dpkg --print-foreign-architectures | grep -qx arm64; then
-    echo "adding the arm64 architecture (dpkg --add-architecture arm64)"
-    as_root dpkg --add-architecture arm64
-    need_update=1
-fi
-missing=()
-for package in "${packages[@]}"; do
-    if installed "$package"; then echo "already installed: $package"; else missing+=("$package"); fi
-done
-if ((${#missing[@]})); then
-    echo "installing: ${missing[*]}"
-    need_update=1
-fi
-if ((need_update)); then
-    as_root apt-get update
-fi
-if ((${#missing[@]})); then
-    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${missing[@]}"
-fi
+echo "== $label: $step"
+install_packages "${packages[@]}"
 
 # Debian's cargo, rustc, rustdoc and cargo-clippy (they have the arm64 std; rustup's have not)
 # come first; the plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs
@@ -174,7 +142,4 @@ CSTR_CLI_RUNNER=qemu-aarch64 run_tests cstr-cli isa --skip every_level_this_cpu_
 begin "clippy -D warnings for aarch64"
 cargo clippy "${cargo_args[@]}" "${crates[@]}" --all-targets -- -D warnings
 
-begin done
-trap - ERR
-echo "== aarch64: passed in $((SECONDS - started)) s"
-printf '   %s\n' "${timings[@]}"
+finish

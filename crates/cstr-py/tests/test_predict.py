@@ -1,5 +1,6 @@
 """Inference through the bindings: parity with the official outputs, input layouts, threads."""
 
+import platform
 import threading
 
 import numpy as np
@@ -35,7 +36,12 @@ def test_each_isa_level_this_cpu_has_matches_official_outputs(pair, reference, i
 def test_isa_levels_start_with_portable():
     levels = cstr_rs.isa_levels()
     assert levels[0] == "portable"
-    assert levels == [level for level in ("portable", "avx2", "avx512", "amx") if level in levels]
+    # Lowest first, on this architecture's ladder.
+    if platform.machine().lower() in ("aarch64", "arm64"):
+        ladder = ("portable", "neon")
+    else:
+        ladder = ("portable", "avx2", "avx512", "amx")
+    assert levels == [level for level in ladder if level in levels]
 
 
 def test_burn_and_native_engines_compute_differently(pair):
