@@ -6,10 +6,10 @@
 #   2. builds an aarch64 `python3.11` for QEMU: Debian's arm64 libpython behind a small main
 #      that reports a wrapper (`qemu-aarch64 <it>`) as sys.executable, so that the tests'
 #      subprocesses go through QEMU too (no binfmt_misc needed);
-#   3. cross-builds the wheel with maturin (release, the burn engine included, as on x86-64; about
-#      20 minutes on 2 cores the first time, in a cargo target folder of its own, which also holds
-#      this script's other files) and checks that it
-#      is an abi3 manylinux aarch64 wheel whose extension is an aarch64 ELF;
+#   3. cross-builds the wheel with maturin (release, the burn engine included, as on x86-64; 22
+#      minutes on 2 cores the first time, in a cargo target folder of its own that also holds
+#      this script's other files) and checks that it is an abi3 manylinux aarch64 wheel whose
+#      extension is an aarch64 ELF;
 #   4. installs it with numpy and pytest for aarch64 CPython 3.11 into a folder (`pip install
 #      --target --platform`), and runs the Python test suite under QEMU, except the Ray tests
 #      (Ray is not run under QEMU).
@@ -77,8 +77,9 @@ python_wrapper="$qemu_python/python"
 printf '#!/bin/sh\nexec qemu-aarch64 "%s" "$@"\n' "$qemu_python/python.elf" >"$python_wrapper"
 chmod +x "$python_wrapper"
 export CSTR_QEMU_PYTHON="$python_wrapper"
-"$python_wrapper" -c 'import platform, sys; print(sys.version.split()[0], platform.machine(), sys.executable)'
-[[ $("$python_wrapper" -c 'import platform; print(platform.machine())') == aarch64 ]]
+"$python_wrapper" -c 'import platform, sys
+print(sys.version.split()[0], platform.machine(), sys.executable)
+assert platform.machine() == "aarch64", platform.machine()'
 
 # --- 3. the wheel -------------------------------------------------------------------------------
 begin "cross-build the wheel (maturin, release, burn included)"
