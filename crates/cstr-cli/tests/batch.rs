@@ -19,6 +19,14 @@ fn weights() -> String {
     path(&fixture().join("weights.safetensors")).to_string()
 }
 
+/// `cstr-cli predict` on the folders `root/L` and `root/R`, outputs under `out_dir`.
+fn predict_folders(root: &Path, out_dir: &Path, extra: &[&str]) -> std::process::Output {
+    let (w, left, right) = (weights(), root.join("L"), root.join("R"));
+    let mut args = vec!["predict", "--weights", &w, path(&left), path(&right), "--output-dir", path(out_dir)];
+    args.extend_from_slice(extra);
+    cli(&args)
+}
+
 #[test]
 fn kitti_layout_writes_templated_outputs_per_pair() {
     let root = scratch("batch-kitti");
@@ -60,21 +68,28 @@ fn kitti_layout_writes_templated_outputs_per_pair() {
     }
 }
 
+/// Templates may name subfolders of `--output-dir`, fixed or per pair: they are made as needed.
+#[test]
+fn templates_with_subfolders_get_their_folders() {
+    let root = scratch("batch-subfolders");
+    copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
+    copy_pair(&root.join("L/b.png"), &root.join("R/b.png"));
+    let out_dir = root.join("out");
+    let out = predict_folders(&root, &out_dir, &["--disparity", "disp/{name}.pfm", "--occlusion", "{name}/occ.png"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert_eq!(files_in(&out_dir), ["a", "b", "disp"]);
+    assert_eq!(files_in(&out_dir.join("disp")), ["a.pfm", "b.pfm"]);
+    assert_eq!(files_in(&out_dir.join("b")), ["occ.png"]);
+    assert_disparity_close(&pfm::read(&out_dir.join("disp/b.pfm")).unwrap().data, &reference(&fixture()).0);
+}
+
 #[test]
 fn two_folders_and_a_list_default_to_pfm() {
     let root = scratch("batch-folders");
     copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
     copy_pair(&root.join("L/b.png"), &root.join("R/only_left_has_b.png"));
     let out_dir = root.join("out");
-    let out = cli(&[
-        "predict",
-        "--weights",
-        &weights(),
-        path(&root.join("L")),
-        path(&root.join("R")),
-        "--output-dir",
-        path(&out_dir),
-    ]);
+    let out = predict_folders(&root, &out_dir, &[]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(files_in(&out_dir), ["a.pfm"], "only pairs present in both folders run");
     assert_disparity_close(&pfm::read(&out_dir.join("a.pfm")).unwrap().data, &reference(&fixture()).0);

@@ -88,6 +88,28 @@ fn middlebury_layout_with_mask_and_unknown_pixels() {
     assert_report(&report, "Synthetic", &want);
 }
 
+/// A `--json` report that could not be written at the end is refused before any pair runs:
+/// before the weights are read (here they do not exist), and nothing is left in its folder.
+#[test]
+fn an_unwritable_json_report_is_refused_before_any_work() {
+    let root = scratch("eval-json-refused");
+    let scene = root.join("trainingQ/Synthetic");
+    copy_pair(&scene.join("im0.png"), &scene.join("im1.png"));
+    pfm::write(&scene.join("disp0GT.pfm"), WIDTH, HEIGHT, &reference(&fixture()).0).unwrap();
+    let eval = |json: &Path| {
+        let weights = root.join("missing.safetensors");
+        cli(&["eval", "--weights", path(&weights), "--dataset", "middlebury", path(&root), "--json", path(json)])
+    };
+    let out = eval(&root.join("no/such/dir/report.json"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("no/such/dir/report.json: No such file or directory"), "{}", stderr(&out));
+    assert!(stdout(&out).is_empty(), "no pair ran: {}", stdout(&out));
+    let out = eval(&root.join("report.json"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("missing.safetensors"), "then the weights are read: {}", stderr(&out));
+    assert_eq!(files_in(&root), ["trainingQ"]);
+}
+
 #[test]
 fn kitti_layout_with_noc_ground_truth_gives_occlusion() {
     let root = scratch("eval-kitti");

@@ -3,6 +3,8 @@
 
 mod common;
 
+use std::path::Path;
+
 use common::*;
 use cstr_core::formats::{kitti, npy, pfm};
 
@@ -333,4 +335,25 @@ fn unwritable_output_folders_are_errors_naming_the_path() {
     let out = predict(&["--disparity", path(&disp)]);
     assert_bad_input(&out, "not-a-folder");
     assert_eq!(files_in(&out_dir), ["not-a-folder"]);
+}
+
+/// An output that cannot be written (its folder is missing, or the path is a folder) is refused
+/// before any work: before the weights are even read (here they do not exist, and the error is
+/// the output's), and the check leaves no file behind.
+#[test]
+fn outputs_that_cannot_be_written_are_refused_before_any_work() {
+    let out_dir = scratch("refused-early");
+    let dir = fixture();
+    let (left, right) = (dir.join("left.png"), dir.join("right.png"));
+    let weights = out_dir.join("missing.safetensors");
+    let run = |disparity: &Path| {
+        cli(&["predict", "--weights", path(&weights), path(&left), path(&right), "--disparity", path(disparity)])
+    };
+    assert_bad_input(&run(&out_dir.join("no/such/dir/disp.pfm")), "no/such/dir/disp.pfm: No such file or directory");
+    let folder = out_dir.join("taken.pfm");
+    std::fs::create_dir(&folder).unwrap();
+    assert_bad_input(&run(&folder), "taken.pfm: is a folder");
+    // Where the output can be written, the run gets as far as the weights.
+    assert_bad_input(&run(&out_dir.join("disp.pfm")), "missing.safetensors");
+    assert_eq!(files_in(&out_dir), ["taken.pfm"]);
 }

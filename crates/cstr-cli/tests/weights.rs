@@ -58,6 +58,20 @@ fn convert_refuses_a_non_cstr_checkpoint_and_writes_nothing() {
     assert!(files_in(&dir).is_empty());
 }
 
+/// An output folder that does not exist is the error, before the checkpoint is read (here it
+/// does not exist either), and named as the output's own.
+#[test]
+fn convert_checks_its_output_folder_first() {
+    let dir = scratch("convert-no-folder");
+    let out_file = dir.join("no/such/dir/out.safetensors");
+    let out = cli(&["convert", path(&dir.join("missing.pth")), path(&out_file)]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = stderr(&out);
+    assert!(err.starts_with(&format!("error: {}: No such file", out_file.display())), "{err}");
+    assert!(!err.contains("missing.pth"), "{err}");
+    assert!(files_in(&dir).is_empty());
+}
+
 #[test]
 fn convert_then_predict_reproduces_the_golden_checkpoint_outputs() {
     let Some(shared) = shared() else { return };

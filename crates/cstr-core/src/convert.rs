@@ -12,7 +12,7 @@ use pytorch_reader::{DType, PickleValue, PytorchReader};
 
 use crate::backend::Backend;
 use crate::error::{Error, Result};
-use crate::formats::write_atomic;
+use crate::formats::{check_writable, write_atomic};
 use crate::predictor::Model;
 use crate::weights::{HostTensor, StateDict};
 
@@ -118,6 +118,7 @@ pub fn read_checkpoint(path: &Path) -> Result<(StateDict, Vec<String>)> {
 /// Converts `src` (checkpoint) to `dst` (safetensors, f32). Nothing is written unless the
 /// weights build a complete CSTR model.
 pub fn convert_checkpoint(src: &Path, dst: &Path) -> Result<ConvertReport> {
+    check_writable(dst)?;
     let (dict, dropped) = read_checkpoint(src)?;
     let model = Model::from_state_dict(&dict, Backend::default())?;
     let bytes = dict.to_safetensors_bytes()?;

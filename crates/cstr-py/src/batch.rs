@@ -108,8 +108,9 @@ impl PyOutputSpec {
         self.request.for_pair(&directory, name).all_exist()
     }
 
-    /// Writes the outputs of pair ``name`` under ``directory`` (created if missing), each
-    /// atomically; if one fails, those already written are removed again.
+    /// Writes the outputs of pair ``name`` under ``directory``, each atomically; the folders
+    /// they go in (``directory``, and any subfolder a template names) are created if missing.
+    /// If one output fails, those already written are removed again.
     ///
     /// Args:
     ///     disparity, occlusion: the ``(H, W)`` float32 arrays of a ``Prediction``.
@@ -145,8 +146,7 @@ impl PyOutputSpec {
             engine: cstr_core::Backend::default(),
         };
         py.detach(|| -> cstr_core::Result<()> {
-            std::fs::create_dir_all(&directory)
-                .map_err(|e| cstr_core::Error::Io { path: directory.clone(), source: e })?;
+            request.create_folders()?;
             let left_rgb = match (&left, request.needs_left_colors()) {
                 (Some(path), true) => Some(png::open(path, "image")?.to_rgb8().into_raw()),
                 _ => None,

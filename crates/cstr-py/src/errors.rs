@@ -63,10 +63,11 @@ fn io_error(path: &Path, source: &std::io::Error) -> PyErr {
 
 /// For I/O errors that carry no errno (rare: synthetic errors from std).
 fn io_error_by_kind(kind: std::io::ErrorKind, message: String) -> PyErr {
-    use pyo3::exceptions::{PyFileNotFoundError, PyPermissionError};
+    use pyo3::exceptions::{PyFileNotFoundError, PyIsADirectoryError, PyPermissionError};
     use std::io::ErrorKind as K;
     match kind {
         K::NotFound => PyFileNotFoundError::new_err(message),
+        K::IsADirectory => PyIsADirectoryError::new_err(message),
         K::PermissionDenied => PyPermissionError::new_err(message),
         _ => PyOSError::new_err(message),
     }

@@ -98,6 +98,27 @@ def test_convert_checkpoint_missing_source(tmp_path):
         cstr_rs.convert_checkpoint(tmp_path / "missing.pth", tmp_path / "out.safetensors")
 
 
+def test_convert_checkpoint_checks_the_output_folder_before_reading(tmp_path):
+    out = tmp_path / "no" / "such" / "out.safetensors"
+    with pytest.raises(FileNotFoundError) as raised:
+        cstr_rs.convert_checkpoint(tmp_path / "missing.pth", out)  # the source is missing too
+    assert raised.value.filename == str(out)
+
+
+def test_output_spec_makes_the_folders_its_templates_name(tmp_path):
+    spec = cstr_rs.OutputSpec(disparity="disp/{name}.pfm", occlusion="{name}/occ.npy")
+    disparity = np.arange(12, dtype=np.float32).reshape(3, 4)
+    occlusion = np.linspace(0, 1, 12, dtype=np.float32).reshape(3, 4)
+    written = spec.write(tmp_path / "out", "a", disparity, occlusion)
+    assert {kind: pathlib.Path(p) for kind, p in written.items()} == {
+        "disparity": tmp_path / "out" / "disp" / "a.pfm",
+        "occlusion": tmp_path / "out" / "a" / "occ.npy",
+    }
+    np.testing.assert_array_equal(cstr_rs.read_pfm(written["disparity"]), disparity)
+    np.testing.assert_array_equal(np.load(written["occlusion"]), occlusion)
+    assert spec.all_exist(tmp_path / "out", "a") and not spec.all_exist(tmp_path / "out", "b")
+
+
 def test_convert_checkpoint_refuses_a_non_cstr_checkpoint_and_writes_nothing(tmp_path):
     src = CHECKPOINTS / "not_cstr.pth"
     out = tmp_path / "out.safetensors"

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use cstr_core::formats::{GroundTruth, kitti, middlebury, pfm, png, sintel, write_atomic};
+use cstr_core::formats::{GroundTruth, check_writable, kitti, middlebury, pfm, png, sintel, write_atomic};
 use cstr_core::load_image;
 use cstr_core::metrics::{self, Metrics};
 use serde_json::json;
@@ -252,6 +252,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let mut found = samples(args.dataset, &args.dir)?;
     if let Some(limit) = args.limit {
         found.truncate(limit);
+    }
+    if let Some(path) = &args.json {
+        check_writable(path)?;
     }
     let model = args.model.load()?;
     let bar = progress::bar(found.len(), "eval");

@@ -27,7 +27,9 @@ Examples:
 
 Formats by extension: disparity .pfm | .png (KITTI uint16, d*256) | .npy; occlusion .png | .pfm | .npy;
 colour .png; depth .pfm | .npy; point cloud .ply. With several pairs, output paths are templates
-under --output-dir in which {name} is the pair's name (default: --disparity '{name}.pfm').
+under --output-dir in which {name} is the pair's name (default: --disparity '{name}.pfm'); the
+folders they name (`disp/{name}.png`, `{name}/occ.png`) are made as needed. For one pair, an
+output that cannot be written (its folder missing) is an error before any work.
 A pair that fails (unreadable image, mismatched sizes) is reported and the others go on; the run
 then lists the failures and exits with 2. --fail-fast stops at the first one instead.";
 
@@ -43,7 +45,8 @@ pub struct PredictArgs {
     /// File with one `LEFT RIGHT` pair per line (paths relative to the file)
     #[arg(long, value_name = "FILE", conflicts_with = "inputs")]
     pub list: Option<PathBuf>,
-    /// Folder for the outputs of many pairs (created if missing)
+    /// Folder for the outputs of many pairs (created if missing, with the subfolders the
+    /// output templates name)
     #[arg(long, value_name = "DIR")]
     pub output_dir: Option<PathBuf>,
     /// Disparity output: .pfm, .png (KITTI uint16) or .npy
@@ -195,7 +198,8 @@ fn run_many(
         if args.skip_existing && outputs.all_exist() {
             report.skipped += 1;
         } else {
-            match predict_pair(model, pair, &outputs).with_context(|| format!("pair `{}`", pair.name)) {
+            let done = outputs.create_folders().map_err(Into::into).and_then(|()| predict_pair(model, pair, &outputs));
+            match done.with_context(|| format!("pair `{}`", pair.name)) {
                 Ok(()) => report.done += 1,
                 Err(err) if args.fail_fast => return Err(err),
                 Err(err) => {
@@ -234,8 +238,9 @@ pub fn run(args: PredictArgs) -> Result<()> {
         bad_input!("nothing to write: give --disparity OUT (and/or --occlusion, --color, --depth, --ply)");
     }
     request.validate()?;
-    if let Job::Many(..) = job {
-        request.check_templates()?;
+    match job {
+        Job::Single(..) => request.check_writable()?,
+        Job::Many(..) => request.check_templates()?,
     }
 
     let started = Instant::now();

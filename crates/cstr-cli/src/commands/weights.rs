@@ -42,6 +42,8 @@ pub struct InfoArgs {
 }
 
 pub fn convert(args: ConvertArgs) -> Result<()> {
+    // Checked here too, so that its error is not put under the input's name below.
+    cstr_core::formats::check_writable(&args.output)?;
     // Weights errors name tensors, not the file: add it (one_line drops it when already named).
     let report = convert_checkpoint(&args.input, &args.output).with_context(|| args.input.display().to_string())?;
     println!("wrote {}", args.output.display());

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use super::bad_request;
 use super::colormap;
 use super::pointcloud::{self, Camera};
-use crate::formats::{kitti, npy, pfm, png, write_atomic};
+use crate::formats::{check_writable, folder_of, kitti, npy, pfm, png, write_atomic};
 use crate::{Error, Prediction, Result};
 
 /// Occlusion probability above which a pixel counts as occluded.
@@ -131,6 +131,20 @@ impl OutputRequest {
             bad_request!("--max-disparity must be a positive number, got {max}");
         }
         Ok(())
+    }
+
+    /// Checks, before any work, that every output can be written where it is asked for (its
+    /// folder exists and takes files; see [`check_writable`]).
+    pub fn check_writable(&self) -> Result<()> {
+        self.paths().try_for_each(|p| check_writable(p))
+    }
+
+    /// Makes the folders the outputs go in: a batch's templates may name subfolders of the
+    /// output folder (`disp/{name}.png`, `{name}/occ.png`).
+    pub fn create_folders(&self) -> Result<()> {
+        self.paths()
+            .map(|p| folder_of(p))
+            .try_for_each(|dir| std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e)))
     }
 
     /// The request for one of many pairs: `{name}` replaced, paths put under `dir`.

@@ -250,4 +250,5 @@ class OutputSpec:
         left: Optional[_Path] = None,
     ) -> Dict[str, "os.PathLike[str]"]:
         """Writes every output atomically (``left``: the left image, for the point cloud's
-        colours) and returns the paths by kind."""
+        colours), making the folders they go in (``directory`` and any subfolder a template
+        names), and returns the paths by kind."""
