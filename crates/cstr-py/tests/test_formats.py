@@ -3,6 +3,7 @@
 import ast
 import importlib.metadata
 import importlib.resources
+import inspect
 import struct
 
 import numpy as np
@@ -60,6 +61,77 @@ def test_package_is_typed_and_stubs_cover_the_api():
     declared = {n.name for n in stub.body if isinstance(n, (ast.ClassDef, ast.FunctionDef))}
     declared |= {n.target.id for n in stub.body if isinstance(n, ast.AnnAssign)}
     assert set(cstr_rs.__all__) <= declared
+
+
+def _values_listed(error: ValueError, before: str) -> set:
+    """The values an error message lists after ``before``: "(expected a, b or c)"."""
+    listed = str(error).split(before, 1)[1].split(")", 1)[0]
+    return set(listed.replace(" or ", ", ").split(", "))
+
+
+def test_stub_literals_are_the_values_the_model_accepts():
+    """The stub's ``Literal`` choices of ``Model(backend=, precision=, isa=)`` (what an IDE and
+    a type checker offer) are the values the extension's own errors list as valid."""
+    stub = ast.parse((importlib.resources.files("cstr_rs") / "__init__.pyi").read_text())
+    model = next(n for n in stub.body if isinstance(n, ast.ClassDef) and n.name == "Model")
+    init = next(n for n in model.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    def strings(annotation):
+        return {c.value for c in ast.walk(annotation) if isinstance(c, ast.Constant) and isinstance(c.value, str)}
+
+    annotated = [a for a in init.args.args if a.annotation is not None]
+    literals = {a.arg: strings(a.annotation) for a in annotated if "Literal" in ast.unparse(a.annotation)}
+    accepted = {}
+    misspelt = [("backend", "cuda", "expected "), ("precision", "fp16", "expected "), ("isa", "avx3", "valid: ")]
+    for keyword, bad, before in misspelt:
+        with pytest.raises(ValueError) as raised:
+            cstr_rs.Model(CORE_FIXTURES / "syn-136x212-L2" / "weights.safetensors", **{keyword: bad})
+        accepted[keyword] = _values_listed(raised.value, before)
+    assert literals == accepted
+
+
+_NO_DEFAULT = "<no default>"
+
+
+def _stub_parameters(function: ast.FunctionDef) -> list:
+    """(name, keyword-only, default) of a stub function's parameters, ``self`` left out."""
+    args = function.args
+    positional = args.posonlyargs + args.args
+    defaults = [None] * (len(positional) - len(args.defaults)) + list(args.defaults)
+    keyword_only = list(zip(args.kwonlyargs, args.kw_defaults))
+    pairs = [(a, d, False) for a, d in zip(positional, defaults)] + [(a, d, True) for a, d in keyword_only]
+    return [(a.arg, kw, _NO_DEFAULT if d is None else ast.literal_eval(d)) for a, d, kw in pairs if a.arg != "self"]
+
+
+def _runtime_parameters(obj) -> list:
+    parameters = inspect.signature(obj).parameters.values()
+    return [
+        (p.name, p.kind == p.KEYWORD_ONLY, _NO_DEFAULT if p.default is p.empty else p.default)
+        for p in parameters
+        if p.name != "self"
+    ]
+
+
+def test_stub_signatures_are_the_extensions():
+    """Every function and method the stub declares takes the parameters (names, keyword-only,
+    defaults) the compiled extension takes: the stub is written by hand, this keeps it true."""
+    stub = ast.parse((importlib.resources.files("cstr_rs") / "__init__.pyi").read_text())
+    checked = 0
+    for node in stub.body:
+        if isinstance(node, ast.FunctionDef):
+            assert _stub_parameters(node) == _runtime_parameters(getattr(cstr_rs, node.name)), node.name
+            checked += 1
+        elif isinstance(node, ast.ClassDef) and not any(ast.unparse(b) == "TypedDict" for b in node.bases):
+            cls = getattr(cstr_rs, node.name)
+            for method in (n for n in node.body if isinstance(n, ast.FunctionDef)):
+                if method.name == "__init__":
+                    runtime = _runtime_parameters(cls)
+                elif method.name.startswith("__") or any(ast.unparse(d) == "property" for d in method.decorator_list):
+                    continue
+                else:
+                    runtime = _runtime_parameters(getattr(cls, method.name))
+                assert _stub_parameters(method) == runtime, f"{node.name}.{method.name}"
+                checked += 1
+    assert checked >= 15, f"only {checked} signatures found in the stub"
 
 
 def test_docstrings_have_examples():

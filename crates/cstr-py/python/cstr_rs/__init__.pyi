@@ -56,15 +56,21 @@ class Model:
     Args:
         path: the weights file; ``None`` looks at ``$CSTR_WEIGHTS``, then the user's data
             folder (``$XDG_DATA_HOME/cstr-rs`` or ``~/.local/share/cstr-rs`` on Linux).
-        backend: ``"native"`` (default, the host kernels), ``"flex"`` or ``"ndarray"``.
+        backend: ``"native"`` (default, the host kernels), or the burn engine on ``"flex"``,
+            ``"ndarray"`` or ``"wgpu"`` (wgpu only in a wheel built with the ``wgpu``
+            feature, else ``ValueError``).
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
             transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
             with AMX-BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+        max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
+            above this, before any work starts; ``None`` (default) sets no limit.
         isa: instruction-set level of the host kernels (the native engine's, and on flex and
-            ndarray the burn engine's custom operations'); ``None`` takes the highest this CPU
-            has, capped by the ``CSTR_ISA`` environment variable.
+            ndarray the burn engine's custom operations'): ``"portable"``, ``"avx2"``,
+            ``"avx512"`` or ``"amx"`` on x86-64, ``"portable"`` or ``"neon"`` on aarch64;
+            ``None`` takes the highest this CPU has, capped by the ``CSTR_ISA`` environment
+            variable.
 
     Raises:
         FileNotFoundError: ``path`` does not exist, or none was given and none was found
@@ -87,18 +93,18 @@ class Model:
     def __init__(
         self,
         path: Optional[_Path] = None,
-        backend: Literal["native", "flex", "ndarray"] = "native",
+        backend: Literal["native", "flex", "ndarray", "wgpu"] = "native",
         threads: Optional[int] = None,
         max_memory: Optional[int] = None,
         precision: Literal["f32", "bf16"] = "f32",
-        isa: Optional[Literal["portable", "avx2", "avx512", "amx"]] = None,
+        isa: Optional[Literal["portable", "avx2", "avx512", "amx", "neon"]] = None,
     ) -> None: ...
     @property
     def num_layers(self) -> int:
         """Number of transformer attention layers in the weights."""
     @property
     def backend(self) -> str:
-        """``"flex"`` or ``"ndarray"``."""
+        """The engine: ``"native"``, ``"flex"``, ``"ndarray"`` or ``"wgpu"``."""
     @property
     def precision(self) -> str:
         """``"f32"`` or ``"bf16"``."""
@@ -127,8 +133,8 @@ class Model:
 
 def isa_levels() -> List[str]:
     """The instruction-set levels this CPU has, lowest first (``"portable"``, ``"avx2"``,
-    ``"avx512"``, ``"amx"``): the values ``Model(isa=...)`` accepts here. ``CSTR_ISA`` caps
-    only the default level, not this list."""
+    ``"avx512"``, ``"amx"`` on x86-64; ``"portable"``, ``"neon"`` on aarch64): the values
+    ``Model(isa=...)`` accepts here. ``CSTR_ISA`` caps only the default level, not this list."""
 
 def read_pfm(path: _Path) -> npt.NDArray[np.float32]:
     """Reads a PFM file as an ``(H, W)`` float32 array, rows top-down.
