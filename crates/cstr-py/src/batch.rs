@@ -51,7 +51,8 @@ pub fn find_pairs(py: Python<'_>, inputs: &Bound<'_, PyAny>) -> PyResult<Vec<(St
 ///     occlusion: ``.png`` (0/255, or probability×255 with ``occlusion_prob``), ``.pfm`` or ``.npy``.
 ///     color: ``.png``, Turbo colours (``max_disparity`` sets the end of the scale).
 ///     depth, ply: depth map (``.pfm``/``.npy``) and point cloud (``.ply``); need the camera:
-///         ``calib`` (a Middlebury calib.txt) or ``focal`` and ``baseline`` (and ``doffs``).
+///         ``calib`` (a Middlebury calib.txt, depth in mm, or a KITTI calib_cam_to_cam.txt or
+///         calib.txt, depth in m) or ``focal`` and ``baseline`` (and ``doffs``).
 ///
 /// Raises:
 ///     ValueError: an unsupported extension, a template without ``{name}``, depth without camera.

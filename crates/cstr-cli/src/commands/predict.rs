@@ -21,6 +21,8 @@ Examples:
       --occlusion occ.png --color disp_color.png
   cstr-cli predict --weights cstr.safetensors Motorcycle/ --calib Motorcycle/calib.txt \\
       --output-dir out --disparity '{name}.pfm' --depth '{name}_depth.pfm' --ply '{name}.ply'
+  cstr-cli predict --weights cstr.safetensors image_2/000000_10.png image_3/000000_10.png \\
+      --calib calib_cam_to_cam/000000.txt --disparity disp.pfm --depth depth.pfm   # metres
   cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --disparity '{name}.png'
   cstr-cli predict --weights cstr.safetensors --list pairs.txt --output-dir out
   cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --skip-existing   # resume
@@ -70,7 +72,9 @@ pub struct PredictArgs {
     /// Coloured point cloud (.ply), needs the camera
     #[arg(long, value_name = "OUT.ply")]
     pub ply: Option<PathBuf>,
-    /// Middlebury calib.txt giving focal length, baseline, doffs and principal point
+    /// Calibration file giving focal length, baseline, doffs and principal point: a Middlebury
+    /// calib.txt (depth in mm), or a KITTI calib_cam_to_cam.txt or calib.txt (the colour pair,
+    /// P_rect_02/P_rect_03 or P2/P3; depth in m)
     #[arg(long, value_name = "calib.txt", conflicts_with_all = ["focal", "baseline", "doffs"])]
     pub calib: Option<PathBuf>,
     /// Focal length in pixels

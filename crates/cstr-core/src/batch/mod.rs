@@ -6,9 +6,9 @@ pub mod outputs;
 pub mod pairs;
 pub mod pointcloud;
 
+pub use crate::formats::camera::Camera;
 pub use outputs::{NAME_PLACEHOLDER, OutputRequest, write_all};
 pub use pairs::Pair;
-pub use pointcloud::Camera;
 
 /// Returns early with an [`Error::BadRequest`](crate::Error::BadRequest).
 macro_rules! bad_request {

@@ -5,7 +5,8 @@ use std::path::{Path, PathBuf};
 
 use super::bad_request;
 use super::colormap;
-use super::pointcloud::{self, Camera};
+use super::pointcloud;
+use crate::formats::camera::Camera;
 use crate::formats::{check_writable, folder_of, kitti, npy, pfm, png, write_atomic};
 use crate::{Error, Prediction, Result};
 

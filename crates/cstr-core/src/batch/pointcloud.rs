@@ -1,63 +1,6 @@
-//! Depth from disparity and coloured point clouds (binary little-endian PLY).
+//! Coloured point clouds (binary little-endian PLY) from disparity and the camera.
 
-use std::path::Path;
-
-use super::bad_request;
-use crate::Result;
-use crate::formats::middlebury::{Calib, depth_from_disparity, read_calib};
-
-/// Pinhole stereo camera: focal length and principal point in pixels, baseline in the unit depth
-/// comes out in (Middlebury: mm), `doffs` = x-difference of the principal points.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Camera {
-    pub focal: f64,
-    pub baseline: f64,
-    pub doffs: f64,
-    /// `(cx, cy)`; without a calibration, the image centre is used.
-    pub principal_point: Option<(f64, f64)>,
-}
-
-impl Camera {
-    /// The camera given as a Middlebury `calib.txt`, or as focal length and baseline; `None`
-    /// when neither is given.
-    pub fn from_options(
-        calib: Option<&Path>,
-        focal: Option<f64>,
-        baseline: Option<f64>,
-        doffs: f64,
-    ) -> Result<Option<Self>> {
-        if let Some(calib) = calib {
-            return Ok(Some(Self::from_calib(&read_calib(calib)?)));
-        }
-        Ok(match (focal, baseline) {
-            (Some(focal), Some(baseline)) => {
-                if !(focal > 0.0 && baseline > 0.0) {
-                    bad_request!("the focal length and the baseline must be positive");
-                }
-                Some(Camera { focal, baseline, doffs, principal_point: None })
-            }
-            (None, None) => None,
-            _ => bad_request!("the camera needs both the focal length and the baseline"),
-        })
-    }
-
-    pub fn from_calib(calib: &Calib) -> Self {
-        Self {
-            focal: calib.focal,
-            baseline: calib.baseline,
-            doffs: calib.doffs,
-            principal_point: Some((calib.cx, calib.cy)),
-        }
-    }
-
-    pub fn depth(&self, disparity: f32) -> f32 {
-        depth_from_disparity(disparity, self.focal, self.baseline, self.doffs)
-    }
-
-    pub fn depth_map(&self, disparity: &[f32]) -> Vec<f32> {
-        disparity.iter().map(|&d| self.depth(d)).collect()
-    }
-}
+use crate::formats::camera::Camera;
 
 /// A PLY of one vertex per pixel with finite depth that is not occluded, coloured from `rgb`
 /// (interleaved, same size as the disparity). Camera frame: x right, y down, z forward.

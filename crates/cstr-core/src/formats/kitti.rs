@@ -1,4 +1,5 @@
-//! KITTI disparity PNGs: 16-bit grayscale, disparity = value / 256, value 0 = no ground truth.
+//! KITTI disparity PNGs (16-bit grayscale, disparity = value / 256, value 0 = no ground truth)
+//! and calibration files (the colour pair's rectified projection matrices, for depth).
 
 use std::path::Path;
 
@@ -6,6 +7,7 @@ use image::DynamicImage;
 
 use crate::error::Result;
 
+use super::camera::Camera;
 use super::{GroundTruth, bad_format, png, write_atomic};
 
 const SCALE: f32 = 256.0;
@@ -40,9 +42,94 @@ pub fn write_disparity(path: &Path, width: usize, height: usize, disparity: &[f3
     write_atomic(path, &encode_disparity(width, height, disparity)?)
 }
 
+/// The names the left and right colour cameras' rectified 3×4 projection matrices go by:
+/// `calib_cam_to_cam.txt` of the stereo, flow and raw data sets, then `calib.txt` of the object
+/// and odometry benchmarks. The colour pair (`image_2`, `image_3`) is the stereo benchmark's.
+const PROJECTIONS: [[&str; 2]; 2] = [["P_rect_02", "P_rect_03"], ["P2", "P3"]];
+
+/// Whether `text` looks like a KITTI calibration file (one of the projections is there).
+pub fn is_calib(text: &str) -> bool {
+    text.lines().filter_map(|l| l.split_once(':')).any(|(key, _)| PROJECTIONS.iter().any(|p| p[0] == key.trim()))
+}
+
+/// The stereo camera of a KITTI calibration file's colour pair (baseline in metres); `Err`
+/// holds the reason. Each projection is
+/// `K·[I | t]` of one camera in the rectified frame, row-major, so its `[0][3]` is `fx·t_x`:
+/// the baseline is the difference of those over `fx` (KITTI's translations are in metres).
+pub fn parse_calib(text: &str) -> std::result::Result<Camera, String> {
+    let fields: std::collections::HashMap<&str, &str> =
+        text.lines().filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim(), v.trim())).collect();
+    let [left, right] = PROJECTIONS
+        .into_iter()
+        .find(|[left, _]| fields.contains_key(left))
+        .ok_or("no `P_rect_02:` or `P2:` line (the left colour camera's projection)")?;
+    let matrix = |key: &str| -> std::result::Result<[f64; 12], String> {
+        let value = fields.get(key).ok_or_else(|| format!("`{left}` without `{key}`"))?;
+        let numbers: Option<Vec<f64>> = value.split_whitespace().map(|v| v.parse().ok()).collect();
+        numbers.and_then(|n| n.try_into().ok()).ok_or_else(|| format!("`{key}` is not 12 numbers (a 3x4 matrix)"))
+    };
+    let (p_left, p_right) = (matrix(left)?, matrix(right)?);
+    let focal = p_left[0];
+    if !(focal > 0.0 && focal.is_finite()) {
+        return Err(format!("`{left}` has no positive focal length"));
+    }
+    let baseline = (p_left[3] - p_right[3]) / focal;
+    if !(baseline > 0.0 && baseline.is_finite()) {
+        return Err(format!("`{right}` is not to the right of `{left}` (baseline {baseline} m)"));
+    }
+    let principal_point = Some((p_left[2], p_left[6]));
+    Ok(Camera { focal, baseline, doffs: p_right[2] - p_left[2], principal_point })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The colour pair's rows in the layout of `calib_cam_to_cam.txt` (the 2011_09_26 drives'
+    /// values), among rows of other kinds.
+    const CAM_TO_CAM: &str = "calib_time: 09-Jan-2012 14:00:15
+corner_dist: 9.950000e-02
+S_rect_02: 1.242000e+03 3.750000e+02
+R_rect_02: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00
+P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+S_rect_03: 1.242000e+03 3.750000e+02
+P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+";
+
+    #[test]
+    fn the_colour_pair_gives_focal_length_principal_point_and_baseline() {
+        let calib = parse_calib(CAM_TO_CAM).unwrap();
+        assert_eq!((calib.focal, calib.principal_point, calib.doffs), (721.5377, Some((609.5593, 172.854)), 0.0));
+        assert!((calib.baseline - (44.85728 + 339.5242) / 721.5377).abs() < 1e-12, "{}", calib.baseline);
+        assert!((calib.baseline - 0.5327).abs() < 1e-4, "KITTI's colour cameras are 0.53 m apart");
+        assert!(is_calib(CAM_TO_CAM));
+
+        // The object / odometry benchmarks' calib.txt names the matrices P0..P3.
+        let object = CAM_TO_CAM
+            .lines()
+            .filter(|l| l.starts_with("P_rect_0"))
+            .map(|l| l.replacen("P_rect_0", "P", 1))
+            .chain(["R0_rect: 1 0 0 0 1 0 0 0 1".to_string()])
+            .collect::<Vec<_>>()
+            .join("\n");
+        assert_eq!(parse_calib(&object).unwrap(), calib);
+        assert!(is_calib(&object));
+        assert!(!is_calib("cam0=[1 0 2; 0 1 3; 0 0 1]\nbaseline=193.001\n"), "a Middlebury calib.txt");
+    }
+
+    #[test]
+    fn incomplete_or_inconsistent_files_are_errors_naming_the_row() {
+        let without_right = CAM_TO_CAM.replace("P_rect_03", "P_rect_13");
+        assert!(parse_calib(&without_right).unwrap_err().contains("without `P_rect_03`"));
+        let short = CAM_TO_CAM.replace("2.729905e-03", "");
+        assert!(parse_calib(&short).unwrap_err().contains("`P_rect_03` is not 12 numbers"));
+        let swapped = CAM_TO_CAM
+            .replace("P_rect_02", "P_rect_0x")
+            .replace("P_rect_03", "P_rect_02")
+            .replace("P_rect_0x", "P_rect_03");
+        assert!(parse_calib(&swapped).unwrap_err().contains("is not to the right"));
+        assert!(parse_calib("calib_time: 09-Jan-2012 14:00:15\n").unwrap_err().contains("P_rect_02"));
+    }
 
     #[test]
     fn value_encoding_rounds_and_clamps() {

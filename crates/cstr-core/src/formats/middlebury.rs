@@ -7,6 +7,7 @@ use image::DynamicImage;
 
 use crate::error::{Error, Result};
 
+use super::camera::Camera;
 use super::{GroundTruth, bad_format, pfm, png};
 
 const CALIB: &str = "Middlebury calib.txt";
@@ -33,15 +34,18 @@ pub struct Calib {
 impl Calib {
     /// Depth in the unit of `baseline` (mm): `baseline · f / (d + doffs)`.
     pub fn depth(&self, disparity: f32) -> f32 {
-        depth_from_disparity(disparity, self.focal, self.baseline, self.doffs)
+        self.camera().depth(disparity)
     }
-}
 
-/// `baseline · focal / (disparity + doffs)`; non-finite or non-positive denominators give +inf
-/// (a point at infinity, or no measurement).
-pub fn depth_from_disparity(disparity: f32, focal: f64, baseline: f64, doffs: f64) -> f32 {
-    let denom = disparity as f64 + doffs;
-    if disparity.is_finite() && denom > 0.0 { (baseline * focal / denom) as f32 } else { f32::INFINITY }
+    /// The stereo camera: cam0's focal length and principal point, the baseline and doffs.
+    pub fn camera(&self) -> Camera {
+        Camera {
+            focal: self.focal,
+            baseline: self.baseline,
+            doffs: self.doffs,
+            principal_point: Some((self.cx, self.cy)),
+        }
+    }
 }
 
 /// The nine numbers of a `[a b c; d e f; g h i]` matrix, row-major.

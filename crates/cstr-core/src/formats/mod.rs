@@ -1,5 +1,6 @@
 //! File formats of the stereo benchmarks.
 
+pub mod camera;
 pub mod kitti;
 pub mod middlebury;
 pub mod npy;
