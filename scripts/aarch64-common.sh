@@ -1,13 +1,15 @@
 # Shared by scripts/test-aarch64.sh and scripts/test-wheel-aarch64.sh (sourced, not run): the
-# step timings and failure line, and the installation of Debian packages for the arm64
-# cross-build (multiarch arm64 added where missing; only what is missing installed, named first).
+# step timings and failure line, the installation of Debian packages for the arm64 cross-build
+# (multiarch arm64 added where missing; only what is missing installed, named first), and the
+# environment that picks Debian's Rust toolchain.
 # The sourcing script sets `label` (what its step headings start with) before sourcing this.
 
 step=setup
 timings=()
 started=$SECONDS
 step_started=$SECONDS
-trap 'failed_with=$?; echo "$(basename "$0"): FAILED in step \"$step\" (exit $failed_with)" >&2' ERR
+# With `set -E` the trap runs in subshells too: only the script's own shell prints the line.
+trap 'failed_with=$?; if ((BASH_SUBSHELL == 0)); then echo "$(basename "$0"): FAILED in step \"$step\" (exit $failed_with)" >&2; fi' ERR
 
 # `begin <step>`: ends the step that ran (its time kept for the summary) and starts the next.
 begin() {
@@ -28,8 +30,17 @@ finish() {
 as_root() { if [[ $(id -u) == 0 ]]; then "$@"; else sudo "$@"; fi; }
 installed() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q 'install ok installed'; }
 
-# `install_packages <package>...`: the arm64 architecture and the packages that are missing.
+# Debian's cargo, rustc and rustdoc come first (they have the arm64 std; rustup's have not), and
+# the cross linker: `export "${debian_toolchain[@]}"` for a whole script, `env
+# "${debian_toolchain[@]}" <command>` for one command.
+debian_toolchain=("PATH=/usr/bin:$PATH" RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc CARGO=/usr/bin/cargo
+    CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc)
+
+# `install_packages <package>...`, the first step: the arm64 architecture and the packages that
+# are missing.
 install_packages() {
+    step=install
+    echo "== $label: $step"
     command -v dpkg >/dev/null || { echo "$(basename "$0"): needs a Debian/Ubuntu machine (dpkg, apt-get)" >&2; exit 1; }
     local need_update=0 package missing=()
     if ! dpkg --print-foreign-architectures | grep -qx arm64; then

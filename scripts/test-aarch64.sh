@@ -33,16 +33,12 @@ source "$repo/scripts/aarch64-common.sh"
 # --- 1. what it needs ---------------------------------------------------------------------------
 packages=(rustc-web cargo-web rust-web-clippy libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu
     libc6-dev-arm64-cross qemu-user)
-step="install"
-echo "== $label: $step"
 install_packages "${packages[@]}"
 
-# Debian's cargo, rustc, rustdoc and cargo-clippy (they have the arm64 std; rustup's have not)
-# come first; the plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs
-# as soon as a program starts a thread).
-export PATH="/usr/bin:$PATH"
-export RUSTC=/usr/bin/rustc RUSTDOC=/usr/bin/rustdoc
-export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
+# Debian's toolchain (cargo-clippy included: /usr/bin comes first) for the whole script; the
+# plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs as soon as a
+# program starts a thread).
+export "${debian_toolchain[@]}"
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER=qemu-aarch64
 # Neither CSTR_ISA nor a thread count from the caller: every level runs, on both cores.
 unset CSTR_ISA

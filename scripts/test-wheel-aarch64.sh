@@ -34,8 +34,6 @@ source "$repo/scripts/aarch64-common.sh"
 # --- 1. what it needs ---------------------------------------------------------------------------
 packages=(rustc-web cargo-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu libc6-dev-arm64-cross
     qemu-user "libpython$py_version:arm64" "libpython$py_version-dev:arm64")
-step="install"
-echo "== $label: $step"
 install_packages "${packages[@]}"
 pyconfig="/usr/include/aarch64-linux-gnu/python$py_version/pyconfig.h"
 [[ -f $pyconfig ]] || { echo "no $pyconfig: is this Debian 12 (Python $py_version)?" >&2; false; }
@@ -89,9 +87,8 @@ python3 -m venv "$build_venv"
 "$build_venv/bin/python" -m pip install --quiet --disable-pip-version-check "maturin>=1.9,<2"
 wheels="$work/wheels"
 rm -rf "$wheels"
-# Debian's cargo and rustc (they have the arm64 std; rustup's have not), the cross linker.
-PATH="/usr/bin:$PATH" RUSTC=/usr/bin/rustc CARGO=/usr/bin/cargo \
-    CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc CARGO_TARGET_DIR="$work" \
+# Debian's toolchain for this command only (the host's python and pip stay first on the PATH).
+env "${debian_toolchain[@]}" CARGO_TARGET_DIR="$work" \
     "$build_venv/bin/maturin" build --release --locked --target "$triple" -m crates/cstr-py/Cargo.toml -o "$wheels"
 shopt -s nullglob
 built=("$wheels"/cstr_rs-*.whl)
