@@ -187,6 +187,28 @@ P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.2
     assert_bad_input(&out, "neither a Middlebury calib.txt");
 }
 
+/// With `--skip-existing`, one pair whose outputs all exist is skipped before the weights are
+/// read (here they do not exist); with one output missing, it runs.
+#[test]
+fn skip_existing_skips_a_finished_single_pair_before_loading() {
+    let out_dir = scratch("skip-single");
+    let (disp, occ) = (out_dir.join("d.pfm"), out_dir.join("o.png"));
+    std::fs::write(&disp, b"done before").unwrap();
+    let dir = fixture();
+    let weights = out_dir.join("missing.safetensors");
+    let run = || {
+        let (l, r) = (dir.join("left.png"), dir.join("right.png"));
+        let outputs = ["--disparity", path(&disp), "--occlusion", path(&occ)];
+        cli(&[&["predict", "--weights", path(&weights), path(&l), path(&r), "--skip-existing"], &outputs[..]].concat())
+    };
+    assert_bad_input(&run(), "missing.safetensors");
+    std::fs::write(&occ, b"done before").unwrap();
+    let out = run();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(stderr(&out).contains("skipped: the outputs are already there"), "{}", stderr(&out));
+    assert_eq!(std::fs::read(&disp).unwrap(), b"done before");
+}
+
 fn assert_bad_input(out: &std::process::Output, needle: &str) {
     assert_eq!(out.status.code(), Some(2), "stderr: {}", stderr(out));
     // The fixture's weights are marked random: that warning is a line of its own, before the error.

@@ -243,6 +243,10 @@ pub fn run(args: PredictArgs) -> Result<()> {
     }
     request.validate()?;
     match job {
+        Job::Single(..) if args.skip_existing && request.all_exist() => {
+            eprintln!("skipped: the outputs are already there");
+            return Ok(());
+        }
         Job::Single(..) => request.check_writable()?,
         Job::Many(..) => request.check_templates()?,
     }
@@ -251,13 +255,7 @@ pub fn run(args: PredictArgs) -> Result<()> {
     let model = args.model.load()?;
     let load_time = started.elapsed();
     match job {
-        Job::Single(pair) => {
-            if args.skip_existing && request.all_exist() {
-                eprintln!("skipped: the outputs are already there");
-                return Ok(());
-            }
-            predict_pair(&model, &pair, &request)
-        }
+        Job::Single(pair) => predict_pair(&model, &pair, &request),
         Job::Many(pairs, dir) => {
             let run_started = Instant::now();
             let report = run_many(&model, &pairs, &dir, &request, &args)?;
