@@ -53,9 +53,9 @@ pub fn is_calib(text: &str) -> bool {
 }
 
 /// The stereo camera of a KITTI calibration file's colour pair (baseline in metres); `Err`
-/// holds the reason. Each projection is
-/// `K·[I | t]` of one camera in the rectified frame, row-major, so its `[0][3]` is `fx·t_x`:
-/// the baseline is the difference of those over `fx` (KITTI's translations are in metres).
+/// holds the reason. Each projection is `K·[I | t]` of one camera in the rectified frame,
+/// row-major, so its `[0][3]` is `fx·t_x`: the baseline is the difference of those over `fx`
+/// (KITTI's translations are in metres).
 pub fn parse_calib(text: &str) -> std::result::Result<Camera, String> {
     let fields: std::collections::HashMap<&str, &str> =
         text.lines().filter_map(|l| l.split_once(':')).map(|(k, v)| (k.trim(), v.trim())).collect();
