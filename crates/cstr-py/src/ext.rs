@@ -1,5 +1,5 @@
-//! Bindings for KITTI disparity files, checkpoint conversion and metrics: thin wrappers over
-//! `cstr_core::{convert, formats::kitti, metrics}`.
+//! Bindings for KITTI disparity files, calibration files, checkpoint conversion and metrics:
+//! thin wrappers over `cstr_core::{convert, formats::{camera, kitti}, metrics}`.
 
 use std::path::PathBuf;
 
@@ -24,6 +24,29 @@ pub fn convert_checkpoint<'py>(py: Python<'py>, src: PathBuf, dst: PathBuf) -> P
     out.set_item("parameters", report.num_parameters)?;
     out.set_item("kept_tensors", report.kept_tensors)?;
     out.set_item("dropped", report.dropped)?;
+    Ok(out)
+}
+
+/// Reads a calibration file as the stereo camera that turns disparity into depth, as ``cstr-cli
+/// predict --calib`` does: a Middlebury ``calib.txt`` (baseline in mm) or a KITTI
+/// ``calib_cam_to_cam.txt`` or ``calib.txt`` (the colour pair; baseline in m). Returns
+/// ``focal``, ``cx``, ``cy`` and ``doffs`` in pixels and ``baseline``; depth is
+/// ``baseline * focal / (disparity + doffs)``, in the baseline's unit.
+///
+/// Example:
+///     >>> cam = cstr_rs.read_calib("calib_cam_to_cam/000000.txt")
+///     >>> depth_m = cam["baseline"] * cam["focal"] / (pred.disparity + cam["doffs"])
+#[pyfunction]
+pub fn read_calib<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let camera = py.detach(|| cstr_core::formats::camera::Camera::read_calib(&path)).map_err(to_py)?;
+    let out = PyDict::new(py);
+    out.set_item("focal", camera.focal)?;
+    if let Some((cx, cy)) = camera.principal_point {
+        out.set_item("cx", cx)?;
+        out.set_item("cy", cy)?;
+    }
+    out.set_item("baseline", camera.baseline)?;
+    out.set_item("doffs", camera.doffs)?;
     Ok(out)
 }
 

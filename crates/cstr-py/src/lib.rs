@@ -31,6 +31,7 @@ fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(ext::convert_checkpoint, m)?)?;
+    m.add_function(wrap_pyfunction!(ext::read_calib, m)?)?;
     m.add_function(wrap_pyfunction!(ext::read_kitti_disparity, m)?)?;
     m.add_function(wrap_pyfunction!(ext::write_kitti_disparity, m)?)?;
     m.add_function(wrap_pyfunction!(ext::metrics, m)?)?;

@@ -170,6 +170,31 @@ def test_convert_checkpoint_missing_source(tmp_path):
         cstr_rs.convert_checkpoint(tmp_path / "missing.pth", tmp_path / "out.safetensors")
 
 
+def test_read_calib_reads_middlebury_and_kitti_files(tmp_path):
+    middlebury = tmp_path / "calib.txt"
+    middlebury.write_text(
+        "cam0=[999.421 0 294.182; 0 999.421 252.932; 0 0 1]\ncam1=[999.421 0 326.96; 0 999.421 252.932; 0 0 1]\n"
+        "doffs=32.778\nbaseline=193.001\nwidth=741\nheight=497\nndisp=70\n"
+    )
+    assert cstr_rs.read_calib(middlebury) == {
+        "focal": 999.421, "cx": 294.182, "cy": 252.932, "baseline": 193.001, "doffs": 32.778
+    }
+    kitti = tmp_path / "000000.txt"
+    kitti.write_text(
+        "P2: 721.5377 0 609.5593 44.85728 0 721.5377 172.854 0.2163791 0 0 1 0.002745884\n"
+        "P3: 721.5377 0 609.5593 -339.5242 0 721.5377 172.854 2.199936 0 0 1 0.002729905\n"
+    )
+    cam = cstr_rs.read_calib(kitti)
+    assert (cam["focal"], cam["cx"], cam["cy"], cam["doffs"]) == (721.5377, 609.5593, 172.854, 0.0)
+    assert cam["baseline"] == pytest.approx((44.85728 + 339.5242) / 721.5377, rel=1e-12)
+    other = tmp_path / "velo_to_cam.txt"
+    other.write_text("R: 1 0 0 0 1 0 0 0 1\nT: 0 0 0\n")
+    with pytest.raises(cstr_rs.CstrError, match="neither a Middlebury calib.txt"):
+        cstr_rs.read_calib(other)
+    with pytest.raises(FileNotFoundError):
+        cstr_rs.read_calib(tmp_path / "missing.txt")
+
+
 def test_convert_checkpoint_checks_the_output_folder_before_reading(tmp_path):
     out = tmp_path / "no" / "such" / "out.safetensors"
     with pytest.raises(FileNotFoundError) as raised:

@@ -150,7 +150,22 @@ def write_pfm(path: _Path, array: npt.NDArray[np.float32]) -> None:
         >>> cstr_rs.write_pfm("disp.pfm", pred.disparity)
     """
 
-# Available when the wheel is built with the `formats-ext` cargo feature.
+class Calib(TypedDict):
+    focal: float
+    cx: float
+    cy: float
+    baseline: float
+    doffs: float
+
+def read_calib(path: _Path) -> Calib:
+    """Reads a calibration file as ``cstr-cli predict --calib`` does: a Middlebury
+    ``calib.txt`` (baseline in mm) or a KITTI ``calib_cam_to_cam.txt`` / ``calib.txt`` (the
+    colour pair; baseline in m). Depth is ``baseline * focal / (disparity + doffs)``.
+
+    Example:
+        >>> cam = cstr_rs.read_calib("calib_cam_to_cam/000000.txt")
+        >>> depth_m = cam["baseline"] * cam["focal"] / (pred.disparity + cam["doffs"])
+    """
 
 class Metrics(TypedDict):
     epe: float
