@@ -13,7 +13,8 @@
 //! arenas `MADV_HUGEPAGE`, so a touched byte makes a 2 MiB page resident; the rest is the purge
 //! delay. For the native engine the CLI turns THP off for the process (what mimalloc's own
 //! `allow_thp=0` does at start-up, which is too early to know the engine) and shortens the
-//! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back.
+//! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back; what
+//! was freed before then is purged at once, or it would keep the default delay's expiry.
 //!
 //! The wheel lives in the user's Python process, whose other libraries' pages are not ours to
 //! change: there the native engine sets only mimalloc's options ([`Scope::Allocator`]). With
@@ -39,11 +40,12 @@ const ALLOW_THP: c_int = 43;
 const NATIVE_PURGE_DELAY_MS: c_long = 25;
 
 unsafe extern "C" {
-    // Both are thread-safe reads/writes of an option slot; the symbols come from the mimalloc
-    // library that the `mimalloc` crate links into every binary of this crate.
+    // The options' reads/writes are thread-safe, as is a collection; the symbols come from the
+    // mimalloc library that the `mimalloc` crate links into every binary of this crate.
     #[cfg(test)]
     fn mi_option_get(option: c_int) -> c_long;
     fn mi_option_set(option: c_int, value: c_long);
+    fn mi_collect(force: bool);
 }
 
 #[cfg(test)]
@@ -93,11 +95,34 @@ pub fn tune_for_native(scope: Scope) {
     }
     set_option(ALLOW_THP, 0);
     set_option(PURGE_DELAY, NATIVE_PURGE_DELAY_MS);
+    purge_what_was_freed();
+}
+
+/// Hands what was freed before the tuning back to the OS now. mimalloc keeps one purge expiry
+/// per arena (and one for them all), set by the first free after a purge and not moved by later
+/// ones: a free before the tuning (start-up, reading the weights) left the default's expiry, 10 s
+/// away, and with it every buffer the forward pass freed until then. Whether such a free came
+/// first decided KITTI's peak RSS from one build to the next (224–234 MB or 270–316 MB, the
+/// same code path).
+fn purge_what_was_freed() {
+    // SAFETY: mi_collect takes no pointer; it collects this thread's heap and purges the
+    // arenas' freed ranges, which is allowed at any time.
+    unsafe { mi_collect(true) }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    const FREED_BEFORE_TUNING: usize = 64 << 20;
+
+    /// This process's resident memory (`/proc/self/statm`, pages × page size).
+    fn resident_bytes() -> usize {
+        let statm = std::fs::read_to_string("/proc/self/statm").unwrap();
+        let pages: usize = statm.split_whitespace().nth(1).unwrap().parse().unwrap();
+        // SAFETY: sysconf takes no pointer and only reads a system constant.
+        pages * unsafe { libc::sysconf(libc::_SC_PAGESIZE) } as usize
+    }
 
     #[test]
     fn option_numbers_name_the_options_they_mean() {
@@ -111,9 +136,15 @@ mod tests {
         assert_eq!([PURGE_DELAY - 1, PURGE_DELAY, PURGE_DELAY + 1].map(option), [1, 1000, 0]);
         assert_eq!([ALLOW_THP - 1, ALLOW_THP, ALLOW_THP + 1].map(option), [32, 1, 0]);
         assert!(!huge_pages_disabled(), "THP is off before any tuning");
+        // A buffer freed before the tuning is due back to the OS only after the default delay
+        // (10 s for arenas); the tuning hands it back at once.
+        drop(std::hint::black_box(vec![1u8; FREED_BEFORE_TUNING]));
+        let before = resident_bytes();
         // The wheel's scope leaves the process's switch alone; the CLI's turns it off.
         tune_for_native(Scope::Allocator);
         assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (NATIVE_PURGE_DELAY_MS, 0, false));
+        let handed_back = before.saturating_sub(resident_bytes());
+        assert!(handed_back >= FREED_BEFORE_TUNING * 3 / 4, "{handed_back} bytes handed back of {FREED_BEFORE_TUNING}");
         tune_for_native(Scope::Process);
         assert_eq!((option(PURGE_DELAY), option(ALLOW_THP), huge_pages_disabled()), (NATIVE_PURGE_DELAY_MS, 0, true));
     }
