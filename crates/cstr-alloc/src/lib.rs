@@ -102,7 +102,7 @@ pub fn tune_for_native(scope: Scope) {
 /// per arena (and one for them all), set by the first free after a purge and not moved by later
 /// ones: a free before the tuning (start-up, reading the weights) left the default's expiry, 10 s
 /// away, and with it every buffer the forward pass freed until then. Whether such a free came
-/// first decided KITTI's peak RSS from one build to the next (224–234 MB or 270–316 MB, the
+/// first decided KITTI's peak RSS from one build to the next (220–231 MB or 270–316 MB, the
 /// same code path).
 fn purge_what_was_freed() {
     // SAFETY: mi_collect takes no pointer; it collects this thread's heap and purges the
