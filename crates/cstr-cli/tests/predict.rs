@@ -154,19 +154,13 @@ fn depth_and_point_cloud_from_focal_and_baseline() {
     assert_eq!(bytes.len() - header_end, count * 15);
 }
 
-/// A KITTI calibration file (the colour pair's rows of `calib_cam_to_cam.txt`, other rows left
-/// out) gives depth in metres: focal 721.5377 px, baseline (44.85728 + 339.5242) / 721.5377 m.
+/// A KITTI calibration file gives depth in metres: focal 721.5377 px, baseline (44.85728 +
+/// 339.5242) / 721.5377 m.
 #[test]
 fn depth_from_a_kitti_calibration_file() {
     let out_dir = scratch("depth-kitti");
-    let calib = out_dir.join("000000.txt");
-    let rows = "calib_time: 09-Jan-2012 14:00:15
-P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
-P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
-";
-    std::fs::write(&calib, rows).unwrap();
-    let (disp, depth) = (out_dir.join("d.pfm"), out_dir.join("z.pfm"));
-    let out = predict(&["--disparity", path(&disp), "--depth", path(&depth), "--calib", path(&calib)]);
+    let (disp, depth, kitti) = (out_dir.join("d.pfm"), out_dir.join("z.pfm"), kitti_calib());
+    let out = predict(&["--disparity", path(&disp), "--depth", path(&depth), "--calib", path(&kitti)]);
     assert!(out.status.success(), "{}", stderr(&out));
     let (d, z) = (pfm::read(&disp).unwrap().data, pfm::read(&depth).unwrap().data);
     let focal_times_baseline = 44.85728 + 339.5242;
@@ -182,6 +176,7 @@ P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.2
     }
     assert!(checked > 1000, "{checked} pixels with positive disparity");
 
+    let calib = out_dir.join("calib_velo_to_cam.txt");
     std::fs::write(&calib, "Tr_velo_to_cam: 1 0 0 0 0 1 0 0 0 0 1 0\n").unwrap();
     let out = predict(&["--disparity", path(&disp), "--depth", path(&depth), "--calib", path(&calib)]);
     assert_bad_input(&out, "neither a Middlebury calib.txt");

@@ -179,12 +179,7 @@ def test_read_calib_reads_middlebury_and_kitti_files(tmp_path):
     assert cstr_rs.read_calib(middlebury) == {
         "focal": 999.421, "cx": 294.182, "cy": 252.932, "baseline": 193.001, "doffs": 32.778
     }
-    kitti = tmp_path / "000000.txt"
-    kitti.write_text(
-        "P2: 721.5377 0 609.5593 44.85728 0 721.5377 172.854 0.2163791 0 0 1 0.002745884\n"
-        "P3: 721.5377 0 609.5593 -339.5242 0 721.5377 172.854 2.199936 0 0 1 0.002729905\n"
-    )
-    cam = cstr_rs.read_calib(kitti)
+    cam = cstr_rs.read_calib(CORE_FIXTURES / "kitti_calib_cam_to_cam.txt")
     assert (cam["focal"], cam["cx"], cam["cy"], cam["doffs"]) == (721.5377, 609.5593, 172.854, 0.0)
     assert cam["baseline"] == pytest.approx((44.85728 + 339.5242) / 721.5377, rel=1e-12)
     other = tmp_path / "velo_to_cam.txt"

@@ -10,6 +10,12 @@ use cstr_core::StateDict;
 pub const DISPARITY_REL_TOL: f32 = 1e-5;
 pub const OCCLUSION_ABS_TOL: f32 = 1e-5;
 
+/// A KITTI `calib_cam_to_cam.txt` (the colour pair's rows and a few others): focal length
+/// 721.5377 px, `P_rect_02[0][3]` 44.85728 and `P_rect_03[0][3]` −339.5242.
+pub fn kitti_calib() -> PathBuf {
+    fixture().join("../kitti_calib_cam_to_cam.txt")
+}
+
 pub fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../cstr-core/tests/fixtures/syn-136x212-L2")
 }

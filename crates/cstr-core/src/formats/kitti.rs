@@ -86,15 +86,8 @@ mod tests {
     use super::*;
 
     /// The colour pair's rows in the layout of `calib_cam_to_cam.txt` (the 2011_09_26 drives'
-    /// values), among rows of other kinds.
-    const CAM_TO_CAM: &str = "calib_time: 09-Jan-2012 14:00:15
-corner_dist: 9.950000e-02
-S_rect_02: 1.242000e+03 3.750000e+02
-R_rect_02: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00
-P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
-S_rect_03: 1.242000e+03 3.750000e+02
-P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
-";
+    /// values), among rows of other kinds; the CLI's and the wheel's tests read the same file.
+    const CAM_TO_CAM: &str = include_str!("../../tests/fixtures/kitti_calib_cam_to_cam.txt");
 
     #[test]
     fn the_colour_pair_gives_focal_length_principal_point_and_baseline() {
