@@ -52,7 +52,8 @@ impl Camera {
             let reason = "neither a Middlebury calib.txt (a `cam0=` line) nor a KITTI one (`P_rect_02:` or `P2:`)";
             return Err(bad_format(path, "calibration", reason));
         }
-        Ok(middlebury::read_calib(path)?.camera())
+        let calib = middlebury::parse_calib(&text).map_err(|reason| bad_format(path, middlebury::CALIB, reason))?;
+        Ok(calib.camera())
     }
 
     pub fn depth(&self, disparity: f32) -> f32 {

@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 use super::camera::Camera;
 use super::{GroundTruth, bad_format, pfm, png};
 
-const CALIB: &str = "Middlebury calib.txt";
+pub(crate) const CALIB: &str = "Middlebury calib.txt";
 const MASK: &str = "Middlebury mask PNG";
 
 /// The parts of `calib.txt` that turn disparity into depth.
