@@ -10,12 +10,31 @@
 #      colour PNG; `cstr-cli info` shows the neon level; `--isa avx2` exits 2 naming x86-64;
 #      the CLI's `--isa` tests (caps, `info`, refusals);
 #   4. clippy -D warnings for aarch64 over the crates built.
-# It installs what it needs first (Debian 12: multiarch arm64, Debian's newer rustc with the
-# arm64 std, the cross linker, qemu-user), saying what it installs. Any failure stops it with a
-# non-zero exit. Run from anywhere; QEMU time says nothing about ARM speed.
+# The toolchain (`aarch64_decide` in scripts/aarch64-common.sh, one line saying which):
+#   - rustup's aarch64-unknown-linux-gnu target, where it is installed and a cross linker
+#     (aarch64-linux-gnu-gcc with its aarch64 C library) and qemu-aarch64 are on PATH;
+#   - else Debian 12's packages (Debian's newer rustc with the arm64 std, the cross linker,
+#     qemu-user), where all are installed;
+#   - else, under CI (CI=true: the step is required there) or with CSTR_AARCH64=install, it
+#     installs Debian's (multiarch arm64, the packages missing, as root or through sudo), saying
+#     what it installs;
+#   - else it skips the step with one line saying what it needs and how to run it (exit 0): it
+#     never installs packages or adds an architecture unasked.
+# Any failure stops it with a non-zero exit. Run from anywhere; QEMU time says nothing about ARM
+# speed.
 #
-# Env: CSTR_AARCH64_TARGET_DIR  its cargo target dir (default: <repo>/target/aarch64)
+# Usage: scripts/test-aarch64.sh [--dry-run]   (--dry-run: print the decision line and stop; exit
+#                                              1 where the step must run and cannot)
+# Env: CSTR_AARCH64             auto (default) | install | skip, as above
+#      CSTR_AARCH64_TOOLCHAIN   rustup | debian: consider that toolchain only
+#      CSTR_AARCH64_TARGET_DIR  its cargo target dir (default: <repo>/target/aarch64)
 set -Eeuo pipefail
+dry_run=0
+case "${1:-}" in
+    --dry-run) dry_run=1 ;;
+    "") ;;
+    *) echo "usage: scripts/test-aarch64.sh [--dry-run]" >&2; exit 2 ;;
+esac
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 
@@ -31,19 +50,25 @@ label=aarch64
 source "$repo/scripts/aarch64-common.sh"
 
 # --- 1. what it needs ---------------------------------------------------------------------------
-packages=(rustc-web cargo-web rust-web-clippy libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu
-    libc6-dev-arm64-cross qemu-user)
-install_packages "${packages[@]}"
+aarch64_decide "${aarch64_debian_packages[@]}" || exit 1
+if ((dry_run)); then
+    trap - ERR
+    exit 0
+fi
+case $aarch64_plan in
+    skip) trap - ERR; exit 0 ;;
+    install) install_packages "${aarch64_debian_packages[@]}" ;;
+esac
 
-# Debian's toolchain (cargo-clippy included: /usr/bin comes first) for the whole script; the
-# plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs as soon as a
+# The chosen toolchain for the whole script (Debian's: cargo-clippy included, /usr/bin first);
+# the plain qemu-aarch64 runs the test binaries (`qemu-aarch64 -L <sysroot>` hangs as soon as a
 # program starts a thread).
-export "${debian_toolchain[@]}"
+export "${aarch64_toolchain[@]}"
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER=qemu-aarch64
 # Neither CSTR_ISA nor a thread count from the caller: every level runs, on both cores.
 unset CSTR_ISA
-/usr/bin/cargo --version
-/usr/bin/rustc --version
+cargo --version
+rustc --version
 
 # --- 2. one build -------------------------------------------------------------------------------
 # One cargo invocation for everything: a `cargo test -p <one crate>` later would resolve the

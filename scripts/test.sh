@@ -24,7 +24,11 @@ bash scripts/check-one-build.sh
 # aarch64: the native engine (kernels, core, CLI; without burn) cross-built once and run under
 # QEMU at every aarch64 level (portable, neon): kernel tests, golden sets (every set at neon,
 # the committed fixture at portable), `cstr-cli predict`,
-# then clippy for aarch64. It installs Debian's cross toolchain and qemu-user where missing.
+# then clippy for aarch64. With rustup's aarch64 target (and a cross gcc and qemu-aarch64) or
+# Debian's cross packages where installed; else skipped with one line, nothing installed unasked;
+# under CI=true (or CSTR_AARCH64=install) it installs Debian's where missing. Its decision is
+# tested first, for every case, without installing or building anything.
+bash scripts/test-aarch64-decision.sh
 bash scripts/test-aarch64.sh
 # Clippy with warnings as errors, in the release profile so that it reuses the build scripts and
 # proc-macros the tests compiled.
