@@ -129,7 +129,8 @@ fn wgpu_device() -> Result<Device> {
 }
 
 /// Sizes the process-wide rayon pool that both backends and the host-side kernels use.
-/// Without a call, rayon's default applies (`RAYON_NUM_THREADS`, else one thread per core).
+/// Without a call (or [`use_default_threads`]), rayon's default applies (`RAYON_NUM_THREADS`,
+/// else one thread per logical CPU, SMT siblings included).
 /// The pool can be sized once per process; a later call with another size is an error.
 pub fn set_num_threads(threads: usize) -> Result<()> {
     if threads == 0 {
@@ -143,4 +144,19 @@ pub fn set_num_threads(threads: usize) -> Result<()> {
             rayon::current_num_threads()
         ))),
     }
+}
+
+/// Sizes the process-wide pool to [`crate::default_num_threads`] (`RAYON_NUM_THREADS`, else
+/// one thread per physical core) where it does not run yet; one that runs keeps its size. What a
+/// caller that names no thread count does.
+pub fn use_default_threads() {
+    // An error means the pool runs already, at whatever size it was given: nothing to do.
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(crate::default_num_threads()).build_global();
+}
+
+/// The size of the process-wide pool, started at [`crate::default_num_threads`] where nothing
+/// sized it yet.
+pub fn pool_threads() -> usize {
+    use_default_threads();
+    rayon::current_num_threads()
 }

@@ -17,6 +17,7 @@ pub mod batch;
 #[cfg(feature = "burn")]
 pub mod burn_engine;
 pub mod convert;
+pub mod cpus;
 pub mod default_weights;
 pub mod error;
 pub mod formats;
@@ -30,8 +31,9 @@ pub mod predictor;
 pub use cstr_kernels::testing;
 pub mod weights;
 
-pub use backend::{Backend, set_num_threads};
+pub use backend::{Backend, pool_threads, set_num_threads, use_default_threads};
 pub use convert::{ConvertReport, convert_checkpoint};
+pub use cpus::{default_num_threads, physical_cores};
 pub use cstr_kernels::{Isa, IsaError, Level};
 pub use default_weights::find_weights;
 pub use error::{Error, Result};
