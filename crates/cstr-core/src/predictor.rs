@@ -1,5 +1,6 @@
 //! The user-facing engine: load weights once, then predict disparity and occlusion for pairs.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 #[cfg(feature = "burn")]
@@ -8,6 +9,7 @@ use cstr_kernels::{Isa, Level};
 use image::DynamicImage;
 
 use crate::backend::Backend;
+use crate::batch::{JobPlan, run_in_flight};
 #[cfg(feature = "burn")]
 use crate::burn_engine::{self, ops::CustomOps};
 use crate::error::{Error, Result};
@@ -291,14 +293,38 @@ impl Model {
         Ok((prediction, trace))
     }
 
-    /// Predicts several pairs; each result is the one the pair would get alone.
+    /// Predicts several pairs, one after another, each on every thread of the process pool; each
+    /// result is the one the pair would get alone.
     pub fn predict_batch(&self, pairs: &[(NormalizedImage, NormalizedImage)]) -> Result<Vec<Prediction>> {
+        self.predict_batch_in_flight(pairs, JobPlan { jobs: 1, threads_per_job: rayon::current_num_threads() })
+    }
+
+    /// Predicts several pairs, `plan.jobs` at once on `plan.threads_per_job` threads each
+    /// ([`run_in_flight`]); each result is the one the pair would get alone, whatever the plan.
+    /// Every pair is checked (sizes, memory limit) before any runs; the first error stops the
+    /// batch.
+    pub fn predict_batch_in_flight(
+        &self,
+        pairs: &[(NormalizedImage, NormalizedImage)],
+        plan: JobPlan,
+    ) -> Result<Vec<Prediction>> {
         for (l, r) in pairs {
             check_pair(l, r)?;
             self.check_memory(l.height, l.width)?;
         }
-        // Pairs run one after another: each forward pass already uses every thread.
-        pairs.iter().map(|(l, r)| self.run(l, r, None)).collect()
+        let mut results: Vec<Option<Result<Prediction>>> = (0..pairs.len()).map(|_| None).collect();
+        run_in_flight(
+            pairs,
+            plan,
+            |(l, r)| self.run(l, r, None),
+            |index, result| {
+                let failed = result.is_err();
+                results[index] = Some(result);
+                if failed { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+            },
+        )?;
+        // After a failure some pairs never ran: the failure is among those that did.
+        results.into_iter().flatten().collect()
     }
 
     fn run(&self, left: &NormalizedImage, right: &NormalizedImage, trace: Option<&mut Trace>) -> Result<Prediction> {
