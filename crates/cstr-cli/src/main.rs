@@ -22,7 +22,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    Predict(commands::predict::PredictArgs),
+    // Boxed: its many options make it several times the size of the other commands' arguments.
+    Predict(Box<commands::predict::PredictArgs>),
     Eval(commands::eval::EvalArgs),
     Convert(commands::weights::ConvertArgs),
     Info(commands::weights::InfoArgs),
@@ -30,7 +31,7 @@ enum Command {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Predict(args) => commands::predict::run(args),
+        Command::Predict(args) => commands::predict::run(*args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Convert(args) => commands::weights::convert(args),
         Command::Info(args) => commands::weights::info(args),

@@ -260,3 +260,98 @@ fn skip_existing_resumes_a_run_without_redoing_finished_pairs() {
     assert!(again.status.success(), "{}", stderr(&again));
     assert!(stderr(&again).contains("0 pair(s) in") && stderr(&again).contains("3 skipped"), "{}", stderr(&again));
 }
+
+/// Four pairs in `root/L` and `root/R` that each give other outputs (the fixture, its two images
+/// swapped, both mirrored, and a crop), and a fifth, `e`, whose right image is corrupt.
+fn distinct_pairs_and_a_corrupt_one(root: &Path) -> (String, String) {
+    let open = |name: &str| image::open(fixture().join(name)).unwrap();
+    let (left, right) = (open("left.png"), open("right.png"));
+    let variants = [
+        ("a", left.clone(), right.clone()),
+        ("b", right.clone(), left.clone()),
+        ("c", right.fliph(), left.fliph()),
+        ("d", left.crop_imm(10, 6, 180, 120), right.crop_imm(10, 6, 180, 120)),
+        ("e", left.clone(), right.clone()),
+    ];
+    for dir in ["L", "R"] {
+        std::fs::create_dir_all(root.join(dir)).unwrap();
+    }
+    for (name, l, r) in variants {
+        l.save(root.join(format!("L/{name}.png"))).unwrap();
+        r.save(root.join(format!("R/{name}.png"))).unwrap();
+    }
+    std::fs::write(root.join("R/e.png"), b"not a png").unwrap();
+    (path(&root.join("L")).to_string(), path(&root.join("R")).to_string())
+}
+
+/// The name and bytes of every file of `dir` (its subfolders left out).
+fn read_all(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let files = files_in(dir).into_iter().filter(|name| dir.join(name).is_file());
+    files.map(|name| (name.clone(), std::fs::read(dir.join(&name)).unwrap())).collect()
+}
+
+/// `--jobs 3` writes the files `--jobs 1` writes, byte for byte; the bad pair is reported and
+/// the others go on; `--skip-existing` resumes with jobs as without.
+#[test]
+fn several_pairs_in_flight_write_the_same_bytes() {
+    let root = scratch("batch-jobs");
+    let (l, r) = distinct_pairs_and_a_corrupt_one(&root);
+    let w = weights();
+    let run = |out_dir: &Path, extra: &[&str]| {
+        let mut args = vec!["predict", "--weights", &w, &l, &r, "--output-dir", path(out_dir)];
+        args.extend_from_slice(&[
+            "--disparity",
+            "{name}.pfm",
+            "--occlusion",
+            "{name}_occ.png",
+            "--color",
+            "c/{name}.png",
+        ]);
+        args.extend_from_slice(extra);
+        cli(&args)
+    };
+    let (one_dir, three_dir) = (root.join("one"), root.join("three"));
+    let one = run(&one_dir, &["--jobs", "1", "--threads", "2"]);
+    let three = run(&three_dir, &["--jobs", "3", "--threads", "3"]);
+    for (out, plan) in [(&one, "1 at once on 2 thread(s) each"), (&three, "3 at once on 1 thread(s) each")] {
+        let message = stderr(out);
+        assert_eq!(out.status.code(), Some(2), "{message}");
+        assert!(message.contains("failed: pair `e`: ") && message.contains("e.png: cannot decode image"), "{message}");
+        assert!(message.contains("4 pair(s) in") && message.contains("1 failed"), "summary: {message}");
+        assert!(message.contains(plan), "summary: {message}");
+        assert!(message.contains("error: 1 of 5 pair(s) failed: e"), "{message}");
+    }
+    let names = ["a", "b", "c", "d"];
+    let mut want: Vec<String> = names.iter().flat_map(|n| [format!("{n}.pfm"), format!("{n}_occ.png")]).collect();
+    want.push("c".into()); // the colour images' folder
+    want.sort();
+    assert_eq!(files_in(&three_dir), want);
+    assert_eq!(read_all(&three_dir), read_all(&one_dir));
+    assert_eq!(read_all(&three_dir.join("c")), read_all(&one_dir.join("c")));
+    assert_eq!(files_in(&three_dir.join("c")).len(), 4);
+    let disparity = |name: &str| std::fs::read(one_dir.join(format!("{name}.pfm"))).unwrap();
+    assert!(names.iter().all(|n| *n == "a" || disparity(n) != disparity("a")), "each pair's outputs differ");
+
+    // Resumed with jobs: a marker stays, a lost output is made again, the fixed pair runs.
+    std::fs::write(three_dir.join("a.pfm"), b"marker").unwrap();
+    std::fs::remove_file(three_dir.join("c_occ.png")).unwrap();
+    std::fs::copy(root.join("R/a.png"), root.join("R/e.png")).unwrap();
+    let resumed = run(&three_dir, &["--jobs", "3", "--threads", "3", "--skip-existing"]);
+    let message = stderr(&resumed);
+    assert!(resumed.status.success(), "{message}");
+    assert!(message.contains("2 pair(s) in") && message.contains("3 skipped"), "{message}");
+    assert!(message.contains("2 at once on 1 thread(s) each"), "no more jobs than pairs left: {message}");
+    assert_eq!(std::fs::read(three_dir.join("a.pfm")).unwrap(), b"marker", "a was skipped");
+    assert_eq!(std::fs::read(three_dir.join("c_occ.png")).unwrap(), std::fs::read(one_dir.join("c_occ.png")).unwrap());
+    // e, repaired, is a's pair again: a's bytes.
+    assert_eq!(std::fs::read(three_dir.join("e.pfm")).unwrap(), std::fs::read(one_dir.join("a.pfm")).unwrap());
+}
+
+#[test]
+fn jobs_must_be_at_least_one() {
+    let root = scratch("batch-jobs-zero");
+    copy_pair(&root.join("L/a.png"), &root.join("R/a.png"));
+    let out = predict_folders(&root, &root.join("out"), &["--jobs", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--jobs: the number of pairs at once must be at least 1"), "{}", stderr(&out));
+}

@@ -10,6 +10,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 use cstr_core::{Backend, Level, Model, Precision};
 
+use crate::failure::bad_input;
+
 /// How to load and run the model.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
@@ -31,7 +33,8 @@ pub struct ModelArgs {
     /// highest this CPU has, capped by $CSTR_ISA)
     #[arg(long, value_name = "LEVEL", value_parser = parse_isa)]
     pub isa: Option<Level>,
-    /// Worker threads (default: one per core)
+    /// Worker threads in all (default: $RAYON_NUM_THREADS, else one per physical core this
+    /// process may use; SMT siblings share a core's arithmetic and add nothing)
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
     /// Refuse inputs whose estimated peak memory is above SIZE (e.g. 4G, 512M, or `none`).
@@ -88,13 +91,31 @@ pub fn parse_isa(text: &str) -> Result<Level, String> {
 }
 
 impl ModelArgs {
-    /// Sizes the thread pool (before any parallel work starts) and loads the weights.
-    pub fn load(&self) -> Result<Model> {
-        if let Some(threads) = self.threads {
-            cstr_core::set_num_threads(threads)?;
+    /// The threads the run may use in all: `--threads`, else [`cstr_core::default_num_threads`].
+    pub fn threads(&self) -> Result<usize> {
+        match self.threads {
+            Some(0) => bad_input!("--threads: the thread count must be at least 1"),
+            Some(threads) => Ok(threads),
+            None => Ok(cstr_core::default_num_threads()),
         }
+    }
+
+    /// `--max-memory`, else 80 % of the machine's memory; `None`: no limit.
+    pub fn memory_limit(&self) -> Option<u64> {
+        self.max_memory.map_or_else(default_memory_limit, |m| m.0)
+    }
+
+    /// Sizes the thread pool to [`Self::threads`] (before any parallel work starts) and loads
+    /// the weights.
+    pub fn load(&self) -> Result<Model> {
+        self.load_with_pool(self.threads()?)
+    }
+
+    /// Sizes the process-wide thread pool to `pool_threads` and loads the weights.
+    pub fn load_with_pool(&self, pool_threads: usize) -> Result<Model> {
+        cstr_core::set_num_threads(pool_threads)?;
         let weights = self.weights_path()?;
-        let limit = self.max_memory.map_or_else(default_memory_limit, |m| m.0);
+        let limit = self.memory_limit();
         if self.backend == cstr_core::Backend::Native {
             cstr_alloc::tune_for_native(cstr_alloc::Scope::Process);
         }

@@ -1,18 +1,22 @@
 //! `cstr-cli predict`: disparity (and occlusion, colour, depth, point cloud) for one pair or
 //! for many (two folders, a benchmark folder, or a list file).
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use cstr_core::batch::{Camera, NAME_PLACEHOLDER, OutputRequest, Pair, pairs, write_all};
+use cstr_core::batch::{
+    Camera, JobPlan, NAME_PLACEHOLDER, OutputRequest, Pair, default_plan, pairs, run_in_flight, write_all,
+};
 use cstr_core::formats::png;
 use cstr_core::{Model, load_image};
 
 use super::ModelArgs;
 use crate::failure::{bad_input, one_line};
 use crate::progress;
+use indicatif::ProgressBar;
 
 const EXAMPLES: &str = "\
 Examples:
@@ -26,6 +30,7 @@ Examples:
   cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --disparity '{name}.png'
   cstr-cli predict --weights cstr.safetensors --list pairs.txt --output-dir out
   cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --skip-existing   # resume
+  cstr-cli predict --weights cstr.safetensors KITTI_2015/training --output-dir out --jobs 4 --threads 64
 
 Formats by extension: disparity .pfm | .png (KITTI uint16, d*256) | .npy; occlusion .png | .pfm | .npy;
 colour .png; depth .pfm | .npy; point cloud .ply. With several pairs, output paths are templates
@@ -33,7 +38,12 @@ under --output-dir in which {name} is the pair's name (default: --disparity '{na
 folders they name (`disp/{name}.png`, `{name}/occ.png`) are made as needed. For one pair, an
 output that cannot be written (its folder missing) is an error before any work.
 A pair that fails (unreadable image, mismatched sizes) is reported and the others go on; the run
-then lists the failures and exits with 2. --fail-fast stops at the first one instead.";
+then lists the failures and exits with 2. --fail-fast stops at the first one instead (with
+--jobs, the pairs already running finish).
+With many pairs, --jobs N runs N pairs at once, each on --threads ÷ N threads; the files are the
+same, byte for byte, whatever N. The default N is 1 where one pair uses the cores well (up to
+16 threads on the native engine), and more on machines with more cores, as many as fit in
+--max-memory.";
 
 #[derive(Args, Debug)]
 #[command(about = "Predict disparity and occlusion for stereo pairs", after_help = EXAMPLES)]
@@ -93,6 +103,10 @@ pub struct PredictArgs {
     /// before starting), instead of reporting it and going on with the others
     #[arg(long)]
     pub fail_fast: bool,
+    /// With many pairs, run N pairs at once, each on --threads ÷ N threads (default: from the
+    /// native engine's scaling with the thread count and the memory limit; 1 on the burn engine)
+    #[arg(long, value_name = "N")]
+    pub jobs: Option<usize>,
 }
 
 /// Where the pairs come from, and whether outputs are plain paths or templates.
@@ -116,6 +130,19 @@ impl PredictArgs {
             depth: self.depth.clone(),
             ply: self.ply.clone(),
             camera,
+        }
+    }
+
+    /// How many pairs run at once on how many threads: `--jobs` (each job `threads ÷ jobs`
+    /// threads), else [`default_plan`] at the size of the largest of the first pairs.
+    fn plan(&self, threads: usize, pairs: &[&Pair]) -> Result<JobPlan> {
+        match self.jobs {
+            Some(0) => bad_input!("--jobs: the number of pairs at once must be at least 1"),
+            Some(jobs) => Ok(JobPlan::split(threads, jobs, pairs.len())),
+            None => {
+                let largest = largest_size(&pairs[..pairs.len().min(SIZE_SAMPLE)]);
+                Ok(default_plan(self.model.backend, threads, self.model.memory_limit(), largest, pairs.len()))
+            }
         }
     }
 
@@ -147,6 +174,20 @@ impl PredictArgs {
     }
 }
 
+/// How many pairs' image headers the default plan reads for the size of the largest: a
+/// benchmark's images have one size or a few, and a long list should not wait on its headers.
+const SIZE_SAMPLE: usize = 32;
+
+/// The largest `(height, width)` of the left images of `pairs` (those whose header reads).
+fn largest_size(pairs: &[&Pair]) -> (usize, usize) {
+    pairs
+        .iter()
+        .filter_map(|pair| image::image_dimensions(&pair.left).ok())
+        .map(|(w, h)| (h as usize, w as usize))
+        .max_by_key(|&(h, w)| h * w)
+        .unwrap_or((0, 0))
+}
+
 /// Runs one pair and writes its outputs.
 fn predict_pair(model: &Model, pair: &Pair, request: &OutputRequest) -> Result<()> {
     let left = load_image(&pair.left)?;
@@ -162,8 +203,11 @@ fn predict_pair(model: &Model, pair: &Pair, request: &OutputRequest) -> Result<(
 struct BatchReport {
     done: usize,
     skipped: usize,
-    /// The names of the pairs that failed (each reason is reported as it happens).
+    /// The names of the pairs that failed, in the pairs' order (each reason is reported as it
+    /// happens).
     failed: Vec<String>,
+    /// How the pairs ran: how many at once, on how many threads each.
+    plan: Option<JobPlan>,
 }
 
 impl BatchReport {
@@ -181,40 +225,61 @@ impl BatchReport {
         if !self.failed.is_empty() {
             line += &format!("; {} failed", self.failed.len());
         }
+        if let Some(plan) = self.plan.filter(|_| self.done + self.failed.len() > 0) {
+            line += &format!("; {} at once on {} thread(s) each", plan.jobs, plan.threads_per_job);
+        }
         line
     }
 }
 
-/// Runs every pair; a pair that fails is recorded and the others go on, unless `fail_fast`.
+/// Splits off the pairs whose outputs all exist already (with `--skip-existing`): they need
+/// no model, and the plan is made for the others.
+fn pairs_to_run<'a>(pairs: &'a [Pair], dir: &Path, request: &OutputRequest, skip_existing: bool) -> Vec<&'a Pair> {
+    pairs.iter().filter(|pair| !(skip_existing && request.for_pair(dir, &pair.name).all_exist())).collect()
+}
+
+/// Runs `pairs`, `plan.jobs` at a time; a pair that fails is recorded and the others go on,
+/// unless `fail_fast`. The bar advances as each pair finishes.
 fn run_many(
     model: &Model,
-    pairs: &[Pair],
+    pairs: &[&Pair],
     dir: &Path,
     request: &OutputRequest,
-    args: &PredictArgs,
+    plan: JobPlan,
+    fail_fast: bool,
+    bar: &ProgressBar,
 ) -> Result<BatchReport> {
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
-    let bar = progress::bar(pairs.len(), "predict");
-    let mut report = BatchReport::default();
-    for pair in pairs {
+    let mut report = BatchReport { plan: Some(plan), ..BatchReport::default() };
+    let (mut failed, mut first_error) = (Vec::new(), None);
+    let work = |pair: &&Pair| {
         bar.set_message(pair.name.clone());
         let outputs = request.for_pair(dir, &pair.name);
-        if args.skip_existing && outputs.all_exist() {
-            report.skipped += 1;
-        } else {
-            let done = outputs.create_folders().map_err(Into::into).and_then(|()| predict_pair(model, pair, &outputs));
-            match done.with_context(|| format!("pair `{}`", pair.name)) {
-                Ok(()) => report.done += 1,
-                Err(err) if args.fail_fast => return Err(err),
-                Err(err) => {
-                    bar.suspend(|| eprintln!("failed: {}", one_line(&err)));
-                    report.failed.push(pair.name.clone());
-                }
+        outputs
+            .create_folders()
+            .map_err(Into::into)
+            .and_then(|()| predict_pair(model, pair, &outputs))
+            .with_context(|| format!("pair `{}`", pair.name))
+    };
+    run_in_flight(pairs, plan, work, |index, done| {
+        bar.inc(1);
+        match done {
+            Ok(()) => report.done += 1,
+            Err(err) if fail_fast => {
+                first_error.get_or_insert(err); // a pair in flight beside it may fail too
+                return ControlFlow::Break(());
+            }
+            Err(err) => {
+                bar.suspend(|| eprintln!("failed: {}", one_line(&err)));
+                failed.push(index);
             }
         }
-        bar.inc(1);
+        ControlFlow::Continue(())
+    })?;
+    if let Some(err) = first_error {
+        return Err(err);
     }
-    bar.finish_and_clear();
+    failed.sort_unstable();
+    report.failed = failed.into_iter().map(|index| pairs[index].name.clone()).collect();
     Ok(report)
 }
 
@@ -251,14 +316,25 @@ pub fn run(args: PredictArgs) -> Result<()> {
         Job::Many(..) => request.check_templates()?,
     }
 
-    let started = Instant::now();
-    let model = args.model.load()?;
-    let load_time = started.elapsed();
+    let threads = args.model.threads()?;
     match job {
-        Job::Single(pair) => predict_pair(&model, &pair, &request),
+        Job::Single(pair) => {
+            let model = args.model.load_with_pool(threads)?;
+            predict_pair(&model, &pair, &request)
+        }
         Job::Many(pairs, dir) => {
+            let todo = pairs_to_run(&pairs, &dir, &request, args.skip_existing);
+            let plan = args.plan(threads, &todo)?;
+            let started = Instant::now();
+            let model = args.model.load_with_pool(plan.threads_per_job)?;
+            let load_time = started.elapsed();
+            std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create output folder", dir.display()))?;
+            let bar = progress::bar(pairs.len(), "predict");
+            bar.inc((pairs.len() - todo.len()) as u64);
             let run_started = Instant::now();
-            let report = run_many(&model, &pairs, &dir, &request, &args)?;
+            let mut report = run_many(&model, &todo, &dir, &request, plan, args.fail_fast, &bar)?;
+            bar.finish_and_clear();
+            report.skipped = pairs.len() - todo.len();
             eprintln!("{}", report.summary(load_time, run_started.elapsed()));
             if !report.failed.is_empty() {
                 bad_input!("{} of {} pair(s) failed: {}", report.failed.len(), pairs.len(), listed(&report.failed));
