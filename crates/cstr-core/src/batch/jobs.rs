@@ -14,18 +14,19 @@ use std::sync::mpsc;
 use crate::{Backend, Error, Result, estimate_peak_bytes};
 
 /// Predicted parallel efficiency of one native forward pass at KITTI size (375×1242, f32) on T
-/// threads: the 1-thread time ÷ (T × the T-thread time). The first two rows are measured; the
-/// rest are an estimate, and every row is to be replaced by the output of
+/// threads: the 1-thread time ÷ (T × the T-thread time). A placeholder until the scaling model
+/// measures it: every row is to be replaced by the output of
 /// `CSTR_SCALING_JSON=scaling.json cargo bench -p cstr-benches --bench scaling`
-/// (its `threads.T.efficiency`).
+/// (its `threads.T.efficiency`, T = 1, 2, 4, …, 64).
 ///
-/// Measured (T = 1, 2): `cstr-cli predict` on one KITTI 2015 pair with trained weights,
-/// `--threads 1` and `--threads 2` alternated, median of 3, on a 2-core AMD EPYC (Zen 5) VM
-/// shared with other work. Estimated (T ≥ 4): the 2-thread efficiency times the efficiency from
-/// 2 threads that a read of the code's task splits gives (84 % at 16 threads, 51 % at 64;
-/// issue 35), interpolated linearly in log2 T between 2, 16 and 64.
+/// Until then: T = 2 is 5.1 s on one thread (issue 35's figure) ÷ (2 × 2.72 s on two threads,
+/// docs/performance.md's quiet `--isa avx512` run on the 2-core AMD EPYC, Zen 5); a fresh 1-
+/// against 2-thread run on that VM (`scripts/jobs-throughput.sh` with splits 1x1 1x2) gave no
+/// speed-up at all under a load of 17 from other work, so it is not used. T ≥ 4 is that times
+/// the efficiency from 2 threads that issue 35's read of the task splits estimates (84 % at 16
+/// threads, 51 % at 64), interpolated linearly in log2 T between 2, 16 and 64.
 pub const SCALING_CURVE: &[(usize, f64)] =
-    &[(1, 1.0), (2, 0.96), (4, 0.909), (8, 0.857), (16, 0.806), (32, 0.648), (64, 0.490)];
+    &[(1, 1.0), (2, 0.94), (4, 0.890), (8, 0.839), (16, 0.790), (32, 0.634), (64, 0.479)];
 
 /// The least predicted efficiency a pair's thread count may have: past it, the cores do more
 /// for the batch as another pair in flight than as more threads on this one. Running every pair
@@ -186,8 +187,8 @@ mod tests {
         assert_eq!(threads_per_pair(1), 1);
         assert_eq!(threads_per_pair(2), 2);
         assert_eq!(threads_per_pair(3), 2, "between rows: the row below");
-        assert_eq!(threads_per_pair(16), 16);
-        assert_eq!(threads_per_pair(64), 16, "past 16 the curve is under {MIN_EFFICIENCY}");
+        assert_eq!(threads_per_pair(16), 8, "at 16 the curve is under {MIN_EFFICIENCY}");
+        assert_eq!(threads_per_pair(64), 8);
         assert_eq!(threads_per_pair(0), 1);
     }
 
@@ -195,9 +196,11 @@ mod tests {
     fn two_cores_run_one_pair_and_many_cores_several() {
         let kitti = crate::estimate_peak_bytes(375, 1242);
         assert_eq!(default_jobs(2, Some(16 << 30), kitti), 1);
-        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 4);
-        assert_eq!(default_jobs(128, None, kitti), 8);
-        assert_eq!(default_jobs(48, None, kitti), 3, "48 cores: 3 jobs of 16 threads");
+        assert_eq!(default_jobs(8, Some(16 << 30), kitti), 1);
+        assert_eq!(default_jobs(16, Some(16 << 30), kitti), 2);
+        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 8);
+        assert_eq!(default_jobs(128, None, kitti), 16);
+        assert_eq!(default_jobs(44, None, kitti), 5, "44 cores: 5 jobs of 8 threads, 4 cores left");
     }
 
     #[test]
@@ -210,8 +213,10 @@ mod tests {
     fn the_default_plan_splits_the_threads_on_the_native_engine_only() {
         let kitti = (375, 1242);
         let native = default_plan(Backend::Native, 64, None, kitti, 1000);
-        assert_eq!(native, JobPlan { jobs: 4, threads_per_job: 16 });
+        assert_eq!(native, JobPlan { jobs: 8, threads_per_job: 8 });
         assert_eq!(default_plan(Backend::Native, 64, None, kitti, 2), JobPlan { jobs: 2, threads_per_job: 32 });
+        let tight = default_plan(Backend::Native, 64, Some(600 * MIB), kitti, 1000);
+        assert_eq!(tight, JobPlan { jobs: 2, threads_per_job: 32 }, "two KITTI pairs' estimates fit in 600 MiB");
         assert_eq!(default_plan(Backend::Flex, 64, None, kitti, 1000), JobPlan { jobs: 1, threads_per_job: 64 });
     }
 
