@@ -27,6 +27,8 @@ fn cstr_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<batch::PyOutputSpec>()?;
     m.add_function(wrap_pyfunction!(batch::find_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(model::isa_levels, m)?)?;
+    m.add_function(wrap_pyfunction!(model::physical_cores, m)?)?;
+    m.add_function(wrap_pyfunction!(model::default_plan_for, m)?)?;
     m.add_function(wrap_pyfunction!(formats::read_image, m)?)?;
     m.add_function(wrap_pyfunction!(formats::read_pfm, m)?)?;
     m.add_function(wrap_pyfunction!(formats::write_pfm, m)?)?;

@@ -6,9 +6,10 @@
 
 use std::path::PathBuf;
 
+use cstr_core::batch::{JobPlan, default_plan};
 use cstr_core::{Backend, Level, Model, NormalizedImage, Precision, Prediction};
 use numpy::PyArray2;
-use pyo3::exceptions::PyKeyError;
+use pyo3::exceptions::{PyKeyError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyList;
 
@@ -30,8 +31,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
 ///         transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
 ///         with AMX-BF16, else ``ValueError``).
-///     threads: size of the process-wide compute thread pool; ``None`` keeps the default
-///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+///     threads: size of the process-wide compute thread pool; ``None`` keeps the size it has,
+///         or starts it at ``RAYON_NUM_THREADS``, else one thread per physical core this
+///         process may use (``physical_cores()``). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
 ///         above this, before any work starts; ``None`` (default) sets no limit.
 ///     isa: instruction-set level of the host kernels (on flex and ndarray, those of the burn
@@ -70,8 +72,9 @@ impl PyModel {
         let backend: Backend = backend.parse().map_err(to_py)?;
         let precision: Precision = precision.parse().map_err(to_py)?;
         let isa = isa.map(str::parse::<Level>).transpose().map_err(|e| to_py(e.into()))?;
-        if let Some(threads) = threads {
-            cstr_core::set_num_threads(threads).map_err(to_py)?;
+        match threads {
+            Some(threads) => cstr_core::set_num_threads(threads).map_err(to_py)?,
+            None => cstr_core::use_default_threads(),
         }
         if backend == Backend::Native {
             // mimalloc's options only: the process's other libraries keep their pages.
@@ -118,24 +121,43 @@ impl PyModel {
     ///
     /// Args:
     ///     pairs: a sequence of ``(left, right)`` tuples (pairs may differ in size).
+    ///     jobs: how many pairs run at once, each on the pool's threads ÷ ``jobs``; the results
+    ///         are the same, bit for bit, whatever ``jobs``. ``None`` (default) picks it as
+    ///         ``default_plan`` does for the pool's size, the largest pair and ``max_memory``
+    ///         (1 where one pair uses the threads well, and on the burn engine).
     ///
     /// Returns:
     ///     list[Prediction], in the order of ``pairs``.
     ///
+    /// Raises:
+    ///     ValueError: a bad pair (naming it), or ``jobs`` < 1.
+    ///
     /// Example:
-    ///     >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
+    ///     >>> preds = model.predict_batch([(l0, r0), (l1, r1)], jobs=2)
     ///     >>> [p.disparity.mean() for p in preds]
+    #[pyo3(signature = (pairs, jobs = None))]
     fn predict_batch(
         &self,
         py: Python<'_>,
         pairs: Vec<(Bound<'_, PyAny>, Bound<'_, PyAny>)>,
+        jobs: Option<usize>,
     ) -> PyResult<Vec<PyPrediction>> {
         let inputs = pairs
             .iter()
             .enumerate()
             .map(|(i, (l, r))| batch_pair(l, r).map_err(|e| with_context(py, e, &format!("pair {i}"))))
             .collect::<PyResult<Vec<_>>>()?;
-        let predictions = py.detach(|| self.inner.predict_batch(&inputs)).map_err(to_py)?;
+        let threads = cstr_core::pool_threads();
+        let plan = match jobs {
+            Some(0) => return Err(PyValueError::new_err("jobs must be at least 1")),
+            Some(jobs) => JobPlan::split(threads, jobs, inputs.len()),
+            None => {
+                let largest = inputs.iter().map(|(l, _)| (l.height, l.width)).max_by_key(|&(h, w)| h * w);
+                let (backend, limit) = (self.inner.backend(), self.inner.max_memory());
+                default_plan(backend, threads, limit, largest.unwrap_or((0, 0)), inputs.len())
+            }
+        };
+        let predictions = py.detach(|| self.inner.predict_batch_in_flight(&inputs, plan)).map_err(to_py)?;
         predictions.into_iter().map(|p| PyPrediction::new(py, p)).collect()
     }
 
@@ -268,4 +290,50 @@ impl PyPrediction {
 #[pyfunction]
 pub fn isa_levels() -> Vec<&'static str> {
     Level::ALL.into_iter().filter(|level| level.missing_features().is_empty()).map(Level::name).collect()
+}
+
+/// The physical cores this process may run on (SMT siblings counted once, within its CPU
+/// affinity and cgroup quota): the size ``Model(threads=None)`` starts the pool at where
+/// ``RAYON_NUM_THREADS`` is not set.
+///
+/// Example:
+///     >>> cstr_rs.physical_cores()
+///     16
+#[pyfunction]
+pub fn physical_cores() -> usize {
+    cstr_core::physical_cores()
+}
+
+/// How to run many pairs of one size on ``threads`` threads, as ``cstr-cli predict`` and
+/// ``Model.predict_batch(jobs=None)`` choose it: each pair on the most threads that the native
+/// engine's scaling curve still runs at 80 % efficiency or more, as many pairs at once as fill
+/// ``threads`` and fit in ``memory_limit`` bytes (``None``: no limit) by the engine's
+/// peak-memory estimate. On a cluster, the same split of one machine's CPUs gives Ray actors and
+/// threads per actor.
+///
+/// Args:
+///     threads: the threads in all (``None``: ``physical_cores()``).
+///     height, width: the pairs' size (default KITTI's).
+///     memory_limit: bytes all pairs in flight may take together.
+///
+/// Returns:
+///     ``(jobs, threads_per_job)``.
+///
+/// Example:
+///     >>> cstr_rs.default_plan(64)
+///     (8, 8)
+#[pyfunction]
+#[pyo3(name = "default_plan", signature = (threads = None, height = 375, width = 1242, *, memory_limit = None))]
+pub fn default_plan_for(
+    threads: Option<usize>,
+    height: usize,
+    width: usize,
+    memory_limit: Option<u64>,
+) -> PyResult<(usize, usize)> {
+    let threads = threads.unwrap_or_else(cstr_core::physical_cores);
+    if threads == 0 {
+        return Err(PyValueError::new_err("threads must be at least 1"));
+    }
+    let plan = default_plan(Backend::Native, threads, memory_limit, (height, width), usize::MAX);
+    Ok((plan.jobs, plan.threads_per_job))
 }

@@ -1,5 +1,6 @@
 """Inference through the bindings: parity with the official outputs, input layouts, threads."""
 
+import os
 import platform
 import threading
 
@@ -140,6 +141,45 @@ def test_predict_batch_equals_single_predictions(model, pair, baseline):
     assert second.disparity.shape == (130, 150) and second.disparity_low_res.shape == (33, 38)
     assert_same(second, model.predict(*small))
     assert model.predict_batch([]) == []
+
+
+def _distinct_pairs(pair):
+    """Four pairs that each give other outputs: the fixture, swapped, mirrored, and cropped."""
+    left, right = pair
+    return [
+        pair,
+        (right, left),
+        (np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1])),
+        (left[:120, :180], right[:120, :180]),
+    ]
+
+
+@pytest.mark.parametrize("jobs", [2, 3, None])
+def test_predict_batch_with_jobs_gives_the_same_bits(model, pair, jobs):
+    pairs = _distinct_pairs(pair)
+    one_at_a_time = model.predict_batch(pairs, jobs=1)
+    in_flight = model.predict_batch(pairs, jobs=jobs)
+    assert len(in_flight) == len(pairs)
+    for alone, together in zip(one_at_a_time, in_flight):
+        assert_same(alone, together)  # bit for bit, in the order of the pairs
+    assert not np.array_equal(one_at_a_time[0].disparity, one_at_a_time[1].disparity), "the pairs differ"
+
+
+def test_predict_batch_jobs_must_be_positive(model, pair):
+    with pytest.raises(ValueError, match="jobs must be at least 1"):
+        model.predict_batch([pair], jobs=0)
+    with pytest.raises(ValueError, match="pair 1"):
+        model.predict_batch([pair, (pair[0], pair[1][:, :100])], jobs=2)
+
+
+def test_default_plan_splits_a_machine_by_the_scaling_curve():
+    assert cstr_rs.default_plan(2) == (1, 2)
+    assert cstr_rs.default_plan(64) == (8, 8)
+    # Two KITTI pairs' peak estimates (about 270 MiB each) fit in 600 MiB, three do not.
+    assert cstr_rs.default_plan(64, memory_limit=600 << 20) == (2, 32)
+    assert 1 <= cstr_rs.physical_cores() <= os.cpu_count()
+    jobs, threads = cstr_rs.default_plan()
+    assert jobs * threads <= cstr_rs.physical_cores()
 
 
 def test_image_below_minimum_size_is_padded_and_cropped(model, pair):

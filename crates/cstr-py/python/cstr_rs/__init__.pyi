@@ -62,8 +62,9 @@ class Model:
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
             transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
             with AMX-BF16).
-        threads: size of the process-wide compute thread pool; ``None`` keeps the default
-            (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
+        threads: size of the process-wide compute thread pool; ``None`` keeps the size it has,
+            or starts it at ``RAYON_NUM_THREADS``, else one thread per physical core this
+            process may use (``physical_cores()``). It can be set once per process.
         max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
             above this, before any work starts; ``None`` (default) sets no limit.
         isa: instruction-set level of the host kernels (the native engine's, and on flex and
@@ -124,12 +125,37 @@ class Model:
             >>> pred = model.predict(left, right)
             >>> depth_m = focal_px * baseline_m / pred.disparity
         """
-    def predict_batch(self, pairs: Sequence[Tuple[_Image, _Image]]) -> List[Prediction]:
+    def predict_batch(self, pairs: Sequence[Tuple[_Image, _Image]], jobs: Optional[int] = None) -> List[Prediction]:
         """Predicts several ``(left, right)`` pairs; each result equals ``predict`` on that pair.
+        ``jobs`` pairs run at once, each on the pool's threads ÷ ``jobs``, with the same results
+        bit for bit; ``None`` picks it as ``default_plan`` does (1 where one pair uses the
+        threads well, and on the burn engine). Runs without the GIL.
+
+        Raises:
+            ValueError: a bad pair (naming it), or ``jobs`` < 1.
 
         Example:
-            >>> preds = model.predict_batch([(l0, r0), (l1, r1)])
+            >>> preds = model.predict_batch([(l0, r0), (l1, r1)], jobs=2)
         """
+
+def physical_cores() -> int:
+    """The physical cores this process may run on (SMT siblings counted once, within its CPU
+    affinity and cgroup quota): where ``Model(threads=None)`` starts the pool, unless
+    ``RAYON_NUM_THREADS`` is set."""
+
+def default_plan(
+    threads: Optional[int] = None, height: int = 375, width: int = 1242, *, memory_limit: Optional[int] = None
+) -> Tuple[int, int]:
+    """``(jobs, threads_per_job)`` for many ``height`` × ``width`` pairs on ``threads`` threads
+    (``None``: ``physical_cores()``), as ``cstr-cli predict`` and ``predict_batch(jobs=None)``
+    choose: each pair on the most threads the native engine's scaling curve runs at 80 %
+    efficiency or more, as many pairs at once as fill ``threads`` and fit in ``memory_limit``
+    bytes. The same split of one machine's CPUs gives Ray actors and threads per actor.
+
+    Example:
+        >>> cstr_rs.default_plan(64)
+        (8, 8)
+    """
 
 def isa_levels() -> List[str]:
     """The instruction-set levels this CPU has, lowest first (``"portable"``, ``"avx2"``,
