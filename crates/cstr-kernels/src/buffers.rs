@@ -14,6 +14,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use rayon::prelude::*;
 
+use crate::par;
+
 /// Values per task: below this a fill is not worth splitting.
 const MIN_CHUNK: usize = 1 << 15;
 
@@ -32,7 +34,9 @@ pub fn resize_zeroed(buf: &mut Vec<f32>, len: usize) {
     }
     let old = buf.len();
     buf.reserve_exact(len - old);
-    buf.spare_capacity_mut()[..len - old].par_chunks_mut(MIN_CHUNK).for_each(|chunk| chunk.fill(MaybeUninit::new(0.0)));
+    par::for_each("buffers.zeros", buf.spare_capacity_mut()[..len - old].par_chunks_mut(MIN_CHUNK), |chunk| {
+        chunk.fill(MaybeUninit::new(0.0))
+    });
     // SAFETY: values old..len were all written just above.
     unsafe { buf.set_len(len) };
 }
@@ -40,14 +44,18 @@ pub fn resize_zeroed(buf: &mut Vec<f32>, len: usize) {
 /// `dst.copy_from_slice(src)`, in parallel chunks.
 pub fn copy(dst: &mut [f32], src: &[f32]) {
     assert_eq!(dst.len(), src.len(), "copy lengths");
-    dst.par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(|(d, s)| d.copy_from_slice(s));
+    par::for_each("buffers.copy", dst.par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)), |(d, s)| {
+        d.copy_from_slice(s)
+    });
 }
 
 /// Appends `src` to `buf`, in parallel chunks.
 pub fn extend(buf: &mut Vec<f32>, src: &[f32]) {
     let old = buf.len();
     buf.reserve(src.len());
-    buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)).for_each(
+    par::for_each(
+        "buffers.extend",
+        buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)),
         |(d, s)| {
             d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(s));
         },

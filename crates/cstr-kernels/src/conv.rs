@@ -21,6 +21,8 @@ pub mod winograd_nhwc;
 
 use rayon::prelude::*;
 
+use crate::par;
+
 #[cfg(target_arch = "aarch64")]
 use crate::aarch64::neon::conv::Neon as DirectNeon;
 use crate::buffers;
@@ -512,7 +514,7 @@ fn conv2d_same_using(
     let tiles: Vec<(usize, usize)> =
         (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
-    tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
+    par::for_each_init("conv.same", tiles.par_iter(), ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
@@ -563,7 +565,9 @@ pub fn conv2d_same_nhwc(isa: Isa, x: &[f32], weight: &[f32], bias: Option<&[f32]
     let out_ptr = SharedMut(out.as_mut_ptr());
     // The extra 2·pad pixels let the last tap of the last junk column stay inside the buffer.
     let padded_len = ((rows_per_tile + 2 * pad) * padded_w + 2 * pad) * cin;
-    tiles.par_iter().for_each_init(
+    par::for_each_init(
+        "conv.same_nhwc",
+        tiles.par_iter(),
         || (vec![0f32; padded_len], vec![0f32; rows_per_tile * padded_w * cout]),
         |(padded, tile_out), &(n, y0)| {
             let rows = rows_per_tile.min(s.h - y0);
@@ -658,7 +662,7 @@ pub fn conv2d_strided(
     let tiles: Vec<(usize, usize)> =
         (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
-    tiles.par_iter().for_each_init(Vec::new, |patch: &mut Vec<f32>, &(n, oy0)| {
+    par::for_each_init("conv.strided", tiles.par_iter(), Vec::new, |patch: &mut Vec<f32>, &(n, oy0)| {
         let rows = rows_per_tile.min(oh - oy0);
         let cols = rows * ow;
         patch.resize(kk * cols, 0.0);

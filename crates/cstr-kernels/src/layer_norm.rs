@@ -2,6 +2,8 @@
 
 use rayon::prelude::*;
 
+use crate::par;
+
 use crate::fast_math::multiversion;
 use crate::isa::Isa;
 #[cfg(target_arch = "aarch64")]
@@ -16,9 +18,8 @@ pub fn layer_norm(isa: Isa, x: &[f32], out: &mut [f32], weight: &[f32], bias: &[
     let dim = weight.len();
     assert_eq!(x.len(), out.len(), "layer norm buffers");
     assert!(dim > 0 && bias.len() == dim && x.len().is_multiple_of(dim), "layer norm of {dim} channels");
-    out.par_chunks_mut(dim * ROWS_PER_TASK)
-        .zip(x.par_chunks(dim * ROWS_PER_TASK))
-        .for_each(|(out, x)| normalize_rows(isa, x, out, weight, bias, eps));
+    let rows = out.par_chunks_mut(dim * ROWS_PER_TASK).zip(x.par_chunks(dim * ROWS_PER_TASK));
+    par::for_each("layer_norm", rows, |(out, x)| normalize_rows(isa, x, out, weight, bias, eps));
 }
 
 /// Σ of `values` in 16 lane sums (a serial f32 sum would not vectorise).

@@ -50,6 +50,7 @@ pub mod gemm;
 pub mod isa;
 pub mod layer_norm;
 pub mod linear;
+pub mod par;
 pub(crate) mod simd;
 pub mod sinkhorn;
 #[doc(hidden)]

@@ -15,6 +15,8 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
+use crate::par;
+
 #[cfg(target_arch = "aarch64")]
 use crate::aarch64::neon::linear::Neon;
 use crate::gemm::{Accumulate, Operand, matmul};
@@ -98,16 +100,20 @@ impl Linear {
         let mut bias = vec![0f32; n];
         // One output row at a time, the sum over m outermost: the same order of f64 additions
         // per element as a dot product, but over contiguous rows of `inner` (vectorised).
-        weight.par_chunks_mut(k).zip(bias.par_iter_mut()).enumerate().for_each(|(o, (out, b))| {
-            let row = &self.weight[o * mid..(o + 1) * mid];
-            let mut acc = vec![0f64; k];
-            for (&w, inner_row) in row.iter().zip(inner.weight.chunks_exact(k)) {
-                acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
-            }
-            out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
-            *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>() + self.bias[o] as f64)
-                as f32;
-        });
+        par::for_each(
+            "linear.compose",
+            weight.par_chunks_mut(k).zip(bias.par_iter_mut()).enumerate(),
+            |(o, (out, b))| {
+                let row = &self.weight[o * mid..(o + 1) * mid];
+                let mut acc = vec![0f64; k];
+                for (&w, inner_row) in row.iter().zip(inner.weight.chunks_exact(k)) {
+                    acc.iter_mut().zip(inner_row).for_each(|(a, &x)| *a += w as f64 * x as f64);
+                }
+                out.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a as f32);
+                *b = (row.iter().zip(&inner.bias).map(|(&w, &b)| w as f64 * b as f64).sum::<f64>()
+                    + self.bias[o] as f64) as f32;
+            },
+        );
         let mut composed = Linear::from_parts(weight, bias, n, k);
         composed.set_isa(self.isa);
         composed

@@ -15,6 +15,7 @@
 
 use std::ops::Range;
 
+use cstr_kernels::par;
 use rayon::prelude::*;
 
 use cstr_kernels::Isa;
@@ -227,7 +228,7 @@ impl MultiheadAttentionRelative {
     /// them to keep every thread busy.
     fn groups(seqs: Sequences) -> Vec<Range<usize>> {
         let count = seqs.count();
-        let balanced = count.div_ceil(4 * rayon::current_num_threads());
+        let balanced = count.div_ceil(4 * par::threads());
         let per = (TOKENS_PER_TASK / seqs.len()).min(balanced).max(1);
         (0..count).step_by(per).map(|b| b..(b + per).min(count)).collect()
     }
@@ -292,7 +293,7 @@ impl MultiheadAttentionRelative {
         let shape = self.shape(len);
         // Each group writes the tokens of its own sequences.
         let out = DisjointRows::new(out, c);
-        Self::groups(seqs).par_iter().for_each(|group| {
+        par::for_each("attention.groups", Self::groups(seqs).par_iter(), |group| {
             with_buffers(|bufs| {
                 self.project_group(seqs, query, kv, group, true, bufs);
                 let n = group.len() * len;
@@ -336,9 +337,8 @@ impl MultiheadAttentionRelative {
         }
         let pos = self.project_positions(pos, len);
         let shape = self.shape(len);
-        let per_group: Vec<Vec<R>> = Self::groups(seqs)
-            .par_iter()
-            .map(|group| {
+        let per_group: Vec<Vec<R>> =
+            par::map_collect("attention.summed_logits", Self::groups(seqs).par_iter(), |group| {
                 with_buffers(|bufs| {
                     self.project_group(seqs, query, kv, group, false, bufs);
                     bufs.summed.resize(len * len, 0.0);
@@ -350,8 +350,7 @@ impl MultiheadAttentionRelative {
                     }
                     results
                 })
-            })
-            .collect();
+            });
         per_group.into_iter().flatten().collect()
     }
 }

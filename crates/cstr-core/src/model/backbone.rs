@@ -8,6 +8,7 @@
 //!
 //! Runs on host planes, one image at a time.
 
+use cstr_kernels::par;
 use rayon::prelude::*;
 
 use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps};
@@ -56,9 +57,13 @@ impl BasicBlock {
             None => x,
         };
         const CHUNK: usize = 1 << 14;
-        y.data.par_chunks_mut(CHUNK).zip(identity.data.par_chunks(CHUNK)).for_each(|(o, i)| {
-            o.iter_mut().zip(i).for_each(|(o, &i)| *o = (*o + i).max(0.0));
-        });
+        par::for_each(
+            "backbone.residual_add",
+            y.data.par_chunks_mut(CHUNK).zip(identity.data.par_chunks(CHUNK)),
+            |(o, i)| {
+                o.iter_mut().zip(i).for_each(|(o, &i)| *o = (*o + i).max(0.0));
+            },
+        );
         y
     }
 }
@@ -92,7 +97,7 @@ fn avg_pool(x: &FeatureMap, k: usize) -> FeatureMap {
     let (oh, ow) = (x.h / k, x.w / k);
     let inv = 1.0 / (k * k) as f32;
     let mut data = vec![0f32; x.channels() * oh * ow];
-    data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())).for_each(|(out, plane)| {
+    par::for_each("backbone.avg_pool", data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())), |(out, plane)| {
         for (oy, out_row) in out.chunks_mut(ow).enumerate() {
             for (ox, o) in out_row.iter_mut().enumerate() {
                 let sum: f32 = (0..k).map(|dy| plane[(oy * k + dy) * x.w + ox * k..][..k].iter().sum::<f32>()).sum();
@@ -107,18 +112,22 @@ fn avg_pool(x: &FeatureMap, k: usize) -> FeatureMap {
 fn resize_bilinear(x: &FeatureMap, oh: usize, ow: usize) -> FeatureMap {
     let (tw, th) = (linear_taps(x.w, ow), linear_taps(x.h, oh));
     let mut data = vec![0f32; x.channels() * oh * ow];
-    data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())).for_each(|(out, plane)| {
-        let along_w: Vec<f32> = plane
-            .chunks(x.w)
-            .flat_map(|row| tw.iter().map(move |&(a, b, l)| ((1.0 - l) * row[a] as f64 + l * row[b] as f64) as f32))
-            .collect();
-        for (out_row, &(a, b, l)) in out.chunks_mut(ow).zip(&th) {
-            let (ra, rb) = (&along_w[a * ow..][..ow], &along_w[b * ow..][..ow]);
-            for ((o, &va), &vb) in out_row.iter_mut().zip(ra).zip(rb) {
-                *o = ((1.0 - l) * va as f64 + l * vb as f64) as f32;
+    par::for_each(
+        "backbone.resize_bilinear",
+        data.par_chunks_mut(oh * ow).zip(x.data.par_chunks(x.hw())),
+        |(out, plane)| {
+            let along_w: Vec<f32> = plane
+                .chunks(x.w)
+                .flat_map(|row| tw.iter().map(move |&(a, b, l)| ((1.0 - l) * row[a] as f64 + l * row[b] as f64) as f32))
+                .collect();
+            for (out_row, &(a, b, l)) in out.chunks_mut(ow).zip(&th) {
+                let (ra, rb) = (&along_w[a * ow..][..ow], &along_w[b * ow..][..ow]);
+                for ((o, &va), &vb) in out_row.iter_mut().zip(ra).zip(rb) {
+                    *o = ((1.0 - l) * va as f64 + l * vb as f64) as f32;
+                }
             }
-        }
-    });
+        },
+    );
     FeatureMap { data, h: oh, w: ow }
 }
 

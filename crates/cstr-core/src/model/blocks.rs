@@ -4,6 +4,7 @@
 //!
 //! Nothing here imports from the model parts above it.
 
+use cstr_kernels::par;
 use rayon::prelude::*;
 
 use cstr_kernels::conv::layer::Conv;
@@ -17,7 +18,7 @@ use crate::weights::WeightTaker;
 
 /// `x = max(x, 0)` elementwise, in parallel chunks.
 pub fn relu_in_place(x: &mut [f32]) {
-    x.par_chunks_mut(1 << 16).for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
+    par::for_each("blocks.relu", x.par_chunks_mut(1 << 16), |c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
 }
 
 /// BatchNorm and LayerNorm epsilon of every norm in the official model.
@@ -94,7 +95,9 @@ impl Affine {
     pub fn forward_relu(&self, x: &[f32], hw: usize) -> Vec<f32> {
         assert_eq!(x.len(), self.scale.len() * hw, "affine input size");
         let mut out = buffers::zeros(x.len());
-        out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)).for_each(
+        par::for_each(
+            "blocks.affine_relu",
+            out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)),
             |((o, x), (&a, &b))| {
                 o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
             },

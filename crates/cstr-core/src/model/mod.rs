@@ -23,6 +23,8 @@ pub mod transformer;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use cstr_kernels::par;
+use cstr_kernels::par::replay::{Step, steps_between};
 use cstr_kernels::{Isa, buffers};
 use rayon::prelude::*;
 
@@ -79,6 +81,9 @@ pub struct Trace {
     pub upsample_mask: Vec<f32>,
 }
 
+/// A task trace cut into stages, in running order: each stage's serial and parallel steps.
+pub type StageSteps = Vec<(Stage, Vec<Step>)>;
+
 /// Full-resolution and 1/4-resolution outputs for one pair.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RawOutput {
@@ -106,7 +111,7 @@ fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
     let hw = h * w;
     let mut data = buffers::zeros(2 * hw * c);
     for (image, planes) in data.chunks_mut(hw * c).zip(tokens) {
-        image.par_chunks_mut(c).enumerate().with_min_len(1024).for_each(|(p, pixel)| {
+        par::for_each("model.channels_last", image.par_chunks_mut(c).enumerate().with_min_len(1024), |(p, pixel)| {
             pixel.iter_mut().enumerate().for_each(|(ch, v)| *v = planes.data[ch * hw + p]);
         });
     }
@@ -194,6 +199,37 @@ impl Cstr {
         profile: &mut Profile,
     ) -> RawOutput {
         self.run(left, right, h, w, None, StageClock::on(profile))
+    }
+
+    /// [`Self::forward_profiled`] with a task trace: every parallel loop's tasks timed, the
+    /// loops split as they would be on `threads` threads, cut into [`Stage`]s as steps of the
+    /// scaling model ([`cstr_kernels::par::replay`]). Run it in a one-thread pool
+    /// (`pool.install`): the trace is of one thread doing all the work.
+    pub fn forward_traced(
+        &self,
+        left: &[f32],
+        right: &[f32],
+        h: usize,
+        w: usize,
+        threads: usize,
+        profile: &mut Profile,
+    ) -> (RawOutput, StageSteps) {
+        let mut laps = Vec::new();
+        let (out, trace) =
+            par::record(threads, || self.run(left, right, h, w, None, StageClock::with_laps(profile, &mut laps)));
+        let mut stages: StageSteps = Vec::new();
+        let mut from = trace.start;
+        for (i, &(stage, at)) in laps.iter().enumerate() {
+            // The last stage runs to the end of the recording (the return's moves and drops).
+            let to = if i + 1 == laps.len() { trace.end } else { at };
+            let steps = steps_between(&trace, from, to);
+            match stages.iter_mut().find(|(s, _)| *s == stage) {
+                Some((_, all)) => all.extend(steps),
+                None => stages.push((stage, steps)),
+            }
+            from = to;
+        }
+        (out, stages)
     }
 
     fn run(

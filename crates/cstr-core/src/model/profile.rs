@@ -87,15 +87,22 @@ impl Profile {
 /// Charges the wall time between laps to stages of a [`Profile`], or does nothing.
 pub(crate) struct StageClock<'a> {
     on: Option<(&'a mut Profile, Instant)>,
+    /// Each lap's stage and instant, for a task trace to be cut into stages.
+    laps: Option<&'a mut Vec<(Stage, Instant)>>,
 }
 
 impl<'a> StageClock<'a> {
     pub(crate) fn off() -> Self {
-        Self { on: None }
+        Self { on: None, laps: None }
     }
 
     pub(crate) fn on(profile: &'a mut Profile) -> Self {
-        Self { on: Some((profile, Instant::now())) }
+        Self { on: Some((profile, Instant::now())), laps: None }
+    }
+
+    /// [`Self::on`], also keeping every lap's stage and instant in `laps`.
+    pub(crate) fn with_laps(profile: &'a mut Profile, laps: &'a mut Vec<(Stage, Instant)>) -> Self {
+        Self { on: Some((profile, Instant::now())), laps: Some(laps) }
     }
 
     pub(crate) fn is_on(&self) -> bool {
@@ -108,6 +115,9 @@ impl<'a> StageClock<'a> {
             let now = Instant::now();
             profile.add(stage, now - *since);
             *since = now;
+            if let Some(laps) = &mut self.laps {
+                laps.push((stage, now));
+            }
         }
     }
 

@@ -12,6 +12,7 @@
 //!   pixel and each of its 4×4 sub-pixels, softmax weights over the 3×3 neighbourhood of the
 //!   ×4 disparity; the 4h×4w result is resized (nearest) to the input size.
 
+use cstr_kernels::par;
 use rayon::prelude::*;
 
 use cstr_kernels::{Isa, sinkhorn};
@@ -115,7 +116,8 @@ pub fn assemble(rows: Vec<RowResult>, w: usize) -> LowRes {
 /// OT and raw regression over all rows of `logits` (`[h, w, w]` row-major), in parallel.
 pub fn regress(isa: Isa, logits: &[f32], h: usize, w: usize, phi: f32, keep: bool) -> LowRes {
     debug_assert_eq!(logits.len(), h * w * w);
-    let rows = logits.par_chunks(w * w).map(|row| regress_logits_row(isa, row, w, phi, keep)).collect();
+    let rows =
+        par::map_collect("regression.rows", logits.par_chunks(w * w), |row| regress_logits_row(isa, row, w, phi, keep));
     assemble(rows, w)
 }
 
@@ -125,7 +127,7 @@ pub fn convex_upsample(mask: &[f32], disparity: &[f32], h: usize, w: usize) -> V
     let plane = h * w;
     let (uh, uw) = (SCALE * h, SCALE * w);
     let mut out = vec![0f32; uh * uw];
-    out.par_chunks_mut(SCALE * uw).enumerate().for_each(|(y, band)| {
+    par::for_each("regression.convex_upsample", out.par_chunks_mut(SCALE * uw).enumerate(), |(y, band)| {
         for x in 0..w {
             let neighbours: [f32; 9] = std::array::from_fn(|k| {
                 let (yy, xx) = (y as isize + (k / 3) as isize - 1, x as isize + (k % 3) as isize - 1);

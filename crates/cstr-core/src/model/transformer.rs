@@ -27,6 +27,7 @@ use cstr_kernels::{Isa, buffers};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
+use cstr_kernels::par;
 use rayon::prelude::*;
 
 /// The position encodings of one forward pass, `[rows, C]` each; `*_flipped` reversed along rows
@@ -282,7 +283,9 @@ impl TransformerCrossAttnLayer {
     fn merge_inputs(&self, main: &PairFeatures, ctx: &[f32], ctx_w: usize, out: &mut [f32]) {
         let (w, c) = (main.w, main.c);
         let taps = linear_taps(ctx_w, w);
-        out.par_chunks_mut(w * c).zip(main.data.par_chunks(w * c)).zip(ctx.par_chunks(ctx_w * c)).for_each_init(
+        par::for_each_init(
+            "transformer.merge_inputs",
+            out.par_chunks_mut(w * c).zip(main.data.par_chunks(w * c)).zip(ctx.par_chunks(ctx_w * c)),
             Vec::new,
             |projected: &mut Vec<f32>, ((out_row, main_row), ctx_row)| {
                 projected.resize(ctx_w * c, 0.0);

@@ -6,6 +6,8 @@
 
 use rayon::prelude::*;
 
+use crate::par;
+
 use super::layer::Conv;
 use super::winograd::{Filters, Workspace, with_workspace};
 use super::{ConvScratch, ConvShape, Planes, conv_rows};
@@ -80,7 +82,7 @@ fn forward_winograd(
     let planes = Planes::Split(&planes);
     let tasks: Vec<(usize, usize)> =
         (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
-    tasks.par_iter().for_each(|&(y0, x0)| {
+    par::for_each("conv.residual_winograd", tasks.par_iter(), |&(y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [input, act], scratch, pair } = ws;
             let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
@@ -150,7 +152,9 @@ fn forward_tiled(inner: &Conv, outer: &Conv, x: &[f32], disp: &[f32], h: usize, 
     let out_ptr = SharedMut(out.as_mut_ptr());
     // The inner conv's input, [disp, x], as planes: never concatenated.
     let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
-    tiles.par_iter().for_each_init(
+    par::for_each_init(
+        "conv.residual_tiled",
+        tiles.par_iter(),
         || (ConvScratch::default(), Vec::new(), Vec::new()),
         |(patch, inner_act, update): &mut (ConvScratch, Vec<f32>, Vec<f32>), &y0| {
             let rows = rows_per_tile.min(h - y0);

@@ -4,6 +4,8 @@
 
 use rayon::prelude::*;
 
+use crate::par;
+
 use crate::gemm::{Accumulate, Operand, matmul};
 use crate::isa::Isa;
 
@@ -76,9 +78,12 @@ impl ConvTranspose3x3S2 {
             crop.top + crop.h <= full_h && crop.left + crop.w <= full_w,
             "{crop:?} outside a {full_h}x{full_w} output"
         );
-        out.par_chunks_mut(CO_BLOCK * plane).enumerate().for_each_init(Vec::new, |taps, (b, planes)| {
-            self.upsample_block(x, h, w, b * CO_BLOCK, planes, crop, taps)
-        });
+        par::for_each_init(
+            "conv.transposed",
+            out.par_chunks_mut(CO_BLOCK * plane).enumerate(),
+            Vec::new,
+            |taps, (b, planes)| self.upsample_block(x, h, w, b * CO_BLOCK, planes, crop, taps),
+        );
     }
 
     /// Output channels `co0..` (as many as `planes` holds); `taps` is scratch.

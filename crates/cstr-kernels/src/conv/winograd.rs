@@ -31,6 +31,8 @@
 
 use rayon::prelude::*;
 
+use crate::par;
+
 use crate::buffers;
 use crate::conv::Planes;
 use crate::gemm::SharedMut;
@@ -524,11 +526,11 @@ pub fn conv2d_same(
     let mut out = buffers::zeros(batch * cout * hw);
     let out_ptr = SharedMut(out.as_mut_ptr());
     let strips = w.div_ceil(STRIP_COLUMNS);
-    let band = (batch * strips * h).div_ceil(8 * rayon::current_num_threads()).clamp(2, 32).next_multiple_of(2);
+    let band = (batch * strips * h).div_ceil(8 * par::threads()).clamp(2, 32).next_multiple_of(2);
     let tasks: Vec<(usize, usize, usize)> = (0..batch)
         .flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0))))
         .collect();
-    tasks.par_iter().for_each(|&(n, y0, x0)| {
+    par::for_each("conv.winograd", tasks.par_iter(), |&(n, y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [ring, _], scratch, pair } = ws;
             let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));

@@ -20,6 +20,8 @@
 
 use rayon::prelude::*;
 
+use crate::par;
+
 use super::winograd::{XI, XI_PAD, input_transform, output_transform, transform_filters};
 use crate::gemm::SharedMut;
 use crate::isa::{Isa, Level};
@@ -195,7 +197,7 @@ pub(crate) fn conv2d_same_on<K: Kernel>(
         .collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
     let (v_stride, m_stride) = (CHUNK_TILES * cin + XI_PAD, CHUNK_TILES * cout + XI_PAD);
-    tasks.par_iter().for_each(|&(n, r0, t0)| {
+    par::for_each("conv.winograd_nhwc", tasks.par_iter(), |&(n, r0, t0)| {
         SCRATCH.with(|s| {
             let (v, m) = &mut *s.borrow_mut();
             v.resize(XI * v_stride, 0.0);

@@ -588,6 +588,8 @@ pub fn conv3x3_channels_last(
     out: &mut [f32],
 ) {
     use rayon::prelude::*;
+
+    use crate::par;
     let (cin, cout) = (w.cin, w.cout);
     assert!(available(), "AMX kernel on a CPU or OS without AMX-BF16");
     assert!(
@@ -599,7 +601,7 @@ pub fn conv3x3_channels_last(
     let tiles: Vec<(usize, usize)> =
         (0..batch).flat_map(|n| (0..h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = crate::gemm::SharedMut(out.as_mut_ptr());
-    tiles.par_iter().for_each_init(ConvScratch::default, |scratch, &(n, y0)| {
+    par::for_each_init("conv.amx_nhwc", tiles.par_iter(), ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(h - y0);
         let image = &x[n * h * width * cin..][..h * width * cin];
         // SAFETY: AMX checked above; the tile writes output rows y0..y0+rows of image n,

@@ -1,0 +1,247 @@
+//! The scaling model of the native forward pass (issue 35): how a KITTI frame (375×1242, f32,
+//! six layers) would run on T = 1…64 threads, from a one-thread task trace.
+//!
+//! `cargo bench -p cstr-benches --bench scaling`. For each T, one forward pass runs on a
+//! one-thread pool with every parallel loop's tasks timed, the loops split as they are on T
+//! threads (`Cstr::forward_traced`); the trace is replayed onto T workers
+//! (`cstr_kernels::par::replay`: each loop's tasks in order onto the worker free earliest,
+//! loops separated by barriers, the serial gaps added). It prints per stage and in total the
+//! predicted time and efficiency (the predicted 1-thread time ÷ (T × the predicted T-thread
+//! time), both replays of the one trace, so that a finer split's extra work shows in the
+//! `work` row rather than hiding in the efficiency), then checks itself: the real 1- and 2-thread forward passes of the same build, in
+//! the same run (median of `CSTR_SCALING_REPS`, default 3), against the model's T = 1 and 2
+//! (the model is trusted within 10 %). Each T's trace is the least, task by task, of
+//! `CSTR_SCALING_TRACES` (default 3) traced runs. `CSTR_SCALING_JSON=path` writes
+//! `{"threads": {"1": {"predicted_s", "efficiency"}, …}, "measured_s": {"1", "2"}}`.
+//!
+//! Inputs: the first 375×1242 KITTI 2015 training pair under `../shared/data/KITTI_2015` when
+//! it is there, else a synthetic pair of that size; weights: `../shared/golden/syn-128x256-L6`
+//! when there, else the committed fixture's layers repeated to six (the time does not depend
+//! on the values). Memory bandwidth, caches shared between cores and SMT are outside the
+//! model (docs/performance.md).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use cstr_benches::{six_layer_weights, synthetic_pair};
+use cstr_core::model::{Cstr, Profile, StageSteps};
+use cstr_core::{Isa, NormalizedImage, StateDict, load_image};
+use cstr_kernels::par::replay::{Step, least_of, makespan, replay};
+
+const THREADS: [usize; 7] = [1, 2, 4, 8, 16, 32, 64];
+const KITTI: (usize, usize) = (375, 1242);
+/// How far the 2-thread prediction may be from the measurement for the model to be trusted.
+const TRUSTED_ERROR: f64 = 0.10;
+
+fn shared() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared")
+}
+
+fn weights() -> (StateDict, String) {
+    let golden = shared().join("golden/syn-128x256-L6/weights.safetensors");
+    match StateDict::from_safetensors_file(&golden) {
+        Ok(dict) => (dict, "golden syn-128x256-L6".into()),
+        Err(_) => (six_layer_weights(), "the fixture's layers repeated to six".into()),
+    }
+}
+
+/// The first KITTI 2015 training pair of 375×1242, else a synthetic one.
+fn inputs() -> ((NormalizedImage, NormalizedImage), String) {
+    let dir = shared().join("data/KITTI_2015/training");
+    let mut names: Vec<PathBuf> =
+        std::fs::read_dir(dir.join("image_2")).map(|d| d.flatten().map(|e| e.path()).collect()).unwrap_or_default();
+    names.sort();
+    for left in names.iter().filter(|p| p.to_string_lossy().ends_with("_10.png")) {
+        let right = dir.join("image_3").join(left.file_name().expect("a file"));
+        if let (Ok(l), Ok(r)) = (load_image(left), load_image(&right))
+            && (l.height, l.width) == KITTI
+            && (r.height, r.width) == KITTI
+        {
+            return ((l, r), format!("KITTI 2015 {}", left.file_name().expect("a file").to_string_lossy()));
+        }
+    }
+    (synthetic_pair(KITTI.0, KITTI.1, 9), "synthetic pair".into())
+}
+
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("a thread pool")
+}
+
+fn env_count(name: &str, default: usize) -> usize {
+    std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default).max(1)
+}
+
+/// `traces` one-thread traces of the forward pass split for `threads`, each step at its least
+/// time over them (a neighbour's load on a shared machine stretches a task in one run, rarely
+/// the same task in every run).
+fn trace(model: &Cstr, pair: &(NormalizedImage, NormalizedImage), threads: usize, traces: usize) -> StageSteps {
+    let (left, right) = pair;
+    let (h, w) = (left.height, left.width);
+    let one = pool(1);
+    let run = || {
+        let mut profile = Profile::default();
+        one.install(|| model.forward_traced(&left.data, &right.data, h, w, threads, &mut profile)).1
+    };
+    let mut least = run();
+    for _ in 1..traces {
+        let again = run();
+        for ((stage, steps), (other, more)) in least.iter_mut().zip(&again) {
+            assert_eq!(stage, other, "the same stages in every run");
+            *steps = least_of(steps, more).expect("the same loops in every run of one split");
+        }
+    }
+    least
+}
+
+/// The steps that cost the most at `threads` workers beyond a perfect share of the work:
+/// `threads × time − work` per stage and loop name (the serial steps as one per stage).
+fn print_losses(stages: &StageSteps, threads: usize) {
+    let mut losses: BTreeMap<(String, &str), (f64, usize, usize)> = BTreeMap::new();
+    for (stage, steps) in stages {
+        for step in steps {
+            let (name, loss, tasks) = match step {
+                Step::Serial(t) => ("(serial)", (threads - 1) as f64 * t, 0),
+                Step::Region { name, tasks, overhead } => {
+                    let work: f64 = tasks.iter().sum();
+                    (*name, threads as f64 * (makespan(tasks, threads) + overhead) - work - overhead, tasks.len())
+                }
+            };
+            let entry = losses.entry((stage.name(), name)).or_default();
+            entry.0 += loss;
+            entry.1 += 1;
+            entry.2 = entry.2.max(tasks);
+        }
+    }
+    let mut sorted: Vec<_> = losses.into_iter().collect();
+    sorted.sort_by(|a, b| b.1.0.total_cmp(&a.1.0));
+    println!();
+    println!("largest losses at T={threads} (thread-seconds beyond the work; loops, most tasks in one):");
+    for ((stage, name), (loss, count, tasks)) in sorted.iter().take(15) {
+        println!("  {loss:7.3}  {stage} · {name} ({count}×, ≤{tasks} tasks)");
+    }
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn cpu_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = info.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')));
+    name.map_or_else(|| "unknown CPU".into(), |(_, n)| n.trim().to_string())
+}
+
+/// The model's prediction at one thread count: total and per stage, in seconds.
+struct Prediction {
+    total: f64,
+    stages: Vec<(String, f64)>,
+    tasks: usize,
+    regions: usize,
+}
+
+fn predict(stages: &StageSteps, threads: usize) -> Prediction {
+    let per_stage: Vec<(String, f64)> = stages.iter().map(|(s, steps)| (s.name(), replay(steps, threads))).collect();
+    let regions = stages.iter().flat_map(|(_, s)| s).filter(|s| matches!(s, Step::Region { .. }));
+    let tasks = regions.clone().map(|s| if let Step::Region { tasks, .. } = s { tasks.len() } else { 0 }).sum();
+    Prediction { total: per_stage.iter().map(|(_, t)| t).sum(), stages: per_stage, tasks, regions: regions.count() }
+}
+
+fn json(predictions: &BTreeMap<usize, (f64, f64)>, measured: &[(usize, f64)]) -> String {
+    let threads: Vec<String> = predictions
+        .iter()
+        .map(|(t, (s, e))| format!("\"{t}\": {{\"predicted_s\": {s:.6}, \"efficiency\": {e:.6}}}"))
+        .collect();
+    let measured: Vec<String> = measured.iter().map(|(t, s)| format!("\"{t}\": {s:.6}")).collect();
+    format!("{{\"threads\": {{{}}}, \"measured_s\": {{{}}}}}\n", threads.join(", "), measured.join(", "))
+}
+
+fn main() {
+    if !std::env::args().any(|a| a == "--bench") {
+        println!("scaling: nothing measured (run it with `cargo bench`, which passes --bench)");
+        return;
+    }
+    let (dict, weights_name) = weights();
+    let isa = Isa::from_env().expect("CSTR_ISA names a level this CPU has");
+    let model = Cstr::from_state_dict(&dict, isa).expect("model");
+    let ((left, right), input_name) = inputs();
+    let (h, w) = (left.height, left.width);
+    println!(
+        "scaling: {} · {h}x{w} {input_name} · weights: {weights_name} · {}",
+        cpu_name(),
+        model.isa().level().name()
+    );
+
+    let traces = env_count("CSTR_SCALING_TRACES", 3);
+    let pair = (left, right);
+    let mut predictions = Vec::new();
+    for &t in &THREADS {
+        let stages = trace(&model, &pair, t, traces);
+        // The trace for T threads, replayed on T workers and, for the efficiency, on one.
+        let (p, serial) = (predict(&stages, t), predict(&stages, 1));
+        eprintln!(
+            "traced for {t} threads: {:.2} s on one thread, {} tasks in {} loops",
+            serial.total, p.tasks, p.regions
+        );
+        if t == THREADS[THREADS.len() - 1] {
+            print_losses(&stages, t);
+        }
+        predictions.push((t, p, serial));
+    }
+    let (left, right) = pair;
+    let base = predictions[0].2.total;
+    println!();
+    println!("| stage | {} |", THREADS.map(|t| format!("T={t} ms (eff.)")).join(" | "));
+    println!("|---|{}", "---:|".repeat(THREADS.len()));
+    for (i, (name, _)) in predictions[0].2.stages.iter().enumerate() {
+        let cells: Vec<String> = predictions
+            .iter()
+            .map(|(t, p, serial)| {
+                let time = p.stages[i].1;
+                format!("{:.0} ({:.0} %)", time * 1e3, 100.0 * serial.stages[i].1 / (*t as f64 * time.max(1e-12)))
+            })
+            .collect();
+        println!("| {name} | {} |", cells.join(" | "));
+    }
+    let mut summary = BTreeMap::new();
+    let totals: Vec<String> = predictions
+        .iter()
+        .map(|(t, p, serial)| {
+            let efficiency = serial.total / (*t as f64 * p.total);
+            summary.insert(*t, (p.total, efficiency));
+            format!("{:.0} ({:.1} %)", p.total * 1e3, 100.0 * efficiency)
+        })
+        .collect();
+    println!("| **total** | {} |", totals.join(" | "));
+    let work: Vec<String> = predictions.iter().map(|(_, _, serial)| format!("{:.3}", serial.total / base)).collect();
+    println!("| work vs T=1's split | {} |", work.join(" | "));
+
+    // The check: real runs of this build, 1 and 2 threads alternated, each inside its pool.
+    let pools = [(1, pool(1)), (2, pool(2))];
+    let mut times: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for _ in 0..env_count("CSTR_SCALING_REPS", 3) {
+        for (t, pool) in &pools {
+            let start = Instant::now();
+            std::hint::black_box(pool.install(|| model.forward(&left.data, &right.data, h, w, None)));
+            times.entry(*t).or_default().push(start.elapsed().as_secs_f64());
+        }
+    }
+    let measured: Vec<(usize, f64)> = times.into_iter().map(|(t, v)| (t, median(v))).collect();
+    println!();
+    for &(t, real) in &measured {
+        let predicted = summary[&t].0;
+        let error = predicted / real - 1.0;
+        let verdict = if error.abs() <= TRUSTED_ERROR { "within" } else { "NOT within" };
+        println!(
+            "T={t}: measured {real:.3} s (median of {}), predicted {predicted:.3} s: error {:+.1} % ({verdict} {:.0} %)",
+            env_count("CSTR_SCALING_REPS", 3),
+            100.0 * error,
+            100.0 * TRUSTED_ERROR
+        );
+    }
+    if let Ok(path) = std::env::var("CSTR_SCALING_JSON") {
+        std::fs::write(&path, json(&summary, &measured)).unwrap_or_else(|e| panic!("writing {path}: {e}"));
+        println!("wrote {path}");
+    }
+}
