@@ -493,6 +493,15 @@ struct DirectScratch {
     tile: Vec<f32>,
 }
 
+/// Output rows per tile of `batch` images of `h × w`: about [`TILE_COLUMNS`] pixels, fewer where
+/// that would leave under four tiles per thread (rows are independent outputs: the split changes
+/// no value).
+fn rows_per_tile(batch: usize, h: usize, w: usize) -> usize {
+    let for_cache = (TILE_COLUMNS / w).clamp(1, h);
+    let for_threads = (batch * h).div_ceil(4 * par::threads()).max(1);
+    for_cache.min(for_threads)
+}
+
 /// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
 /// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
 pub fn conv2d_same(isa: Isa, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
@@ -510,7 +519,7 @@ fn conv2d_same_using(
     let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     let mut out = buffers::zeros(s.batch * s.cout * hw);
-    let rows_per_tile = (TILE_COLUMNS / s.w).clamp(1, s.h);
+    let rows_per_tile = rows_per_tile(s.batch, s.h, s.w);
     let tiles: Vec<(usize, usize)> =
         (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());
@@ -658,7 +667,7 @@ pub fn conv2d_strided(
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
     assert_eq!(weight.len(), s.cout * kk, "conv weight size");
     let mut out = buffers::zeros(s.batch * s.cout * ohw);
-    let rows_per_tile = (TILE_COLUMNS / ow).clamp(1, oh);
+    let rows_per_tile = rows_per_tile(s.batch, oh, ow);
     let tiles: Vec<(usize, usize)> =
         (0..s.batch).flat_map(|n| (0..oh).step_by(rows_per_tile).map(move |y| (n, y))).collect();
     let out_ptr = SharedMut(out.as_mut_ptr());

@@ -6,15 +6,15 @@
 //! statistics and are folded into the convolution before them at load time.
 
 //!
-//! Runs on host planes, one image at a time.
+//! Runs on host planes, both images as one batch.
 
 use cstr_kernels::par;
 use rayon::prelude::*;
 
-use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps};
+use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps, relu_in_place};
 use crate::error::Result;
 use crate::weights::WeightTaker;
-use cstr_kernels::Isa;
+use cstr_kernels::{Isa, buffers};
 
 /// torchvision `BasicBlock`: conv-bn-relu, conv-bn, plus the (optionally downsampled) input.
 #[derive(Debug, Clone)]
@@ -50,10 +50,10 @@ impl BasicBlock {
     }
 
     /// `relu(conv2(relu(conv1(x))) + identity)`, identity downsampled when the shape changes.
-    fn forward(&self, x: FeatureMap) -> FeatureMap {
-        let mut y = self.conv2.forward_map(&self.conv1.forward_map_relu(&x));
+    fn forward(&self, x: Pair) -> Pair {
+        let mut y = conv_pair(&self.conv2, &conv_pair_relu(&self.conv1, &x));
         let identity = match &self.downsample {
-            Some(ds) => ds.forward_map(&x),
+            Some(ds) => conv_pair(ds, &x),
             None => x,
         };
         const CHUNK: usize = 1 << 14;
@@ -66,6 +66,32 @@ impl BasicBlock {
         );
         y
     }
+}
+
+/// Both images' planes, `[2, C, h, w]`: what a one-image step sees as `2C` planes.
+type Pair = FeatureMap;
+
+/// `conv` over both images of `x`, as one batch.
+fn conv_pair(conv: &Conv2d, x: &Pair) -> Pair {
+    let (data, h, w) = conv.forward_batch(&x.data, 2, x.h, x.w);
+    FeatureMap { data, h, w }
+}
+
+/// [`conv_pair`] followed by a ReLU.
+fn conv_pair_relu(conv: &Conv2d, x: &Pair) -> Pair {
+    let mut y = conv_pair(conv, x);
+    relu_in_place(&mut y.data);
+    y
+}
+
+/// The two images of `x`, each its own map.
+fn split_pair(x: Pair) -> [FeatureMap; 2] {
+    let (h, w, half) = (x.h, x.w, x.data.len() / 2);
+    let mut second = Vec::new();
+    buffers::extend(&mut second, &x.data[half..]);
+    let mut first = x.data;
+    first.truncate(half);
+    [FeatureMap { data: first, h, w }, FeatureMap { data: second, h, w }]
 }
 
 /// Three BasicBlocks, the first strided by 2.
@@ -168,23 +194,32 @@ impl SppBackbone {
         self.resblock_1.iter_mut().chain(&mut self.resblock_2).for_each(|b| b.set_isa(isa));
     }
 
-    /// `x`: `[N, 3, H, W]` normalised images. H and W must be at least [`super::MIN_INPUT_SIZE`].
-    /// Both images, `[3, H, W]` each (normalised).
+    /// Both images, `[3, H, W]` each (normalised; H and W at least
+    /// [`super::MIN_INPUT_SIZE`]), as one batch of two: every convolution is one parallel loop
+    /// over both images' tiles, twice the tasks of one image (the per-plane steps take the
+    /// pair's planes as they come).
     pub fn forward(&self, images: [FeatureMap; 2]) -> BackboneFeatures {
-        let [left, right] = images.map(|x| self.forward_image(x));
-        BackboneFeatures { quarter: [left.0, right.0], eighth: [left.1, right.1], sixteenth: [left.2, right.2] }
-    }
-
-    fn forward_image(&self, x: FeatureMap) -> (FeatureMap, FeatureMap, FeatureMap) {
-        let (h16, w16) = (x.h.div_ceil(16), x.w.div_ceil(16));
-        let half = self.in_conv.iter().fold(x, |x, conv| conv.forward_map_relu(&x));
+        let [left, right] = images;
+        let (h16, w16) = (left.h.div_ceil(16), left.w.div_ceil(16));
+        let mut data = left.data;
+        buffers::extend(&mut data, &right.data);
+        let x = FeatureMap { data, h: left.h, w: left.w };
+        let half = self.in_conv.iter().fold(x, |x, conv| conv_pair_relu(conv, &x));
         let quarter = self.resblock_1.iter().fold(half, |x, b| b.forward(x));
         let eighth = self.resblock_2.iter().fold(quarter.clone(), |x, b| b.forward(x));
-        let mut pyramid = Vec::with_capacity(SPP_KERNELS.len() * 32 * h16 * w16);
+        // Each image's pyramid is its four branches' 32 channels in turn.
+        let mut pyramids = [Vec::new(), Vec::new()];
         for (&k, conv) in SPP_KERNELS.iter().zip(&self.branches) {
-            let branch = conv.forward_map_relu(&avg_pool(&eighth, k));
-            pyramid.extend_from_slice(&resize_bilinear(&branch, h16, w16).data);
+            let branch = resize_bilinear(&conv_pair_relu(conv, &avg_pool(&eighth, k)), h16, w16);
+            for (pyramid, image) in pyramids.iter_mut().zip(branch.data.chunks(branch.data.len() / 2)) {
+                buffers::extend(pyramid, image);
+            }
         }
-        (quarter, eighth, FeatureMap { data: pyramid, h: h16, w: w16 })
+        let [p0, p1] = pyramids;
+        BackboneFeatures {
+            quarter: split_pair(quarter),
+            eighth: split_pair(eighth),
+            sixteenth: [FeatureMap { data: p0, h: h16, w: w16 }, FeatureMap { data: p1, h: h16, w: w16 }],
+        }
     }
 }
