@@ -47,6 +47,14 @@ fn check_block(inner: &Conv, outer: &Conv, x: &[f32], disp: &[f32], h: usize, w:
     assert!(inner.weights().1.is_some() && outer.weights().1.is_some(), "residual convs have a bias");
 }
 
+/// Rows per band of the Winograd residual block: [`BAND_ROWS`], fewer where that would leave
+/// under four bands × strips per thread. Even, so that every band starts on an even row and
+/// pairs its rows as any other split does: the outputs do not depend on it.
+fn band_rows(h: usize, w: usize) -> usize {
+    let strips = w.div_ceil(STRIP_COLUMNS);
+    (strips * h).div_ceil(4 * par::threads()).next_multiple_of(2).clamp(2, BAND_ROWS)
+}
+
 /// Rows per tile and the tiles' first rows.
 fn tiles(h: usize, w: usize) -> (usize, Vec<usize>) {
     let rows_per_tile = (TILE_PIXELS / w).max(MIN_TILE_ROWS).min(h);
@@ -80,12 +88,13 @@ fn forward_winograd(
     let out_ptr = SharedMut(out.as_mut_ptr());
     let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
     let planes = Planes::Split(&planes);
+    let band = band_rows(h, w);
     let tasks: Vec<(usize, usize)> =
-        (0..h).step_by(BAND_ROWS).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
+        (0..h).step_by(band).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
     par::for_each("conv.residual_winograd", tasks.par_iter(), |&(y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [input, act], scratch, pair } = ws;
-            let (y1, x1) = ((y0 + BAND_ROWS).min(h), (x0 + STRIP_COLUMNS).min(w));
+            let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
             let cols = x1 - x0;
             // Ring columns: the input from image column x0 − 2, the activation from x0 − 1.
             input.reset(cin, cols + 4);
