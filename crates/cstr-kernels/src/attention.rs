@@ -206,13 +206,11 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
 }
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
-/// side by side on channels. With `bf16` (which needs the `amx` level) the logits and the value
-/// product take bf16 inputs where the AMX kernels run (heads of 32); the softmax stays f32.
+/// side by side on channels. With `bf16` (which needs a level with a bf16 dot product,
+/// [`Isa::bf16_dot`]) the logits and the value product take bf16 inputs where the level has
+/// bf16 attention kernels (AMX, heads of 32), and stay f32 elsewhere; the softmax stays f32.
 pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
-    assert!(
-        !bf16 || cfg!(amx) && isa.level() == crate::isa::Level::Amx,
-        "bf16 attention needs the amx level, not {isa}"
-    );
+    assert!(!bf16 || isa.bf16_dot().is_some(), "bf16 attention needs a bf16 dot product, which {isa} lacks");
     let Some(kernel) = blocked_kernel(isa, s) else {
         return attend_portable(isa, s, p, scratch, out);
     };
@@ -221,7 +219,7 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
     for e in 0..s.heads {
         let (h, out) = (head(s, p, e), &mut out[e * d..]);
         #[cfg(amx)]
-        if bf16 {
+        if bf16 && isa.bf16_dot() == Some(crate::isa::Bf16Dot::Amx) {
             crate::x86_64::amx::attention::attend_head(&h, &mut scratch.amx, out, s.dim);
             continue;
         }
@@ -414,10 +412,8 @@ mod tests {
             // outputs, weighted means of values in [−1, 1], are within a few 2^-9.
             #[cfg(amx)]
             if let Ok(amx) = Isa::new(crate::isa::Level::Amx) {
-                let rounded: Vec<Vec<f32>> = data
-                    .iter()
-                    .map(|d| d.iter().map(|&x| crate::x86_64::amx::from_bf16(crate::x86_64::amx::to_bf16(x))).collect())
-                    .collect();
+                let rounded: Vec<Vec<f32>> =
+                    data.iter().map(|d| d.iter().map(|&x| crate::bf16::round(x)).collect()).collect();
                 let pr = Projections {
                     q: &rounded[0],
                     k: &rounded[1],

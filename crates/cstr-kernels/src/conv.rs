@@ -12,6 +12,7 @@
 //! The strided and channels-last variants live here too.
 //! `reference` is the naive twin the tests compare against.
 
+pub mod bf16;
 pub mod direct;
 pub mod layer;
 pub mod residual;

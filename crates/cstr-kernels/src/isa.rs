@@ -11,6 +11,17 @@
 //! instruction its level implies. `CSTR_ISA=<level>` caps the level in use, the way oneDNN's
 //! `ONEDNN_MAX_CPU_ISA` does; a level of another architecture is an error naming what it needs.
 //!
+//! # The bf16 dot product: a capability of a level, not a level
+//! Three instruction sets multiply pairs of bf16 values and sum them in f32: AVX512-BF16
+//! (`vdpbf16ps`, AMD Zen 4/5, Intel Cooper Lake and later), AMX-BF16 tiles (`tdpbf16ps`, Intel
+//! Sapphire Rapids and later) and Arm FEAT_BF16 (`bfdot`/`bfmmla`, Armv8.6: Graviton 3/4,
+//! Neoverse V1/V2/N2, Apple M2 and later). None of them changes what the f32 kernels of a level
+//! may use, so they are not rungs of the ladder: [`Isa::bf16_dot`] says which one (if any) the
+//! level in use has, and the bf16 precision runs wherever it is `Some`. `amx` always has
+//! [`Bf16Dot::Amx`]; `avx512` has [`Bf16Dot::Avx512Bf16`] where the CPU has AVX512-BF16 (so
+//! `CSTR_ISA=avx512` on an AMX machine runs the AVX512-BF16 kernels); `neon` has
+//! [`Bf16Dot::NeonBf16`] where the CPU has FEAT_BF16; `portable`, `avx2` and plain NEON have none.
+//!
 //! Detection lives here alone (CPUID, `arch_prctl`, `is_aarch64_feature_detected!`): the kernel
 //! modules ask an [`Isa`], never the CPU, so that imports run one way (kernels → `isa`).
 
@@ -154,6 +165,37 @@ impl fmt::Display for IsaError {
 
 impl std::error::Error for IsaError {}
 
+/// A bf16 dot-product instruction set: products of pairs of bf16 values summed in f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Bf16Dot {
+    /// AVX512-BF16's `vdpbf16ps` at the `avx512` level (16 lanes, one pair each).
+    Avx512Bf16,
+    /// AMX-BF16 tiles (`tdpbf16ps`) at the `amx` level.
+    Amx,
+    /// Arm FEAT_BF16 (`bfdot`, `bfmmla`) at the `neon` level.
+    NeonBf16,
+}
+
+impl Bf16Dot {
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Dot::Avx512Bf16 => "avx512-bf16",
+            Bf16Dot::Amx => "amx-bf16",
+            Bf16Dot::NeonBf16 => "neon-bf16",
+        }
+    }
+}
+
+impl fmt::Display for Bf16Dot {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What a CPU needs for the bf16 precision, for the errors of the levels without one.
+pub const BF16_DOT_NEEDS: &str = "a CPU with a bf16 dot product: AVX512-BF16 (AMD Zen 4/5, Intel Cooper Lake and \
+                                  later), AMX-BF16, or Arm FEAT_BF16";
+
 /// A level this CPU has: the witness every kernel takes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct Isa(Level);
@@ -224,6 +266,17 @@ impl Isa {
     pub fn has(self, level: Level) -> bool {
         self.0.includes(level)
     }
+
+    /// The bf16 dot product kernels at this level may use (see the module header), `None` at
+    /// `portable`, `avx2` and on a NEON CPU without FEAT_BF16.
+    pub fn bf16_dot(self) -> Option<Bf16Dot> {
+        match self.0 {
+            Level::Amx => Some(Bf16Dot::Amx),
+            Level::Avx512 if detect::has_avx512_bf16() => Some(Bf16Dot::Avx512Bf16),
+            Level::Neon if detect::has_neon_bf16() => Some(Bf16Dot::NeonBf16),
+            _ => None,
+        }
+    }
 }
 
 impl fmt::Display for Isa {
@@ -251,6 +304,14 @@ mod detect {
             ("avx512dq", has!("avx512dq")),
             ("avx512bw", has!("avx512bw")),
         ])
+    }
+
+    pub fn has_avx512_bf16() -> bool {
+        has!("avx512bf16")
+    }
+
+    pub fn has_neon_bf16() -> bool {
+        false
     }
 
     pub fn missing_amx() -> Vec<&'static str> {
@@ -316,6 +377,20 @@ mod detect {
         Vec::new()
     }
 
+    pub fn has_avx512_bf16() -> bool {
+        false
+    }
+
+    #[cfg(target_arch = "aarch64")]
+    pub fn has_neon_bf16() -> bool {
+        std::arch::is_aarch64_feature_detected!("bf16")
+    }
+
+    #[cfg(not(target_arch = "aarch64"))]
+    pub fn has_neon_bf16() -> bool {
+        false
+    }
+
     #[cfg(target_arch = "aarch64")]
     pub fn missing_neon() -> Vec<&'static str> {
         match std::arch::is_aarch64_feature_detected!("neon") {
@@ -371,6 +446,36 @@ mod tests {
         assert_eq!(top.capped(Level::Portable), Ok(Isa::portable()));
         assert_eq!(top.capped(highest), Ok(top));
         assert!(top.has(Level::Portable) && !Isa::portable().has(Level::Avx2) && !Isa::portable().has(Level::Neon));
+    }
+
+    #[test]
+    fn the_bf16_dot_product_follows_the_level_and_the_cpu() {
+        for isa in Isa::available() {
+            let dot = isa.bf16_dot();
+            match isa.level() {
+                Level::Portable | Level::Avx2 => assert_eq!(dot, None, "{isa}"),
+                Level::Amx => assert_eq!(dot, Some(Bf16Dot::Amx)),
+                Level::Avx512 => assert_eq!(dot.is_some(), detect::has_avx512_bf16(), "{isa}: {dot:?}"),
+                Level::Neon => assert_eq!(dot.is_some(), detect::has_neon_bf16(), "{isa}: {dot:?}"),
+            }
+            assert!(dot.is_none_or(|d| matches!(
+                (d, isa.level()),
+                (Bf16Dot::Avx512Bf16, Level::Avx512) | (Bf16Dot::Amx, Level::Amx) | (Bf16Dot::NeonBf16, Level::Neon)
+            )));
+        }
+        // Capping an AMX (or AVX512-BF16) machine at avx512 keeps its AVX512-BF16 products.
+        #[cfg(target_arch = "x86_64")]
+        if let Some(avx512) = Isa::detected().capped(Level::Avx512).ok().filter(|isa| isa.level() == Level::Avx512) {
+            let want = std::arch::is_x86_feature_detected!("avx512bf16").then_some(Bf16Dot::Avx512Bf16);
+            assert_eq!(avx512.bf16_dot(), want);
+        }
+        #[cfg(target_arch = "aarch64")]
+        if let Ok(neon) = Isa::new(Level::Neon) {
+            let want = std::arch::is_aarch64_feature_detected!("bf16").then_some(Bf16Dot::NeonBf16);
+            assert_eq!(neon.bf16_dot(), want);
+        }
+        assert_eq!(Isa::portable().bf16_dot(), None);
+        assert!(BF16_DOT_NEEDS.contains("AVX512-BF16") && BF16_DOT_NEEDS.contains("FEAT_BF16"));
     }
 
     #[test]

@@ -43,6 +43,7 @@
 #[cfg(target_arch = "aarch64")]
 pub mod aarch64;
 pub mod attention;
+pub mod bf16;
 pub mod buffers;
 pub mod conv;
 pub mod fast_math;
@@ -57,4 +58,4 @@ pub mod testing;
 #[cfg(target_arch = "x86_64")]
 pub mod x86_64;
 
-pub use isa::{Isa, IsaError, Level};
+pub use isa::{Bf16Dot, Isa, IsaError, Level};

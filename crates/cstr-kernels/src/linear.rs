@@ -1,8 +1,8 @@
 //! Linear layers `y = x·Wᵀ + b` on host token rows, at the layer's [`Isa`]: the packed f32
 //! kernel of [`driver`] for whole 16-output blocks (one driver, instantiated at `avx512`,
-//! `avx2` and `neon`, all on the same packed copy), AMX tiles (bf16), or `gemm` reading the
-//! PyTorch `[out, in]` weight transposed through strides (`portable`, and outputs the packed
-//! kernel does not take).
+//! `avx2` and `neon`, all on the same packed copy), in bf16 the same driver's pair-dot kernel
+//! (AVX512-BF16) or AMX tiles, or `gemm` reading the PyTorch `[out, in]` weight transposed
+//! through strides (`portable`, and outputs the packed kernels do not take).
 //!
 //! The level dispatch is in one place, [`Linear::forward_block`]; a level's kernel is its
 //! [`driver::LinearLevel`] impl (see [`driver`] for how to add one).
@@ -22,7 +22,7 @@ use crate::isa::Isa;
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::isa::Level;
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
-use crate::linear::driver::{PackedWeight, linear_on, takes_outputs};
+use crate::linear::driver::{PackedWeight, bf16_kernel, linear_on, takes_outputs};
 #[cfg(amx)]
 use crate::x86_64::amx;
 #[cfg(target_arch = "x86_64")]
@@ -38,9 +38,15 @@ pub struct Linear {
     bias: Vec<f32>,
     in_dim: usize,
     isa: Isa,
-    /// The weight rounded and packed for the AMX kernel, in bf16 only.
+    /// bf16 products asked for ([`Linear::set_bf16`]): the packed copy follows the level.
+    bf16: bool,
+    /// The weight rounded and packed for the AMX kernel, in bf16 at `amx` only.
     #[cfg(amx)]
-    bf16: Option<amx::PackedWeight>,
+    amx_bf16: Option<amx::PackedWeight>,
+    /// The weight rounded to bf16 pairs for the driver's pair-dot kernel, in bf16 at a level
+    /// with [`crate::isa::Bf16Dot::Avx512Bf16`] or [`crate::isa::Bf16Dot::NeonBf16`].
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    bf16_pairs: Option<PackedWeight<u32>>,
     /// The weight packed for the f32 kernel of [`driver`] (every level's), made on first use.
     #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     f32_packed: OnceLock<Option<PackedWeight>>,
@@ -56,29 +62,48 @@ impl Linear {
             bias,
             in_dim,
             isa: Isa::detected(),
+            bf16: false,
             #[cfg(amx)]
-            bf16: None,
+            amx_bf16: None,
+            #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+            bf16_pairs: None,
             #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
             f32_packed: OnceLock::new(),
         }
     }
 
+    /// Runs at `isa`; in bf16, repacks the weight for the new level's bf16 dot product (a level
+    /// without one drops bf16: the callers check [`Isa::bf16_dot`] first).
     pub fn set_isa(&mut self, isa: Isa) {
         self.isa = isa;
-        #[cfg(amx)]
-        if isa.level() != crate::isa::Level::Amx {
-            self.bf16 = None;
-        }
+        self.bf16 &= isa.bf16_dot().is_some();
+        self.pack_bf16();
     }
 
-    /// With `bf16` (the `amx` level only), packs the weight for bf16 products; without, drops
-    /// the packed copy.
+    /// With `bf16` (a level with a bf16 dot product, [`Isa::bf16_dot`]), rounds and packs the
+    /// weight for bf16 products (the rounding of [`crate::bf16`]); without, drops the packed
+    /// copy.
     pub fn set_bf16(&mut self, bf16: bool) {
-        assert!(!bf16 || cfg!(amx) && self.isa.level() == crate::isa::Level::Amx, "bf16 needs the amx level");
+        assert!(!bf16 || self.isa.bf16_dot().is_some(), "bf16 needs a bf16 dot product, which {} lacks", self.isa);
+        self.bf16 = bf16;
+        self.pack_bf16();
+    }
+
+    /// The bf16 packed copy for the level's bf16 dot product, or none in f32.
+    fn pack_bf16(&mut self) {
+        let path = self.isa.bf16_dot().filter(|_| self.bf16);
         #[cfg(amx)]
         {
-            self.bf16 = bf16.then(|| amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
+            self.amx_bf16 = (path == Some(crate::isa::Bf16Dot::Amx))
+                .then(|| amx::PackedWeight::new(&self.weight, self.out_dim(), self.in_dim));
         }
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        {
+            let pairs = path.and_then(bf16_kernel).is_some();
+            self.bf16_pairs = pairs.then(|| PackedWeight::bf16(&self.weight, self.out_dim(), self.in_dim)).flatten();
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        let _ = path;
     }
 
     pub fn out_dim(&self) -> usize {
@@ -116,8 +141,7 @@ impl Linear {
     /// Multiplies the weights and bias of outputs `outputs` by `factor` (folds a scaling that
     /// the official code applies after the projection).
     pub fn scale_outputs(&mut self, outputs: Range<usize>, factor: f64) {
-        #[cfg(amx)]
-        assert!(self.bf16.is_none(), "scale a linear layer before packing it");
+        assert!(!self.bf16, "scale a linear layer before packing it in bf16");
         let scale = |v: &mut f32| *v = (*v as f64 * factor) as f32;
         self.weight[outputs.start * self.in_dim..outputs.end * self.in_dim].iter_mut().for_each(scale);
         self.bias[outputs].iter_mut().for_each(scale);
@@ -159,8 +183,15 @@ impl Linear {
         assert!(x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n, "linear buffers");
         let bias = &self.bias[outputs.clone()];
         #[cfg(amx)]
-        if let Some(packed) = self.bf16.as_ref().filter(|_| amx::takes_outputs(&outputs)) {
+        if let Some(packed) = self.amx_bf16.as_ref().filter(|_| amx::takes_outputs(&outputs)) {
             amx::linear(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
+            return;
+        }
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        if let Some(packed) = self.bf16_pairs.as_ref().filter(|_| takes_outputs(&outputs)) {
+            let kernel =
+                self.isa.bf16_dot().and_then(bf16_kernel).expect("bf16 pairs packed for a level with a kernel");
+            kernel(packed, outputs, bias, x, x_stride, rows, y, y_stride, acc);
             return;
         }
         #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
@@ -210,6 +241,48 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// In bf16, at every level with a bf16 dot product: whole blocks against the naive twin
+    /// (rounded inputs, f64 sums), the rest on the f32 path; a level change repacks.
+    #[test]
+    fn bf16_blocks_match_their_naive_twin_at_every_level_with_a_bf16_dot_product() {
+        use crate::bf16::{round, sum_tolerance};
+        let levels: Vec<Isa> = Isa::available().into_iter().filter(|isa| isa.bf16_dot().is_some()).collect();
+        if levels.is_empty() {
+            eprintln!("skipped: no bf16 dot product on this CPU (AVX512-BF16, AMX-BF16 or FEAT_BF16)");
+        }
+        let (out_dim, in_dim, rows) = (48, 37, 11);
+        let (weight, bias, x) = (noise(out_dim * in_dim, 4), noise(out_dim, 5), noise(rows * in_dim, 6));
+        for isa in levels {
+            let mut layer = Linear::from_parts(weight.clone(), bias.clone(), out_dim, in_dim);
+            layer.set_isa(isa);
+            layer.set_bf16(true);
+            for outputs in [0..48, 16..48] {
+                let n = outputs.len();
+                let mut got = vec![f32::NAN; rows * n];
+                layer.forward_block(outputs.clone(), &x, in_dim, rows, &mut got, n, Accumulate::Overwrite);
+                for (i, &g) in got.iter().enumerate() {
+                    let (r, o) = (i / n, outputs.start + i % n);
+                    let terms: Vec<f64> = (0..in_dim)
+                        .map(|t| round(x[r * in_dim + t]) as f64 * round(weight[o * in_dim + t]) as f64)
+                        .collect();
+                    let want = terms.iter().sum::<f64>() + bias[o] as f64;
+                    let abs = terms.iter().map(|t| t.abs()).sum::<f64>() + bias[o].abs() as f64;
+                    assert!(
+                        (g as f64 - want).abs() <= sum_tolerance(in_dim, abs),
+                        "{isa} bf16 ({r}, {o}): {g} vs {want}"
+                    );
+                    // and not the f32 result: the bf16 path ran
+                    let exact: f64 =
+                        (0..in_dim).map(|t| x[r * in_dim + t] as f64 * weight[o * in_dim + t] as f64).sum();
+                    assert!(i > 0 || (g as f64 - exact - bias[o] as f64).abs() > 1e-6, "{isa}: the f32 path ran");
+                }
+            }
+            // Back to f32: the f32 kernel's results again.
+            layer.set_bf16(false);
+            check_linear(&layer, &weight, &bias, in_dim, &x, rows);
         }
     }
 

@@ -4,7 +4,9 @@
 
 use std::sync::OnceLock;
 
-use super::{ConvShape, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided, winograd, winograd_nhwc};
+use super::{
+    ConvShape, bf16 as pairs, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided, winograd, winograd_nhwc,
+};
 use crate::isa::Isa;
 #[cfg(amx)]
 use crate::x86_64::amx;
@@ -56,9 +58,14 @@ pub struct Conv {
     weight: Vec<f32>,
     bias: Option<Vec<f32>>,
     isa: Isa,
-    /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 only.
+    /// bf16 products asked for ([`Conv::set_bf16`]): the packed copy follows the level.
+    bf16: bool,
+    /// The weight packed for the AMX channels-last 3×3 kernel, in bf16 at `amx` only.
     #[cfg(amx)]
-    bf16: Option<amx::PackedConv3x3>,
+    amx_bf16: Option<amx::PackedConv3x3>,
+    /// The weight rounded to bf16 pairs per tap for [`pairs::conv3x3_channels_last_on`], in
+    /// bf16 at a level with AVX512-BF16 or FEAT_BF16.
+    bf16_pairs: Option<pairs::PackedConv3x3>,
     /// The Winograd-transformed weight in each layout, made on first use (a convolution
     /// runs in one of them only).
     winograd: OnceLock<winograd::Filters>,
@@ -76,35 +83,58 @@ impl Conv {
             weight,
             bias,
             isa: Isa::detected(),
+            bf16: false,
             #[cfg(amx)]
-            bf16: None,
+            amx_bf16: None,
+            bf16_pairs: None,
             winograd: OnceLock::new(),
             winograd_nhwc: OnceLock::new(),
         }
     }
 
+    /// Runs at `isa`; in bf16, repacks the weight for the new level's bf16 dot product (a level
+    /// without one drops bf16: the callers check [`Isa::bf16_dot`] first).
     pub fn set_isa(&mut self, isa: Isa) {
         self.isa = isa;
-        #[cfg(amx)]
-        if isa.level() != crate::isa::Level::Amx {
-            self.bf16 = None;
-        }
+        self.bf16 &= isa.bf16_dot().is_some();
+        self.pack_bf16();
     }
 
     pub fn isa(&self) -> Isa {
         self.isa
     }
 
-    /// With `bf16` (the `amx` level only), packs the weight for the AMX kernel of
-    /// [`Conv::forward_channels_last`] where it takes this convolution (stride-1 3×3, input
-    /// channels a multiple of 32); without, drops the packed copy.
+    /// With `bf16` (a level with a bf16 dot product, [`Isa::bf16_dot`]), packs the weight for
+    /// the level's bf16 kernel of [`Conv::forward_channels_last`] where it takes this
+    /// convolution (stride-1 3×3; AMX: input channels a multiple of 32; AVX512-BF16: outputs a
+    /// multiple of 16); without, drops the packed copy.
     pub fn set_bf16(&mut self, bf16: bool) {
-        assert!(!bf16 || cfg!(amx) && self.isa.level() == crate::isa::Level::Amx, "bf16 needs the amx level");
+        assert!(!bf16 || self.isa.bf16_dot().is_some(), "bf16 needs a bf16 dot product, which {} lacks", self.isa);
+        self.bf16 = bf16;
+        self.pack_bf16();
+    }
+
+    /// The bf16 packed copy for the level's bf16 dot product, or none in f32.
+    fn pack_bf16(&mut self) {
+        let path = self.isa.bf16_dot().filter(|_| self.bf16);
+        let (s, three) = (self.spec, self.is_winograd_3x3());
         #[cfg(amx)]
         {
-            let s = self.spec;
-            let takes = s.is_same() && s.kernel == 3 && amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
-            self.bf16 = (bf16 && takes).then(|| amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
+            let takes = three && amx::PackedConv3x3::takes(s.in_channels, s.out_channels);
+            self.amx_bf16 = (path == Some(crate::isa::Bf16Dot::Amx) && takes)
+                .then(|| amx::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels));
+        }
+        let pair_dot = path.and_then(pairs::kernel).is_some();
+        self.bf16_pairs = (pair_dot && three)
+            .then(|| pairs::PackedConv3x3::new(&self.weight, s.in_channels, s.out_channels))
+            .flatten();
+    }
+
+    /// The bias, or zeros.
+    fn bias_or_zeros(&self) -> std::borrow::Cow<'_, [f32]> {
+        match &self.bias {
+            Some(b) => std::borrow::Cow::Borrowed(b),
+            None => std::borrow::Cow::Owned(vec![0.0; self.spec.out_channels]),
         }
     }
 
@@ -143,16 +173,13 @@ impl Conv {
         let s = self.spec;
         assert!(s.is_same(), "channels-last convolutions are stride-1 and same-padded");
         #[cfg(amx)]
-        if let Some(packed) = &self.bf16 {
-            let zeros;
-            let bias = match &self.bias {
-                Some(b) => b.as_slice(),
-                None => {
-                    zeros = vec![0.0; s.out_channels];
-                    &zeros
-                }
-            };
-            return amx::conv3x3_channels_last(packed, bias, x, batch, h, w, out);
+        if let Some(packed) = &self.amx_bf16 {
+            return amx::conv3x3_channels_last(packed, &self.bias_or_zeros(), x, batch, h, w, out);
+        }
+        if let Some(packed) = &self.bf16_pairs {
+            let kernel =
+                self.isa.bf16_dot().and_then(pairs::kernel).expect("bf16 pairs packed for a level with a kernel");
+            return kernel(packed, &self.bias_or_zeros(), x, batch, h, w, out);
         }
         if let Some((kernel, filters)) = self.winograd_nhwc() {
             let zeros = vec![0.0; s.out_channels];

@@ -24,6 +24,18 @@
 //! the same at every level, so every level gives the same outputs (the KITTI disparity came out
 //! bit-identical to the `gemm` path's).
 //!
+//! # bf16: the same driver with a pair-dot step
+//! A level's product step is a [`DotStep`]: for f32, the level's vector itself (one input per
+//! packed element, `acc = x·w + acc` by FMA); for bf16 (levels with a bf16 dot product, see
+//! [`crate::bf16`] for the rounding contract), a pair of inputs per packed element
+//! (`u32` = two bf16, the even input low), `acc += x₂ᵢ·w₂ᵢ + x₂ᵢ₊₁·w₂ᵢ₊₁` by one `vdpbf16ps`
+//! (AVX512-BF16) or `bfdot` (Arm FEAT_BF16) per vector. The packed layout is the same with
+//! pairs for inputs (`[out/16][in/2][16]` pairs: 16 outputs' pair `i` is one 64-byte row, the
+//! form `vdpbf16ps` takes), made once by [`PackedWeight::bf16`]; [`linear_bf16_on`] rounds the
+//! rows of `x` into pairs ([`Bf16Linear::round_rows`]) in chunks and runs the same loops and
+//! microkernel. A bf16 level is a [`LinearLevel`] with `Step` a bf16 pair type and a
+//! [`Bf16Linear`] impl.
+//!
 //! # Adding a level
 //! Implement [`LinearLevel`] in the level's module (`x86_64/<level>/linear.rs`,
 //! `aarch64/<level>/linear.rs`): `type V`, `ROWS` (≤ [`MAX_ROWS`]) and `VECS` (≤ [`MAX_VECS`])
@@ -34,7 +46,7 @@
 use std::ops::Range;
 
 use crate::gemm::Accumulate;
-use crate::isa::{Isa, Level};
+use crate::isa::{Bf16Dot, Isa, Level};
 use crate::simd::F32Vector;
 
 /// Outputs per packed block of the weight, at every level.
@@ -50,12 +62,49 @@ pub fn takes_outputs(outputs: &Range<usize>) -> bool {
 }
 
 /// A `[out, in]` weight in blocks of 16 outputs, input-major: element (o, i) at
-/// `data[(o/16)·in·16 + i·16 + o%16]`.
+/// `data[(o/16)·in·16 + i·16 + o%16]`; for bf16 (`E = u32`), `in` counts pairs of inputs.
 #[derive(Debug, Clone)]
-pub struct PackedWeight {
-    data: Vec<f32>,
+pub struct PackedWeight<E = f32> {
+    data: Vec<E>,
+    /// Packed elements per output: inputs (f32) or pairs of inputs (bf16).
     in_dim: usize,
     out_dim: usize,
+    /// The inputs of the layer (`in_dim`, or `2·in_dim` or one less for bf16).
+    inputs: usize,
+}
+
+impl PackedWeight<u32> {
+    /// The weight rounded to bf16 ([`crate::bf16::to_bf16`]) and packed in pairs of inputs (an
+    /// odd last input pairs with zero); `None` unless `out_dim` is whole blocks.
+    pub fn bf16(weight: &[f32], out_dim: usize, in_dim: usize) -> Option<Self> {
+        assert_eq!(weight.len(), out_dim * in_dim, "linear weight size");
+        if !out_dim.is_multiple_of(BLOCK) || in_dim == 0 {
+            return None;
+        }
+        let pairs = in_dim.div_ceil(2);
+        let input = |o: usize, i: usize| if i < in_dim { weight[o * in_dim + i] } else { 0.0 };
+        let mut data = vec![0u32; out_dim * pairs];
+        for (b, block) in data.chunks_exact_mut(pairs * BLOCK).enumerate() {
+            for (p, lanes) in block.chunks_exact_mut(BLOCK).enumerate() {
+                for (lane, v) in lanes.iter_mut().enumerate() {
+                    let o = b * BLOCK + lane;
+                    *v = crate::bf16::pair(input(o, 2 * p), input(o, 2 * p + 1));
+                }
+            }
+        }
+        Some(Self { data, in_dim: pairs, out_dim, inputs: in_dim })
+    }
+}
+
+impl<E> PackedWeight<E> {
+    /// The layer's inputs.
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.out_dim
+    }
 }
 
 impl PackedWeight {
@@ -73,14 +122,66 @@ impl PackedWeight {
                 }
             }
         }
-        Some(Self { data, in_dim, out_dim })
+        Some(Self { data, in_dim, out_dim, inputs: in_dim })
     }
 }
+
+/// One product step of the microkernel: what one packed element holds and how a broadcast
+/// token element meets a vector of packed weight elements.
+///
+/// # Safety
+/// As [`F32Vector`]: every method needs the CPU features of its level and is reached from
+/// its `#[target_feature]` entry.
+pub(crate) trait DotStep {
+    /// The accumulator vector (f32 lanes along the outputs).
+    type Acc: F32Vector;
+    /// One packed element: an f32 input, or a pair of bf16 inputs in a `u32`.
+    type E: Copy;
+    /// A vector of `Acc::LANES` elements.
+    type W: Copy;
+
+    /// `Acc::LANES` packed elements from `p`.
+    unsafe fn load_w(p: *const Self::E) -> Self::W;
+    /// One token element in every lane.
+    unsafe fn splat_x(x: Self::E) -> Self::W;
+    /// `acc` plus the lane-wise products of `x` and `w` (an FMA; a pair dot product).
+    unsafe fn dot(acc: Self::Acc, x: Self::W, w: Self::W) -> Self::Acc;
+}
+
+/// The f32 step: one input per element, one FMA per vector.
+impl<V: F32Vector> DotStep for V {
+    type Acc = V;
+    type E = f32;
+    type W = V;
+
+    #[inline(always)]
+    unsafe fn load_w(p: *const f32) -> V {
+        // SAFETY: the trait's contract.
+        unsafe { V::load(p) }
+    }
+
+    #[inline(always)]
+    unsafe fn splat_x(x: f32) -> V {
+        // SAFETY: the trait's contract.
+        unsafe { V::splat(x) }
+    }
+
+    #[inline(always)]
+    unsafe fn dot(acc: V, x: V, w: V) -> V {
+        // SAFETY: the trait's contract.
+        unsafe { V::mul_add(x, w, acc) }
+    }
+}
+
+/// A level's packed element type.
+pub(crate) type Elem<L> = <<L as LinearLevel>::Step as DotStep>::E;
 
 /// One level's half of the packed linear kernel.
 pub(crate) trait LinearLevel: Sized {
     /// The level's f32 vector; its lanes run along the outputs.
     type V: F32Vector;
+    /// The product step: `V` itself for f32, a bf16 pair type for a bf16 level.
+    type Step: DotStep<Acc = Self::V>;
     /// Tokens per register block (1 ..= [`MAX_ROWS`]).
     const ROWS: usize;
     /// Output vectors per register block (1 ..= [`MAX_VECS`]), `VECS·LANES` a multiple of
@@ -90,11 +191,16 @@ pub(crate) trait LinearLevel: Sized {
     /// The level, whose presence on this CPU is the soundness check of [`linear_on`].
     const LEVEL: Level;
 
+    /// Whether this CPU runs the level's kernel: the level, and a bf16 level's dot product.
+    fn available() -> bool {
+        Isa::detected().has(Self::LEVEL)
+    }
+
     /// [`drive`] compiled with the level's CPU features.
     ///
     /// # Safety
     /// The level's CPU features; [`drive`]'s contract.
-    unsafe fn run(call: &Call<'_>);
+    unsafe fn run(call: &Call<'_, Elem<Self>>);
 
     /// The products of one register block: `R` rows of `x` (`x_stride` apart) times the `V`
     /// weight vectors of the packed block at `w` (see [`weight_offset`]), over `k` inputs, each
@@ -105,9 +211,9 @@ pub(crate) trait LinearLevel: Sized {
     /// The level's CPU features; R rows of k values at `x`, the V vectors of k inputs at `w`.
     #[inline(always)]
     unsafe fn products<const R: usize, const V: usize>(
-        x: *const f32,
+        x: *const Elem<Self>,
         x_stride: usize,
-        w: *const f32,
+        w: *const Elem<Self>,
         k: usize,
     ) -> [[Self::V; V]; R] {
         // SAFETY: forwarded contract.
@@ -115,29 +221,40 @@ pub(crate) trait LinearLevel: Sized {
     }
 }
 
-/// The checked buffers of one [`linear_on`] call.
-pub(crate) struct Call<'a> {
-    p: &'a PackedWeight,
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
+/// A bf16 level's rounding of token rows into pairs (its [`LinearLevel::Step`] takes `u32`
+/// pairs of bf16).
+pub(crate) trait Bf16Linear: LinearLevel<Step: DotStep<E = u32>> {
+    /// Rounds `rows` rows of `k` values of `x` (`x_stride` apart) to bf16 pairs
+    /// ([`crate::bf16`]'s contract) into `dst`, rows `k.div_ceil(2)` pairs long, an odd last
+    /// input paired with zero.
+    fn round_rows(x: &[f32], x_stride: usize, rows: usize, k: usize, dst: &mut [u32]);
+}
+
+/// The checked buffers of one [`linear_on`] call (`E`: the packed element).
+pub(crate) struct Call<'a, E = f32> {
+    p: &'a PackedWeight<E>,
     /// The first packed block of the call's outputs.
     first: usize,
     bias: *const f32,
     outputs: usize,
     rows: usize,
-    x: *const f32,
+    x: *const E,
     x_stride: usize,
     y: *mut f32,
     y_stride: usize,
     add: bool,
 }
 
-/// For `rows` rows of `x` (row stride `x_stride`), writes or adds outputs `outputs` (plus
-/// their `bias`) into `y` (row stride `y_stride`) at level `L`. Single-threaded.
+/// For `rows` rows of `x` (row stride `x_stride`, in packed elements: inputs for f32, pairs
+/// for bf16), writes or adds outputs `outputs` (plus their `bias`) into `y` (row stride
+/// `y_stride`) at level `L`. Single-threaded.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn linear_on<L: LinearLevel>(
-    p: &PackedWeight,
+    p: &PackedWeight<Elem<L>>,
     outputs: Range<usize>,
     bias: &[f32],
-    x: &[f32],
+    x: &[Elem<L>],
     x_stride: usize,
     rows: usize,
     y: &mut [f32],
@@ -146,7 +263,7 @@ pub(crate) fn linear_on<L: LinearLevel>(
 ) {
     let (k, n) = (p.in_dim, outputs.len());
     assert!(
-        Isa::detected().has(L::LEVEL) && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
+        L::available() && takes_outputs(&outputs) && outputs.end <= p.out_dim && bias.len() == n,
         "linear kernel outputs"
     );
     if rows == 0 || n == 0 {
@@ -168,9 +285,68 @@ pub(crate) fn linear_on<L: LinearLevel>(
         y_stride,
         add: acc == Accumulate::Add,
     };
-    // SAFETY: the level's features checked (`Isa::detected().has(L::LEVEL)`); the call's buffers were checked
+    // SAFETY: the level's features checked (`L::available()`); the call's buffers were checked
     // against its outputs and rows just above.
     unsafe { L::run(&call) }
+}
+
+/// The signature of [`linear_bf16_on`] at one level.
+pub(crate) type LinearBf16Fn =
+    fn(&PackedWeight<u32>, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
+
+/// The bf16 dispatch point: the pair-dot kernel of a bf16 dot product, where this build has one
+/// (AMX has its own tile kernel, `x86_64::amx::linear`).
+pub(crate) fn bf16_kernel(dot: Bf16Dot) -> Option<LinearBf16Fn> {
+    match dot {
+        #[cfg(target_arch = "x86_64")]
+        Bf16Dot::Avx512Bf16 => Some(linear_bf16_on::<crate::x86_64::avx512::linear::Avx512Bf16>),
+        _ => None,
+    }
+}
+
+/// Token rows per chunk of [`linear_bf16_on`]: their pairs (64 KiB at 128 inputs) stay in L2
+/// while every output block goes through them.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
+const BF16_CHUNK: usize = 128;
+
+thread_local! {
+    /// The rounded rows of one chunk of [`linear_bf16_on`].
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
+    static PAIRS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
+/// [`linear_on`] in bf16: rows of f32 `x` (`x_stride` apart, `p.inputs()` values each) rounded
+/// to pairs of bf16 in chunks, times the bf16 packed weight, summed in f32. Single-threaded.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_bf16_on<L: Bf16Linear>(
+    p: &PackedWeight<u32>,
+    outputs: Range<usize>,
+    bias: &[f32],
+    x: &[f32],
+    x_stride: usize,
+    rows: usize,
+    y: &mut [f32],
+    y_stride: usize,
+    acc: Accumulate,
+) {
+    let (k, pairs, n) = (p.inputs, p.in_dim, outputs.len());
+    if rows == 0 || n == 0 {
+        return;
+    }
+    assert!(
+        x_stride >= k && y_stride >= n && x.len() >= (rows - 1) * x_stride + k && y.len() >= (rows - 1) * y_stride + n,
+        "linear kernel buffers"
+    );
+    PAIRS.with_borrow_mut(|rounded| {
+        rounded.resize(BF16_CHUNK.min(rows) * pairs, 0);
+        for r0 in (0..rows).step_by(BF16_CHUNK) {
+            let chunk = (rows - r0).min(BF16_CHUNK);
+            L::round_rows(&x[r0 * x_stride..], x_stride, chunk, k, &mut rounded[..chunk * pairs]);
+            let y = &mut y[r0 * y_stride..];
+            linear_on::<L>(p, outputs.clone(), bias, rounded, pairs, chunk, y, y_stride, acc);
+        }
+    });
 }
 
 /// The loops of one call over register blocks: `VECS` output vectors outermost (the weight
@@ -179,7 +355,7 @@ pub(crate) fn linear_on<L: LinearLevel>(
 /// # Safety
 /// The level's CPU features (reached from its `run`); `call` as built by [`linear_on`].
 #[inline(always)]
-pub(crate) unsafe fn drive<L: LinearLevel>(call: &Call<'_>) {
+pub(crate) unsafe fn drive<L: LinearLevel>(call: &Call<'_, Elem<L>>) {
     let lanes = <L::V as F32Vector>::LANES;
     let (k, vectors) = (call.p.in_dim, call.outputs / lanes);
     for v0 in (0..vectors).step_by(L::VECS) {
@@ -216,7 +392,14 @@ macro_rules! dispatch_rows {
 /// # Safety
 /// As [`block`], with `r ≤ MAX_ROWS` and `vecs ≤ MAX_VECS`.
 #[inline(always)]
-unsafe fn dispatch<L: LinearLevel>(call: &Call<'_>, r: usize, vecs: usize, w: *const f32, r0: usize, col: usize) {
+unsafe fn dispatch<L: LinearLevel>(
+    call: &Call<'_, Elem<L>>,
+    r: usize,
+    vecs: usize,
+    w: *const Elem<L>,
+    r0: usize,
+    col: usize,
+) {
     // SAFETY: forwarded contract.
     unsafe {
         match vecs {
@@ -238,8 +421,8 @@ pub(crate) fn weight_offset<L: LinearLevel>(v: usize, i: usize, k: usize) -> usi
     (v * lanes / BLOCK * k + i) * BLOCK + v * lanes % BLOCK
 }
 
-/// One input `i` of a register block's products: `acc[r][v] += x[r][i] · w[v][i]`, the token
-/// value broadcast.
+/// One packed element `i` of a register block's products: `acc[r][v] += x[r][i] · w[v][i]`
+/// (one input, or a pair of inputs), the token element broadcast.
 ///
 /// # Safety
 /// The level's CPU features; value i of R rows of `x` (`x_stride` apart) and input i of the
@@ -247,20 +430,21 @@ pub(crate) fn weight_offset<L: LinearLevel>(v: usize, i: usize, k: usize) -> usi
 #[inline(always)]
 pub(crate) unsafe fn product_step<L: LinearLevel, const R: usize, const V: usize>(
     acc: &mut [[L::V; V]; R],
-    x: *const f32,
+    x: *const Elem<L>,
     x_stride: usize,
-    w: *const f32,
+    w: *const Elem<L>,
     k: usize,
     i: usize,
 ) {
     // SAFETY: input i of the block's vectors, inside the packed data (the caller's contract).
-    let wv: [L::V; V] = std::array::from_fn(|v| unsafe { L::V::load(w.add(weight_offset::<L>(v, i, k))) });
+    let wv: [<L::Step as DotStep>::W; V] =
+        std::array::from_fn(|v| unsafe { L::Step::load_w(w.add(weight_offset::<L>(v, i, k))) });
     for (r, acc) in acc.iter_mut().enumerate() {
         // SAFETY: value i of row r < R of `x`, inside the buffer (the caller's contract).
-        let xb = unsafe { L::V::splat(*x.add(r * x_stride + i)) };
+        let xb = unsafe { L::Step::splat_x(*x.add(r * x_stride + i)) };
         for (a, &wv) in acc.iter_mut().zip(&wv) {
             // SAFETY: the level's features.
-            *a = unsafe { L::V::mul_add(xb, wv, *a) };
+            *a = unsafe { L::Step::dot(*a, xb, wv) };
         }
     }
 }
@@ -272,9 +456,9 @@ pub(crate) unsafe fn product_step<L: LinearLevel, const R: usize, const V: usize
 /// As [`LinearLevel::products`].
 #[inline(always)]
 pub(crate) unsafe fn products<L: LinearLevel, const R: usize, const V: usize>(
-    x: *const f32,
+    x: *const Elem<L>,
     x_stride: usize,
-    w: *const f32,
+    w: *const Elem<L>,
     k: usize,
 ) -> [[L::V; V]; R] {
     // SAFETY: the level's features (the caller's contract).
@@ -293,7 +477,12 @@ pub(crate) unsafe fn products<L: LinearLevel, const R: usize, const V: usize>(
 /// The level's CPU features; the weight vectors, the biases and those rows of `x` (k values)
 /// and `y` (columns `col..col + V·LANES`) must lie inside their buffers.
 #[inline(always)]
-unsafe fn block<L: LinearLevel, const R: usize, const V: usize>(call: &Call<'_>, w: *const f32, r0: usize, col: usize) {
+unsafe fn block<L: LinearLevel, const R: usize, const V: usize>(
+    call: &Call<'_, Elem<L>>,
+    w: *const Elem<L>,
+    r0: usize,
+    col: usize,
+) {
     let lanes = <L::V as F32Vector>::LANES;
     // SAFETY: rows r0.. of `x` and `y` (from column `col`) and biases col.. lie inside their
     // buffers (the caller's contract), so these offsets stay inside them.
@@ -347,12 +536,27 @@ pub(crate) mod tests {
     pub(crate) type LinearFn =
         fn(&PackedWeight, Range<usize>, &[f32], &[f32], usize, usize, &mut [f32], usize, Accumulate);
 
-    /// A level's kernel against the f64 naive sums on random shapes, both accumulation modes.
-    pub(crate) fn check_against_naive(linear: LinearFn) {
-        // (out, in, outputs, rows, x padding, y padding): whole and partial register blocks of
-        // rows (1 to 6 rows left) and of output vectors (1 to 4 of 16 lanes, one 16-output
-        // block of 4 or 8 lanes), strided rows, output ranges not at 0, one input.
-        let cases = [
+    /// One random case of the kernel tests, its inputs made from `seed`.
+    pub(crate) struct Case {
+        out_dim: usize,
+        in_dim: usize,
+        outputs: Range<usize>,
+        rows: usize,
+        x_stride: usize,
+        y_stride: usize,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        x: Vec<f32>,
+        /// `y` before the call
+        start: Vec<f32>,
+    }
+
+    /// (out, in, outputs, rows, x padding, y padding): whole and partial register blocks of
+    /// rows (1 to 6 rows left) and of output vectors (1 to 4 of 16 lanes, one 16-output block
+    /// of 4 or 8 lanes), strided rows, output ranges not at 0, one input, odd depths, several
+    /// chunks of rows in bf16.
+    pub(crate) fn cases() -> Vec<Case> {
+        let shapes = [
             (384, 128, 0..384, 640, 0, 0),
             (384, 128, 128..384, 13, 128, 128),
             (128, 128, 0..128, 156, 0, 5),
@@ -365,13 +569,28 @@ pub(crate) mod tests {
             (112, 9, 16..112, 4, 0, 2),
             (16, 4, 0..16, 17, 0, 0),
         ];
-        for (seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)) in cases.into_iter().enumerate() {
+        let case = |(seed, (out_dim, in_dim, outputs, rows, x_pad, y_pad)): (usize, (_, _, Range<usize>, _, _, _))| {
             let seed = seed as u64 * 10;
-            let weight = noise(out_dim * in_dim, seed);
-            let bias = noise(outputs.len(), seed + 1);
             let (x_stride, y_stride) = (in_dim + x_pad, outputs.len() + y_pad);
-            let x = noise(rows * x_stride, seed + 2);
-            let start = noise(rows * y_stride, seed + 3);
+            Case {
+                weight: noise(out_dim * in_dim, seed),
+                bias: noise(outputs.len(), seed + 1),
+                x: noise(rows * x_stride, seed + 2),
+                start: noise(rows * y_stride, seed + 3),
+                out_dim,
+                in_dim,
+                outputs,
+                rows,
+                x_stride,
+                y_stride,
+            }
+        };
+        shapes.into_iter().enumerate().map(case).collect()
+    }
+
+    /// A level's kernel against the f64 naive sums on random shapes, both accumulation modes.
+    pub(crate) fn check_against_naive(linear: LinearFn) {
+        for Case { out_dim, in_dim, outputs, rows, x_stride, y_stride, weight, bias, x, start } in cases() {
             let packed = PackedWeight::new(&weight, out_dim, in_dim).expect("whole blocks");
             for acc in [Accumulate::Overwrite, Accumulate::Add] {
                 let mut got = start.clone();
@@ -394,6 +613,66 @@ pub(crate) mod tests {
                 }
             }
         }
+    }
+
+    /// A bf16 level's kernel against its naive twin (inputs and weights rounded with
+    /// [`crate::bf16::round`], f64 sums) on the f32 test's shapes (odd depths, one input, tails
+    /// of rows and vectors, strided rows), within [`crate::bf16::sum_tolerance`].
+    pub(crate) fn check_bf16_against_naive(linear: LinearBf16Fn) {
+        use crate::bf16::{round, sum_tolerance};
+        for Case { out_dim, in_dim, outputs, rows, x_stride, y_stride, weight, bias, x, start } in cases() {
+            let packed = PackedWeight::bf16(&weight, out_dim, in_dim).expect("whole blocks");
+            assert_eq!((packed.inputs(), packed.outputs()), (in_dim, out_dim));
+            for acc in [Accumulate::Overwrite, Accumulate::Add] {
+                let mut got = start.clone();
+                linear(&packed, outputs.clone(), &bias, &x, x_stride, rows, &mut got, y_stride, acc);
+                for (i, &g) in got.iter().enumerate() {
+                    let (r, j) = (i / y_stride, i % y_stride);
+                    if j >= outputs.len() {
+                        assert_eq!(g.to_bits(), start[i].to_bits(), "{out_dim}x{in_dim}: column {j} past the outputs");
+                        continue;
+                    }
+                    let o = outputs.start + j;
+                    let terms =
+                        (0..in_dim).map(|t| round(x[r * x_stride + t]) as f64 * round(weight[o * in_dim + t]) as f64);
+                    let old = if acc == Accumulate::Add { start[i] as f64 } else { 0.0 };
+                    let (sum, abs) = terms
+                        .fold((bias[j] as f64 + old, bias[j].abs() as f64 + old.abs()), |(s, a), t| {
+                            (s + t, a + t.abs())
+                        });
+                    assert!(
+                        (g as f64 - sum).abs() <= sum_tolerance(in_dim, abs),
+                        "{out_dim}x{in_dim} {outputs:?} {acc:?}: ({r}, {o}) {g} vs {sum}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_bf16_level_matches_its_naive_twin_on_random_shapes() {
+        let mut ran = 0;
+        for isa in Isa::available() {
+            if let Some(linear) = isa.bf16_dot().and_then(bf16_kernel) {
+                check_bf16_against_naive(linear);
+                ran += 1;
+            }
+        }
+        if ran == 0 {
+            eprintln!("skipped: no pair-dot bf16 kernel on this CPU (AVX512-BF16 or FEAT_BF16)");
+        }
+    }
+
+    #[test]
+    fn bf16_packing_pairs_inputs_and_pads_an_odd_one_with_zero() {
+        let (out_dim, in_dim) = (16, 3);
+        let weight: Vec<f32> = (0..out_dim * in_dim).map(|v| v as f32).collect();
+        let p = PackedWeight::bf16(&weight, out_dim, in_dim).expect("whole blocks");
+        for o in 0..out_dim {
+            assert_eq!(p.data[o], crate::bf16::pair(weight[o * 3], weight[o * 3 + 1]));
+            assert_eq!(p.data[16 + o], crate::bf16::pair(weight[o * 3 + 2], 0.0));
+        }
+        assert!(PackedWeight::bf16(&[0.0; 24], 12, 2).is_none());
     }
 
     /// Every level of this architecture: its name, whether this CPU runs it, its kernel.

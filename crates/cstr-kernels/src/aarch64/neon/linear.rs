@@ -26,6 +26,7 @@ const STEP: usize = 4;
 
 impl LinearLevel for Neon {
     type V = float32x4_t;
+    type Step = float32x4_t;
     const LEVEL: Level = Level::Neon;
     const ROWS: usize = 5;
     const VECS: usize = 4;

@@ -24,6 +24,9 @@ pub mod attention;
 use std::arch::asm;
 use std::arch::x86_64::*;
 
+use crate::bf16::to_bf16;
+use crate::bf16::x86::round16_packed;
+pub(crate) use crate::bf16::x86::{round_rows, round16};
 use crate::gemm::Accumulate;
 pub(crate) use crate::gemm::Aligned;
 use crate::isa::{Isa, Level};
@@ -41,16 +44,6 @@ const OUTS: usize = 2 * TILE;
 /// The soundness check of the safe entry points; which kernels run is the caller's `Isa`.
 pub fn available() -> bool {
     Isa::detected().has(Level::Amx)
-}
-
-/// f32 → bf16, rounding to nearest even (finite inputs).
-pub fn to_bf16(x: f32) -> u16 {
-    let bits = x.to_bits();
-    ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
-}
-
-pub fn from_bf16(x: u16) -> f32 {
-    f32::from_bits((x as u32) << 16)
 }
 
 /// A weight `[n, k]` rounded to bf16 and packed in tiles (see the module header); outputs
@@ -706,63 +699,9 @@ fn conv_grid(w: &PackedConv3x3, bias: &[f32], g: Grid, input: &[u16], out: &mut 
     }
 }
 
-/// [`round16_packed`] widened: the bf16 bits in the low half of each 32-bit lane, for the
-/// kernels that interleave two rows into pairs.
-#[inline]
-#[target_feature(enable = "avx512f,avx512bf16")]
-pub(crate) fn round16(x: __m512) -> __m512i {
-    _mm512_cvtepu16_epi32(round16_packed(x))
-}
-
-/// [`to_bf16`] on 16 lanes, packed: one `vcvtneps2bf16`, the same round-to-nearest-even
-/// except that inputs below f32's normal range (under 1.2e-38) become zero.
-#[inline]
-#[target_feature(enable = "avx512f,avx512bf16")]
-fn round16_packed(x: __m512) -> __m256i {
-    // SAFETY: __m256bh and __m256i are both 256 bits of plain integers.
-    unsafe { std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(x)) }
-}
-
-/// Rounds `valid` rows of `k` values of `x` (rows at `x_stride`) to bf16 into `dst`
-/// (`[rows, padded_k]`); the inputs past `k` and the rows past `valid` are zero.
-#[target_feature(enable = "avx512f,avx512bf16")]
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn round_rows(
-    x: &[f32],
-    x_stride: usize,
-    valid: usize,
-    k: usize,
-    rows: usize,
-    padded_k: usize,
-    dst: &mut [u16],
-) {
-    for r in 0..rows {
-        let out = &mut dst[r * padded_k..(r + 1) * padded_k];
-        if r >= valid {
-            out.fill(0);
-            continue;
-        }
-        let row = &x[r * x_stride..][..k];
-        let full = k / 16 * 16;
-        for i in (0..full).step_by(16) {
-            // SAFETY: i + 16 ≤ k ≤ row.len() and ≤ out.len().
-            unsafe {
-                _mm256_storeu_si256(
-                    out.as_mut_ptr().add(i).cast(),
-                    round16_packed(_mm512_loadu_ps(row.as_ptr().add(i))),
-                );
-            }
-        }
-        for i in full..k {
-            out[i] = to_bf16(row[i]);
-        }
-        out[k..].fill(0);
-    }
-}
-
 /// Naive twin of [`linear`] (Overwrite): the same bf16 rounding of `x` and `W`, sums in f64.
 pub fn reference(weight: &[f32], bias: &[f32], n: usize, k: usize, x: &[f32], rows: usize) -> Vec<f32> {
-    let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+    let round = |v: f32| crate::bf16::round(v) as f64;
     let mut y = vec![0f32; rows * n];
     for r in 0..rows {
         for o in 0..n {
@@ -777,15 +716,6 @@ pub fn reference(weight: &[f32], bias: &[f32], n: usize, k: usize, x: &[f32], ro
 mod tests {
     use super::*;
     use crate::testing::noise;
-
-    #[test]
-    fn bf16_rounding_is_to_nearest_even() {
-        assert_eq!(to_bf16(1.0), 0x3f80);
-        // 1 + 2^-8 is halfway between bf16 1.0 and 1 + 2^-7: ties go to the even mantissa (1.0).
-        assert_eq!(to_bf16(1.0 + 1.0 / 256.0), 0x3f80);
-        assert_eq!(to_bf16(1.0 + 3.0 / 256.0), 0x3f82);
-        assert_eq!(from_bf16(to_bf16(-2.5)), -2.5);
-    }
 
     /// A zeroed-then-`fill` slice of `len` values starting `offset` floats past a cache line.
     fn placed(storage: &mut Vec<f32>, len: usize, offset: usize, fill: &[f32]) -> std::ops::Range<usize> {
@@ -802,7 +732,7 @@ mod tests {
             eprintln!("skipped: no AMX-BF16 on this CPU or OS");
             return;
         }
-        let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+        let round = |v: f32| crate::bf16::round(v) as f64;
         // (batch, h, w, cin, cout): the fusion's 128 → 128 on a narrow plane, and edges (one
         // row, outputs of a partial block, several tiles of rows)
         for (seed, (batch, h, w, cin, cout)) in
@@ -847,7 +777,7 @@ mod tests {
             eprintln!("skipped: no AMX-BF16 on this CPU or OS");
             return;
         }
-        let round = |v: f32| from_bf16(to_bf16(v)) as f64;
+        let round = |v: f32| crate::bf16::round(v) as f64;
         let (mut values, mut scratch) = (PackedValues::default(), ValueScratch::default());
         // lengths below, at and across the 32-key steps; strided value rows; partial row blocks
         for (seed, (len, stride, valid)) in

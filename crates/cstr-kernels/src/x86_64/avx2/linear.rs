@@ -13,6 +13,7 @@ pub(crate) struct Avx2;
 
 impl LinearLevel for Avx2 {
     type V = __m256;
+    type Step = __m256;
     const LEVEL: Level = Level::Avx2;
     const ROWS: usize = 6;
     const VECS: usize = 2;

@@ -13,3 +13,9 @@ use crate::isa::{Isa, Level};
 pub fn available() -> bool {
     Isa::detected().has(Level::Avx512)
 }
+
+/// Whether this CPU runs the AVX512-BF16 kernels of this level (the `avx512` level and
+/// AVX512-BF16): the soundness check of their entry points.
+pub fn bf16_available() -> bool {
+    available() && std::arch::is_x86_feature_detected!("avx512bf16")
+}
