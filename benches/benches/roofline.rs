@@ -12,6 +12,10 @@
 //! into a check: it exits 1, naming them, where a total falls below that share of its peak
 //! (issue 22's target: `CSTR_ROOFLINE_SIZES=375x1242 CSTR_ROOFLINE_MIN_SHARE=60`). The weights are random (the committed
 //! fixture's layers repeated to six, as the other benches): the time does not depend on them.
+//!
+//! Where a level has a bf16 dot product with a peak loop here (`avx512` with AVX512-BF16), the
+//! run adds that loop's peak and the forward pass in bf16 precision at that level (`avx512
+//! bf16` rows), each stage's share taken of the bf16 peak, and the bf16/f32 ratio of the totals.
 
 use std::time::Duration;
 
@@ -19,7 +23,7 @@ use cstr_benches::peak::{self, Peak};
 use cstr_benches::{six_layer_weights, synthetic_pair};
 use cstr_core::model::flops::stage_flops;
 use cstr_core::model::{Cstr, MIN_INPUT_SIZE, Profile, Stage};
-use cstr_core::{Isa, Level};
+use cstr_core::{Isa, Level, Precision};
 
 const LAYERS: usize = 6;
 const DEFAULT_SIZES: [(usize, usize); 2] = [(188, 621), (375, 1242)];
@@ -61,6 +65,7 @@ fn load_average() -> String {
 /// The best forward pass of one level at one size.
 struct Timing {
     level: Level,
+    bf16: bool,
     h: usize,
     w: usize,
     profile: Profile,
@@ -81,7 +86,8 @@ fn print_table(timing: &Timing, peak: &Peak) -> f64 {
     let (h, w) = (timing.h, timing.w);
     let peak_gflops = peak.flops_per_second * 1e-9;
     println!();
-    println!("{h}x{w}, {}: peak {peak_gflops:.0} GFLOP/s on {} threads", timing.level.name(), peak.threads);
+    let what = if timing.bf16 { " bf16 (share of the bf16 dot-product peak)" } else { "" };
+    println!("{h}x{w}, {}{what}: peak {peak_gflops:.0} GFLOP/s on {} threads", timing.level.name(), peak.threads);
     println!("| stage | GFLOP | ms | GFLOP/s | share of peak |");
     println!("|---|---:|---:|---:|---:|");
     // Prints one row; returns its share of the peak, in percent.
@@ -110,6 +116,12 @@ fn main() {
         return;
     }
     let levels = peak::levels();
+    let bf16_levels = peak::bf16_levels();
+    // (level, bf16) in the order they are timed: f32 then bf16 per level, alternated.
+    let runs: Vec<(Level, bool)> = levels
+        .iter()
+        .flat_map(|&l| std::iter::once((l, false)).chain(bf16_levels.contains(&l).then_some((l, true))))
+        .collect();
     let (sizes, reps, min) = (sizes(), repetitions(), min_share());
     println!(
         "roofline: {} · {} rayon threads · load {} (start)",
@@ -126,37 +138,54 @@ fn main() {
     let mut peaks: Vec<Peak> = Vec::new();
     let mut best: Vec<Timing> = Vec::new();
     for rep in 0..reps {
-        for &level in &levels {
-            let p = peak::measure(level, 3, 0.25).expect("a level with a loop");
-            match peaks.iter_mut().find(|q| q.level == level) {
+        for &(level, bf16) in &runs {
+            let p = match bf16 {
+                false => peak::measure(level, 3, 0.25),
+                true => peak::measure_bf16(level, 3, 0.25),
+            };
+            let p = p.expect("a level with a loop");
+            match peaks.iter_mut().find(|q| q.level == level && q.bf16 == bf16) {
                 Some(q) if q.flops_per_second >= p.flops_per_second => {}
                 Some(q) => *q = p,
                 None => peaks.push(p),
             }
         }
         for ((h, w), (left, right)) in &inputs {
-            for &level in &levels {
+            for &(level, bf16) in &runs {
+                model.set_precision(Precision::F32);
                 model.set_isa(Isa::new(level).expect("available level"));
+                model.set_precision(if bf16 { Precision::Bf16 } else { Precision::F32 });
                 let mut profile = Profile::default();
                 std::hint::black_box(model.forward_profiled(&left.data, &right.data, *h, *w, &mut profile));
-                eprintln!("rep {rep}: {h}x{w} {} {:.2} s", level.name(), profile.total().as_secs_f64());
-                let slot = best.iter_mut().find(|t| t.level == level && (t.h, t.w) == (*h, *w));
+                let name = if bf16 { format!("{} bf16", level.name()) } else { level.name().to_string() };
+                eprintln!("rep {rep}: {h}x{w} {name} {:.2} s", profile.total().as_secs_f64());
+                let slot = best.iter_mut().find(|t| t.level == level && t.bf16 == bf16 && (t.h, t.w) == (*h, *w));
                 match slot {
                     Some(t) if t.profile.total() <= profile.total() => {}
                     Some(t) => t.profile = profile,
-                    None => best.push(Timing { level, h: *h, w: *w, profile }),
+                    None => best.push(Timing { level, bf16, h: *h, w: *w, profile }),
                 }
             }
         }
     }
     println!("peaks (best of {reps}×3 runs of {:.2} s):", 0.25);
     for p in &peaks {
-        println!("  {}: {:.0} GFLOP/s ({} threads)", p.level.name(), p.flops_per_second * 1e-9, p.threads);
+        let what = if p.bf16 { " bf16 dot product" } else { "" };
+        println!("  {}{what}: {:.0} GFLOP/s ({} threads)", p.level.name(), p.flops_per_second * 1e-9, p.threads);
     }
     let mut below = Vec::new();
     for timing in &best {
-        let peak = peaks.iter().find(|p| p.level == timing.level).expect("peak of the level");
+        let peak = peaks.iter().find(|p| p.level == timing.level && p.bf16 == timing.bf16).expect("peak of the level");
         let share = print_table(timing, peak);
+        if timing.bf16 {
+            let same = |t: &&Timing| t.level == timing.level && !t.bf16 && (t.h, t.w) == (timing.h, timing.w);
+            if let Some(f32) = best.iter().find(same) {
+                let ratio = timing.profile.total().as_secs_f64() / f32.profile.total().as_secs_f64();
+                println!("bf16 / f32 total at {} {}x{}: {ratio:.3}", timing.level.name(), timing.h, timing.w);
+            }
+            // The f32 check is of the f32 peak; the bf16 rows are reported, not checked.
+            continue;
+        }
         if min.is_some_and(|min| share < min) {
             below.push(format!("{}x{} {} at {share:.1} %", timing.h, timing.w, timing.level.name()));
         }

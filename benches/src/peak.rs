@@ -5,15 +5,21 @@
 //! Each loop keeps more independent accumulators than FMA latency × FMA ports needs (4 cycles ×
 //! 2 ports = 8 on current x86 cores), so it runs at the FMA units' throughput: 16 of the 32
 //! AVX-512 registers, 12 of the 16 AVX2 ones (the other registers hold the constants).
+//!
+//! The bf16 peak ([`measure_bf16`]) is the same kind of loop on the level's bf16 dot product:
+//! `vdpbf16ps` on 16 zmm accumulators (AVX512-BF16: 16 lanes × a pair = 64 FLOPs per
+//! instruction), what the bf16 rows of the roofline are a share of.
 
 use std::time::Instant;
 
 use cstr_core::{Isa, Level};
 
-/// The measured peak of one level.
+/// The measured peak of one level (of its f32 FMA, or of its bf16 dot product).
 #[derive(Debug, Clone, Copy)]
 pub struct Peak {
     pub level: Level,
+    /// The bf16 dot product's loop rather than the f32 FMA's.
+    pub bf16: bool,
     pub threads: usize,
     /// FLOPs per second, all threads together (one FMA = 2 FLOPs).
     pub flops_per_second: f64,
@@ -48,6 +54,23 @@ impl FmaLoop {
     }
 }
 
+/// The bf16 dot-product loop of a level, where this build has one for its `Isa::bf16_dot`.
+fn bf16_loop(level: Level) -> Option<FmaLoop> {
+    let dot = Isa::new(level).ok()?.bf16_dot()?;
+    match dot {
+        #[cfg(target_arch = "x86_64")]
+        cstr_core::Bf16Dot::Avx512Bf16 => {
+            Some(FmaLoop { flops_per_iteration: 4 * 16 * x86::AVX512_ACCUMULATORS, run: x86::avx512_bf16 })
+        }
+        _ => None,
+    }
+}
+
+/// The levels with a bf16 dot-product loop here (`avx512` with AVX512-BF16).
+pub fn bf16_levels() -> Vec<Level> {
+    Isa::available().into_iter().map(|isa| isa.level()).filter(|&level| bf16_loop(level).is_some()).collect()
+}
+
 /// Runs `iterations` of the loop on every thread of the pool; returns the seconds it took.
 fn run_on_every_thread(fma: FmaLoop, iterations: u64) -> f64 {
     let start = Instant::now();
@@ -60,7 +83,15 @@ fn run_on_every_thread(fma: FmaLoop, iterations: u64) -> f64 {
 /// The peak of `level` (`None` for a level without a loop): the best of `repetitions` runs of
 /// about `seconds` each.
 pub fn measure(level: Level, repetitions: usize, seconds: f64) -> Option<Peak> {
-    let fma = FmaLoop::of(level)?;
+    measure_loop(level, FmaLoop::of(level)?, false, repetitions, seconds)
+}
+
+/// [`measure`] for the level's bf16 dot product (`None` where it has no loop here).
+pub fn measure_bf16(level: Level, repetitions: usize, seconds: f64) -> Option<Peak> {
+    measure_loop(level, bf16_loop(level)?, true, repetitions, seconds)
+}
+
+fn measure_loop(level: Level, fma: FmaLoop, bf16: bool, repetitions: usize, seconds: f64) -> Option<Peak> {
     // Size the run from a short one (which also wakes the pool and the FMA units).
     let mut iterations = 1u64 << 16;
     while run_on_every_thread(fma, iterations) < 0.02 {
@@ -71,7 +102,7 @@ pub fn measure(level: Level, repetitions: usize, seconds: f64) -> Option<Peak> {
     let threads = rayon::current_num_threads();
     let best = (0..repetitions.max(1)).map(|_| run_on_every_thread(fma, iterations)).fold(f64::INFINITY, f64::min);
     let flops = (threads as u64 * iterations * fma.flops_per_iteration) as f64;
-    Some(Peak { level, threads, flops_per_second: flops / best })
+    Some(Peak { level, bf16, threads, flops_per_second: flops / best })
 }
 
 /// A vector register's worth of f32 lanes, for the one loop body both x86 levels share. Its
@@ -170,6 +201,31 @@ mod x86 {
     fn avx2_loop(iterations: u64) -> f32 {
         fma_loop::<__m256, { AVX2_ACCUMULATORS as usize }>(iterations)
     }
+
+    /// The `vdpbf16ps` loop on 16 zmm accumulators: `acc += a₀·b₀ + a₁·b₁` per lane with
+    /// `a` = 1 and `b` = 2⁻²⁰ in bf16, so each iteration adds 2⁻¹⁹ to every lane.
+    pub fn avx512_bf16(iterations: u64) -> f32 {
+        // SAFETY: only reached through `bf16_loop`, which requires an `Isa` whose `bf16_dot` is
+        // AVX512-BF16, i.e. a CPU with AVX-512 F and AVX512-BF16.
+        unsafe { avx512_bf16_loop(iterations) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    fn avx512_bf16_loop(iterations: u64) -> f32 {
+        const N: usize = AVX512_ACCUMULATORS as usize;
+        // bf16 pairs (1.0, 1.0) and (2⁻²⁰, 2⁻²⁰): 0x3f80 and 0x3580 in each half.
+        let (a, b) = (_mm512_set1_epi32(0x3f80_3f80), _mm512_set1_epi32(0x3580_3580));
+        // SAFETY: __m512i and __m512bh are both 512 bits of plain integers.
+        let (a, b) =
+            unsafe { (std::mem::transmute::<__m512i, __m512bh>(a), std::mem::transmute::<__m512i, __m512bh>(b)) };
+        let mut acc: [__m512; N] = std::array::from_fn(|i| _mm512_set1_ps(i as f32));
+        for _ in 0..iterations {
+            for v in &mut acc {
+                *v = _mm512_dpbf16_ps(*v, a, b);
+            }
+        }
+        _mm512_reduce_add_ps(acc.into_iter().fold(_mm512_setzero_ps(), |s, v| _mm512_add_ps(s, v)))
+    }
 }
 
 #[cfg(test)]
@@ -187,6 +243,22 @@ mod tests {
         // AVX-512 has twice AVX2's lanes: at least as fast, even on a core that splits it.
         if let [avx2, avx512] = peaks.as_slice() {
             assert!(avx512.flops_per_second > 0.8 * avx2.flops_per_second, "{peaks:?}");
+        }
+    }
+
+    #[test]
+    fn the_bf16_loops_compute_what_they_say() {
+        for level in bf16_levels() {
+            let dot = bf16_loop(level).expect("loop");
+            // 16 accumulators of 16 lanes from i, each gaining 2·2⁻²⁰ per iteration.
+            let want: f64 = (0..16).map(|i| (i as f64 + 3.0 * 2.0f64.powi(-19)) * 16.0).sum();
+            let got = (dot.run)(3) as f64;
+            assert!((got - want).abs() < 1e-3, "{level:?}: {got} vs {want}");
+            let peak = measure_bf16(level, 1, 0.02).expect("peak");
+            assert!(peak.bf16 && peak.flops_per_second > 1e8, "{peak:?}");
+        }
+        if bf16_levels().is_empty() {
+            eprintln!("skipped: no bf16 dot-product loop on this CPU (AVX512-BF16)");
         }
     }
 

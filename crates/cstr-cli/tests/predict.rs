@@ -48,7 +48,7 @@ fn bf16_precision_runs_where_supported_and_is_refused_elsewhere() {
     let disp = out_dir.join("disp.pfm");
     let out = predict(&["--precision", "bf16", "--disparity", path(&disp)]);
     if !cstr_core::Precision::Bf16.is_supported() {
-        assert_bad_input(&out, "AMX-BF16");
+        assert_bad_input(&out, "a CPU with a bf16 dot product: AVX512-BF16");
         assert!(files_in(&out_dir).is_empty());
         return;
     }
@@ -57,6 +57,19 @@ fn bf16_precision_runs_where_supported_and_is_refused_elsewhere() {
     let (got, want) = (pfm::read(&disp).unwrap().data, reference(&fixture()).0);
     let mean = got.iter().zip(&want).map(|(g, w)| (g - w).abs() as f64).sum::<f64>() / want.len() as f64;
     assert!(mean > 0.0 && mean < 3.0, "bf16 disparity mean |Δ| {mean} px");
+}
+
+/// A level without a bf16 dot product (`portable`; `avx2` on x86-64) refuses bf16, naming
+/// what it needs, and writes nothing: no emulation.
+#[test]
+fn bf16_at_a_level_without_a_bf16_dot_product_is_refused() {
+    let avx2 = cstr_core::Isa::new(cstr_core::Level::Avx2).is_ok();
+    for level in ["portable", if avx2 { "avx2" } else { "portable" }] {
+        let out_dir = scratch(&format!("bf16-{level}"));
+        let out = predict(&["--isa", level, "--precision", "bf16", "--disparity", path(&out_dir.join("d.pfm"))]);
+        assert_bad_input(&out, "an instruction-set level with a bf16 dot product");
+        assert!(files_in(&out_dir).is_empty());
+    }
 }
 
 /// A build without the burn engine refuses its backends, naming the feature, and writes nothing.

@@ -79,7 +79,9 @@ impl Backend {
     /// What the backend runs on, for `cstr-cli info`.
     pub fn description(self) -> &'static str {
         match self {
-            Backend::Native => "native engine: host kernels (AVX-512, AVX2+FMA, AMX for bf16, NEON, portable GEMM)",
+            Backend::Native => {
+                "native engine: host kernels (AVX-512, AVX2+FMA, NEON, portable GEMM; bf16 on AVX512-BF16, AMX or NEON-BF16)"
+            }
             Backend::Flex => "burn engine on burn-flex (CPU)",
             Backend::NdArray => "burn engine on burn-ndarray (CPU)",
             Backend::Wgpu => "burn engine on burn-wgpu (Vulkan/Metal/DX12, default adapter)",

@@ -32,7 +32,7 @@ pub mod weights;
 
 pub use backend::{Backend, set_num_threads};
 pub use convert::{ConvertReport, convert_checkpoint};
-pub use cstr_kernels::{Isa, IsaError, Level};
+pub use cstr_kernels::{Bf16Dot, Isa, IsaError, Level};
 pub use default_weights::find_weights;
 pub use error::{Error, Result};
 pub use input::{NormalizedImage, load_image};

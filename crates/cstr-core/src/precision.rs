@@ -3,7 +3,8 @@
 use std::fmt;
 use std::str::FromStr;
 
-use cstr_kernels::{Isa, Level};
+pub use cstr_kernels::isa::BF16_DOT_NEEDS;
+use cstr_kernels::{Bf16Dot, Isa};
 
 use crate::error::{Error, Result};
 
@@ -13,12 +14,13 @@ pub enum Precision {
     /// f32 everywhere: matches the official code (the parity tests' bar).
     #[default]
     F32,
-    /// The transformer on AMX tiles with bf16 inputs and f32 sums: its linear projections,
-    /// the attention logits and value products (heads of 32), and the fusion convolutions
-    /// (`merge.0`, `merge.1`). The softmax, LayerNorm, the backbone, the tokenizer, the
-    /// regression head and the context adjustment stay f32. Faster, not bit-faithful: see the
-    /// README for the measured deviation. Needs a CPU with AMX-BF16 (Intel Sapphire Rapids or
-    /// later) and Linux.
+    /// bf16 inputs and f32 sums on the CPU's bf16 dot product ([`Bf16Dot`]: AVX512-BF16 at
+    /// `avx512`, AMX tiles at `amx`, FEAT_BF16 at `neon`): the transformer's linear projections
+    /// and the fusion convolutions (`merge.0`, `merge.1`) on every path, and the attention
+    /// logits and value products where the path has kernels for them (AMX, heads of 32). The
+    /// softmax, LayerNorm, the backbone, the tokenizer, the regression head and the context
+    /// adjustment stay f32. Faster, not bit-faithful: docs/engines.md has the measured
+    /// deviation on trained weights. Needs [`BF16_DOT_NEEDS`]; there is no emulation.
     Bf16,
 }
 
@@ -37,12 +39,19 @@ impl Precision {
         self.runs_at(Isa::detected())
     }
 
-    /// Whether kernels at `isa` run the precision: bf16 is tied to the `amx` level.
+    /// Whether kernels at `isa` run the precision: bf16 wherever the level has a bf16 dot
+    /// product ([`Isa::bf16_dot`]).
     pub fn runs_at(self, isa: Isa) -> bool {
         match self {
             Precision::F32 => true,
-            Precision::Bf16 => isa.level() == Level::Amx,
+            Precision::Bf16 => isa.bf16_dot().is_some(),
         }
+    }
+
+    /// The bf16 dot product this CPU runs bf16 on at its highest level, if any (what `info`
+    /// reports).
+    pub fn bf16_path() -> Option<Bf16Dot> {
+        Isa::detected().bf16_dot()
     }
 }
 

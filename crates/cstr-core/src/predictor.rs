@@ -13,7 +13,7 @@ use crate::burn_engine::{self, ops::CustomOps};
 use crate::error::{Error, Result};
 use crate::input::{NormalizedImage, check_pair, crop, padded_size};
 use crate::model::{Cstr, RawOutput, Trace};
-use crate::precision::Precision;
+use crate::precision::{BF16_DOT_NEEDS, Precision};
 use crate::weights::StateDict;
 
 /// What the model predicts for one pair, at the input's size.
@@ -118,21 +118,19 @@ impl Model {
     pub fn with_precision(mut self, precision: Precision) -> Result<Self> {
         if precision != Precision::F32 && self.backend.is_burn() {
             return Err(Error::InvalidInput(format!(
-                "{precision} precision runs on the native engine only (AMX kernels); the {} backend runs f32",
+                "{precision} precision runs on the native engine only (its bf16 kernels); the {} backend runs f32",
                 self.backend
             )));
         }
         if !precision.is_supported() {
-            return Err(Error::UnsupportedPrecision {
-                precision: precision.name(),
-                needs: "a CPU with AMX-BF16 (Intel Sapphire Rapids or later) and Linux",
-            });
+            return Err(Error::UnsupportedPrecision { precision: precision.name(), needs: BF16_DOT_NEEDS });
         }
         if let Some(net) = self.native_mut() {
             if !precision.runs_at(net.isa()) {
                 return Err(Error::UnsupportedPrecision {
                     precision: precision.name(),
-                    needs: "the amx instruction-set level, not the one in use (see --isa / CSTR_ISA)",
+                    needs: "an instruction-set level with a bf16 dot product (amx, avx512 with AVX512-BF16, or \
+                            neon with FEAT_BF16), not the one in use (see --isa / CSTR_ISA)",
                 });
             }
             net.set_precision(precision);
@@ -154,13 +152,16 @@ impl Model {
     /// Runs the host kernels at instruction-set `level` (for this model only, as `CSTR_ISA`
     /// caps it for all): the native engine's, or the burn engine's custom operations on a CPU
     /// device. An error, and no change, where this CPU lacks the level (naming what is missing),
-    /// where bf16 precision is set and `level` is not `amx`, or on a burn device that runs no
+    /// where bf16 precision is set and `level` has no bf16 dot product, or on a burn device that runs no
     /// host kernels (wgpu).
     pub fn with_isa(mut self, level: Level) -> Result<Self> {
         let isa = Isa::new(level)?;
         // A burn engine runs f32 only (see `with_precision`), which runs at every level.
         if !self.precision.runs_at(isa) {
-            return Err(Error::UnsupportedPrecision { precision: self.precision.name(), needs: "the amx level" });
+            return Err(Error::UnsupportedPrecision {
+                precision: self.precision.name(),
+                needs: "a level with a bf16 dot product (amx, avx512 with AVX512-BF16, or neon with FEAT_BF16)",
+            });
         }
         match &mut self.engine {
             Engine::Native(net) => net.set_isa(isa),

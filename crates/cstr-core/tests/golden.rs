@@ -267,13 +267,18 @@ fn deviation(got: &[f32], want: &[f32], bad: f32) -> (f64, f64, f32) {
 #[test]
 fn bf16_precision_stays_close_to_official_outputs() {
     if !Precision::Bf16.is_supported() {
-        eprintln!("skipped: this CPU has no AMX-BF16");
+        eprintln!("skipped: this CPU has no bf16 dot product (AVX512-BF16, AMX-BF16 or FEAT_BF16)");
         return;
     }
-    for dir in fixture_sets() {
-        let set = format!("{}[bf16]", dir.file_name().unwrap().to_string_lossy());
+    // Every bf16 path this CPU has (an AMX machine also runs AVX512-BF16 at `avx512`).
+    let levels: Vec<Isa> = Isa::available().into_iter().filter(|isa| Precision::Bf16.runs_at(*isa)).collect();
+    for (dir, isa) in fixture_sets().into_iter().flat_map(|d| levels.iter().map(move |&isa| (d.clone(), isa))) {
+        let path = isa.bf16_dot().expect("a bf16 level");
+        let set = format!("{}[bf16 {path}]", dir.file_name().unwrap().to_string_lossy());
         let g = Golden::load(&dir);
         let model = Model::load(dir.join("weights.safetensors"), Backend::Native)
+            .unwrap()
+            .with_isa(isa.level())
             .unwrap()
             .with_precision(Precision::Bf16)
             .unwrap();

@@ -28,8 +28,9 @@ const KEYS: [&str; 3] = ["disparity", "occlusion", "disparity_low_res"];
 ///         ``"ndarray"`` or ``"wgpu"`` (wgpu only in a wheel built with the ``wgpu`` feature,
 ///         else ``ValueError``).
 ///     precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
-///         transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
-///         with AMX-BF16, else ``ValueError``).
+///         transformer's and the fusion's products with bf16 inputs and f32 sums: faster, not
+///         bit-faithful; needs a bf16 dot product: AVX512-BF16 (AMD Zen 4/5, Intel Cooper Lake
+///         and later), AMX-BF16 or Arm FEAT_BF16, else ``ValueError``).
 ///     threads: size of the process-wide compute thread pool; ``None`` keeps the default
 ///         (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
 ///     max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is

@@ -55,8 +55,8 @@ def test_bf16_precision_is_close_to_official_outputs_or_refused(pair, reference)
     try:
         model = cstr_rs.Model(str(WEIGHTS), precision="bf16")
     except ValueError as err:
-        assert "AMX-BF16" in str(err)
-        pytest.skip("this CPU has no AMX-BF16")
+        assert "a CPU with a bf16 dot product: AVX512-BF16" in str(err)
+        pytest.skip("this CPU has no bf16 dot product (AVX512-BF16, AMX-BF16 or FEAT_BF16)")
     assert model.precision == "bf16"
     pred = model.predict(*pair)
     # Not the parity bar (bf16 rounds the projections' inputs): close, and not equal.

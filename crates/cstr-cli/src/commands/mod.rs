@@ -22,8 +22,9 @@ pub struct ModelArgs {
     /// in builds with the `wgpu` feature)
     #[arg(long, default_value_t = Backend::Native, value_parser = parse_backend)]
     pub backend: Backend,
-    /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's products on
-    /// AMX tiles: faster, not bit-faithful; needs an AMX-BF16 CPU such as Sapphire Rapids)
+    /// Arithmetic: f32 (matches the official code) or bf16 (the transformer's and the fusion's
+    /// products with bf16 inputs and f32 sums: faster, not bit-faithful; needs a bf16 dot
+    /// product: AVX512-BF16 (AMD Zen 4/5, Intel Cooper Lake and later), AMX-BF16 or Arm FEAT_BF16)
     #[arg(long, default_value_t = Precision::F32, value_parser = parse_precision)]
     pub precision: Precision,
     /// Instruction-set level of the host kernels (the native engine's; on flex and ndarray the

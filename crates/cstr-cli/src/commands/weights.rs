@@ -99,6 +99,10 @@ pub fn info(args: InfoArgs) -> Result<()> {
         Some(isa) => println!("isa in use:       {isa}"),
         None => println!("isa in use:       none (the {} backend runs burn ops on its device)", model.backend()),
     }
+    match cstr_core::Precision::bf16_path() {
+        Some(path) => println!("bf16 dot product: {path} (--precision bf16 runs on it)"),
+        None => println!("bf16 dot product: none (--precision bf16 needs {})", cstr_core::precision::BF16_DOT_NEEDS),
+    }
     print_engines();
     Ok(())
 }

@@ -119,7 +119,7 @@ impl Conv2d {
         self.conv.set_isa(isa);
     }
 
-    /// bf16 packs the weight for [`Self::forward_channels_last`] where the AMX kernel takes
+    /// bf16 packs the weight for [`Self::forward_channels_last`] where the level's bf16 kernel takes
     /// it; f32 drops the packed copy. The caller checks that the level runs the precision.
     pub fn set_precision(&mut self, precision: Precision) {
         self.conv.set_bf16(precision == Precision::Bf16);

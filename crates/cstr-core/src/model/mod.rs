@@ -151,7 +151,7 @@ impl Cstr {
     }
 
     /// Switches the transformer's linear projections to `precision` (the caller checks that
-    /// the level in use runs it: bf16 needs `amx`).
+    /// the level in use runs it: bf16 needs a level with a bf16 dot product).
     pub fn set_precision(&mut self, precision: Precision) {
         self.transformer.set_precision(precision);
     }

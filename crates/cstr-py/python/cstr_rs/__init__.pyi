@@ -60,8 +60,9 @@ class Model:
             ``"ndarray"`` or ``"wgpu"`` (wgpu only in a wheel built with the ``wgpu``
             feature, else ``ValueError``).
         precision: ``"f32"`` (default, matches the official code) or ``"bf16"`` (the
-            transformer's products on AMX tiles: faster, not bit-faithful; needs a CPU
-            with AMX-BF16).
+            transformer's and the fusion's products with bf16 inputs and f32 sums: faster,
+            not bit-faithful; needs a bf16 dot product: AVX512-BF16, AMX-BF16 or Arm
+            FEAT_BF16).
         threads: size of the process-wide compute thread pool; ``None`` keeps the default
             (``RAYON_NUM_THREADS``, else one per core). It can be set once per process.
         max_memory: refuse (``ValueError``) inputs whose estimated peak memory in bytes is
@@ -76,8 +77,9 @@ class Model:
         FileNotFoundError: ``path`` does not exist, or none was given and none was found
             (the message names the places tried).
         CstrError: the file is not CSTR weights.
-        ValueError: unknown backend, precision or isa, bf16 on a CPU without AMX-BF16 or at
-            an isa other than ``"amx"``, an isa this CPU lacks, or bad thread count.
+        ValueError: unknown backend, precision or isa, bf16 on a CPU without a bf16 dot
+            product or at an isa without one (``"portable"``, ``"avx2"``), an isa this CPU
+            lacks, or bad thread count.
 
     Warns:
         RandomWeightsWarning: the file's metadata marks its weights random.
