@@ -19,12 +19,12 @@
 
 pub(crate) mod blocked;
 
-use self::blocked::{Buffers, Head, Kernel};
+use self::blocked::{Buffers, Head, Kernel, PairDot};
 use crate::fast_math::{multiversion, softmax_numerators};
 use crate::gemm::{Accumulate, Operand, matmul};
-use crate::isa::Isa;
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 use crate::isa::Level;
+use crate::isa::{BF16_DOT_NEEDS, Bf16Dot, Isa};
 
 /// Whether key positions after the query position are masked out (`−inf`), as the official last
 /// cross-attention layer does (right index > left index cannot be a match).
@@ -155,16 +155,31 @@ fn head_logits(isa: Isa, s: Shape, p: &Projections, e: usize, mask: Mask, scratc
 }
 }
 
-/// The blocked kernel's two entry points at one level.
+/// One head's attention output: `(head, buffers, out, out_stride)`.
+type AttendHead = fn(&Head, &mut Buffers, &mut [f32], usize);
+
+/// The blocked kernel's entry points at one level: f32, and bf16 where the level has a
+/// [`PairDot`].
 #[derive(Clone, Copy)]
 struct BlockedKernel {
-    attend_head: fn(&Head, &mut Buffers, &mut [f32], usize),
+    attend_head: AttendHead,
+    attend_head_bf16: Option<AttendHead>,
     add_head_logits: fn(&Head, &mut Buffers, &mut [f32]),
 }
 
 impl BlockedKernel {
     fn of<K: Kernel>() -> Option<Self> {
-        Some(Self { attend_head: blocked::attend_head::<K>, add_head_logits: blocked::add_head_logits::<K> })
+        Some(Self {
+            attend_head: blocked::attend_head::<K>,
+            attend_head_bf16: None,
+            add_head_logits: blocked::add_head_logits::<K>,
+        })
+    }
+
+    /// [`Self::of`] with the level's bf16 form.
+    #[cfg_attr(not(target_arch = "x86_64"), expect(dead_code, reason = "only AVX-512 has a PairDot yet"))]
+    fn with_bf16<K: PairDot>() -> Option<Self> {
+        Self::of::<K>().map(|k| Self { attend_head_bf16: Some(blocked::attend_head_bf16::<K>), ..k })
     }
 }
 
@@ -178,7 +193,7 @@ fn blocked_kernel(isa: Isa, s: Shape) -> Option<BlockedKernel> {
     {
         use crate::x86_64::{avx2::attention::Avx2, avx512::attention::Avx512};
         if isa.has(Level::Avx512) {
-            return BlockedKernel::of::<Avx512>();
+            return BlockedKernel::with_bf16::<Avx512>();
         }
         if isa.has(Level::Avx2) {
             return BlockedKernel::of::<Avx2>();
@@ -207,23 +222,31 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
 
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
 /// side by side on channels. With `bf16` (which needs a level with a bf16 dot product,
-/// [`Isa::bf16_dot`]) the logits and the value product take bf16 inputs where the level has
-/// bf16 attention kernels (AMX, heads of 32), and stay f32 elsewhere; the softmax stays f32.
+/// [`Isa::bf16_dot`]) the logits and the value product take bf16 inputs, rounded to nearest
+/// even, and sum their products in f32, for heads of 32 (`crate::bf16` states the contract):
+/// on AVX512-BF16 the blocked kernel's bf16 form ([`blocked::Bf16`]), on AMX its tile kernel
+/// (`x86_64::amx::attention`). The softmax stays f32, and so do heads of other sizes (the
+/// portable path).
 pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
-    assert!(!bf16 || isa.bf16_dot().is_some(), "bf16 attention needs a bf16 dot product, which {isa} lacks");
+    let dot = bf16.then(|| isa.bf16_dot().unwrap_or_else(|| panic!("bf16 attention at {isa} needs {BF16_DOT_NEEDS}")));
     let Some(kernel) = blocked_kernel(isa, s) else {
         return attend_portable(isa, s, p, scratch, out);
     };
     p.check(s);
     let d = s.head_dim();
-    for e in 0..s.heads {
-        let (h, out) = (head(s, p, e), &mut out[e * d..]);
+    let attend_head = match dot {
+        None => kernel.attend_head,
         #[cfg(amx)]
-        if bf16 && isa.bf16_dot() == Some(crate::isa::Bf16Dot::Amx) {
-            crate::x86_64::amx::attention::attend_head(&h, &mut scratch.amx, out, s.dim);
-            continue;
+        Some(Bf16Dot::Amx) => {
+            for e in 0..s.heads {
+                crate::x86_64::amx::attention::attend_head(&head(s, p, e), &mut scratch.amx, &mut out[e * d..], s.dim);
+            }
+            return;
         }
-        (kernel.attend_head)(&h, &mut scratch.blocked, out, s.dim);
+        Some(dot) => kernel.attend_head_bf16.unwrap_or_else(|| panic!("no {dot} attention kernel at {isa}")),
+    };
+    for e in 0..s.heads {
+        attend_head(&head(s, p, e), &mut scratch.blocked, &mut out[e * d..], s.dim);
     }
 }
 
@@ -407,26 +430,88 @@ mod tests {
                     }
                 }
             }
-            // bf16: against the reference on inputs rounded to bf16 as the kernels round them,
-            // which leaves the rounding of the probabilities (2^-9 relative) and f32 sums: the
-            // outputs, weighted means of values in [−1, 1], are within a few 2^-9.
-            #[cfg(amx)]
-            if let Ok(amx) = Isa::new(crate::isa::Level::Amx) {
-                let rounded: Vec<Vec<f32>> =
-                    data.iter().map(|d| d.iter().map(|&x| crate::bf16::round(x)).collect()).collect();
-                let pr = Projections {
-                    q: &rounded[0],
-                    k: &rounded[1],
-                    v: &rounded[2],
-                    stride,
-                    q_r: &rounded[3],
-                    k_r: &rounded[4],
-                };
-                let want_out = reference(s, &pr, Mask::None).0;
-                let mut got_out = vec![0f32; len * s.dim];
-                attend(amx, s, &p, true, &mut scratch, &mut got_out);
-                for (g, w) in got_out.iter().zip(&want_out) {
-                    assert!((g - w).abs() < 5e-3, "bf16 {s:?}: output {g} vs {w}");
+        }
+    }
+
+    /// The inputs of a test sequence: `q`, `k`, `v` rows at `stride`, then the encodings.
+    fn inputs(s: Shape, stride: usize, seed: u64) -> Vec<Vec<f32>> {
+        (0..5).map(|i| noise(if i < 3 { s.len * stride } else { s.positions() * s.dim }, seed * 10 + i)).collect()
+    }
+
+    fn projections(data: &[Vec<f32>], stride: usize) -> Projections<'_> {
+        Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4] }
+    }
+
+    /// The largest sum of magnitudes of a logit's 3·D products, per head and query row
+    /// (`[heads, L]`), for the bound on its f32 sum.
+    fn logit_magnitudes(s: Shape, p: &Projections) -> Vec<f64> {
+        let (l, d) = (s.len, s.head_dim());
+        let mut out = vec![0f64; s.heads * l];
+        for e in 0..s.heads {
+            let tok = |m: &[f32], row: usize, ch: usize| m[row * p.stride + e * d + ch].abs() as f64;
+            let enc = |m: &[f32], t: usize, ch: usize| m[(e * d + ch) * s.positions() + t].abs() as f64;
+            for i in 0..l {
+                for j in 0..l {
+                    let t = l - 1 - i + j;
+                    let a: f64 = (0..d)
+                        .map(|ch| {
+                            tok(p.q, i, ch) * (tok(p.k, j, ch) + enc(p.k_r, t, ch))
+                                + tok(p.k, j, ch) * enc(p.q_r, t, ch)
+                        })
+                        .sum();
+                    out[e * l + i] = out[e * l + i].max(a);
+                }
+            }
+        }
+        out
+    }
+
+    /// bf16 attention at every level with a bf16 dot product, against the naive twin on the
+    /// inputs rounded to bf16 as the kernels round them (f64 sums), on odd and tiny lengths and
+    /// the model's heads of 32 (KITTI's 311 among them). What separates the two, per output:
+    /// - the softmax numerators, rounded to bf16 for the value product: at most 2⁻⁸ of each,
+    ///   so at most 2⁻⁸ of the largest |value| in the weighted mean;
+    /// - each logit's f32 sum of its 3·D = 96 products, within `bf16::sum_tolerance(96, ·)` of
+    ///   the exact sum (δ), which moves the normalised weights by at most a factor e^(±4δ);
+    /// - the value product's f32 sum over L products and the denominators' over L numerators,
+    ///   (2L + 20)·2⁻²⁴ relative, and `e^x`'s 3·10⁻⁷.
+    #[test]
+    fn bf16_attention_matches_its_twin_within_the_rounding_bound() {
+        let levels: Vec<Isa> = Isa::available().into_iter().filter(|isa| isa.bf16_dot().is_some()).collect();
+        if levels.is_empty() {
+            eprintln!("skipped: this CPU has no bf16 dot product ({BF16_DOT_NEEDS})");
+        }
+        // (len, heads, extra row stride)
+        let shapes =
+            [(1, 4, 0), (2, 4, 3), (3, 1, 0), (5, 2, 1), (16, 1, 0), (17, 4, 5), (33, 2, 0), (100, 1, 7), (311, 4, 0)];
+        for (seed, (len, heads, extra)) in shapes.into_iter().enumerate() {
+            let s = Shape { len, dim: heads * blocked::HEAD_DIM, heads };
+            let stride = s.dim + extra;
+            let data = inputs(s, stride, seed as u64 + 100);
+            let rounded: Vec<Vec<f32>> =
+                data.iter().map(|d| d.iter().map(|&x| crate::bf16::round(x)).collect()).collect();
+            let twin = projections(&rounded, stride);
+            let want = reference(s, &twin, Mask::None).0;
+            let magnitudes = logit_magnitudes(s, &twin);
+            let v_max: Vec<f64> = (0..heads)
+                .map(|e| {
+                    let head =
+                        (0..len).flat_map(|j| &twin.v[j * stride + e * blocked::HEAD_DIM..][..blocked::HEAD_DIM]);
+                    head.fold(0f32, |m, x| m.max(x.abs())) as f64
+                })
+                .collect();
+            for &isa in &levels {
+                let mut got = vec![0f32; len * s.dim];
+                attend(isa, s, &projections(&data, stride), true, &mut Scratch::default(), &mut got);
+                for (n, (g, w)) in got.iter().zip(&want).enumerate() {
+                    let (i, e) = (n / s.dim, n % s.dim / blocked::HEAD_DIM);
+                    let logit = crate::bf16::sum_tolerance(3 * blocked::HEAD_DIM, magnitudes[e * len + i]);
+                    let bound = (f64::powi(2.0, -8) + 4.0 * logit + (2 * len + 20) as f64 * f64::powi(2.0, -24) + 3e-7)
+                        * v_max[e];
+                    assert!(
+                        ((g - w) as f64).abs() <= bound,
+                        "{isa} bf16 {s:?}: output {n} {g} vs {w} (bound {bound:.2e})"
+                    );
                 }
             }
         }

@@ -64,17 +64,50 @@ impl Head<'_> {
     }
 }
 
-/// Per-thread buffers: the transposed keys of one head and the rows of one query block, each
-/// row with margins of [`Blocking::PAD`] lanes on both sides, and (for a level with
+/// Per-thread buffers: the head's operands as the products read them ([`Packed`]), the rows of
+/// one query block with margins of [`Blocking::PAD`] lanes on both sides, and (for a level with
 /// [`Kernel::SPLAT_QUERIES`]) the block's query values repeated over a vector each.
 #[derive(Debug, Default)]
 pub struct Buffers {
-    /// `[32, PAD + L + PAD]`
-    keys_t: Vec<f32>,
+    packed: Packed,
     /// `[QUERIES, PAD + L + PAD]`
     rows: Vec<f32>,
     /// `[32, QUERIES, LANES]`, empty unless the level asks for it
     splats: Vec<f32>,
+    /// bf16: `[VALUE_ROWS, ⌈L/2⌉]` pairs of probabilities (keys 2m, 2m + 1) of one value block
+    probs: Vec<f32>,
+}
+
+/// One head's operands laid out for the products. The bf16 ones hold pairs: each f32 slot is
+/// the bit pattern of two bf16 values, the first in its low half, as [`PairDot`] multiplies
+/// them (never read as f32).
+#[derive(Debug, Default)]
+pub(crate) struct Packed {
+    /// `[32, PAD + L + PAD]` f32 keys, transposed
+    keys_t: Vec<f32>,
+    /// bf16: `[16, PAD + L + PAD]`, channel pairs (2p, 2p + 1) of the transposed keys
+    key_pairs: Vec<f32>,
+    /// bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r` by position, zero
+    /// margins on both sides ([`Bf16::BEFORE`], [`Bf16::AFTER`])
+    k_r_pairs: Vec<f32>,
+    q_r_pairs: Vec<f32>,
+    /// bf16: `[⌈L/2⌉, 32]` values of keys 2m and 2m + 1 per channel (zero past L)
+    value_pairs: Vec<f32>,
+}
+
+/// Where the products of one head read their operands ([`Products::operands`]): `depth` rows
+/// (channels, or channel pairs) of keys at `key_row` apart, with margins of [`Blocking::PAD`]
+/// lanes; of each encoding at `enc_row` apart, position 0 at `enc_start` of the slice; values
+/// (steps of one key, or one pair of keys) at `value_row` apart, starting at the head's first
+/// channel.
+pub(crate) struct Operands<'a> {
+    keys: &'a [f32],
+    k_r: &'a [f32],
+    q_r: &'a [f32],
+    enc_row: usize,
+    enc_start: usize,
+    values: &'a [f32],
+    value_row: usize,
 }
 
 /// What [`Kernel::run`] computes for one head.
@@ -151,21 +184,354 @@ pub(crate) trait Kernel {
     }
 }
 
+/// A level's bf16 pair dot product, for the bf16 form of the kernel ([`Bf16`]): each lane of
+/// its vector holds the bit pattern of two bf16 values, the first in its low half.
+pub(crate) trait PairDot: Kernel {
+    /// Whether this CPU has the level and its bf16 dot product: the soundness check of
+    /// [`attend_head_bf16`].
+    fn pair_dot_available() -> bool;
+
+    /// Lane-wise `acc + a₀·b₀ + a₁·b₁` of the lanes' bf16 pairs: exact products, f32 sums.
+    ///
+    /// # Safety
+    /// The level's CPU features and its bf16 dot product.
+    unsafe fn dot_pairs(acc: Self::V, a: Self::V, b: Self::V) -> Self::V;
+
+    /// Lane-wise pairs `bf16(lo) | bf16(hi) << 16`, each rounded as the level's conversion
+    /// rounds (`crate::bf16`: to nearest even, subnormal inputs to zero).
+    ///
+    /// # Safety
+    /// The level's CPU features and its bf16 dot product.
+    unsafe fn round_pairs(lo: Self::V, hi: Self::V) -> Self::V;
+
+    /// The `2·LANES` consecutive values `a` then `b` as `LANES` pairs of neighbours
+    /// (`(a₀, a₁), (a₂, a₃), …, (b₋₂, b₋₁)`), rounded as [`PairDot::round_pairs`] rounds.
+    ///
+    /// # Safety
+    /// As [`PairDot::round_pairs`].
+    unsafe fn round_consecutive(a: Self::V, b: Self::V) -> Self::V;
+
+    /// [`Blocking::run`] in bf16 ([`Bf16`]) with the level's CPU features, its bf16 dot
+    /// product's included, and blocking.
+    ///
+    /// # Safety
+    /// As [`Kernel::run`], and the bf16 dot product.
+    unsafe fn run_bf16(h: &Head, bufs: &mut Buffers, task: Task<'_>);
+}
+
+/// The arithmetic of the kernel's products, written once per precision: [`F32`] (FMAs on the
+/// caller's f32 operands) or [`Bf16`] (a level's [`PairDot`] on operands rounded to bf16 pairs
+/// once per head). The driver's loops and blocking are the same for both; what differs is the
+/// depth of a logit's sum (32 channels, or 16 channel pairs), the value product's step (one
+/// key, or a pair of keys), where the operands lie, and the step of each sum.
+pub(crate) trait Products<K: Kernel> {
+    /// Rows along a logit's sum: channels, or pairs of channels.
+    const DEPTH: usize;
+    /// Whether every encoding lane a block reads lies inside the packed encodings (zero
+    /// margins), so that no block needs the masked form.
+    const PADDED_ENCODINGS: bool;
+
+    /// Lays out the head's operands in `packed`: the keys transposed into rows of `key_row`
+    /// from `pad` (and in bf16 every operand rounded into pairs).
+    ///
+    /// # Safety
+    /// The CPU features of `K` (and of its [`PairDot`] for bf16); `h` checked, `key_row` ≥
+    /// `pad + L + pad`.
+    unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize);
+
+    /// Where the products read the operands [`Products::prepare`] laid out.
+    fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a>;
+
+    /// The values of queries `i0..` (those below L; zero for the rest) by depth:
+    /// `queries[d][r]` for depth row d < DEPTH (in bf16 a pair of channels).
+    ///
+    /// # Safety
+    /// As [`Products::prepare`].
+    unsafe fn queries<const QUERIES: usize>(h: &Head, i0: usize) -> [[f32; QUERIES]; HEAD_DIM];
+
+    /// One depth row's step of a logit: `acc + q·key + q·k_r + key·q_r`.
+    ///
+    /// # Safety
+    /// As [`Products::prepare`].
+    unsafe fn logit_step(acc: K::V, q: K::V, key: K::V, k_r: K::V, q_r: K::V) -> K::V;
+
+    /// One step of the value product: `acc + p·v` (in bf16 over a pair of keys).
+    ///
+    /// # Safety
+    /// As [`Products::prepare`].
+    unsafe fn value_step(acc: K::V, p: K::V, v: K::V) -> K::V;
+
+    /// The level's own instruction stream for a diagonal block ([`Kernel::own_diagonal`]), or
+    /// `None` for the driver's loop (the default).
+    ///
+    /// # Safety
+    /// As [`Kernel::own_diagonal`].
+    #[inline(always)]
+    unsafe fn own_diagonal<const QUERIES: usize, const SHIFTS: usize, const GROUPS: usize>(
+        d: &Diagonal<'_, QUERIES>,
+    ) -> Option<[K::V; QUERIES]> {
+        let _ = d;
+        None
+    }
+
+    /// The probabilities of `count` rows as the value product reads them, from `rows` (the
+    /// first row's first probability, rows `row` apart, `len` each): `(slice, row stride,
+    /// steps)`, the rows themselves in f32, pairs of keys in `pairs` in bf16.
+    ///
+    /// # Safety
+    /// As [`Products::prepare`]; `rows` holds `(count − 1)·row + len` values.
+    unsafe fn probabilities<'a>(
+        rows: &'a [f32],
+        row: usize,
+        len: usize,
+        count: usize,
+        pairs: &'a mut Vec<f32>,
+    ) -> (&'a [f32], usize, usize);
+}
+
+/// The f32 products: FMAs on the caller's operands (the keys transposed), the positional terms
+/// as `q·(key + k_r) + key·q_r`.
+pub(crate) struct F32;
+
+impl<K: Kernel> Products<K> for F32 {
+    const DEPTH: usize = HEAD_DIM;
+    const PADDED_ENCODINGS: bool = false;
+
+    #[inline(always)]
+    unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
+        packed.keys_t.resize(HEAD_DIM * key_row, 0.0);
+        // SAFETY: the level's features, `h` checked (this function's contract); from the first
+        // margin on, `keys_t` holds 31·row + L values.
+        unsafe { K::transpose_keys(h, &mut packed.keys_t[pad..], key_row) };
+    }
+
+    fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
+        let np = 2 * h.len - 1;
+        Operands {
+            keys: &packed.keys_t,
+            k_r: h.p.k_r,
+            q_r: h.p.q_r,
+            enc_row: np,
+            enc_start: 0,
+            values: h.p.v,
+            value_row: h.p.stride,
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn queries<const QUERIES: usize>(h: &Head, i0: usize) -> [[f32; QUERIES]; HEAD_DIM] {
+        let mut queries = [[0f32; QUERIES]; HEAD_DIM];
+        for r in 0..QUERIES.min(h.len - i0) {
+            for (ch, q) in queries.iter_mut().enumerate() {
+                q[r] = h.p.q[(i0 + r) * h.p.stride + ch];
+            }
+        }
+        queries
+    }
+
+    #[inline(always)]
+    unsafe fn logit_step(acc: K::V, q: K::V, key: K::V, k_r: K::V, q_r: K::V) -> K::V {
+        // SAFETY: the level's features (this function's contract).
+        unsafe { K::V::mul_add(key, q_r, K::V::mul_add(q, key.add(k_r), acc)) }
+    }
+
+    #[inline(always)]
+    unsafe fn value_step(acc: K::V, p: K::V, v: K::V) -> K::V {
+        // SAFETY: the level's features (this function's contract).
+        unsafe { K::V::mul_add(p, v, acc) }
+    }
+
+    #[inline(always)]
+    unsafe fn own_diagonal<const QUERIES: usize, const SHIFTS: usize, const GROUPS: usize>(
+        d: &Diagonal<'_, QUERIES>,
+    ) -> Option<[K::V; QUERIES]> {
+        // SAFETY: this function's contract is the level's.
+        unsafe { K::own_diagonal::<QUERIES, SHIFTS, GROUPS>(d) }
+    }
+
+    #[inline(always)]
+    unsafe fn probabilities<'a>(
+        rows: &'a [f32],
+        row: usize,
+        len: usize,
+        count: usize,
+        _pairs: &'a mut Vec<f32>,
+    ) -> (&'a [f32], usize, usize) {
+        (&rows[..(count - 1) * row + len], row, len)
+    }
+}
+
+/// The bf16 products: q, k, v and the encodings rounded to bf16 (to nearest even) once per
+/// head, the softmax numerators once per value block, and every product a [`PairDot`] of two
+/// exact products summed in f32. A logit sums 16 channel pairs, `q·key + q·k_r + key·q_r` each
+/// (three dot products: `key + k_r` would be a second rounding); the value product sums pairs
+/// of keys. Everything else (the softmax, its denominators) stays f32.
+pub(crate) struct Bf16;
+
+impl Bf16 {
+    /// Zero positions before each row of the packed encodings, and [`Bf16::encoding_row`]
+    /// leaves `LANES` after it: a block's lanes reach from position `1 − QUERIES` (its last
+    /// group, its first keys) to `2L − 3 + LANES` (its first group, its last keys), and every
+    /// level's `QUERIES` is at most this (`Blocking::SHAPE_OK`).
+    pub(crate) const BEFORE: usize = 32;
+
+    /// The length of a row of the packed encodings: the margins and 2L − 1 positions.
+    fn encoding_row(len: usize, lanes: usize) -> usize {
+        Self::BEFORE + 2 * len - 1 + lanes
+    }
+
+    /// `dst[i] = pair(lo[i], hi[i])` for `i < dst.len()` (`lo`, `hi` at least as long).
+    ///
+    /// # Safety
+    /// The features of `K` and its [`PairDot`].
+    #[inline(always)]
+    unsafe fn pack_pairs<K: PairDot>(lo: &[f32], hi: &[f32], dst: &mut [f32]) {
+        let (n, lanes) = (dst.len(), K::V::LANES);
+        assert!(lo.len() >= n && hi.len() >= n, "bf16 pair rows");
+        for i in (0..n).step_by(lanes) {
+            // SAFETY: the features (this function's contract); the mask keeps every lane below
+            // n, inside the three slices.
+            unsafe {
+                let m = K::V::range_mask(i as isize, n as isize);
+                let pairs =
+                    K::round_pairs(K::V::load_masked(m, lo.as_ptr().add(i)), K::V::load_masked(m, hi.as_ptr().add(i)));
+                pairs.store_masked(m, dst.as_mut_ptr().add(i));
+            }
+        }
+    }
+
+    /// `dst[m] = pair(src[2m], src[2m + 1])` for `m < dst.len()`, the values past `src` zero.
+    ///
+    /// # Safety
+    /// As [`Self::pack_pairs`].
+    #[inline(always)]
+    unsafe fn pack_consecutive<K: PairDot>(src: &[f32], dst: &mut [f32]) {
+        let (n, lanes) = (src.len(), K::V::LANES);
+        assert!(dst.len() <= n.div_ceil(2), "bf16 consecutive pairs");
+        for m in (0..dst.len()).step_by(lanes) {
+            // SAFETY: the features (this function's contract); the masks keep every load below
+            // n and every store below dst.len().
+            unsafe {
+                let (j, k) = (2 * m, 2 * m + lanes);
+                let a = K::V::load_masked(K::V::range_mask(j as isize, n as isize), src.as_ptr().wrapping_add(j));
+                let b = K::V::load_masked(K::V::range_mask(k as isize, n as isize), src.as_ptr().wrapping_add(k));
+                let stored = K::V::range_mask(m as isize, dst.len() as isize);
+                K::round_consecutive(a, b).store_masked(stored, dst.as_mut_ptr().add(m));
+            }
+        }
+    }
+}
+
+impl<K: PairDot> Products<K> for Bf16 {
+    const DEPTH: usize = HEAD_DIM / 2;
+    const PADDED_ENCODINGS: bool = true;
+
+    #[inline(always)]
+    unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
+        // SAFETY: as for f32 (this function's contract).
+        unsafe { <F32 as Products<K>>::prepare(h, packed, key_row, pad) };
+        let pairs = HEAD_DIM / 2;
+        packed.key_pairs.resize(pairs * key_row, 0.0);
+        for (p, dst) in packed.key_pairs.chunks_mut(key_row).enumerate() {
+            let (lo, hi) = (&packed.keys_t[2 * p * key_row..], &packed.keys_t[(2 * p + 1) * key_row..]);
+            // SAFETY: the features (this function's contract).
+            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        }
+        let (np, before, enc_row) = (2 * h.len - 1, Self::BEFORE, Self::encoding_row(h.len, K::V::LANES));
+        for (dst, src) in [(&mut packed.k_r_pairs, h.p.k_r), (&mut packed.q_r_pairs, h.p.q_r)] {
+            dst.clear();
+            dst.resize(pairs * enc_row, 0.0);
+            for (p, dst) in dst.chunks_mut(enc_row).enumerate() {
+                let (lo, hi) = (&src[2 * p * np..][..np], &src[(2 * p + 1) * np..][..np]);
+                // SAFETY: the features (this function's contract).
+                unsafe { Self::pack_pairs::<K>(lo, hi, &mut dst[before..before + np]) };
+            }
+        }
+        let steps = h.len.div_ceil(2);
+        packed.value_pairs.resize(steps * HEAD_DIM, 0.0);
+        let zeros = [0f32; HEAD_DIM];
+        for (m, dst) in packed.value_pairs.chunks_mut(HEAD_DIM).enumerate() {
+            let lo = &h.p.v[2 * m * h.p.stride..][..HEAD_DIM];
+            let hi = if 2 * m + 1 < h.len { &h.p.v[(2 * m + 1) * h.p.stride..][..HEAD_DIM] } else { &zeros };
+            // SAFETY: the features (this function's contract).
+            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        }
+    }
+
+    fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
+        Operands {
+            keys: &packed.key_pairs,
+            k_r: &packed.k_r_pairs,
+            q_r: &packed.q_r_pairs,
+            enc_row: Self::encoding_row(h.len, K::V::LANES),
+            enc_start: Self::BEFORE,
+            values: &packed.value_pairs,
+            value_row: HEAD_DIM,
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn queries<const QUERIES: usize>(h: &Head, i0: usize) -> [[f32; QUERIES]; HEAD_DIM] {
+        let mut queries = [[0f32; QUERIES]; HEAD_DIM];
+        let mut pairs = [0f32; HEAD_DIM / 2];
+        for r in 0..QUERIES.min(h.len - i0) {
+            // SAFETY: the features (this function's contract); query i0 + r < L has 32 channels.
+            unsafe { Self::pack_consecutive::<K>(&h.p.q[(i0 + r) * h.p.stride..][..HEAD_DIM], &mut pairs) };
+            for (q, &pair) in queries.iter_mut().zip(&pairs) {
+                q[r] = pair;
+            }
+        }
+        queries
+    }
+
+    #[inline(always)]
+    unsafe fn logit_step(acc: K::V, q: K::V, key: K::V, k_r: K::V, q_r: K::V) -> K::V {
+        // SAFETY: the features (this function's contract).
+        unsafe { K::dot_pairs(K::dot_pairs(K::dot_pairs(acc, q, key), q, k_r), key, q_r) }
+    }
+
+    #[inline(always)]
+    unsafe fn value_step(acc: K::V, p: K::V, v: K::V) -> K::V {
+        // SAFETY: the features (this function's contract).
+        unsafe { K::dot_pairs(acc, p, v) }
+    }
+
+    #[inline(always)]
+    unsafe fn probabilities<'a>(
+        rows: &'a [f32],
+        row: usize,
+        len: usize,
+        count: usize,
+        pairs: &'a mut Vec<f32>,
+    ) -> (&'a [f32], usize, usize) {
+        let steps = len.div_ceil(2);
+        pairs.resize(count * steps, 0.0);
+        for (r, dst) in pairs.chunks_mut(steps).enumerate() {
+            // SAFETY: the features (this function's contract); row r < count holds len values.
+            unsafe { Self::pack_consecutive::<K>(&rows[r * row..][..len], dst) };
+        }
+        (&pairs[..], steps, steps)
+    }
+}
+
 /// What one diagonal block's products read ([`Blocking::diagonal_block`], and a level's
-/// [`Kernel::own_diagonal`]), for a blocking of `QUERIES = GROUPS · SHIFTS`: channel ch's key
+/// [`Kernel::own_diagonal`]), for a blocking of `QUERIES = GROUPS · SHIFTS`: depth row ch's key
 /// window of shift s at `keys + ch·key_row + s` (s < SHIFTS); group g's encodings at
-/// `k_r`/`q_r` `+ ch·positions + t0 − g·SHIFTS`
-/// (`k_r`, `q_r` at the head's first channel and position 0; `t0` may be negative, in the
-/// masked form only); query row r's value of channel ch at `queries[ch][r]`, and, for a level
-/// with [`Kernel::SPLAT_QUERIES`], repeated over the `LANES` values from
-/// `splats[(ch·QUERIES + r)·LANES]`.
+/// `k_r`/`q_r` `+ ch·enc_row + t0 − g·SHIFTS`
+/// (`k_r`, `q_r` at the head's first depth row and position 0; `t0` may be negative, in the
+/// masked form or inside the packed margins only); query row r's value of depth row ch at
+/// `queries[ch][r]`, and, for a level with [`Kernel::SPLAT_QUERIES`], repeated over the `LANES`
+/// values from `splats[(ch·QUERIES + r)·LANES]`. A depth row is a channel (f32) or a pair of
+/// channels (bf16).
 pub(crate) struct Diagonal<'a, const QUERIES: usize> {
     pub keys: *const f32,
     pub key_row: usize,
     pub k_r: *const f32,
     pub q_r: *const f32,
-    /// Positions per channel, 2L − 1.
+    /// Positions per channel, 2L − 1: the masked form's bound.
     pub positions: usize,
+    /// Between the depth rows of an encoding: `positions` (f32), or a packed row (bf16).
+    pub enc_row: usize,
     pub t0: isize,
     pub queries: &'a [[f32; QUERIES]; HEAD_DIM],
     /// `[32, QUERIES, LANES]`; empty unless the level has [`Kernel::SPLAT_QUERIES`].
@@ -189,6 +555,27 @@ pub(crate) fn add_head_logits<K: Kernel>(h: &Head, bufs: &mut Buffers, summed: &
     assert!(summed.len() >= h.len * h.len, "summed logits size");
     // SAFETY: as in `attend_head`.
     unsafe { K::run(h, bufs, Task::AddLogits { summed }) }
+}
+
+/// [`attend_head`] in bf16 ([`Bf16`]) at level `K`.
+pub(crate) fn attend_head_bf16<K: PairDot>(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+    assert!(K::pair_dot_available(), "bf16 attention kernel on a CPU without its dot product");
+    h.check();
+    assert!(out_stride >= HEAD_DIM && out.len() >= (h.len - 1) * out_stride + HEAD_DIM, "attention output rows");
+    // SAFETY: the level's features and its dot product were checked above, `h` and `out`
+    // against each other.
+    unsafe { K::run_bf16(h, bufs, Task::Attend { out, out_stride }) }
+}
+
+/// [`add_head_logits`] in bf16: the logits the bf16 [`attend_head_bf16`] takes the softmax of
+/// (the tests check them against their twin's f64 sums).
+#[cfg(test)]
+pub(crate) fn add_head_logits_bf16<K: PairDot>(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
+    assert!(K::pair_dot_available(), "bf16 attention kernel on a CPU without its dot product");
+    h.check();
+    assert!(summed.len() >= h.len * h.len, "summed logits size");
+    // SAFETY: as in `attend_head_bf16`.
+    unsafe { K::run_bf16(h, bufs, Task::AddLogits { summed }) }
 }
 
 /// `keys_t[ch·row + j] = k[j·stride + ch]` for the keys `j ≥ from` (`h` checked, `keys_t`
@@ -292,29 +679,29 @@ impl<
     const SHAPE_OK: () = assert!(
         QUERIES == GROUPS * SHIFTS
             && QUERIES.is_multiple_of(VALUE_ROWS)
-            && HEAD_DIM.is_multiple_of(VALUE_VECS * K::V::LANES),
-        "attention blocking: QUERIES = GROUPS·SHIFTS, VALUE_ROWS divides QUERIES, VALUE_VECS·LANES divides 32"
+            && HEAD_DIM.is_multiple_of(VALUE_VECS * K::V::LANES)
+            && QUERIES <= Bf16::BEFORE,
+        "attention blocking: QUERIES = GROUPS·SHIFTS ≤ Bf16::BEFORE, VALUE_ROWS divides QUERIES, VALUE_VECS·LANES divides 32"
     );
 
-    /// The task for one head: the keys transposed, then per block of queries its logits and
-    /// either the softmax and value product or the sum into the summed logits.
+    /// The task for one head with the products `P`: the operands laid out, then per block of
+    /// queries its logits and either the softmax and value product or the sum into the summed
+    /// logits.
     ///
     /// # Safety
-    /// As [`Kernel::run`]; `K`'s CPU features are enabled in the caller.
+    /// As [`Kernel::run`]; `K`'s CPU features (and those `P` needs) are enabled in the caller.
     #[inline(always)]
-    pub(crate) unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
+    pub(crate) unsafe fn run<P: Products<K>>(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         let () = Self::SHAPE_OK;
         let row = Self::row(h.len);
-        bufs.keys_t.resize(HEAD_DIM * row, 0.0);
         bufs.rows.resize(QUERIES * row, 0.0);
-        // SAFETY: the level's features, `h` checked (this function's contract); from the first
-        // margin on, `keys_t` holds 31·row + L values.
-        unsafe { K::transpose_keys(h, &mut bufs.keys_t[Self::PAD..], row) };
+        // SAFETY: the features, `h` checked (this function's contract); rows of PAD + L + PAD.
+        unsafe { P::prepare(h, &mut bufs.packed, row, Self::PAD) };
         match task {
             // SAFETY: `out` checked for `h` (this function's contract).
-            Task::Attend { out, out_stride } => unsafe { Self::attend(h, bufs, out, out_stride) },
+            Task::Attend { out, out_stride } => unsafe { Self::attend::<P>(h, bufs, out, out_stride) },
             // SAFETY: as above.
-            Task::AddLogits { summed } => unsafe { Self::add_logits(h, bufs, summed) },
+            Task::AddLogits { summed } => unsafe { Self::add_logits::<P>(h, bufs, summed) },
         }
     }
 
@@ -330,14 +717,15 @@ impl<
     }
 
     /// # Safety
-    /// As [`Self::run`], with the keys transposed and `rows` `[QUERIES, PAD + L + PAD]`.
+    /// As [`Self::run`], with the operands laid out and `rows` `[QUERIES, PAD + L + PAD]`.
     #[inline(always)]
-    unsafe fn attend(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
+    unsafe fn attend<P: Products<K>>(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
         let (l, row) = (h.len, Self::row(h.len));
+        let ops = P::operands(h, &bufs.packed);
         for i0 in (0..l).step_by(QUERIES) {
             let valid = QUERIES.min(l - i0);
             // SAFETY: see `logits_block`.
-            unsafe { Self::logits_block(h, &bufs.keys_t, &mut bufs.splats, i0, &mut bufs.rows) };
+            unsafe { Self::logits_block::<P>(h, &ops, &mut bufs.splats, i0, &mut bufs.rows) };
             let mut inv = [0f32; QUERIES];
             for (r, inv) in inv.iter_mut().enumerate().take(valid) {
                 // SAFETY: the level's features (this function's contract).
@@ -345,11 +733,13 @@ impl<
             }
             for r0 in (0..valid).step_by(VALUE_ROWS) {
                 let rows = &bufs.rows[r0 * row + Self::PAD..][..(VALUE_ROWS - 1) * row + l];
+                // SAFETY: the features (this function's contract); `rows` as asked.
+                let probs = unsafe { P::probabilities(rows, row, l, VALUE_ROWS, &mut bufs.probs) };
                 let inv: &[f32; VALUE_ROWS] = inv[r0..r0 + VALUE_ROWS].try_into().expect("value block rows");
                 for c0 in (0..HEAD_DIM).step_by(VALUE_VECS * Self::LANES) {
                     let block = ValueBlock { i0: i0 + r0, valid: VALUE_ROWS.min(valid - r0), c0 };
                     // SAFETY: see `value_block`.
-                    unsafe { Self::value_block(h, rows, inv, block, out, out_stride) };
+                    unsafe { Self::value_block::<P>(&ops, probs, inv, block, out, out_stride) };
                 }
             }
         }
@@ -358,11 +748,12 @@ impl<
     /// # Safety
     /// As [`Self::attend`], with `summed` `[L, L]`.
     #[inline(always)]
-    unsafe fn add_logits(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
+    unsafe fn add_logits<P: Products<K>>(h: &Head, bufs: &mut Buffers, summed: &mut [f32]) {
         let l = h.len;
+        let ops = P::operands(h, &bufs.packed);
         for i0 in (0..l).step_by(QUERIES) {
             // SAFETY: see `logits_block`.
-            unsafe { Self::logits_block(h, &bufs.keys_t, &mut bufs.splats, i0, &mut bufs.rows) };
+            unsafe { Self::logits_block::<P>(h, &ops, &mut bufs.splats, i0, &mut bufs.rows) };
             for r in 0..QUERIES.min(l - i0) {
                 let dst = &mut summed[(i0 + r) * l..(i0 + r + 1) * l];
                 dst.iter_mut().zip(Self::logits_row(&mut bufs.rows, l, r)).for_each(|(o, x)| *o += *x);
@@ -373,24 +764,34 @@ impl<
     /// Logits of queries `i0..i0+QUERIES` against every key, into `rows`
     /// (`[QUERIES, PAD + L + PAD]`, from lane PAD), by diagonals: row r = g·SHIFTS + s takes the keys `j0+s ..
     /// j0+s+LANES`, so that the rows of group g all read the encodings `t =
-    /// L−1−i0−g·SHIFTS+j0+lane` (one load of k_r and one of q_r per channel and group) and the
+    /// L−1−i0−g·SHIFTS+j0+lane` (one load of k_r and one of q_r per depth row and group) and the
     /// groups share each key window. Keys and logits are never masked (the margins take the
-    /// lanes outside the sequence); the encodings are, in the blocks whose positions leave
-    /// `0..2L−1`. Rows past the sequence (zero queries) are written too; the callers ignore them.
+    /// lanes outside the sequence); the caller's f32 encodings are, in the blocks whose
+    /// positions leave `0..2L−1` (the packed bf16 ones have zero margins instead). Rows past the
+    /// sequence (zero queries) are written too; the callers ignore them.
     ///
     /// # Safety
-    /// The level's features; `h` checked.
+    /// The features of `K` and `P`; `h` checked, `ops` laid out for it by `P`.
     #[inline(always)]
-    unsafe fn logits_block(h: &Head, keys_t: &[f32], splats: &mut Vec<f32>, i0: usize, rows: &mut [f32]) {
+    unsafe fn logits_block<P: Products<K>>(
+        h: &Head,
+        ops: &Operands,
+        splats: &mut Vec<f32>,
+        i0: usize,
+        rows: &mut [f32],
+    ) {
         let row = Self::row(h.len);
-        assert!(keys_t.len() >= HEAD_DIM * row && rows.len() >= QUERIES * row, "logits block buffers");
+        assert!(ops.keys.len() >= P::DEPTH * row && rows.len() >= QUERIES * row, "logits block buffers");
         let (l, np) = (h.len as isize, 2 * h.len as isize - 1);
-        let mut queries = [[0f32; QUERIES]; HEAD_DIM];
-        for r in 0..QUERIES.min(h.len - i0) {
-            for (ch, q) in queries.iter_mut().enumerate() {
-                q[r] = h.p.q[(i0 + r) * h.p.stride + ch];
-            }
+        if P::PADDED_ENCODINGS {
+            let end = ops.enc_start + h.len * 2 - 1 + Self::LANES;
+            assert!(
+                ops.enc_start >= QUERIES && ops.k_r.len().min(ops.q_r.len()) >= (P::DEPTH - 1) * ops.enc_row + end,
+                "packed encoding margins"
+            );
         }
+        // SAFETY: the features, `h` checked (this function's contract).
+        let queries = unsafe { P::queries::<QUERIES>(h, i0) };
         if K::SPLAT_QUERIES {
             // SAFETY: the level's features (this function's contract).
             unsafe { Self::splat_queries(&queries, splats) };
@@ -404,13 +805,14 @@ impl<
             let first = l - 1 - i0 as isize + j0 - ((GROUPS - 1) * SHIFTS) as isize;
             let last = l - 1 - i0 as isize + j0 + lanes - 1;
             let block = DiagonalBlock { i0, j0 };
-            if first >= 0 && last < np {
-                // SAFETY: every position the block reads lies inside 0..2L−1, and `h`, `keys_t`
+            if P::PADDED_ENCODINGS || first >= 0 && last < np {
+                // SAFETY: every position the block reads lies inside 0..2L−1 or the packed
+                // margins (from 1 − QUERIES to 2L − 3 + LANES, asserted above), and `h`, `ops`
                 // and `rows` are as `diagonal_block` needs (this function's contract).
-                unsafe { Self::diagonal_block::<false>(h, keys_t, (&queries, splats), block, rows) };
+                unsafe { Self::diagonal_block::<P, false>(h, ops, (&queries, splats), block, rows) };
             } else {
                 // SAFETY: the masked form needs only this function's contract.
-                unsafe { Self::diagonal_block::<true>(h, keys_t, (&queries, splats), block, rows) };
+                unsafe { Self::diagonal_block::<P, true>(h, ops, (&queries, splats), block, rows) };
             }
             j0 += lanes;
         }
@@ -432,38 +834,41 @@ impl<
 
     /// One diagonal block of [`Self::logits_block`]: row r, lane λ is query i0+r and key
     /// j0 + (r mod SHIFTS) + λ. `MASKED_POSITIONS` when some lane's position lies outside
-    /// 0..2L−1; otherwise the level's own form of the products runs where it has one.
+    /// 0..2L−1 of the caller's encodings; otherwise the level's own form of the products runs
+    /// where it has one.
     ///
     /// # Safety
-    /// As [`Self::logits_block`], with `keys_t` `[32, PAD + L + PAD]` and `rows`
+    /// As [`Self::logits_block`], with the keys `[DEPTH, PAD + L + PAD]` and `rows`
     /// `[QUERIES, PAD + L + PAD]` (checked there) and `1 − SHIFTS ≤ j0 < L`, so that every key
     /// and logit lane lies in its row or its margins. Every encoding load of a position outside
-    /// 0..2L−1 is masked off; unmasked only when there is none.
+    /// the encodings (0..2L−1, or the packed margins) is masked off; unmasked only when there
+    /// is none.
     #[inline(always)]
-    unsafe fn diagonal_block<const MASKED_POSITIONS: bool>(
+    unsafe fn diagonal_block<P: Products<K>, const MASKED_POSITIONS: bool>(
         h: &Head,
-        keys_t: &[f32],
+        ops: &Operands,
         (queries, splats): (&[[f32; QUERIES]; HEAD_DIM], &[f32]),
         DiagonalBlock { i0, j0 }: DiagonalBlock,
         rows: &mut [f32],
     ) {
         let (l, row, pad) = (h.len as isize, Self::row(h.len), Self::PAD as isize);
         let d = Diagonal {
-            keys: keys_t.as_ptr().wrapping_offset(pad + j0),
+            keys: ops.keys.as_ptr().wrapping_offset(pad + j0),
             key_row: row,
-            k_r: h.p.k_r.as_ptr(),
-            q_r: h.p.q_r.as_ptr(),
+            k_r: ops.k_r.as_ptr().wrapping_add(ops.enc_start),
+            q_r: ops.q_r.as_ptr().wrapping_add(ops.enc_start),
             positions: 2 * h.len - 1,
+            enc_row: ops.enc_row,
             t0: l - 1 - i0 as isize + j0,
             queries,
             splats,
         };
         // SAFETY: the form's loads lie inside their buffers (this function's contract); the
-        // level's features.
+        // features.
         let acc = unsafe {
-            match if MASKED_POSITIONS { None } else { K::own_diagonal::<QUERIES, SHIFTS, GROUPS>(&d) } {
+            match if MASKED_POSITIONS { None } else { P::own_diagonal::<QUERIES, SHIFTS, GROUPS>(&d) } {
                 Some(acc) => acc,
-                None => Self::diagonal_products::<MASKED_POSITIONS>(&d),
+                None => Self::diagonal_products::<P, MASKED_POSITIONS>(&d),
             }
         };
         for (r, acc) in acc.iter().enumerate() {
@@ -474,17 +879,19 @@ impl<
         }
     }
 
-    /// The products of [`Self::diagonal_block`] by the driver's loop: per channel, the
+    /// The products of [`Self::diagonal_block`] by the driver's loop: per depth row, the
     /// groups' encodings (masked to 0..2L−1 in the `MASKED_POSITIONS` form), then per shift
-    /// one key window shared by the groups.
+    /// one key window shared by the groups, each row's [`Products::logit_step`].
     ///
     /// # Safety
     /// As [`Self::diagonal_block`], whose block `d` describes.
     #[inline(always)]
     // The shift s and the row r also place the loads and the accumulators: indices read clearer.
     #[allow(clippy::needless_range_loop)]
-    pub(crate) unsafe fn diagonal_products<const MASKED_POSITIONS: bool>(d: &Diagonal<'_, QUERIES>) -> [K::V; QUERIES] {
-        let np = d.positions as isize;
+    pub(crate) unsafe fn diagonal_products<P: Products<K>, const MASKED_POSITIONS: bool>(
+        d: &Diagonal<'_, QUERIES>,
+    ) -> [K::V; QUERIES] {
+        let (np, enc_row) = (d.positions as isize, d.enc_row as isize);
         // Group g's queries are SHIFTS·g further on, so its positions start SHIFTS·g lower.
         let t0: [isize; GROUPS] = std::array::from_fn(|g| d.t0 - (g * SHIFTS) as isize);
         // SAFETY: the level's features (this function's contract).
@@ -492,19 +899,19 @@ impl<
             let pos: [_; GROUPS] = std::array::from_fn(|g| K::V::range_mask(t0[g], np));
             (pos, [K::V::zero(); QUERIES])
         };
-        for (ch, q) in d.queries.iter().enumerate() {
+        for (ch, q) in d.queries.iter().take(P::DEPTH).enumerate() {
             // SAFETY: every encoding lane outside the positions 0..2L−1 is masked off in the
-            // masked form, and the unmasked form runs only where none is; key lanes
-            // j0+s .. j0+s+LANES lie in keys_t's row ch or its margins (this function's
-            // contract).
+            // masked form, and the unmasked form runs only where none is or where the packed
+            // margins hold them; key lanes j0+s .. j0+s+LANES lie in the keys' row ch or its
+            // margins (this function's contract).
             unsafe {
                 // Pointers may start before their row (masked lanes only): wrapping arithmetic.
                 // (A loop rather than `array::from_fn`: NEON's masked loads are long enough
                 // that LLVM would call the closure.)
                 let mut pos = [(K::V::zero(), K::V::zero()); GROUPS];
                 for (g, pos) in pos.iter_mut().enumerate() {
-                    let k_r = d.k_r.wrapping_offset(ch as isize * np + t0[g]);
-                    let q_r = d.q_r.wrapping_offset(ch as isize * np + t0[g]);
+                    let k_r = d.k_r.wrapping_offset(ch as isize * enc_row + t0[g]);
+                    let q_r = d.q_r.wrapping_offset(ch as isize * enc_row + t0[g]);
                     *pos = if MASKED_POSITIONS {
                         (K::V::load_masked(pos_masks[g], k_r), K::V::load_masked(pos_masks[g], q_r))
                     } else {
@@ -516,9 +923,7 @@ impl<
                     let key = K::V::load(keys.wrapping_add(s));
                     for (g, &(kr, qr)) in pos.iter().enumerate() {
                         let r = g * SHIFTS + s;
-                        let qi = K::V::splat(q[r]);
-                        acc[r] = K::V::mul_add(qi, key.add(kr), acc[r]);
-                        acc[r] = K::V::mul_add(key, qr, acc[r]);
+                        acc[r] = P::logit_step(acc[r], K::V::splat(q[r]), key, kr, qr);
                     }
                 }
             }
@@ -526,38 +931,40 @@ impl<
         acc
     }
 
-    /// `out[i, c0..] = inv[r] · Σ_j rows[r·row + j] · v[j, c0..]` for the `valid` queries
-    /// i = i0 + r, `VALUE_VECS` vectors of channels from c0; `rows` starts at the first row's
-    /// first logit and `row` is [`Self::row`].
+    /// `out[i, c0..] = inv[r] · Σ_j probs[r·prob_row + j] · values[j, c0..]` over the value
+    /// product's steps j (keys, or pairs of keys) for the `valid` queries i = i0 + r,
+    /// `VALUE_VECS` vectors of channels from c0; `probs` as [`Products::probabilities`] gives
+    /// them.
     ///
     /// # Safety
-    /// The level's features; `h` checked, `c0 + VALUE_VECS·LANES ≤ 32`, `out` checked for L
-    /// rows at `out_stride`.
+    /// The features of `K` and `P`; `ops` laid out by `P` for a checked head, `c0 +
+    /// VALUE_VECS·LANES ≤ 32`, `out` checked for L rows at `out_stride`.
     #[inline(always)]
     // Row r also offsets the probabilities it reads.
     #[allow(clippy::needless_range_loop)]
-    unsafe fn value_block(
-        h: &Head,
-        rows: &[f32],
+    unsafe fn value_block<P: Products<K>>(
+        ops: &Operands,
+        (probs, prob_row, steps): (&[f32], usize, usize),
         inv: &[f32; VALUE_ROWS],
         ValueBlock { i0, valid, c0 }: ValueBlock,
         out: &mut [f32],
         out_stride: usize,
     ) {
-        let (l, row, lanes) = (h.len, Self::row(h.len), Self::LANES);
-        assert!(rows.len() >= (VALUE_ROWS - 1) * row + l, "value block rows");
+        let lanes = Self::LANES;
+        assert!(probs.len() >= (VALUE_ROWS - 1) * prob_row + steps, "value block rows");
+        assert!(ops.values.len() >= (steps - 1) * ops.value_row + HEAD_DIM, "value block values");
         // SAFETY: the level's features (this function's contract).
         let mut acc = [[unsafe { K::V::zero() }; VALUE_VECS]; VALUE_ROWS];
-        for j in 0..l {
-            // SAFETY: value row j < L, channels c0..c0+VALUE_VECS·LANES ≤ 32 (checked head);
-            // rows[r·row + j] with r < VALUE_ROWS is inside `rows` (asserted above).
+        for j in 0..steps {
+            // SAFETY: value step j < steps, channels c0..c0+VALUE_VECS·LANES ≤ 32 (asserted);
+            // probs[r·prob_row + j] with r < VALUE_ROWS is inside `probs` (asserted above).
             unsafe {
-                let v = h.p.v.as_ptr().add(j * h.p.stride + c0);
+                let v = ops.values.as_ptr().add(j * ops.value_row + c0);
                 let vs: [K::V; VALUE_VECS] = std::array::from_fn(|k| K::V::load(v.add(k * lanes)));
                 for r in 0..VALUE_ROWS {
-                    let p = K::V::splat(*rows.get_unchecked(r * row + j));
+                    let p = K::V::splat(*probs.get_unchecked(r * prob_row + j));
                     for k in 0..VALUE_VECS {
-                        acc[r][k] = K::V::mul_add(p, vs[k], acc[r][k]);
+                        acc[r][k] = P::value_step(acc[r][k], p, vs[k]);
                     }
                 }
             }
@@ -621,6 +1028,61 @@ pub(crate) mod levels {
         K::available().then_some(Level { name, lanes: K::V::LANES, exp: exp_lanes::<K>, softmax: softmax::<K> })
     }
 
+    /// One level's bf16 form under test: its name, its summed logits, and its rounding into
+    /// pairs of `LANES` values each.
+    pub(crate) struct Bf16Level {
+        pub name: &'static str,
+        pub lanes: usize,
+        pub add_logits: fn(&Head, &mut Buffers, &mut [f32]),
+        /// `(lo, hi) → pairs` of `LANES` values
+        pub round_pairs: fn(&[f32], &[f32], &mut [u32]),
+        /// `(a, b) → pairs of neighbours` of `LANES` values each
+        pub round_consecutive: fn(&[f32], &[f32], &mut [u32]),
+    }
+
+    fn bf16_level<K: PairDot>(name: &'static str) -> Option<Bf16Level> {
+        fn round<K: PairDot, const CONSECUTIVE: bool>(a: &[f32], b: &[f32], out: &mut [u32]) {
+            let lanes = K::V::LANES;
+            assert!(a.len() >= lanes && b.len() >= lanes && out.len() >= lanes);
+            // SAFETY: the level and its dot product were checked when `Bf16Level` was made;
+            // each slice holds LANES values.
+            unsafe { rounded::<K, CONSECUTIVE>(a, b, out) }
+        }
+        K::pair_dot_available().then_some(Bf16Level {
+            name,
+            lanes: K::V::LANES,
+            add_logits: add_head_logits_bf16::<K>,
+            round_pairs: round::<K, false>,
+            round_consecutive: round::<K, true>,
+        })
+    }
+
+    /// The level's [`PairDot::round_consecutive`] or [`PairDot::round_pairs`] of one vector
+    /// each, with the x86 bf16 levels' features (AVX-512 F, BW and BF16).
+    ///
+    /// # Safety
+    /// The level's features and its dot product; LANES values in each slice.
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512bf16"))]
+    unsafe fn rounded<K: PairDot, const CONSECUTIVE: bool>(a: &[f32], b: &[f32], out: &mut [u32]) {
+        // SAFETY: this function's contract.
+        unsafe {
+            let (a, b) = (K::V::load(a.as_ptr()), K::V::load(b.as_ptr()));
+            let pairs = if CONSECUTIVE { K::round_consecutive(a, b) } else { K::round_pairs(a, b) };
+            pairs.store(out.as_mut_ptr().cast());
+        }
+    }
+
+    /// Each level's bf16 form that this CPU runs.
+    pub(crate) fn bf16() -> Vec<Bf16Level> {
+        [
+            #[cfg(target_arch = "x86_64")]
+            bf16_level::<crate::x86_64::avx512::attention::Avx512>("avx512"),
+        ]
+        .into_iter()
+        .flatten()
+        .collect()
+    }
+
     pub(crate) fn available() -> Vec<Level> {
         [
             #[cfg(target_arch = "x86_64")]
@@ -639,6 +1101,87 @@ pub(crate) mod levels {
 #[cfg(test)]
 mod tests {
     use super::levels;
+    use super::{HEAD_DIM, Head};
+    use crate::attention::Projections;
+    use crate::bf16;
+    use crate::testing::noise;
+
+    /// What the vector conversions give (`crate::bf16`): `bf16::to_bf16`, with subnormal
+    /// inputs as zeros of their sign.
+    fn converted(x: f32) -> u32 {
+        bf16::to_bf16(if x.is_subnormal() { 0f32.copysign(x) } else { x }) as u32
+    }
+
+    #[test]
+    fn bf16_pairs_round_as_the_vector_conversions_do() {
+        for level in levels::bf16() {
+            // Random values of every magnitude (subnormals included), and halfway cases of both
+            // parities on either side of zero.
+            let mut values: Vec<f32> = noise(4096, 7).iter().map(|&x| x * f32::powi(2.0, (x * 126.0) as i32)).collect();
+            for (i, &x) in noise(1024, 8).iter().enumerate() {
+                let even_or_odd = (x.to_bits() & !0x1_ffff) | ((i as u32 & 1) << 16);
+                values.push(f32::from_bits(even_or_odd | 0x8000));
+                values.push(f32::from_bits(even_or_odd | 0x7fff));
+            }
+            values.extend([0.0, -0.0, f32::MAX, f32::MIN, f32::MIN_POSITIVE, 1e-40, -1e-45]);
+            let (lo, hi): (Vec<f32>, Vec<f32>) = (values.iter().rev().copied().collect(), values.clone());
+            let (mut pairs, mut neighbours) = (vec![0u32; level.lanes], vec![0u32; level.lanes]);
+            for (lo, hi) in lo.chunks_exact(level.lanes).zip(hi.chunks_exact(level.lanes)) {
+                (level.round_pairs)(lo, hi, &mut pairs);
+                (level.round_consecutive)(lo, hi, &mut neighbours);
+                for ((&g, &a), &b) in pairs.iter().zip(lo).zip(hi) {
+                    assert_eq!(g, converted(a) | converted(b) << 16, "{}: pair ({a:e}, {b:e})", level.name);
+                }
+                let both: Vec<f32> = lo.iter().chain(hi).copied().collect();
+                for (m, &g) in neighbours.iter().enumerate() {
+                    let (a, b) = (both[2 * m], both[2 * m + 1]);
+                    assert_eq!(g, converted(a) | converted(b) << 16, "{}: neighbours ({a:e}, {b:e})", level.name);
+                }
+            }
+        }
+    }
+
+    /// The bf16 logits of one head against their twin (the inputs rounded by `bf16::round`,
+    /// f64 sums): each is a sum of 3·32 exact products in f32, within
+    /// `bf16::sum_tolerance(96, Σ|products|)`.
+    #[test]
+    fn bf16_logits_match_their_twin_within_the_f32_sum_bound() {
+        let levels = levels::bf16();
+        if levels.is_empty() {
+            eprintln!("skipped: this CPU has no bf16 form of the blocked attention kernel");
+        }
+        for (seed, (len, extra)) in
+            [(1, 0), (2, 3), (3, 0), (9, 1), (16, 0), (17, 0), (33, 32), (47, 0), (311, 5)].into_iter().enumerate()
+        {
+            let (stride, np) = (HEAD_DIM + extra, 2 * len - 1);
+            let data: Vec<Vec<f32>> = (0..5)
+                .map(|i| noise(if i < 3 { len * stride } else { HEAD_DIM * np }, (seed * 10 + i) as u64))
+                .collect();
+            let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride, q_r: &data[3], k_r: &data[4] };
+            let h = Head { len, p };
+            let r: Vec<Vec<f64>> = data.iter().map(|d| d.iter().map(|&x| bf16::round(x) as f64).collect()).collect();
+            for level in &levels {
+                let mut got = vec![0f32; len * len];
+                (level.add_logits)(&h, &mut Default::default(), &mut got);
+                for i in 0..len {
+                    for j in 0..len {
+                        let t = len - 1 - i + j;
+                        let (q, k) = (&r[0][i * stride..][..HEAD_DIM], &r[1][j * stride..][..HEAD_DIM]);
+                        let terms =
+                            (0..HEAD_DIM).flat_map(|c| [q[c] * k[c], q[c] * r[4][c * np + t], k[c] * r[3][c * np + t]]);
+                        let (want, magnitude) = terms.fold((0f64, 0f64), |(s, a), x| (s + x, a + x.abs()));
+                        let g = got[i * len + j] as f64;
+                        let bound = bf16::sum_tolerance(3 * HEAD_DIM, magnitude);
+                        assert!(
+                            (g - want).abs() <= bound,
+                            "{} L {len}: logit ({i}, {j}) {g} vs {want} (bound {bound:.1e})",
+                            level.name
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn exp_matches_f64_and_underflows_to_zero_at_every_level() {

@@ -18,7 +18,7 @@
 
 use std::arch::aarch64::*;
 
-use crate::attention::blocked::{Blocking, Buffers, Head, Kernel, Task};
+use crate::attention::blocked::{Blocking, Buffers, F32, Head, Kernel, Task};
 use crate::isa::Level;
 
 /// The NEON level of the kernel.
@@ -54,6 +54,6 @@ impl Kernel for Neon {
 
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         // SAFETY: NEON is part of the aarch64 baseline; the rest is the caller's contract.
-        unsafe { Blocks::run(h, bufs, task) }
+        unsafe { Blocks::run::<F32>(h, bufs, task) }
     }
 }

@@ -17,7 +17,7 @@
 
 use std::arch::{asm, x86_64::*};
 
-use crate::attention::blocked::{Blocking, Buffers, Diagonal, HEAD_DIM, Head, Kernel, Task};
+use crate::attention::blocked::{Blocking, Buffers, Diagonal, F32, HEAD_DIM, Head, Kernel, Task};
 use crate::isa::Level;
 
 /// The AVX2+FMA level of the kernel.
@@ -56,7 +56,7 @@ impl Kernel for Avx2 {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         // SAFETY: AVX2 and FMA are enabled here; the rest is the caller's contract.
-        unsafe { Blocks::run(h, bufs, task) }
+        unsafe { Blocks::run::<F32>(h, bufs, task) }
     }
 
     /// The block of two groups of 4 shifts in assembly: LLVM's schedule of the driver's loop
@@ -93,7 +93,7 @@ unsafe fn diagonal_2x4<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m2
     let mut a = [_mm256_setzero_ps(); 8];
     // SAFETY: AVX2 and FMA (the caller's contract). Each channel reads 4 key windows at
     // `keys + s` (s < 4), 8 lanes of k_r and q_r at positions t0 and t0 − 4, and the 8 vectors
-    // of its query splats; the pointers then step one channel on (key_row, positions, 64
+    // of its query splats; the pointers then step one channel on (key_row, enc_row, 64
     // floats), 32 times, all inside the buffers (the caller's contract).
     unsafe {
         asm!(
@@ -142,7 +142,7 @@ unsafe fn diagonal_2x4<const QUERIES: usize>(d: &Diagonal<'_, QUERIES>) -> [__m2
             q = inout(reg) d.splats.as_ptr() => _,
             n = inout(reg) HEAD_DIM => _,
             key_step = in(reg) d.key_row * 4,
-            pos_step = in(reg) d.positions * 4,
+            pos_step = in(reg) d.enc_row * 4,
             a0 = inout(ymm_reg) a[0],
             a1 = inout(ymm_reg) a[1],
             a2 = inout(ymm_reg) a[2],
@@ -197,6 +197,7 @@ mod tests {
                 k_r: k_r.as_ptr(),
                 q_r: q_r.as_ptr(),
                 positions,
+                enc_row: positions,
                 t0: t0 as isize,
                 queries: &queries,
                 splats: &splats,
@@ -204,7 +205,10 @@ mod tests {
             // SAFETY: AVX2 and FMA checked above; windows start..start+11 of every key row and
             // positions t0−4..t0+8 of every encoding row lie inside the buffers.
             let (own, driver) = unsafe {
-                (Avx2::own_diagonal::<8, 4, 2>(&d).expect("the 2 × 4 blocking"), Blocks::diagonal_products::<false>(&d))
+                (
+                    Avx2::own_diagonal::<8, 4, 2>(&d).expect("the 2 × 4 blocking"),
+                    Blocks::diagonal_products::<F32, false>(&d),
+                )
             };
             for (r, (o, w)) in own.iter().zip(&driver).enumerate() {
                 let (mut o_lanes, mut w_lanes) = ([0f32; 8], [0f32; 8]);

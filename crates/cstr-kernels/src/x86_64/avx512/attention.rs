@@ -10,8 +10,8 @@
 
 use std::arch::x86_64::*;
 
-use crate::attention::blocked::{Blocking, Buffers, HEAD_DIM, Head, Kernel, Task, copy_keys};
-use crate::isa::Level;
+use crate::attention::blocked::{Bf16, Blocking, Buffers, F32, HEAD_DIM, Head, Kernel, PairDot, Task, copy_keys};
+use crate::isa::{Bf16Dot, Isa, Level};
 
 const LANES: usize = 16;
 
@@ -68,6 +68,60 @@ impl Kernel for Avx512 {
     #[target_feature(enable = "avx512f")]
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         // SAFETY: AVX-512F is enabled here; the rest is the caller's contract.
-        unsafe { Blocks::run(h, bufs, task) }
+        unsafe { Blocks::run::<F32>(h, bufs, task) }
+    }
+}
+
+/// AVX512-BF16: `vdpbf16ps` sums the two products of each lane's pair into its f32 lane, 32
+/// multiply-adds per instruction where an FMA does 16. The same blocking as f32: 16
+/// accumulators of logits take 3 dot products per channel pair (48 per block and pair, where
+/// f32 takes 32 FMAs and 16 additions per channel), and the value product 8 rows × 32 channels
+/// per pair of keys.
+impl PairDot for Avx512 {
+    fn pair_dot_available() -> bool {
+        Isa::new(Level::Avx512).is_ok_and(|isa| isa.bf16_dot() == Some(Bf16Dot::Avx512Bf16))
+    }
+
+    #[inline(always)]
+    unsafe fn dot_pairs(acc: __m512, a: __m512, b: __m512) -> __m512 {
+        // SAFETY: AVX512-BF16 (the trait's contract); __m512 and __m512bh are both 512 bits of
+        // plain data, here the lanes' bf16 pairs.
+        unsafe {
+            _mm512_dpbf16_ps(
+                acc,
+                std::mem::transmute::<__m512, __m512bh>(a),
+                std::mem::transmute::<__m512, __m512bh>(b),
+            )
+        }
+    }
+
+    /// One `vcvtne2ps2bf16` (both vectors' lanes in order, `lo`'s first) and one `vpermw`
+    /// that interleaves them.
+    #[inline(always)]
+    unsafe fn round_pairs(lo: __m512, hi: __m512) -> __m512 {
+        // SAFETY: AVX-512F, BW and BF16 (the trait's contract).
+        unsafe {
+            let lanes_in_order = _mm512_cvtne2ps_pbh(hi, lo);
+            let interleave = _mm512_set_epi16(
+                31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2,
+                17, 1, 16, 0,
+            );
+            let pairs = _mm512_permutexvar_epi16(interleave, std::mem::transmute::<__m512bh, __m512i>(lanes_in_order));
+            _mm512_castsi512_ps(pairs)
+        }
+    }
+
+    /// One `vcvtne2ps2bf16`: its 32 results, `a`'s lanes then `b`'s, are the pairs in order.
+    #[inline(always)]
+    unsafe fn round_consecutive(a: __m512, b: __m512) -> __m512 {
+        // SAFETY: AVX-512F and BF16 (the trait's contract); __m512bh and __m512 are both 512
+        // bits of plain data.
+        unsafe { std::mem::transmute::<__m512bh, __m512>(_mm512_cvtne2ps_pbh(b, a)) }
+    }
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+    unsafe fn run_bf16(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
+        // SAFETY: AVX-512F, BW and BF16 are enabled here; the rest is the caller's contract.
+        unsafe { Blocks::run::<Bf16>(h, bufs, task) }
     }
 }
