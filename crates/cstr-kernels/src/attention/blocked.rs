@@ -388,14 +388,19 @@ impl Bf16 {
     unsafe fn pack_pairs<K: PairDot>(lo: &[f32], hi: &[f32], dst: &mut [f32]) {
         let (n, lanes) = (dst.len(), K::V::LANES);
         assert!(lo.len() >= n && hi.len() >= n, "bf16 pair rows");
-        for i in (0..n).step_by(lanes) {
-            // SAFETY: the features (this function's contract); the mask keeps every lane below
-            // n, inside the three slices.
-            unsafe {
-                let m = K::V::range_mask(i as isize, n as isize);
-                let pairs =
-                    K::round_pairs(K::V::load_masked(m, lo.as_ptr().add(i)), K::V::load_masked(m, hi.as_ptr().add(i)));
-                pairs.store_masked(m, dst.as_mut_ptr().add(i));
+        let full = n / lanes * lanes;
+        // SAFETY: the features (this function's contract); the unmasked lanes lie below
+        // `full` ≤ n, inside the three slices, and the mask keeps the tail's below n.
+        unsafe {
+            for i in (0..full).step_by(lanes) {
+                let pairs = K::round_pairs(K::V::load(lo.as_ptr().add(i)), K::V::load(hi.as_ptr().add(i)));
+                pairs.store(dst.as_mut_ptr().add(i));
+            }
+            if full < n {
+                let m = K::V::range_mask(full as isize, n as isize);
+                let (lo, hi) =
+                    (K::V::load_masked(m, lo.as_ptr().add(full)), K::V::load_masked(m, hi.as_ptr().add(full)));
+                K::round_pairs(lo, hi).store_masked(m, dst.as_mut_ptr().add(full));
             }
         }
     }
@@ -408,15 +413,22 @@ impl Bf16 {
     unsafe fn pack_consecutive<K: PairDot>(src: &[f32], dst: &mut [f32]) {
         let (n, lanes) = (src.len(), K::V::LANES);
         assert!(dst.len() <= n.div_ceil(2), "bf16 consecutive pairs");
-        for m in (0..dst.len()).step_by(lanes) {
-            // SAFETY: the features (this function's contract); the masks keep every load below
-            // n and every store below dst.len().
-            unsafe {
+        // Whole vectors of pairs while both of their source vectors lie inside `src`.
+        let full = (n / (2 * lanes) * lanes).min(dst.len() / lanes * lanes);
+        // SAFETY: the features (this function's contract); the unmasked loads read below
+        // 2·full ≤ n and store below full ≤ dst.len(); the masks keep the tail's loads below n
+        // and its stores below dst.len().
+        unsafe {
+            for m in (0..full).step_by(lanes) {
+                let (a, b) = (K::V::load(src.as_ptr().add(2 * m)), K::V::load(src.as_ptr().add(2 * m + lanes)));
+                K::round_consecutive(a, b).store(dst.as_mut_ptr().add(m));
+            }
+            for m in (full..dst.len()).step_by(lanes) {
                 let (j, k) = (2 * m, 2 * m + lanes);
                 let a = K::V::load_masked(K::V::range_mask(j as isize, n as isize), src.as_ptr().wrapping_add(j));
                 let b = K::V::load_masked(K::V::range_mask(k as isize, n as isize), src.as_ptr().wrapping_add(k));
                 let stored = K::V::range_mask(m as isize, dst.len() as isize);
-                K::round_consecutive(a, b).store_masked(stored, dst.as_mut_ptr().add(m));
+                K::round_consecutive(a, b).store_masked(stored, dst.as_mut_ptr().wrapping_add(m));
             }
         }
     }
@@ -439,12 +451,15 @@ impl<K: PairDot> Products<K> for Bf16 {
         }
         let (np, before, enc_row) = (2 * h.len - 1, Self::BEFORE, Self::encoding_row(h.len, K::V::LANES));
         for (dst, src) in [(&mut packed.k_r_pairs, h.p.k_r), (&mut packed.q_r_pairs, h.p.q_r)] {
-            dst.clear();
             dst.resize(pairs * enc_row, 0.0);
-            for (p, dst) in dst.chunks_mut(enc_row).enumerate() {
+            for (p, dst) in dst[..pairs * enc_row].chunks_mut(enc_row).enumerate() {
                 let (lo, hi) = (&src[2 * p * np..][..np], &src[(2 * p + 1) * np..][..np]);
+                let (margin, row) = dst.split_at_mut(before);
+                let (row, after) = row.split_at_mut(np);
+                margin.fill(0.0);
+                after.fill(0.0);
                 // SAFETY: the features (this function's contract).
-                unsafe { Self::pack_pairs::<K>(lo, hi, &mut dst[before..before + np]) };
+                unsafe { Self::pack_pairs::<K>(lo, hi, row) };
             }
         }
         let steps = h.len.div_ceil(2);
