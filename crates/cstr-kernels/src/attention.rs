@@ -223,10 +223,11 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
 /// Attention output of one sequence before `out_proj`: `out` `[L, C]` (row stride C), heads
 /// side by side on channels. With `bf16` (which needs a level with a bf16 dot product,
 /// [`Isa::bf16_dot`]) the logits and the value product take bf16 inputs, rounded to nearest
-/// even, and sum their products in f32, for heads of 32 (`crate::bf16` states the contract):
-/// on AVX512-BF16 the blocked kernel's bf16 form ([`blocked::Bf16`]), on AMX its tile kernel
-/// (`x86_64::amx::attention`). The softmax stays f32, and so do heads of other sizes (the
-/// portable path).
+/// even, and sum their products in f32 (`crate::bf16` states the contract), for heads of 32 at
+/// the levels with a bf16 attention kernel ([`has_bf16_attention`]): AVX512-BF16 runs the
+/// blocked kernel's bf16 form ([`blocked::Bf16`]), AMX its tile kernel
+/// (`x86_64::amx::attention`). The softmax stays f32, and so does the rest: heads of other
+/// sizes (the portable path) and levels whose bf16 dot product has no attention kernel yet.
 pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
     let dot = bf16.then(|| isa.bf16_dot().unwrap_or_else(|| panic!("bf16 attention at {isa} needs {BF16_DOT_NEEDS}")));
     let Some(kernel) = blocked_kernel(isa, s) else {
@@ -234,19 +235,30 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
     };
     p.check(s);
     let d = s.head_dim();
-    let attend_head = match dot {
-        None => kernel.attend_head,
-        #[cfg(amx)]
-        Some(Bf16Dot::Amx) => {
-            for e in 0..s.heads {
-                crate::x86_64::amx::attention::attend_head(&head(s, p, e), &mut scratch.amx, &mut out[e * d..], s.dim);
-            }
-            return;
+    #[cfg(amx)]
+    if dot == Some(Bf16Dot::Amx) {
+        for e in 0..s.heads {
+            crate::x86_64::amx::attention::attend_head(&head(s, p, e), &mut scratch.amx, &mut out[e * d..], s.dim);
         }
-        Some(dot) => kernel.attend_head_bf16.unwrap_or_else(|| panic!("no {dot} attention kernel at {isa}")),
+        return;
+    }
+    let attend_head = match (dot, kernel.attend_head_bf16) {
+        (Some(_), Some(bf16_head)) => bf16_head,
+        _ => kernel.attend_head,
     };
     for e in 0..s.heads {
         attend_head(&head(s, p, e), &mut scratch.blocked, &mut out[e * d..], s.dim);
+    }
+}
+
+/// Whether [`attend`] with `bf16` runs a bf16 kernel for this shape at this level (heads of
+/// 32 at AVX512-BF16 or AMX), rather than staying f32.
+pub fn has_bf16_attention(isa: Isa, s: Shape) -> bool {
+    let blocked = blocked_kernel(isa, s);
+    match isa.bf16_dot() {
+        Some(Bf16Dot::Amx) => cfg!(amx) && blocked.is_some(),
+        Some(_) => blocked.is_some_and(|k| k.attend_head_bf16.is_some()),
+        None => false,
     }
 }
 
@@ -466,7 +478,7 @@ mod tests {
         out
     }
 
-    /// bf16 attention at every level with a bf16 dot product, against the naive twin on the
+    /// bf16 attention at every level with a bf16 attention kernel, against the naive twin on the
     /// inputs rounded to bf16 as the kernels round them (f64 sums), on odd and tiny lengths and
     /// the model's heads of 32 (KITTI's 311 among them). What separates the two, per output:
     /// - the softmax numerators, rounded to bf16 for the value product: at most 2⁻⁸ of each,
@@ -477,9 +489,10 @@ mod tests {
     ///   (2L + 20)·2⁻²⁴ relative, and `e^x`'s 3·10⁻⁷.
     #[test]
     fn bf16_attention_matches_its_twin_within_the_rounding_bound() {
-        let levels: Vec<Isa> = Isa::available().into_iter().filter(|isa| isa.bf16_dot().is_some()).collect();
+        let model = Shape { len: 1, dim: 128, heads: 4 };
+        let levels: Vec<Isa> = Isa::available().into_iter().filter(|&isa| has_bf16_attention(isa, model)).collect();
         if levels.is_empty() {
-            eprintln!("skipped: this CPU has no bf16 dot product ({BF16_DOT_NEEDS})");
+            eprintln!("skipped: no level of this CPU has a bf16 attention kernel (AVX512-BF16 or AMX)");
         }
         // (len, heads, extra row stride)
         let shapes =
@@ -514,6 +527,21 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn bf16_without_a_bf16_dot_product_is_refused_naming_what_it_needs() {
+        let s = Shape { len: 3, dim: 64, heads: 2 };
+        let data = inputs(s, s.dim, 3);
+        for isa in Isa::available().into_iter().filter(|isa| isa.bf16_dot().is_none()) {
+            let run =
+                || attend(isa, s, &projections(&data, s.dim), true, &mut Scratch::default(), &mut vec![0.0; 3 * 64]);
+            let err =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)).expect_err("bf16 without a dot product");
+            let message = err.downcast_ref::<String>().expect("a formatted panic message");
+            assert!(message.contains(isa.name()) && message.contains(BF16_DOT_NEEDS), "{message}");
+            assert!(!has_bf16_attention(isa, s));
         }
     }
 }
