@@ -16,7 +16,7 @@
 use std::time::Duration;
 
 use cstr_benches::peak::{self, Peak};
-use cstr_benches::{six_layer_weights, synthetic_pair};
+use cstr_benches::{cpu_name, load_average, six_layer_weights, synthetic_pair};
 use cstr_core::model::flops::stage_flops;
 use cstr_core::model::{Cstr, MIN_INPUT_SIZE, Profile, Stage};
 use cstr_core::{Isa, Level};
@@ -45,17 +45,6 @@ fn sizes() -> Vec<(usize, usize)> {
 
 fn repetitions() -> usize {
     std::env::var("CSTR_ROOFLINE_REPS").ok().and_then(|v| v.parse().ok()).unwrap_or(3).max(1)
-}
-
-fn cpu_name() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let name = info.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')));
-    name.map_or_else(|| "unknown CPU".into(), |(_, n)| n.trim().to_string())
-}
-
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map_or_else(|_| "?".into(), |l| l.split(' ').take(3).collect::<Vec<_>>().join(" "))
 }
 
 /// The best forward pass of one level at one size.

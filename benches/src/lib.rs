@@ -56,3 +56,16 @@ pub fn synthetic_pair(h: usize, w: usize, shift: usize) -> (NormalizedImage, Nor
     };
     (image(shift), image(0))
 }
+
+/// The CPU's model name (Linux), for the benches that print their machine beside their figures.
+pub fn cpu_name() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let name = info.lines().find_map(|l| l.strip_prefix("model name").and_then(|r| r.split_once(':')));
+    name.map_or_else(|| "unknown CPU".into(), |(_, n)| n.trim().to_string())
+}
+
+/// The 1-, 5- and 15-minute load averages (Linux): a shared machine's neighbours, beside a figure.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map_or_else(|_| "?".into(), |l| l.split(' ').take(3).collect::<Vec<_>>().join(" "))
+}
