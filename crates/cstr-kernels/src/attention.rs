@@ -177,7 +177,7 @@ impl BlockedKernel {
     }
 
     /// [`Self::of`] with the level's bf16 form.
-    #[cfg_attr(not(target_arch = "x86_64"), expect(dead_code, reason = "only AVX-512 has a PairDot yet"))]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, reason = "only AVX-512 has a PairDot yet"))]
     fn with_bf16<K: PairDot>() -> Option<Self> {
         Self::of::<K>().map(|k| Self { attend_head_bf16: Some(blocked::attend_head_bf16::<K>), ..k })
     }

@@ -186,6 +186,7 @@ pub(crate) trait Kernel {
 
 /// A level's bf16 pair dot product, for the bf16 form of the kernel ([`Bf16`]): each lane of
 /// its vector holds the bit pattern of two bf16 values, the first in its low half.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, reason = "only AVX-512 has a PairDot yet"))]
 pub(crate) trait PairDot: Kernel {
     /// Whether this CPU has the level and its bf16 dot product: the soundness check of
     /// [`attend_head_bf16`].
@@ -573,6 +574,7 @@ pub(crate) fn add_head_logits<K: Kernel>(h: &Head, bufs: &mut Buffers, summed: &
 }
 
 /// [`attend_head`] in bf16 ([`Bf16`]) at level `K`.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, reason = "only AVX-512 has a PairDot yet"))]
 pub(crate) fn attend_head_bf16<K: PairDot>(h: &Head, bufs: &mut Buffers, out: &mut [f32], out_stride: usize) {
     assert!(K::pair_dot_available(), "bf16 attention kernel on a CPU without its dot product");
     h.check();
@@ -1055,6 +1057,7 @@ pub(crate) mod levels {
         pub round_consecutive: fn(&[f32], &[f32], &mut [u32]),
     }
 
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, reason = "only AVX-512 has a PairDot yet"))]
     fn bf16_level<K: PairDot>(name: &'static str) -> Option<Bf16Level> {
         fn round<K: PairDot, const CONSECUTIVE: bool>(a: &[f32], b: &[f32], out: &mut [u32]) {
             let lanes = K::V::LANES;
@@ -1078,6 +1081,7 @@ pub(crate) mod levels {
     /// # Safety
     /// The level's features and its dot product; LANES values in each slice.
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512bf16"))]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code, reason = "only AVX-512 has a PairDot yet"))]
     unsafe fn rounded<K: PairDot, const CONSECUTIVE: bool>(a: &[f32], b: &[f32], out: &mut [u32]) {
         // SAFETY: this function's contract.
         unsafe {
@@ -1089,13 +1093,11 @@ pub(crate) mod levels {
 
     /// Each level's bf16 form that this CPU runs.
     pub(crate) fn bf16() -> Vec<Bf16Level> {
-        [
-            #[cfg(target_arch = "x86_64")]
-            bf16_level::<crate::x86_64::avx512::attention::Avx512>("avx512"),
-        ]
-        .into_iter()
-        .flatten()
-        .collect()
+        #[cfg(target_arch = "x86_64")]
+        let levels = [bf16_level::<crate::x86_64::avx512::attention::Avx512>("avx512")];
+        #[cfg(not(target_arch = "x86_64"))]
+        let levels: [Option<Bf16Level>; 0] = [];
+        levels.into_iter().flatten().collect()
     }
 
     pub(crate) fn available() -> Vec<Level> {
