@@ -34,7 +34,7 @@ pub mod weights;
 pub use backend::{Backend, pool_threads, set_num_threads, use_default_threads};
 pub use convert::{ConvertReport, convert_checkpoint};
 pub use cpus::{default_num_threads, physical_cores};
-pub use cstr_kernels::{Isa, IsaError, Level};
+pub use cstr_kernels::{Bf16Dot, Isa, IsaError, Level};
 pub use default_weights::find_weights;
 pub use error::{Error, Result};
 pub use input::{NormalizedImage, load_image};
