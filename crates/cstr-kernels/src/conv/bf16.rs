@@ -14,6 +14,7 @@ use rayon::prelude::*;
 use crate::gemm::Accumulate;
 use crate::isa::Bf16Dot;
 use crate::linear::driver::{BLOCK, Bf16Linear, PackedWeight, linear_on};
+use crate::par;
 
 /// The signature of [`conv3x3_channels_last_on`] at one level.
 pub(crate) type ConvFn = fn(&PackedConv3x3, &[f32], &[f32], usize, usize, usize, &mut [f32]);
@@ -83,7 +84,7 @@ pub(crate) fn conv3x3_channels_last_on<L: Bf16Linear>(
     let row_len = grid_w * pairs;
     // Zero-bordered: grid row 1 + y, column 1 + x holds pixel (y, x) of its image.
     let mut grid = vec![0u32; batch * grid_h * row_len];
-    grid.par_chunks_mut(row_len).enumerate().for_each(|(g, row)| {
+    par::for_each("conv.bf16_grid", grid.par_chunks_mut(row_len).enumerate(), |(g, row)| {
         let (n, gy) = (g / grid_h, g % grid_h);
         if (1..=h).contains(&gy) {
             let src = &x[((n * h) + gy - 1) * w * cin..][..w * cin];
@@ -91,7 +92,7 @@ pub(crate) fn conv3x3_channels_last_on<L: Bf16Linear>(
         }
     });
     let zeros = vec![0f32; cout];
-    out.par_chunks_mut(w * cout).enumerate().for_each(|(row, dst)| {
+    par::for_each("conv.bf16_3x3", out.par_chunks_mut(w * cout).enumerate(), |(row, dst)| {
         let (n, y) = (row / h, row % h);
         for (tap, weight) in p.taps.iter().enumerate() {
             let (dy, dx) = (tap / 3, tap % 3);
