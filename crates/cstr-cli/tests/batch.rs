@@ -230,6 +230,26 @@ fn a_corrupt_pair_is_reported_and_the_others_go_on() {
     assert_eq!(files_in(&fast_dir), ["a.pfm"]);
 }
 
+/// A right image whose 65-byte PNG header declares 60000 × 60000 pixels (3.6 Gpx, about 43 GB as
+/// the network's f32 input) is refused from its header, reported, and the other pairs go on.
+#[test]
+fn a_pair_declaring_a_huge_image_is_reported_and_the_others_go_on() {
+    let root = scratch("batch-huge");
+    let (l, r) = folders_with_a_corrupt_pair(&root);
+    let hostile = fixture().join("../hostile/60000x60000.png");
+    std::fs::copy(hostile, root.join("R/b.png")).unwrap();
+    let out_dir = root.join("out");
+    let out = cli(&["predict", "--weights", &weights(), &l, &r, "--output-dir", path(&out_dir)]);
+    assert_eq!(out.status.code(), Some(2));
+    let message = stderr(&out);
+    assert!(
+        message.contains("failed: pair `b`: ") && message.contains("60000x60000 is 3600000000 pixels, over the limit"),
+        "{message}"
+    );
+    assert!(message.contains("error: 1 of 3 pair(s) failed: b"), "{message}");
+    assert_eq!(files_in(&out_dir), ["a.pfm", "c.pfm"]);
+}
+
 #[test]
 fn skip_existing_resumes_a_run_without_redoing_finished_pairs() {
     let root = scratch("batch-resume");

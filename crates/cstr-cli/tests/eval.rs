@@ -178,6 +178,36 @@ fn sintel_layout_with_scene_folders() {
     assert_report(&report, "alley_1/frame_0001", &want);
 }
 
+/// A sample whose ground truth cannot be read (here a PFM header declaring 100000 × 100000
+/// floats with no data) is reported, the others are still graded, and the run exits 2 naming it.
+#[test]
+fn a_hostile_ground_truth_file_is_reported_and_the_other_samples_go_on() {
+    let root = scratch("eval-hostile");
+    for scene in ["Good", "Hostile"] {
+        let dir = root.join("trainingQ").join(scene);
+        copy_pair(&dir.join("im0.png"), &dir.join("im1.png"));
+    }
+    let (reference, _) = reference(&fixture());
+    let truth = offset_truth(&reference);
+    pfm::write(&root.join("trainingQ/Good/disp0GT.pfm"), WIDTH, HEIGHT, &truth).unwrap();
+    std::fs::write(root.join("trainingQ/Hostile/disp0GT.pfm"), b"Pf\n100000 100000\n-1.0\n").unwrap();
+    let weights = fixture().join("weights.safetensors");
+    let json = root.join("report.json");
+    let out =
+        cli(&["eval", "--weights", path(&weights), "--dataset", "middlebury", path(&root), "--json", path(&json)]);
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    let err = stderr(&out);
+    assert!(err.contains("failed: pair `Hostile`") && err.contains("needs 40000000000 data bytes"), "{err}");
+    assert!(err.contains("1 of 2 pair(s) failed: Hostile"), "{err}");
+    assert!(stdout(&out).contains("total (1 images)"), "{}", stdout(&out));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(report["images"][0]["name"], "Good");
+    assert_eq!(report["failed"], serde_json::json!(["Hostile"]));
+    let valid: Vec<bool> = truth.iter().map(|d| d.is_finite()).collect();
+    let want = metrics::compute(&reference, &truth, Some(&valid), None, None);
+    assert_eq!(report["images"][0]["n_valid"].as_u64().unwrap() as usize, want.n_valid);
+}
+
 #[test]
 fn eval_on_a_folder_without_ground_truth_exits_2() {
     let root = scratch("eval-empty");

@@ -21,14 +21,16 @@ pub struct NormalizedImage {
 }
 
 impl NormalizedImage {
-    /// From 8-bit RGB.
+    /// From 8-bit RGB. Each channel's 256 values are normalised once, into a table: the same
+    /// f32 values as normalising every pixel, at a table look-up per value.
     pub fn from_rgb8(img: &RgbImage) -> Self {
         let (w, h) = (img.width() as usize, img.height() as usize);
-        let mut data = vec![0f32; 3 * w * h];
-        for (i, px) in img.pixels().enumerate() {
-            for c in 0..3 {
-                data[c * w * h + i] = ((px.0[c] as f64 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
-            }
+        let table: [[f32; 256]; 3] = std::array::from_fn(|c| {
+            std::array::from_fn(|v| ((v as f64 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32)
+        });
+        let mut data = Vec::with_capacity(3 * w * h);
+        for (c, table) in table.iter().enumerate() {
+            data.extend(img.as_raw().iter().skip(c).step_by(3).map(|&v| table[v as usize]));
         }
         Self { width: w, height: h, data }
     }
@@ -125,12 +127,17 @@ pub fn load_image(path: &std::path::Path) -> Result<NormalizedImage> {
 
 /// Decodes an image file and converts it to 8-bit RGB (see [`NormalizedImage::from_image`]).
 pub fn open_rgb8(path: &std::path::Path) -> Result<RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::BadImage { path: path.to_path_buf(), reason: e.to_string() })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_rgb8(&bytes, path)
+}
+
+/// Decodes the bytes of an image file (PNG or JPEG, at most
+/// [`MAX_PIXELS`](crate::formats::png::MAX_PIXELS)) to 8-bit RGB; `path` names it in errors, and
+/// its extension gives the format where the bytes do not.
+pub fn decode_rgb8(bytes: &[u8], path: &std::path::Path) -> Result<RgbImage> {
+    let hint = image::ImageFormat::from_path(path).ok();
+    let img = crate::formats::png::decode_limited(bytes, hint)
+        .map_err(|reason| Error::BadImage { path: path.to_path_buf(), reason })?;
     Ok(img.into_rgb8())
 }
 
@@ -145,6 +152,19 @@ mod tests {
         assert!((n.data[0] - ((1.0 - 0.485) / 0.229) as f32).abs() < 1e-6);
         assert!((n.data[2] - ((0.0 - 0.456) / 0.224) as f32).abs() < 1e-6);
         assert!((n.data[4] - ((128.0 / 255.0 - 0.406) / 0.225) as f32).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_table_gives_the_formula_s_value_for_every_byte_and_channel() {
+        // 256 × 1 pixels, each channel running through every value (shifted per channel).
+        let img = RgbImage::from_fn(256, 1, |x, _| image::Rgb([x as u8, (x + 85) as u8, (x + 170) as u8]));
+        let n = NormalizedImage::from_rgb8(&img);
+        for (i, px) in img.pixels().enumerate() {
+            for c in 0..3 {
+                let formula = ((px.0[c] as f64 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c]) as f32;
+                assert_eq!(n.data[c * 256 + i].to_bits(), formula.to_bits(), "value {} channel {c}", px.0[c]);
+            }
+        }
     }
 
     #[test]

@@ -117,14 +117,24 @@ impl StateDict {
     }
 
     /// Number of transformer layers, read from the names (`transformer.self_attn_layers.{i}.…`).
-    pub fn num_attention_layers(&self) -> usize {
+    /// The indices must run 0..n without a gap: the model builds every layer up to the highest
+    /// index (zero-filling what is missing, to list it), so a single name claiming layer 10⁹
+    /// would otherwise cost a billion layers' memory. With the gap refused, the layer count is
+    /// bounded by the number of tensors in the file.
+    pub fn num_attention_layers(&self) -> Result<usize> {
         const PREFIX: &str = "transformer.self_attn_layers.";
-        self.tensors
+        let indices: BTreeSet<usize> = self
+            .tensors
             .keys()
             .filter_map(|k| k.strip_prefix(PREFIX)?.split('.').next()?.parse::<usize>().ok())
-            .map(|i| i + 1)
-            .max()
-            .unwrap_or(0)
+            .collect();
+        match indices.iter().enumerate().find(|(expected, found)| expected != *found) {
+            Some((gap, _)) => Err(Error::BadWeights(format!(
+                "transformer layer {gap} has no tensors, but layer {} has",
+                indices.last().copied().unwrap_or_default()
+            ))),
+            None => Ok(indices.len()),
+        }
     }
 
     /// Reads a `.safetensors` file. f16, bf16 and f64 tensors are converted to f32.
@@ -205,7 +215,15 @@ pub struct WeightTaker<'a> {
     requested: Vec<String>,
     taken: BTreeSet<String>,
     missing: Vec<(String, Vec<usize>)>,
+    /// The zeros handed out for the missing tensors so far.
+    missing_elements: usize,
 }
+
+/// The most zeros a [`WeightTaker`] hands out for missing tensors before it stops (4 Mi values,
+/// 16 MiB). A file of one CSTR layer's names misses about 2.5 M values, so a foreign checkpoint
+/// still gets every missing name listed; a file naming a thousand layers with a few bytes each
+/// (each costs about 2.3 MiB of zeros) is refused here instead of taking gigabytes.
+pub const MAX_MISSING_ELEMENTS: usize = 1 << 22;
 
 impl<'a> WeightTaker<'a> {
     /// A taker asked for tensors by their official names.
@@ -219,7 +237,14 @@ impl<'a> WeightTaker<'a> {
     /// A taker asked for tensors by names that `official_key` turns into official ones; errors
     /// name the official key.
     pub(crate) fn with_key_map(dict: &'a StateDict, official_key: fn(&str) -> Cow<'_, str>) -> Self {
-        Self { dict, official_key, requested: Vec::new(), taken: BTreeSet::new(), missing: Vec::new() }
+        Self {
+            dict,
+            official_key,
+            requested: Vec::new(),
+            taken: BTreeSet::new(),
+            missing: Vec::new(),
+            missing_elements: 0,
+        }
     }
 
     /// Every name asked for so far, as asked (the burn engine maps them to its module paths).
@@ -248,19 +273,33 @@ impl<'a> WeightTaker<'a> {
                     return Err(Error::BadDtype { key: key.to_string(), dtype: dtype.clone() });
                 }
                 self.missing.push((key.to_string(), shape.to_vec()));
-                Ok(vec![0.0; shape.iter().product()])
+                let elements: usize = shape.iter().product();
+                self.missing_elements += elements;
+                if self.missing_elements > MAX_MISSING_ELEMENTS {
+                    return Err(self.missing_error(true));
+                }
+                Ok(vec![0.0; elements])
             }
         }
     }
 
+    /// The error listing the missing tensors; `cut_short` where the listing stopped at
+    /// [`MAX_MISSING_ELEMENTS`].
+    fn missing_error(&self, cut_short: bool) -> Error {
+        if let ([(key, expected)], false) = (self.missing.as_slice(), cut_short) {
+            return Error::MissingTensor { key: key.clone(), expected: expected.clone() };
+        }
+        let mut keys: Vec<String> = self.missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
+        if cut_short {
+            keys.push(format!("… (listing stopped after {MAX_MISSING_ELEMENTS} missing values)"));
+        }
+        Error::MissingTensors { keys }
+    }
+
     /// Fails if anything was missing, or if the dict holds a tensor nobody took.
     pub(crate) fn finish(self) -> Result<()> {
-        if let [(key, expected)] = self.missing.as_slice() {
-            return Err(Error::MissingTensor { key: key.clone(), expected: expected.clone() });
-        }
         if !self.missing.is_empty() {
-            let keys = self.missing.iter().map(|(k, s)| format!("{k} {s:?}")).collect();
-            return Err(Error::MissingTensors { keys });
+            return Err(self.missing_error(false));
         }
         let unknown = self
             .dict

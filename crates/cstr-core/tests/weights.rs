@@ -49,7 +49,7 @@ fn a_build_without_burn_refuses_its_backends_naming_the_feature() {
 #[test]
 fn the_fixture_loads_with_its_layer_count() {
     let d = dict();
-    assert_eq!(d.num_attention_layers(), 2);
+    assert_eq!(d.num_attention_layers().unwrap(), 2);
     assert_eq!(load(&d).unwrap().num_layers(), 2);
 }
 

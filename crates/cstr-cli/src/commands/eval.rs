@@ -11,7 +11,7 @@ use cstr_core::metrics::{self, Metrics};
 use serde_json::json;
 
 use super::ModelArgs;
-use crate::failure::bad_input;
+use crate::failure::{bad_input, one_line};
 use crate::progress;
 use cstr_core::batch::pairs::{self, Pair};
 
@@ -259,21 +259,21 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let model = args.model.load()?;
     let bar = progress::bar(found.len(), "eval");
     let mut per_image = Vec::with_capacity(found.len());
+    let mut failed = Vec::new();
     for sample in &found {
         bar.set_message(sample.pair.name.clone());
-        let left = load_image(&sample.pair.left)?;
-        let right = load_image(&sample.pair.right)?;
-        let truth = read_truth(args.dataset, sample, (left.width, left.height))?;
-        let pred = model.predict_normalized(&left, &right).with_context(|| format!("pair `{}`", sample.pair.name))?;
-        let m = metrics::compute(
-            &pred.disparity,
-            &truth.gt.disparity,
-            Some(&truth.gt.valid),
-            Some(&pred.occlusion),
-            truth.occluded.as_deref(),
-        );
-        bar.suspend(|| println!("{}", describe(&sample.pair.name, &m)));
-        per_image.push((sample.pair.name.clone(), m));
+        // A file that cannot be read (corrupt, or declaring a size over a limit) is reported,
+        // and the other samples go on; the run then fails, listing it.
+        match evaluate(&model, args.dataset, sample).with_context(|| format!("pair `{}`", sample.pair.name)) {
+            Ok(m) => {
+                bar.suspend(|| println!("{}", describe(&sample.pair.name, &m)));
+                per_image.push((sample.pair.name.clone(), m));
+            }
+            Err(err) => {
+                bar.suspend(|| eprintln!("failed: {}", one_line(&err)));
+                failed.push(sample.pair.name.clone());
+            }
+        }
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -294,9 +294,28 @@ pub fn run(args: EvalArgs) -> Result<()> {
             "weights": args.model.weights_path()?.display().to_string(),
             "images": images,
             "total": metrics_json(&total),
+            "failed": failed,
         });
         let text = serde_json::to_string_pretty(&report).context("cannot serialise the report")?;
         write_atomic(path, text.as_bytes())?;
     }
+    if !failed.is_empty() {
+        bad_input!("{} of {} pair(s) failed: {}", failed.len(), found.len(), failed.join(", "));
+    }
     Ok(())
+}
+
+/// The metrics of one sample: its pair through the model, against its ground truth.
+fn evaluate(model: &cstr_core::Model, dataset: Dataset, sample: &Sample) -> Result<Metrics> {
+    let left = load_image(&sample.pair.left)?;
+    let right = load_image(&sample.pair.right)?;
+    let truth = read_truth(dataset, sample, (left.width, left.height))?;
+    let pred = model.predict_normalized(&left, &right)?;
+    Ok(metrics::compute(
+        &pred.disparity,
+        &truth.gt.disparity,
+        Some(&truth.gt.valid),
+        Some(&pred.occlusion),
+        truth.occluded.as_deref(),
+    ))
 }

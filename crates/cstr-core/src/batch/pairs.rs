@@ -101,6 +101,12 @@ pub fn from_layout(dir: &Path) -> Result<Vec<Pair>> {
 /// are relative to the list's folder; blank lines and `#` comments are skipped.
 pub fn from_list(list: &Path) -> Result<Vec<Pair>> {
     let text = std::fs::read_to_string(list).map_err(|e| Error::io(list, e))?;
+    parse_list(&text, list)
+}
+
+/// [`from_list`] of a list file's text; `list` names it in errors and gives the folder relative
+/// paths start from.
+pub fn parse_list(text: &str, list: &Path) -> Result<Vec<Pair>> {
     let base = list.parent().unwrap_or(Path::new("."));
     let mut pairs = Vec::new();
     for (number, line) in text.lines().enumerate() {

@@ -123,7 +123,7 @@ impl Cstr {
     pub(crate) fn load_recording_keys(dict: &StateDict, device: &Device) -> Result<(Self, Vec<String>)> {
         // With no layer in the names (not a CSTR file at all), build one layer's worth anyway, so
         // that the taker lists every missing tensor instead of only the first.
-        let layers = dict.num_attention_layers().max(1);
+        let layers = dict.num_attention_layers()?.max(1);
         let mut w = WeightTaker::with_key_map(dict, keys::official_key);
         let model = Self {
             backbone: SppBackbone::load(&mut w, device)?,

@@ -45,14 +45,19 @@ impl Camera {
     /// by what they hold.
     pub fn read_calib(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        if kitti::is_calib(&text) {
-            return kitti::parse_calib(&text).map_err(|reason| bad_format(path, "KITTI calibration", reason));
+        Self::parse_calib(&text, path)
+    }
+
+    /// [`Self::read_calib`] of a file's text; `path` names it in errors.
+    pub fn parse_calib(text: &str, path: &Path) -> Result<Self> {
+        if kitti::is_calib(text) {
+            return kitti::parse_calib(text).map_err(|reason| bad_format(path, "KITTI calibration", reason));
         }
         if !text.lines().any(|l| l.trim_start().starts_with("cam0")) {
             let reason = "neither a Middlebury calib.txt (a `cam0=` line) nor a KITTI one (`P_rect_02:` or `P2:`)";
             return Err(bad_format(path, "calibration", reason));
         }
-        let calib = middlebury::parse_calib(&text).map_err(|reason| bad_format(path, middlebury::CALIB, reason))?;
+        let calib = middlebury::parse_calib(text).map_err(|reason| bad_format(path, middlebury::CALIB, reason))?;
         Ok(calib.camera())
     }
 

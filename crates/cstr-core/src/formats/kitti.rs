@@ -5,18 +5,25 @@ use std::path::Path;
 
 use image::DynamicImage;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 use super::camera::Camera;
 use super::{GroundTruth, bad_format, png, write_atomic};
 
 const SCALE: f32 = 256.0;
+const DISPARITY: &str = "KITTI disparity PNG";
 
 /// Reads a KITTI disparity map. Anything but a 16-bit single-channel PNG is refused: an 8-bit
 /// file would silently read as disparities 256 times too small.
 pub fn read_disparity(path: &Path) -> Result<GroundTruth> {
-    let DynamicImage::ImageLuma16(img) = png::open(path, "KITTI disparity PNG")? else {
-        return Err(bad_format(path, "KITTI disparity PNG", "expected a 16-bit grayscale PNG"));
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_disparity(&bytes, path)
+}
+
+/// [`read_disparity`] of a file's bytes; `path` names it in errors.
+pub fn decode_disparity(bytes: &[u8], path: &Path) -> Result<GroundTruth> {
+    let DynamicImage::ImageLuma16(img) = png::decode(bytes, path, DISPARITY)? else {
+        return Err(bad_format(path, DISPARITY, "expected a 16-bit grayscale PNG"));
     };
     let (width, height) = (img.width() as usize, img.height() as usize);
     let raw = img.into_raw();

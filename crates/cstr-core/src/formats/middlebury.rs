@@ -105,7 +105,13 @@ pub enum MaskClass {
 
 /// A mask as `(width, height, classes)` row-major.
 pub fn read_mask(path: &Path) -> Result<(usize, usize, Vec<MaskClass>)> {
-    let DynamicImage::ImageLuma8(img) = png::open(path, MASK)? else {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode_mask(&bytes, path)
+}
+
+/// [`read_mask`] of a file's bytes; `path` names it in errors.
+pub fn decode_mask(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<MaskClass>)> {
+    let DynamicImage::ImageLuma8(img) = png::decode(bytes, path, MASK)? else {
         return Err(bad_format(path, MASK, "expected an 8-bit grayscale PNG"));
     };
     let (width, height) = (img.width() as usize, img.height() as usize);

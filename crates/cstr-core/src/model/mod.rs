@@ -119,7 +119,7 @@ impl Cstr {
     pub fn from_state_dict(dict: &StateDict, isa: Isa) -> Result<Self> {
         // With no layer in the names (not a CSTR file at all), build one layer's worth anyway, so
         // that the taker lists every missing tensor instead of only the first.
-        let layers = dict.num_attention_layers().max(1);
+        let layers = dict.num_attention_layers()?.max(1);
         let config = CstrConfig::with_layers(layers);
         let mut w = WeightTaker::new(dict);
         let mut model = Self {
