@@ -132,3 +132,102 @@ fn a_safetensors_header_length_beyond_the_file_is_an_error() {
     bytes.extend_from_slice(b"{}");
     assert!(StateDict::from_safetensors_bytes(&bytes, Path::new("fuzz")).is_err());
 }
+
+/// The libFuzzer targets' bodies (fuzz/src/lib.rs): the replays below run exactly what the
+/// fuzzer ran.
+#[path = "../../../fuzz/src/lib.rs"]
+mod targets;
+
+fn seeds() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/seeds")
+}
+
+/// Every committed fuzz finding (tests/fixtures/fuzz/<target>/, each the minimised input of a
+/// fixed bug; docs/reliability.md lists them) and every seed (fuzz/seeds/<target>/) goes through
+/// its target without a panic.
+#[test]
+fn fuzz_findings_and_seeds_replay_without_a_panic() {
+    let mut replayed = 0;
+    for (target, run) in targets::TARGETS {
+        for root in [fixtures().join("fuzz"), seeds()] {
+            let Ok(entries) = std::fs::read_dir(root.join(target)) else { continue };
+            for entry in entries {
+                let path = entry.unwrap().path();
+                let bytes = std::fs::read(&path).unwrap();
+                let outcome = std::panic::catch_unwind(|| run(&bytes));
+                assert!(outcome.is_ok(), "{target}: {} panics", path.display());
+                replayed += 1;
+            }
+        }
+    }
+    assert!(replayed >= 24, "only {replayed} inputs found under {}", seeds().display());
+}
+
+fn seed(target: &str, name: &str) -> Vec<u8> {
+    std::fs::read(seeds().join(target).join(name)).unwrap()
+}
+
+/// The seeds (written by fuzz/make_seeds.py) are what their names say: files each reader
+/// accepts, and a few it refuses for a stated reason, so that the fuzzer starts past the
+/// first checks.
+#[test]
+fn the_fuzz_seeds_are_read_as_their_formats() {
+    for name in ["batch_norm_f32", "batch_norm_f16", "batch_norm_bf16"] {
+        let dict = StateDict::from_safetensors_bytes(&seed("weights", &format!("{name}.safetensors")), Path::new(name));
+        assert_eq!(
+            dict.unwrap().get("backbone.in_conv.1.running_var").unwrap().data[3],
+            if name.ends_with("f32") { 1.5 } else { 3.0 }
+        );
+    }
+    let layers =
+        StateDict::from_safetensors_bytes(&seed("weights", "layers.safetensors"), Path::new("layers")).unwrap();
+    assert_eq!(layers.num_attention_layers().unwrap(), 2);
+
+    for (name, size) in [("rgb8.png", (8, 6)), ("gray8.png", (4, 3)), ("gray16.png", (3, 2)), ("gray.jpg", (8, 8))] {
+        let bytes = seed("image", name);
+        let rgb = cstr_core::input::decode_rgb8(&bytes[1..], Path::new(name)).unwrap();
+        assert_eq!((rgb.width(), rgb.height()), size, "{name}");
+    }
+    let gt = kitti::decode_disparity(&seed("kitti_disparity", "disp_occ.png"), Path::new("d.png")).unwrap();
+    assert_eq!(gt.disparity[..4], [0.0, 1.5, 2.25, 100.0]);
+    let err = kitti::decode_disparity(&seed("kitti_disparity", "gray8.png"), Path::new("d.png")).unwrap_err();
+    assert!(err.to_string().contains("16-bit"), "{err}");
+    let (w, h, classes) =
+        middlebury::decode_mask(&seed("middlebury_mask", "mask0nocc.png"), Path::new("m.png")).unwrap();
+    assert_eq!((w, h, classes[1]), (3, 2, middlebury::MaskClass::Occluded));
+    assert!(middlebury::decode_mask(&seed("middlebury_mask", "gray16.png"), Path::new("m.png")).is_err());
+
+    for name in ["kitti_calib_cam_to_cam.txt", "kitti_object_calib.txt", "middlebury_calib.txt"] {
+        let text = String::from_utf8(seed("calib", name)).unwrap();
+        let camera = cstr_core::batch::Camera::parse_calib(&text, Path::new(name)).unwrap();
+        assert!(camera.focal > 700.0, "{name}: {camera:?}");
+    }
+    let list = cstr_core::batch::pairs::parse_list(
+        &String::from_utf8(seed("pair_list", "pairs.txt")).unwrap(),
+        Path::new("lists/pairs.txt"),
+    );
+    assert_eq!(list.unwrap().len(), 3);
+    let duplicates = String::from_utf8(seed("pair_list", "duplicates.txt")).unwrap();
+    let duplicates = cstr_core::batch::pairs::parse_list(&duplicates, Path::new("lists/pairs.txt")).unwrap();
+    assert!(cstr_core::batch::pairs::check_unique_names(&duplicates).is_err());
+
+    assert_eq!(pfm::decode(&seed("pfm", "gray_le.pfm")).unwrap().data.len(), 15);
+    // 2×2, three channels, big-endian, rows bottom-up: the first channel of each pixel, top row first.
+    assert_eq!(pfm::decode(&seed("pfm", "rgb_be.pfm")).unwrap().data, [1.5, 2.25, 0.0, 0.75]);
+    assert_eq!(npy::decode(&seed("npy", "f4.npy")).unwrap().data, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    assert_eq!(npy::decode(&seed("npy", "f8_be.npy")).unwrap().data, [1.5, -2.0]);
+    for name in ["dtypes.pth", "not_cstr.pth", "malicious.pth.tar"] {
+        let (dict, _) = cstr_core::convert::read_checkpoint(&seeds().join("checkpoint").join(name)).unwrap();
+        assert!(!dict.is_empty(), "{name}");
+    }
+}
+
+/// Found by the `image` target: a 137-byte JPEG whose frame header declares 65288 × 248 pixels,
+/// which the decoder padded out to 16 Mpx (over 10 s under AddressSanitizer). Refused now
+/// from its header: no file that small holds that many pixels.
+#[test]
+fn a_truncated_jpeg_declaring_16_megapixels_is_refused_from_its_header() {
+    let bytes = std::fs::read(fixtures().join("fuzz/image/timeout-jpeg-65288x248-in-137-bytes")).unwrap();
+    let err = cstr_core::input::decode_rgb8(&bytes[1..], Path::new("left.jpg")).unwrap_err().to_string();
+    assert!(err.contains("left.jpg") && err.contains("65288x248 pixels cannot be held in 136 bytes"), "{err}");
+}

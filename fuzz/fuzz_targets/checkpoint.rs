@@ -1,0 +1,5 @@
+//! The `checkpoint` target: one input through `cstr_fuzz::checkpoint` (fuzz/src/lib.rs, which says what it
+//! reads), the function the test suite replays findings through.
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|bytes: &[u8]| cstr_fuzz::checkpoint(bytes));
