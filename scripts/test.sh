@@ -15,6 +15,11 @@ cargo fmt --all --check
 # the kernel tests run every kernel at every level against its naive twin.
 cargo test --release --locked
 cargo bench --locked --no-run
+# Fuzzing (scripts/fuzz.sh, docs/reliability.md): every reader of untrusted bytes under libFuzzer
+# and AddressSanitizer from the committed seeds, 10 s per target (9 targets): 110 s once built;
+# installing cargo-fuzz took 89 s of CPU; the ASan build is not yet timed on a quiet 2-core
+# machine (AMD EPYC Zen 5 class, shared). Without nightly it skips with one line, except under CI.
+bash scripts/fuzz.sh 10
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
 fi
