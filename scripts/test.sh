@@ -16,9 +16,10 @@ cargo fmt --all --check
 cargo test --release --locked
 cargo bench --locked --no-run
 # Fuzzing (scripts/fuzz.sh, docs/reliability.md): every reader of untrusted bytes under libFuzzer
-# and AddressSanitizer from the committed seeds, 10 s per target (9 targets): 110 s once built;
-# installing cargo-fuzz took 89 s of CPU; the ASan build is not yet timed on a quiet 2-core
-# machine (AMD EPYC Zen 5 class, shared). Without nightly it skips with one line, except under CI.
+# and AddressSanitizer from the committed seeds, 10 s per target (9 targets): 110 s once built,
+# after the cargo-fuzz install (89 CPU-s) and the ASan build (590 CPU-s): about 7.5 min on 2 busy
+# cores (AMD EPYC Zen 5 class, shared: CPU time / 2, not a quiet wall time). Without nightly it
+# skips with one line, except under CI.
 bash scripts/fuzz.sh 10
 if [ -f scripts/python-test.sh ]; then
     bash scripts/python-test.sh
