@@ -1,15 +1,19 @@
 #!/usr/bin/env bash
 # aarch64 in every test run: cross-builds the native engine once (kernels, core, CLI; without the
-# burn engine, whose cross-build alone takes ~15 min on 2 cores) and runs it under QEMU:
+# burn engine, whose cross-build alone takes ~15 min on 2 cores) and runs it under QEMU, on its
+# `max` CPU model (which has Arm FEAT_BF16, so the NEON-BF16 kernels run too):
 #   1. the kernel tests, every kernel against its naive twin at every aarch64 level
-#      (portable, neon: the tests iterate `Isa::available()`);
+#      (portable, neon: the tests iterate `Isa::available()`), the NEON-BF16 kernels included;
 #   2. the native golden sets (the committed fixture and the others in ../shared/golden, the 1e-5
 #      bars) at `neon`, and the committed fixture at `portable` (the portable kernels are the
-#      same source the x86 run checks on every set; under QEMU each set costs minutes);
+#      same source the x86 run checks on every set; under QEMU each set costs minutes); the
+#      golden test's bf16 bounds on NEON-BF16;
 #   3. `cstr-cli predict` on the committed fixture writing disparity PFM, occlusion PNG and
-#      colour PNG; `cstr-cli info` shows the neon level; `--isa avx2` exits 2 naming x86-64;
-#      the CLI's `--isa` tests (caps, `info`, refusals);
-#   4. clippy -D warnings for aarch64 over the crates built.
+#      colour PNG; `cstr-cli info` shows the neon level and the neon-bf16 dot product; `--isa
+#      avx2` exits 2 naming x86-64; the CLI's `--isa` tests (caps, `info`, refusals);
+#   4. on `-cpu cortex-a72` (Armv8.0, no FEAT_BF16): `info` shows no bf16 dot product and
+#      `predict --precision bf16` exits 2 naming FEAT_BF16 (no emulation);
+#   5. clippy -D warnings for aarch64 over the crates built.
 # It installs what it needs first (Debian 12: multiarch arm64, Debian's newer rustc with the
 # arm64 std, the cross linker, qemu-user), saying what it installs. Any failure stops it with a
 # non-zero exit. Run from anywhere; QEMU time says nothing about ARM speed.
@@ -40,6 +44,8 @@ install_packages "${packages[@]}"
 # program starts a thread).
 export "${debian_toolchain[@]}"
 export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER=qemu-aarch64
+# QEMU's CPU model, named rather than left to QEMU's default: `max` has FEAT_BF16 (Armv8.6).
+export QEMU_CPU=max
 # Neither CSTR_ISA nor a thread count from the caller: every level runs, on both cores.
 unset CSTR_ISA
 /usr/bin/cargo --version
@@ -124,6 +130,8 @@ info="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors")"
 echo "$info"
 grep -qx 'isa detected:     neon' <<<"$info" || { echo "info does not show the neon level" >&2; false; }
 grep -qx 'isa in use:       neon' <<<"$info" || { echo "info does not run at the neon level" >&2; false; }
+# The NEON-BF16 kernels' tests above ran rather than skipped: QEMU's CPU has FEAT_BF16.
+grep -q '^bf16 dot product: neon-bf16' <<<"$info" || { echo "info does not show the neon-bf16 dot product" >&2; false; }
 status=0
 refusal="$(qemu-aarch64 "$cli" info "$fixture/weights.safetensors" --isa avx2 2>&1)" || status=$?
 echo "--isa avx2: exit $status: $refusal"
@@ -134,7 +142,19 @@ echo "--isa avx2: exit $status: $refusal"
 # output, and under QEMU each of its forward passes costs a minute or more.
 CSTR_CLI_RUNNER=qemu-aarch64 run_tests cstr-cli isa --skip every_level_this_cpu_has_reproduces_the_reference
 
-# --- 4. clippy ----------------------------------------------------------------------------------
+# --- 4. without FEAT_BF16 -------------------------------------------------------------------------
+begin "cstr-cli under QEMU -cpu cortex-a72 (no FEAT_BF16: bf16 refused, no emulation)"
+info="$(QEMU_CPU=cortex-a72 qemu-aarch64 "$cli" info "$fixture/weights.safetensors")"
+grep '^bf16 dot product:' <<<"$info"
+grep -q '^bf16 dot product: none' <<<"$info" || { echo "info on cortex-a72 must show no bf16 dot product" >&2; false; }
+status=0
+refusal="$(QEMU_CPU=cortex-a72 qemu-aarch64 "$cli" predict --precision bf16 --weights "$fixture/weights.safetensors" \
+    "$fixture/left.png" "$fixture/right.png" --disparity "$out/a72-bf16.pfm" 2>&1)" || status=$?
+echo "--precision bf16 on cortex-a72: exit $status: $refusal"
+[[ $status == 2 && $refusal == *FEAT_BF16* ]] || { echo "--precision bf16 without FEAT_BF16 must exit 2 naming FEAT_BF16" >&2; false; }
+[[ ! -e $out/a72-bf16.pfm ]] || { echo "the refused predict wrote $out/a72-bf16.pfm" >&2; false; }
+
+# --- 5. clippy ----------------------------------------------------------------------------------
 begin "clippy -D warnings for aarch64"
 cargo clippy "${cargo_args[@]}" "${crates[@]}" --all-targets -- -D warnings
 

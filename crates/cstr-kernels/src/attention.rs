@@ -177,7 +177,6 @@ impl BlockedKernel {
     }
 
     /// [`Self::of`] with the level's bf16 form.
-    #[cfg_attr(not(target_arch = "x86_64"), expect(dead_code, reason = "only AVX-512 has a PairDot yet"))]
     fn with_bf16<K: PairDot>() -> Option<Self> {
         Self::of::<K>().map(|k| Self { attend_head_bf16: Some(blocked::attend_head_bf16::<K>), ..k })
     }
@@ -201,7 +200,7 @@ fn blocked_kernel(isa: Isa, s: Shape) -> Option<BlockedKernel> {
     }
     #[cfg(target_arch = "aarch64")]
     if isa.has(Level::Neon) {
-        return BlockedKernel::of::<crate::aarch64::neon::attention::Neon>();
+        return BlockedKernel::with_bf16::<crate::aarch64::neon::attention::Neon>();
     }
     None
 }
@@ -224,8 +223,8 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
 /// side by side on channels. With `bf16` (which needs a level with a bf16 dot product,
 /// [`Isa::bf16_dot`]) the logits and the value product take bf16 inputs, rounded to nearest
 /// even, and sum their products in f32 (`crate::bf16` states the contract), for heads of 32 at
-/// the levels with a bf16 attention kernel ([`has_bf16_attention`]): AVX512-BF16 runs the
-/// blocked kernel's bf16 form ([`blocked::Bf16`]), AMX its tile kernel
+/// the levels with a bf16 attention kernel ([`has_bf16_attention`]): AVX512-BF16 and NEON-BF16
+/// run the blocked kernel's bf16 form ([`blocked::Bf16`]), AMX its tile kernel
 /// (`x86_64::amx::attention`). The softmax stays f32, and so does the rest: heads of other
 /// sizes (the portable path) and levels whose bf16 dot product has no attention kernel yet.
 pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
@@ -252,7 +251,7 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
 }
 
 /// Whether [`attend`] with `bf16` runs a bf16 kernel for this shape at this level (heads of
-/// 32 at AVX512-BF16 or AMX), rather than staying f32.
+/// 32 at AVX512-BF16, NEON-BF16 or AMX), rather than staying f32.
 pub fn has_bf16_attention(isa: Isa, s: Shape) -> bool {
     let blocked = blocked_kernel(isa, s);
     match isa.bf16_dot() {
@@ -492,7 +491,7 @@ mod tests {
         let model = Shape { len: 1, dim: 128, heads: 4 };
         let levels: Vec<Isa> = Isa::available().into_iter().filter(|&isa| has_bf16_attention(isa, model)).collect();
         if levels.is_empty() {
-            eprintln!("skipped: no level of this CPU has a bf16 attention kernel (AVX512-BF16 or AMX)");
+            eprintln!("skipped: no level of this CPU has a bf16 attention kernel (AVX512-BF16, FEAT_BF16 or AMX)");
         }
         // (len, heads, extra row stride)
         let shapes =

@@ -1078,6 +1078,7 @@ pub(crate) mod levels {
     /// # Safety
     /// The level's features and its dot product; LANES values in each slice.
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512bf16"))]
+    #[cfg_attr(target_arch = "aarch64", target_feature(enable = "bf16"))]
     unsafe fn rounded<K: PairDot, const CONSECUTIVE: bool>(a: &[f32], b: &[f32], out: &mut [u32]) {
         // SAFETY: this function's contract.
         unsafe {
@@ -1092,6 +1093,8 @@ pub(crate) mod levels {
         [
             #[cfg(target_arch = "x86_64")]
             bf16_level::<crate::x86_64::avx512::attention::Avx512>("avx512"),
+            #[cfg(target_arch = "aarch64")]
+            bf16_level::<crate::aarch64::neon::attention::Neon>("neon"),
         ]
         .into_iter()
         .flatten()

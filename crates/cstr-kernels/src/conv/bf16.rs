@@ -6,7 +6,7 @@
 //! cin]` weight, the first starting from the bias and the others adding to it. Summed in f32,
 //! in the order tap by tap, pairs of inputs within a tap ([`crate::bf16`]'s contract).
 //!
-//! A level runs it through its [`Bf16Linear`] impl (AVX512-BF16 here); AMX has its own tile
+//! A level runs it through its [`Bf16Linear`] impl (AVX512-BF16, NEON-BF16); AMX has its own tile
 //! kernel (`x86_64::amx::conv3x3_channels_last`).
 
 use rayon::prelude::*;
@@ -24,6 +24,8 @@ pub(crate) fn kernel(dot: Bf16Dot) -> Option<ConvFn> {
     match dot {
         #[cfg(target_arch = "x86_64")]
         Bf16Dot::Avx512Bf16 => Some(conv3x3_channels_last_on::<crate::x86_64::avx512::linear::Avx512Bf16>),
+        #[cfg(target_arch = "aarch64")]
+        Bf16Dot::NeonBf16 => Some(conv3x3_channels_last_on::<crate::aarch64::neon::linear::NeonBf16>),
         _ => None,
     }
 }
@@ -60,7 +62,6 @@ impl PackedConv3x3 {
 
 /// `out` (`[batch, h, w, cout]`) = the convolution plus `bias` of `x` (`[batch, h, w, cin]`)
 /// at bf16 level `L`, one task per output row.
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn conv3x3_channels_last_on<L: Bf16Linear>(
     p: &PackedConv3x3,

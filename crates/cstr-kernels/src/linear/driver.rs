@@ -221,7 +221,6 @@ pub(crate) trait LinearLevel: Sized {
     }
 }
 
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
 /// A bf16 level's rounding of token rows into pairs (its [`LinearLevel::Step`] takes `u32`
 /// pairs of bf16).
 pub(crate) trait Bf16Linear: LinearLevel<Step: DotStep<E = u32>> {
@@ -300,22 +299,21 @@ pub(crate) fn bf16_kernel(dot: Bf16Dot) -> Option<LinearBf16Fn> {
     match dot {
         #[cfg(target_arch = "x86_64")]
         Bf16Dot::Avx512Bf16 => Some(linear_bf16_on::<crate::x86_64::avx512::linear::Avx512Bf16>),
+        #[cfg(target_arch = "aarch64")]
+        Bf16Dot::NeonBf16 => Some(linear_bf16_on::<crate::aarch64::neon::linear::NeonBf16>),
         _ => None,
     }
 }
 
 /// Token rows per chunk of [`linear_bf16_on`]: their pairs (64 KiB at 128 inputs) stay in L2
 /// while every output block goes through them.
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
 const BF16_CHUNK: usize = 128;
 
 thread_local! {
     /// The rounded rows of one chunk of [`linear_bf16_on`].
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
     static PAIRS: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
-#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))] // until the NEON-BF16 level lands
 /// [`linear_on`] in bf16: rows of f32 `x` (`x_stride` apart, `p.inputs()` values each) rounded
 /// to pairs of bf16 in chunks, times the bf16 packed weight, summed in f32. Single-threaded.
 #[allow(clippy::too_many_arguments)]

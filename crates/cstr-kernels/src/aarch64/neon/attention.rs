@@ -18,7 +18,8 @@
 
 use std::arch::aarch64::*;
 
-use crate::attention::blocked::{Blocking, Buffers, F32, Head, Kernel, Task};
+use super::bf16;
+use crate::attention::blocked::{Bf16, Blocking, Buffers, F32, Head, Kernel, PairDot, Task};
 use crate::isa::Level;
 
 /// The NEON level of the kernel.
@@ -55,5 +56,41 @@ impl Kernel for Neon {
     unsafe fn run(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
         // SAFETY: NEON is part of the aarch64 baseline; the rest is the caller's contract.
         unsafe { Blocks::run::<F32>(h, bufs, task) }
+    }
+}
+
+/// FEAT_BF16: `bfdot` (vector form) sums the two products of each lane's pair into its f32
+/// lane, 8 multiply-adds per instruction where an `fmla` does 4. The f32 level's blocking: 16
+/// accumulators of logits take 3 `bfdot` per channel pair (48 per block and pair, where f32
+/// takes 32 FMAs and 16 additions per channel), the value product 4 rows × 16 channels per
+/// pair of keys.
+impl PairDot for Neon {
+    fn pair_dot_available() -> bool {
+        super::bf16_available()
+    }
+
+    #[inline(always)]
+    unsafe fn dot_pairs(acc: float32x4_t, a: float32x4_t, b: float32x4_t) -> float32x4_t {
+        // SAFETY: FEAT_BF16 (the trait's contract); the lanes hold bf16 pairs.
+        unsafe { bf16::dot(acc, vreinterpretq_u32_f32(a), vreinterpretq_u32_f32(b)) }
+    }
+
+    #[inline(always)]
+    unsafe fn round_pairs(lo: float32x4_t, hi: float32x4_t) -> float32x4_t {
+        // SAFETY: FEAT_BF16 (the trait's contract).
+        unsafe { vreinterpretq_f32_u32(bf16::round_pairs(lo, hi)) }
+    }
+
+    /// `bfcvtn` and `bfcvtn2`: `a`'s 4 values in halves 0..4, `b`'s in 4..8, the pairs in order.
+    #[inline(always)]
+    unsafe fn round_consecutive(a: float32x4_t, b: float32x4_t) -> float32x4_t {
+        // SAFETY: FEAT_BF16 (the trait's contract).
+        unsafe { vreinterpretq_f32_u32(bf16::round8(a, b)) }
+    }
+
+    #[target_feature(enable = "bf16")]
+    unsafe fn run_bf16(h: &Head, bufs: &mut Buffers, task: Task<'_>) {
+        // SAFETY: FEAT_BF16 is enabled here (NEON is baseline); the rest is the caller's contract.
+        unsafe { Blocks::run::<Bf16>(h, bufs, task) }
     }
 }
