@@ -14,19 +14,13 @@ use std::sync::mpsc;
 use crate::{Backend, Error, Result, estimate_peak_bytes};
 
 /// Predicted parallel efficiency of one native forward pass at KITTI size (375×1242, f32) on T
-/// threads: the 1-thread time ÷ (T × the T-thread time). A placeholder until the scaling model
-/// measures it: every row is to be replaced by the output of
-/// `CSTR_SCALING_JSON=scaling.json cargo bench -p cstr-benches --bench scaling`
-/// (its `threads.T.efficiency`, T = 1, 2, 4, …, 64).
-///
-/// Until then: T = 2 is 5.1 s on one thread (issue 35's figure) ÷ (2 × 2.72 s on two threads,
-/// docs/performance.md's quiet `--isa avx512` run on the 2-core AMD EPYC, Zen 5); a fresh 1-
-/// against 2-thread run on that VM (`scripts/jobs-throughput.sh` with splits 1x1 1x2) gave no
-/// speed-up at all under a load of 17 from other work, so it is not used. T ≥ 4 is that times
-/// the efficiency from 2 threads that issue 35's read of the task splits estimates (84 % at 16
-/// threads, 51 % at 64), interpolated linearly in log2 T between 2, 16 and 64.
+/// threads, as the scaling model predicts it: each row is `threads.T.efficiency` from
+/// `CSTR_SCALING_JSON=scaling.json cargo bench -p cstr-benches --bench scaling` (the trace for T
+/// threads replayed on T workers, against the same trace on one), run on main after the task
+/// splits of issue 35 on the 2-core AMD EPYC (Zen 5 class) VM with nothing else running
+/// (2026-12-25). Rerun it and replace the rows when the splits change.
 pub const SCALING_CURVE: &[(usize, f64)] =
-    &[(1, 1.0), (2, 0.94), (4, 0.890), (8, 0.839), (16, 0.790), (32, 0.634), (64, 0.479)];
+    &[(1, 1.0), (2, 0.982), (4, 0.946), (8, 0.897), (16, 0.799), (32, 0.669), (64, 0.471)];
 
 /// The least predicted efficiency a pair's thread count may have: past it, the cores do more
 /// for the batch as another pair in flight than as more threads on this one. Running every pair
