@@ -7,7 +7,9 @@
 #   2. the native golden sets (the committed fixture and the others in ../shared/golden, the 1e-5
 #      bars) at `neon`, and the committed fixture at `portable` (the portable kernels are the
 #      same source the x86 run checks on every set; under QEMU each set costs minutes); the
-#      golden test's bf16 bounds on NEON-BF16;
+#      golden test's bf16 bounds on NEON-BF16, on the committed fixture (the other sets' bf16
+#      bounds under QEMU cost about 5 minutes of the test command's 45; x86's AVX512-BF16 runs
+#      them all);
 #   3. `cstr-cli predict` on the committed fixture writing disparity PFM, occlusion PNG and
 #      colour PNG; `cstr-cli info` shows the neon level and the neon-bf16 dot product; `--isa
 #      avx2` exits 2 naming x86-64; the CLI's `--isa` tests (caps, `info`, refusals);
@@ -113,12 +115,12 @@ run_tests() {
 begin "kernel tests under QEMU (every aarch64 level)"
 run_tests cstr-kernels cstr_kernels
 
-begin "core tests under QEMU (unit tests, golden sets at neon and the fixture at portable, weights, converter)"
+begin "core tests under QEMU (unit tests, golden sets at neon, the fixture at portable and in bf16, weights, converter)"
 if [[ ! -d "$repo/../shared/golden" ]]; then
     echo "note: $repo/../shared/golden not found: the golden sets there are skipped, the committed fixture runs"
 fi
 for test in cstr_core golden weights convert; do
-    CSTR_GOLDEN_FIXTURE_ONLY_AT=portable run_tests cstr-core "$test"
+    CSTR_GOLDEN_FIXTURE_ONLY_AT=portable,neon-bf16 run_tests cstr-core "$test"
 done
 
 begin "cstr-cli under QEMU (predict writes its three files, info, --isa)"

@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use cstr_core::model::Trace;
-use cstr_core::{Backend, Isa, Level, Model, NormalizedImage, Precision, StateDict};
+use cstr_core::{Backend, Bf16Dot, Isa, Level, Model, NormalizedImage, Precision, StateDict};
 
 const OUTPUT_REL_TOL: f32 = 1e-5;
 const OCCLUSION_ABS_TOL: f32 = 1e-5;
@@ -174,22 +174,38 @@ fn check_model(dir: &Path, set: &str, model: &Model, from_png: FromPng) {
     assert_abs(&set, "occ_pred (png)", &from_png.occlusion, g.get("occ_pred_f64"), OCCLUSION_ABS_TOL);
 }
 
-/// The levels named in `CSTR_GOLDEN_FIXTURE_ONLY_AT` (comma-separated) check the committed
-/// fixture alone, from the official tensors only. `scripts/test-aarch64.sh` names `portable`
-/// there: under QEMU a forward pass costs minutes, and the portable kernels are the same source
-/// that every x86 run checks on every set, while `neon`, the code only aarch64 runs, still
-/// checks them all. A name that is not a level fails the test rather than quietly checking less.
-fn fixture_only_levels() -> Vec<Level> {
+/// Where `CSTR_GOLDEN_FIXTURE_ONLY_AT` (comma-separated levels and bf16 paths) asks for the
+/// committed fixture alone: at a level named there the f32 sets check it alone, from the
+/// official tensors only, and on a bf16 path named there (`neon-bf16`, `avx512-bf16`,
+/// `amx-bf16`) so do the bf16 bounds. `scripts/test-aarch64.sh` names `portable` and
+/// `neon-bf16`: under QEMU a forward pass costs minutes; the portable kernels are the same
+/// source that every x86 run checks on every set, and `neon` f32, the code only aarch64 runs,
+/// still checks them all. A name that is neither fails the test rather than quietly checking
+/// less.
+struct FixtureOnly {
+    levels: Vec<Level>,
+    bf16_paths: Vec<String>,
+}
+
+fn fixture_only() -> FixtureOnly {
     const VAR: &str = "CSTR_GOLDEN_FIXTURE_ONLY_AT";
+    const BF16_PATHS: [Bf16Dot; 3] = [Bf16Dot::Avx512Bf16, Bf16Dot::Amx, Bf16Dot::NeonBf16];
     let value = std::env::var(VAR).unwrap_or_default();
-    let names = value.split(',').map(str::trim).filter(|name| !name.is_empty());
-    names.map(|name| name.parse().unwrap_or_else(|e| panic!("{VAR}={value}: {e}"))).collect()
+    let mut only = FixtureOnly { levels: Vec::new(), bf16_paths: Vec::new() };
+    for name in value.split(',').map(str::trim).filter(|name| !name.is_empty()) {
+        if BF16_PATHS.iter().any(|path| path.name() == name) {
+            only.bf16_paths.push(name.to_string());
+        } else {
+            only.levels.push(name.parse().unwrap_or_else(|e| panic!("{VAR}={value}: {e} (nor a bf16 path)")));
+        }
+    }
+    only
 }
 
 /// Every set on `backend` with its host kernels at every instruction-set level this CPU has
 /// (capped by `CSTR_ISA`), the pass from the PNGs at the first.
 fn check_every_level(backend: Backend) {
-    let fixture_only = fixture_only_levels();
+    let fixture_only = fixture_only().levels;
     for (i, isa) in Isa::available().into_iter().enumerate() {
         let mut from_png = if i == 0 { FromPng::Also } else { FromPng::Skip };
         let mut sets = fixture_sets();
@@ -272,33 +288,47 @@ fn bf16_precision_stays_close_to_official_outputs() {
     }
     // Every bf16 path this CPU has (an AMX machine also runs AVX512-BF16 at `avx512`).
     let levels: Vec<Isa> = Isa::available().into_iter().filter(|isa| Precision::Bf16.runs_at(*isa)).collect();
-    for (dir, isa) in fixture_sets().into_iter().flat_map(|d| levels.iter().map(move |&isa| (d.clone(), isa))) {
+    let fixture_only = fixture_only().bf16_paths;
+    for isa in levels {
         let path = isa.bf16_dot().expect("a bf16 level");
-        let set = format!("{}[bf16 {path}]", dir.file_name().unwrap().to_string_lossy());
-        let g = Golden::load(&dir);
-        let model = Model::load(dir.join("weights.safetensors"), Backend::Native)
-            .unwrap()
-            .with_isa(isa.level())
-            .unwrap()
-            .with_precision(Precision::Bf16)
-            .unwrap();
-        assert_eq!(model.precision(), Precision::Bf16);
-        let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
-        let logits = max_diff("attn_raw", &trace.attn_raw, g.get("attn_raw")) / max_abs(g.get("attn_raw"));
-        let (d_mean, d_bad, d_max) = deviation(&pred.disparity, g.get("disp_pred_f64"), 1.0);
-        let (o_mean, o_bad, o_max) = deviation(&pred.occlusion, g.get("occ_pred_f64"), 0.1);
-        eprintln!(
-            "{set}: logits max|Δ|/max|ref| {logits:.2e}; disparity mean|Δ| {d_mean:.3e} px, >1 px {:.3}%, max {d_max:.3e}; occlusion mean|Δ| {o_mean:.3e}, >0.1 {:.3}%, max {o_max:.3e}",
-            d_bad * 100.0,
-            o_bad * 100.0
-        );
-        assert!(logits > 0.0 && logits < BF16_LOGITS_REL, "{set}: logits deviate by {logits:e}");
-        assert!(
-            d_mean < BF16_DISPARITY_MEAN_PX && d_bad < BF16_DISPARITY_BAD_SHARE,
-            "{set}: disparity mean |Δ| {d_mean} px, {d_bad} over 1 px"
-        );
-        assert!(o_mean < BF16_OCCLUSION_MEAN, "{set}: occlusion mean |Δ| {o_mean}");
+        let mut sets = fixture_sets();
+        if fixture_only.iter().any(|name| name == path.name()) {
+            eprintln!("note: bf16 {path}: the committed fixture only (CSTR_GOLDEN_FIXTURE_ONLY_AT)");
+            sets.truncate(1);
+        }
+        for dir in sets {
+            check_bf16_set(&dir, isa);
+        }
     }
+}
+
+/// One set's bf16 outputs on `isa`'s bf16 path against the official float64 ones.
+fn check_bf16_set(dir: &Path, isa: Isa) {
+    let path = isa.bf16_dot().expect("a bf16 level");
+    let set = format!("{}[bf16 {path}]", dir.file_name().unwrap().to_string_lossy());
+    let g = Golden::load(dir);
+    let model = Model::load(dir.join("weights.safetensors"), Backend::Native)
+        .unwrap()
+        .with_isa(isa.level())
+        .unwrap()
+        .with_precision(Precision::Bf16)
+        .unwrap();
+    assert_eq!(model.precision(), Precision::Bf16);
+    let (pred, trace) = model.trace_normalized(&g.image("left"), &g.image("right")).unwrap();
+    let logits = max_diff("attn_raw", &trace.attn_raw, g.get("attn_raw")) / max_abs(g.get("attn_raw"));
+    let (d_mean, d_bad, d_max) = deviation(&pred.disparity, g.get("disp_pred_f64"), 1.0);
+    let (o_mean, o_bad, o_max) = deviation(&pred.occlusion, g.get("occ_pred_f64"), 0.1);
+    eprintln!(
+        "{set}: logits max|Δ|/max|ref| {logits:.2e}; disparity mean|Δ| {d_mean:.3e} px, >1 px {:.3}%, max {d_max:.3e}; occlusion mean|Δ| {o_mean:.3e}, >0.1 {:.3}%, max {o_max:.3e}",
+        d_bad * 100.0,
+        o_bad * 100.0
+    );
+    assert!(logits > 0.0 && logits < BF16_LOGITS_REL, "{set}: logits deviate by {logits:e}");
+    assert!(
+        d_mean < BF16_DISPARITY_MEAN_PX && d_bad < BF16_DISPARITY_BAD_SHARE,
+        "{set}: disparity mean |Δ| {d_mean} px, {d_bad} over 1 px"
+    );
+    assert!(o_mean < BF16_OCCLUSION_MEAN, "{set}: occlusion mean |Δ| {o_mean}");
 }
 
 /// The burn engine as a burn user calls it (`[B, 3, H, W]` tensors in, tensors out), with a
