@@ -10,8 +10,10 @@
 //! time), both replays of the one trace, so that a finer split's extra work shows in the
 //! `work` row rather than hiding in the efficiency), then checks itself: the real 1- and 2-thread forward passes of the same build, in
 //! the same run (median of `CSTR_SCALING_REPS`, default 3), against the model's T = 1 and 2
-//! (the model is trusted within 10 %). Each T's trace is the least, task by task, of
-//! `CSTR_SCALING_TRACES` (default 3) traced runs. `CSTR_SCALING_JSON=path` writes
+//! (the model is trusted within 10 %). Each T's trace is the median, task by task, of
+//! `CSTR_SCALING_TRACES` (default 3) traced runs. Then what the model leaves out, measured: a
+//! traced run on a real 2-thread pool, each stage's wall time and how much its work stretched
+//! against the one-thread trace (memory bandwidth and caches the two cores share). `CSTR_SCALING_JSON=path` writes
 //! `{"threads": {"1": {"predicted_s", "efficiency"}, …}, "measured_s": {"1", "2"}}`.
 //!
 //! Inputs: the first 375×1242 KITTI 2015 training pair under `../shared/data/KITTI_2015` when
@@ -27,7 +29,7 @@ use std::time::Instant;
 use cstr_benches::{six_layer_weights, synthetic_pair};
 use cstr_core::model::{Cstr, Profile, StageSteps};
 use cstr_core::{Isa, NormalizedImage, StateDict, load_image};
-use cstr_kernels::par::replay::{Step, least_of, makespan, replay};
+use cstr_kernels::par::replay::{Step, makespan, median_of, replay};
 
 const THREADS: [usize; 7] = [1, 2, 4, 8, 16, 32, 64];
 const KITTI: (usize, usize) = (375, 1242);
@@ -72,26 +74,74 @@ fn env_count(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default).max(1)
 }
 
-/// `traces` one-thread traces of the forward pass split for `threads`, each step at its least
-/// time over them (a neighbour's load on a shared machine stretches a task in one run, rarely
-/// the same task in every run).
+/// `traces` one-thread traces of the forward pass split for `threads`, each step at its median
+/// time over them.
 fn trace(model: &Cstr, pair: &(NormalizedImage, NormalizedImage), threads: usize, traces: usize) -> StageSteps {
     let (left, right) = pair;
     let (h, w) = (left.height, left.width);
     let one = pool(1);
-    let run = || {
-        let mut profile = Profile::default();
-        one.install(|| model.forward_traced(&left.data, &right.data, h, w, threads, &mut profile)).1
-    };
-    let mut least = run();
-    for _ in 1..traces {
-        let again = run();
-        for ((stage, steps), (other, more)) in least.iter_mut().zip(&again) {
-            assert_eq!(stage, other, "the same stages in every run");
-            *steps = least_of(steps, more).expect("the same loops in every run of one split");
-        }
+    let runs: Vec<StageSteps> = (0..traces)
+        .map(|_| {
+            let mut profile = Profile::default();
+            one.install(|| model.forward_traced(&left.data, &right.data, h, w, threads, &mut profile)).1
+        })
+        .collect();
+    let stages = runs[0].iter().map(|(stage, _)| *stage);
+    stages
+        .enumerate()
+        .map(|(i, stage)| {
+            let steps: Vec<Vec<Step>> = runs.iter().map(|run| run[i].1.clone()).collect();
+            assert!(runs.iter().all(|run| run[i].0 == stage), "the same stages in every run");
+            (stage, median_of(&steps).expect("the same loops in every run of one split"))
+        })
+        .collect()
+}
+
+/// The tasks' and serial steps' time, without the loops' own overheads (which a trace taken on
+/// several threads cannot separate from waiting).
+fn busy(steps: &[Step]) -> f64 {
+    steps
+        .iter()
+        .map(|step| match step {
+            Step::Serial(t) => *t,
+            Step::Region { tasks, .. } => tasks.iter().sum(),
+        })
+        .sum()
+}
+
+/// What the model leaves out, measured: the forward pass traced on a real `threads`-thread
+/// pool, per stage its wall time and how much longer its tasks and serial steps took than in
+/// the one-thread trace of the same split (`alone`). A stage whose work stretches is waiting
+/// on something the cores share (memory bandwidth, the last-level cache), which a task model
+/// cannot see; the model corrected by these stretches says how much of the check's error
+/// they explain.
+fn print_contention(model: &Cstr, pair: &(NormalizedImage, NormalizedImage), threads: usize, alone: &StageSteps) {
+    let (left, right) = pair;
+    let (h, w) = (left.height, left.width);
+    let mut profile = Profile::default();
+    let together =
+        pool(threads).install(|| model.forward_traced(&left.data, &right.data, h, w, threads, &mut profile)).1;
+    println!();
+    println!(
+        "contention at T={threads}, measured (a traced run on a {threads}-thread pool against the one-thread trace):"
+    );
+    println!("| stage | predicted ms | measured ms | work stretch | predicted × stretch ms |");
+    println!("|---|---:|---:|---:|---:|");
+    let (mut predicted, mut measured, mut corrected) = (0.0, 0.0, 0.0);
+    for ((stage, steps), (other, shared)) in alone.iter().zip(&together) {
+        assert_eq!(stage, other, "the same stages in both runs");
+        let stretch = busy(shared) / busy(steps).max(1e-12);
+        let (p, m) = (replay(steps, threads), profile.time(*stage).as_secs_f64());
+        println!("| {} | {:.0} | {:.0} | {stretch:.2} | {:.0} |", stage.name(), p * 1e3, m * 1e3, p * stretch * 1e3);
+        (predicted, measured, corrected) = (predicted + p, measured + m, corrected + p * stretch);
     }
-    least
+    println!(
+        "| **total** | {:.0} | {:.0} | {:.2} | {:.0} |",
+        predicted * 1e3,
+        measured * 1e3,
+        corrected / predicted.max(1e-12),
+        corrected * 1e3
+    );
 }
 
 /// The steps that cost the most at `threads` workers beyond a perfect share of the work:
@@ -175,7 +225,7 @@ fn main() {
 
     let traces = env_count("CSTR_SCALING_TRACES", 3);
     let pair = (left, right);
-    let mut predictions = Vec::new();
+    let (mut predictions, mut traced) = (Vec::new(), Vec::new());
     for &t in &THREADS {
         let stages = trace(&model, &pair, t, traces);
         // The trace for T threads, replayed on T workers and, for the efficiency, on one.
@@ -188,6 +238,7 @@ fn main() {
             print_losses(&stages, t);
         }
         predictions.push((t, p, serial));
+        traced.push(stages);
     }
     let (left, right) = pair;
     let base = predictions[0].2.total;
@@ -240,6 +291,8 @@ fn main() {
             100.0 * TRUSTED_ERROR
         );
     }
+    let two = THREADS.iter().position(|&t| t == 2).expect("T=2 is modelled");
+    print_contention(&model, &(left, right), 2, &traced[two]);
     if let Ok(path) = std::env::var("CSTR_SCALING_JSON") {
         std::fs::write(&path, json(&summary, &measured)).unwrap_or_else(|e| panic!("writing {path}: {e}"));
         println!("wrote {path}");

@@ -66,25 +66,51 @@ pub fn steps_between(trace: &TaskTrace, from: Instant, to: Instant) -> Vec<Step>
     steps
 }
 
-/// `a` with each time replaced by the least of it and `b`'s (the same run traced again: the
-/// same steps, each at its least disturbed), or `None` where the two differ in shape.
-pub fn least_of(a: &[Step], b: &[Step]) -> Option<Vec<Step>> {
-    if a.len() != b.len() {
+/// The same run traced several times, each step at its median time over the runs (the
+/// middle one of an odd count, the upper middle of an even one), or `None` where the runs
+/// differ in shape. The median rather than the least: the least of each task over a few runs
+/// is biased low by every task's own noise, and the model then promises less time than any
+/// one run takes.
+pub fn median_of(runs: &[Vec<Step>]) -> Option<Vec<Step>> {
+    let first = runs.first()?;
+    if runs.iter().any(|r| r.len() != first.len()) {
         return None;
     }
-    a.iter()
-        .zip(b)
-        .map(|pair| match pair {
-            (Step::Serial(x), Step::Serial(y)) => Some(Step::Serial(x.min(*y))),
-            (Step::Region { name, tasks: x, overhead: ox }, Step::Region { name: other, tasks: y, overhead: oy })
-                if name == other && x.len() == y.len() =>
-            {
-                let tasks = x.iter().zip(y).map(|(x, y)| x.min(*y)).collect();
-                Some(Step::Region { name, tasks, overhead: ox.min(*oy) })
+    let middle = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    (0..first.len())
+        .map(|i| match &first[i] {
+            Step::Serial(_) => {
+                let times: Option<Vec<f64>> =
+                    runs.iter().map(|r| if let Step::Serial(t) = r[i] { Some(t) } else { None }).collect();
+                Some(Step::Serial(middle(times?)))
             }
-            _ => None,
+            Step::Region { name, tasks, .. } => {
+                let mut overheads = Vec::with_capacity(runs.len());
+                let mut columns = vec![Vec::with_capacity(runs.len()); tasks.len()];
+                for run in runs {
+                    let Step::Region { name: other, tasks: times, overhead } = &run[i] else { return None };
+                    if other != name || times.len() != tasks.len() {
+                        return None;
+                    }
+                    overheads.push(*overhead);
+                    columns.iter_mut().zip(times).for_each(|(column, &t)| column.push(t));
+                }
+                Some(Step::Region {
+                    name,
+                    tasks: columns.into_iter().map(middle).collect(),
+                    overhead: middle(overheads),
+                })
+            }
         })
         .collect()
+}
+
+/// The work in `steps`: every serial step and every task, as one worker would run them.
+pub fn work(steps: &[Step]) -> f64 {
+    replay(steps, 1)
 }
 
 fn seconds(from: Instant, to: Instant) -> f64 {
@@ -163,13 +189,21 @@ mod tests {
     }
 
     #[test]
-    fn least_of_two_traces_keeps_each_steps_least_time() {
-        let a = [Step::Serial(1.0), Step::Region { name: "r", tasks: vec![2.0, 5.0], overhead: 0.3 }];
-        let b = [Step::Serial(0.5), Step::Region { name: "r", tasks: vec![3.0, 4.0], overhead: 0.1 }];
-        let least = least_of(&a, &b).expect("the same shape");
-        assert_eq!(least, [Step::Serial(0.5), Step::Region { name: "r", tasks: vec![2.0, 4.0], overhead: 0.1 }]);
-        assert_eq!(least_of(&a, &b[..1]), None);
-        let other = [Step::Serial(0.5), Step::Region { name: "s", tasks: vec![3.0, 4.0], overhead: 0.1 }];
-        assert_eq!(least_of(&a, &other), None);
+    fn the_median_of_several_traces_keeps_each_steps_middle_time() {
+        let run = |serial: f64, a: f64, b: f64, overhead: f64| {
+            vec![Step::Serial(serial), Step::Region { name: "r", tasks: vec![a, b], overhead }]
+        };
+        let runs = [run(1.0, 2.0, 5.0, 0.3), run(0.5, 3.0, 4.0, 0.1), run(0.7, 9.0, 6.0, 0.2)];
+        let median = median_of(&runs).expect("the same shape");
+        assert_eq!(median, run(0.7, 3.0, 5.0, 0.2));
+        // Each task's median, not the run with the median total: 3 and 5 come from two runs.
+        assert!(close(work(&median), 0.7 + 3.0 + 5.0 + 0.2));
+        assert_eq!(median_of(&runs[..1]).expect("one run"), runs[0]);
+        assert_eq!(median_of(&[runs[0].clone(), runs[1][..1].to_vec()]), None);
+        let other = vec![Step::Serial(0.5), Step::Region { name: "s", tasks: vec![3.0, 4.0], overhead: 0.1 }];
+        assert_eq!(median_of(&[runs[0].clone(), other]), None);
+        let fewer = vec![Step::Serial(0.5), Step::Region { name: "r", tasks: vec![3.0], overhead: 0.1 }];
+        assert_eq!(median_of(&[runs[0].clone(), fewer]), None);
+        assert_eq!(median_of(&[]), None);
     }
 }
