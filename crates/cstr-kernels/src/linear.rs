@@ -112,6 +112,23 @@ impl Linear {
         self.bias.len()
     }
 
+    /// Whether [`Linear::forward_block`] runs `outputs` on the packed kernel of this crate
+    /// (f32, or bf16 pairs), which sums each output of each row on its own in input order: then
+    /// any cut of the rows, or of the outputs into whole packed blocks, gives the same values.
+    /// The `gemm` crate's path and the AMX tiles promise no such thing (`false`).
+    pub fn sums_outputs_alone(&self, outputs: &Range<usize>) -> bool {
+        #[cfg(amx)]
+        if self.amx_bf16.is_some() {
+            return false;
+        }
+        #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+        if takes_outputs(outputs) && outputs.end <= self.out_dim() {
+            return self.bf16_pairs.is_some() || self.packed_f32().is_some();
+        }
+        let _ = outputs;
+        false
+    }
+
     /// The weight `[out, in]` and bias `[out]`.
     pub fn parts(&self) -> (&[f32], &[f32]) {
         (&self.weight, &self.bias)
@@ -289,6 +306,46 @@ mod tests {
             // Back to f32: the f32 kernel's results again.
             layer.set_bf16(false);
             check_linear(&layer, &weight, &bias, in_dim, &x, rows);
+        }
+    }
+
+    /// Where [`Linear::sums_outputs_alone`] says so, every cut of the rows (odd ones, single
+    /// rows) and of the outputs into whole blocks gives the bytes of the whole call, in f32 and
+    /// bf16; the portable level (the `gemm` crate) and ranges of part blocks say no.
+    #[test]
+    fn outputs_summed_alone_are_the_same_bytes_however_the_call_is_cut() {
+        let (out_dim, in_dim, rows) = (96, 128, 13);
+        let (weight, bias, x) = (noise(out_dim * in_dim, 4), noise(out_dim, 5), noise(rows * in_dim, 6));
+        for isa in Isa::available() {
+            for bf16 in [false, true].into_iter().filter(|&b| !b || isa.bf16_dot().is_some()) {
+                let mut layer = Linear::from_parts(weight.clone(), bias.clone(), out_dim, in_dim);
+                layer.set_isa(isa);
+                layer.set_bf16(bf16);
+                assert!(!layer.sums_outputs_alone(&(0..8)) && !layer.sums_outputs_alone(&(8..40)));
+                if !layer.sums_outputs_alone(&(0..out_dim)) {
+                    assert!(!(isa.has(Level::Avx2) || isa.has(Level::Neon)), "{isa}: the packed kernel runs");
+                    continue;
+                }
+                let mut whole = vec![0f32; rows * out_dim];
+                layer.forward_block(0..out_dim, &x, in_dim, rows, &mut whole, out_dim, Accumulate::Overwrite);
+                let mut cut = vec![0f32; rows * out_dim];
+                for (r0, r1) in [(0, 1), (1, 6), (6, 13)] {
+                    for outputs in [0..32, 32..48, 48..96] {
+                        let y = &mut cut[r0 * out_dim + outputs.start..];
+                        layer.forward_block(
+                            outputs,
+                            &x[r0 * in_dim..],
+                            in_dim,
+                            r1 - r0,
+                            y,
+                            out_dim,
+                            Accumulate::Overwrite,
+                        );
+                    }
+                }
+                let same = whole.iter().zip(&cut).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{isa} bf16 {bf16}: a cut call differs");
+            }
         }
     }
 
