@@ -11,7 +11,8 @@
 //! `work` row rather than hiding in the efficiency), then checks itself: the real 1- and 2-thread forward passes of the same build, in
 //! the same run (median of `CSTR_SCALING_REPS`, default 3), against the model's T = 1 and 2
 //! (the model is trusted within 10 %). Each T's trace is the least, task by task, of
-//! `CSTR_SCALING_TRACES` (default 3) traced runs. `CSTR_SCALING_JSON=path` writes
+//! `CSTR_SCALING_TRACES` (default 3) traced runs. `CSTR_SCALING_GAPS=n` lists the `n` longest
+//! serial gaps at the largest T with the loops around them. `CSTR_SCALING_JSON=path` writes
 //! `{"threads": {"1": {"predicted_s", "efficiency"}, …}, "measured_s": {"1", "2"}}`.
 //!
 //! Inputs: the first 375×1242 KITTI 2015 training pair under `../shared/data/KITTI_2015` when
@@ -122,6 +123,36 @@ fn print_losses(stages: &StageSteps, threads: usize) {
     }
 }
 
+/// With `CSTR_SCALING_GAPS=n`: the `n` longest serial gaps of the trace, each with its stage and
+/// the loops either side of it (what to look at to take serial work off the calling thread).
+fn print_gaps(stages: &StageSteps, count: usize) {
+    let mut gaps = Vec::new();
+    println!();
+    println!("serial time per stage (ms, gaps):");
+    for (stage, steps) in stages {
+        let serial: Vec<f64> =
+            steps.iter().filter_map(|s| if let Step::Serial(t) = s { Some(*t) } else { None }).collect();
+        println!("  {:7.3}  {} ({} gaps)", serial.iter().sum::<f64>() * 1e3, stage.name(), serial.len());
+    }
+    for (stage, steps) in stages {
+        let name = |i: Option<usize>| match i.and_then(|i| steps.get(i)) {
+            Some(Step::Region { name, .. }) => *name,
+            _ => "-",
+        };
+        for (i, step) in steps.iter().enumerate() {
+            if let Step::Serial(t) = step {
+                gaps.push((*t, format!("{} #{i}", stage.name()), name(i.checked_sub(1)), name(Some(i + 1))));
+            }
+        }
+    }
+    gaps.sort_by(|a, b| b.0.total_cmp(&a.0));
+    println!();
+    println!("longest serial gaps (ms, stage, after loop → before loop):");
+    for (t, stage, before, after) in gaps.iter().take(count) {
+        println!("  {:7.3}  {stage}: {before} → {after}", t * 1e3);
+    }
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -186,6 +217,9 @@ fn main() {
         );
         if t == THREADS[THREADS.len() - 1] {
             print_losses(&stages, t);
+            if let Ok(count) = std::env::var("CSTR_SCALING_GAPS").map(|v| v.parse().unwrap_or(20)) {
+                print_gaps(&stages, count);
+            }
         }
         predictions.push((t, p, serial));
     }

@@ -51,13 +51,19 @@ pub fn copy(dst: &mut [f32], src: &[f32]) {
 
 /// Appends `src` to `buf`, in parallel chunks.
 pub fn extend(buf: &mut Vec<f32>, src: &[f32]) {
+    extend_map(buf, src, |v| v);
+}
+
+/// Appends `f(v)` for each `v` of `src` to `buf`, in parallel chunks: an elementwise map
+/// written straight into its place in a larger buffer.
+pub fn extend_map(buf: &mut Vec<f32>, src: &[f32], f: impl Fn(f32) -> f32 + Sync + Send) {
     let old = buf.len();
     buf.reserve(src.len());
     par::for_each(
         "buffers.extend",
         buf.spare_capacity_mut()[..src.len()].par_chunks_mut(MIN_CHUNK).zip(src.par_chunks(MIN_CHUNK)),
         |(d, s)| {
-            d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(s));
+            d.iter_mut().zip(s).for_each(|(d, &s)| *d = MaybeUninit::new(f(s)));
         },
     );
     // SAFETY: values old..old + src.len() were all written just above.

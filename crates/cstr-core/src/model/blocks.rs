@@ -16,9 +16,25 @@ use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::WeightTaker;
 
+/// Fewest values per task of an elementwise pass: below it a task costs more to hand out than
+/// to run.
+const MIN_ELEMENTWISE_CHUNK: usize = 1 << 12;
+
+/// Values per task of an elementwise pass over `len` values: about four tasks per thread the
+/// loop is split for ([`par::threads`]).
+pub fn elementwise_chunk(len: usize) -> usize {
+    len.div_ceil(4 * par::threads()).max(MIN_ELEMENTWISE_CHUNK)
+}
+
+/// `x = f(x)` elementwise, in parallel chunks, as region `name`.
+pub fn map_in_place(name: &'static str, x: &mut [f32], f: impl Fn(f32) -> f32 + Sync + Send) {
+    let chunk = elementwise_chunk(x.len());
+    par::for_each(name, x.par_chunks_mut(chunk), |c| c.iter_mut().for_each(|v| *v = f(*v)));
+}
+
 /// `x = max(x, 0)` elementwise, in parallel chunks.
 pub fn relu_in_place(x: &mut [f32]) {
-    par::for_each("blocks.relu", x.par_chunks_mut(1 << 16), |c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
+    map_in_place("blocks.relu", x, |v| v.max(0.0));
 }
 
 /// BatchNorm and LayerNorm epsilon of every norm in the official model.

@@ -13,10 +13,11 @@
 //! and `neon`, see `cstr_kernels::conv::winograd`) walks bands of rows keeping only four
 //! activation rows of a column strip.
 
-use cstr_kernels::Isa;
 use cstr_kernels::conv::residual::residual_block;
+use cstr_kernels::{Isa, buffers, par};
+use rayon::prelude::*;
 
-use super::blocks::{Conv2d, ConvSpec, relu_in_place};
+use super::blocks::{Conv2d, ConvSpec, elementwise_chunk, map_in_place, relu_in_place};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -114,26 +115,46 @@ impl ContextAdjustmentLayer {
         h: usize,
         w: usize,
     ) -> (Vec<f32>, Vec<f32>) {
+        let hw = h * w;
         let (mean, std) = mean_std(disparity);
         let std = std + STD_EPS;
-        let disp_n: Vec<f32> = disparity.iter().map(|&d| ((d as f64 - mean) / std) as f32).collect();
-        let occ_n: Vec<f32> = occlusion.iter().map(|&o| (o - 0.5) / 0.5).collect();
+        // One `[4, h, w]` input, written in place: the normalised disparity before the image for
+        // the disparity head, then its first plane overwritten with the normalised occlusion
+        // for the occlusion head (no separate planes, no concatenations).
+        let mut input = Vec::with_capacity(4 * hw);
+        buffers::extend_map(&mut input, disparity, |d| ((d as f64 - mean) / std) as f32);
+        buffers::extend(&mut input, image);
 
-        let mut feat = self.in_conv.forward_host(&[&disp_n, image].concat(), h, w);
+        let disp_n = &input[..hw];
+        let mut feat = self.in_conv.forward_host(&input, h, w);
         for layer in &self.layers {
-            feat = layer.forward(&feat, &disp_n, h, w);
+            feat = layer.forward(&feat, disp_n, h, w);
         }
-        let residual = self.out_conv.forward_host(&feat, h, w);
+        let mut disparity = self.out_conv.forward_host(&feat, h, w);
         drop(feat);
-        let disparity = disp_n.iter().zip(&residual).map(|(&d, &r)| ((d + r) as f64 * std + mean) as f32).collect();
+        let chunk = elementwise_chunk(hw);
+        par::for_each(
+            "cal.denormalise",
+            disparity.par_chunks_mut(chunk).zip(disp_n.par_chunks(chunk)),
+            |(residual, disp_n)| {
+                residual.iter_mut().zip(disp_n).for_each(|(r, &d)| *r = ((d + *r) as f64 * std + mean) as f32);
+            },
+        );
 
+        par::for_each(
+            "cal.normalise_occlusion",
+            input[..hw].par_chunks_mut(chunk).zip(occlusion.par_chunks(chunk)),
+            |(o_n, o)| o_n.iter_mut().zip(o).for_each(|(o_n, &o)| *o_n = (o - 0.5) / 0.5),
+        );
         let [c0, c1, c3, c4, c6] = &self.occ_head;
-        let mut x = c1.forward_host(&c0.forward_host(&[&occ_n, image].concat(), h, w), h, w);
+        let mut x = c1.forward_host(&c0.forward_host(&input, h, w), h, w);
+        drop(input);
         relu_in_place(&mut x);
         let mut x = c4.forward_host(&c3.forward_host(&x, h, w), h, w);
         relu_in_place(&mut x);
-        let logits = c6.forward_host(&x, h, w);
-        let occlusion = logits.into_iter().map(|v| 1.0 / (1.0 + (-v).exp())).collect();
+        let mut occlusion = c6.forward_host(&x, h, w);
+        drop(x);
+        map_in_place("cal.sigmoid", &mut occlusion, |v| 1.0 / (1.0 + (-v).exp()));
         (disparity, occlusion)
     }
 }
