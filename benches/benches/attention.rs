@@ -62,7 +62,8 @@ fn bench_attention(c: &mut Criterion) {
             // one image of `batch` rows of `len` tokens, attended along its rows
             let rows = Sequences { images: 1, h: batch, w: len, axis: Axis::Rows };
             let x = noise(batch * len * DIM, 5);
-            let pos = relative_sine_encoding(len, DIM);
+            // projected once, as the model keeps them per input size
+            let pos = attn.project_positions(&relative_sine_encoding(len, DIM), len);
             let mut out = vec![0f32; x.len()];
             group.throughput(Throughput::Elements(attention_flops(batch, len)));
             group.bench_function(format!("{name}{suffix}"), |b| {

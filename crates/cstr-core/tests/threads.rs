@@ -14,9 +14,13 @@ const H: usize = 128;
 const W: usize = 620;
 
 fn image(shift: usize) -> Vec<f32> {
-    (0..3 * H * W)
+    image_of(H, W, shift)
+}
+
+fn image_of(h: usize, w: usize, shift: usize) -> Vec<f32> {
+    (0..3 * h * w)
         .map(|i| {
-            let (c, y, x) = (i / (H * W), (i / W) % H, i % W + shift);
+            let (c, y, x) = (i / (h * w), (i / w) % h, i % w + shift);
             (((x * 7 + y * 3 + c * 5) % 23) as f32 / 11.0 - 1.0) * 0.8
         })
         .collect()
@@ -45,4 +49,28 @@ fn outputs_are_the_same_bytes_on_1_3_and_7_threads() {
             assert_eq!(first, None, "{}: {threads} threads differ from 1 at value {first:?}", isa.name());
         }
     }
+}
+
+/// The position encodings and their projections depend only on the input size: built in the
+/// first pass of a size, read from the model's cache in the next ones, the same bytes either way.
+#[test]
+fn a_second_pass_of_one_size_reads_the_cached_position_encodings() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/syn-136x212-L2/weights.safetensors");
+    let dict = StateDict::from_safetensors_file(&weights).expect("fixture weights");
+    let model = Cstr::from_state_dict(&dict, Isa::detected()).expect("model");
+    let run =
+        |model: &Cstr, h: usize, w: usize| bytes(&model.forward(&image_of(h, w, 9), &image_of(h, w, 0), h, w, None));
+    assert_eq!(model.position_builds(), 0);
+    let first = run(&model, 124, 160);
+    assert_eq!(model.position_builds(), 1, "built in the first pass");
+    assert!(first.iter().any(|&b| b != 0), "a real output");
+    assert_eq!(run(&model, 124, 160), first, "cached encodings give the same bytes");
+    assert_eq!(model.position_builds(), 1, "the second pass of that size reads the cache");
+    // A clone starts with an empty cache: built afresh, the same bytes.
+    let fresh = model.clone();
+    assert_eq!(run(&fresh, 124, 160), first);
+    assert_eq!(fresh.position_builds(), 1);
+    // Another 1/4-resolution size (32 rows instead of 31) is built once more.
+    run(&model, 128, 160);
+    assert_eq!(model.position_builds(), 2);
 }

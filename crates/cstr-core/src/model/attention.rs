@@ -7,7 +7,8 @@
 //! (with bias, `q_r` scaled like `q`) of the encoding row `(L−1−i)+j`.
 //!
 //! The official code gathers and projects an `L×L×C` tensor of encodings in every call. Here
-//! the `2L−1` distinct rows are projected once per call. Sequences are processed in groups of
+//! the `2L−1` distinct rows are projected once ([`ProjectedPositions`]), and the model keeps
+//! them from one forward pass to the next of the same input size. Sequences are processed in groups of
 //! about `TOKENS_PER_TASK` tokens, in parallel: each group gathers its tokens, projects
 //! q|k|v in one GEMM, runs the fused kernel of `cstr_kernels::attention` per sequence and head,
 //! applies `out_proj` and scatters the result back. Memory per thread is bounded by the group
@@ -77,6 +78,16 @@ impl Sequences {
             Axis::Columns => (b / self.w) * self.h * self.w + t * self.w + b % self.w,
         }
     }
+}
+
+/// The `2L−1` relative encodings of sequences of length `L` through one attention's q and k
+/// in-projections (what [`MultiheadAttentionRelative::project_positions`] gives, and every call
+/// of that attention over such sequences reads).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProjectedPositions {
+    /// `[2C, 2L−1]`, channel-major: the C rows of q_r, then the C rows of k_r.
+    data: Vec<f32>,
+    len: usize,
 }
 
 /// Tokens per task: bounds the per-thread buffers (gathered rows, q|k|v, head outputs).
@@ -209,9 +220,9 @@ impl MultiheadAttentionRelative {
         Shape { len, dim: self.dim(), heads: self.num_heads }
     }
 
-    /// The first `2L−1` rows of `pos` through the q and k blocks, channel-major: `[2C, 2L−1]`,
-    /// the C rows of q_r then the C rows of k_r.
-    fn project_positions(&self, pos: &[f32], len: usize) -> Vec<f32> {
+    /// The first `2L−1` rows of `pos` (`[≥2L−1, C]`) through the q and k blocks, for sequences
+    /// of length `len`.
+    pub fn project_positions(&self, pos: &[f32], len: usize) -> ProjectedPositions {
         let (c, np) = (self.dim(), 2 * len - 1);
         assert!(pos.len() >= np * c, "{np} encoding rows needed");
         let (weight, bias) = self.in_proj.parts();
@@ -221,7 +232,7 @@ impl MultiheadAttentionRelative {
         }
         let (lhs, rhs) = (Operand::rows(weight, c), Operand::transposed(pos, c));
         matmul(self.isa, 2 * c, np, c, &mut out, np, lhs, rhs, Accumulate::Add);
-        out
+        ProjectedPositions { data: out, len }
     }
 
     /// Groups of consecutive sequences, about [`TOKENS_PER_TASK`] tokens each, and enough of
@@ -262,15 +273,15 @@ impl MultiheadAttentionRelative {
     }
 
     /// Attention over every sequence of `seqs`: queries from `query`, keys and values from the
-    /// same positions of `kv` (or of `query` when `None`), relative encodings `pos`
-    /// (`[≥2L−1, C]`). The result is written to or added into `out` at the query positions.
+    /// same positions of `kv` (or of `query` when `None`), relative encodings `pos` (this
+    /// attention's [`Self::project_positions`] for the sequences' length). The result is written to or added into `out` at the query positions.
     /// All buffers are `[images·h·w, C]`.
     pub fn forward(
         &self,
         seqs: Sequences,
         query: &[f32],
         kv: Option<&[f32]>,
-        pos: &[f32],
+        pos: &ProjectedPositions,
         out: &mut [f32],
         acc: Accumulate,
     ) {
@@ -279,17 +290,32 @@ impl MultiheadAttentionRelative {
 
     /// [`Self::forward`] without `out_proj`: the heads, side by side on channels, written to
     /// `out` (for an attention that [`Self::fold_previous_output`]s this one).
-    pub fn forward_heads(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32]) {
+    pub fn forward_heads(
+        &self,
+        seqs: Sequences,
+        query: &[f32],
+        kv: Option<&[f32]>,
+        pos: &ProjectedPositions,
+        out: &mut [f32],
+    ) {
         self.run(seqs, query, kv, pos, out, Output::Heads);
     }
 
-    fn run(&self, seqs: Sequences, query: &[f32], kv: Option<&[f32]>, pos: &[f32], out: &mut [f32], output: Output) {
+    fn run(
+        &self,
+        seqs: Sequences,
+        query: &[f32],
+        kv: Option<&[f32]>,
+        pos: &ProjectedPositions,
+        out: &mut [f32],
+        output: Output,
+    ) {
         let (c, len) = (self.dim(), seqs.len());
         check_buffers(seqs, c, query, kv, out.len());
         if seqs.is_empty() {
             return;
         }
-        let pos = self.project_positions(pos, len);
+        let pos = check_positions(pos, len);
         let shape = self.shape(len);
         // Each group writes the tokens of its own sequences.
         let out = DisjointRows::new(out, c);
@@ -299,7 +325,7 @@ impl MultiheadAttentionRelative {
                 let n = group.len() * len;
                 bufs.heads.resize(n * c, 0.0);
                 for i in 0..group.len() {
-                    let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
+                    let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, pos);
                     let (bf16, heads) = (self.precision == Precision::Bf16, &mut bufs.heads[i * len * c..]);
                     kernel::attend(self.isa, shape, &p, bf16, &mut bufs.scratch, heads);
                 }
@@ -326,7 +352,7 @@ impl MultiheadAttentionRelative {
         seqs: Sequences,
         query: &[f32],
         kv: Option<&[f32]>,
-        pos: &[f32],
+        pos: &ProjectedPositions,
         mask: Mask,
         f: impl Fn(usize, &[f32]) -> R + Sync,
     ) -> Vec<R> {
@@ -335,7 +361,7 @@ impl MultiheadAttentionRelative {
         if seqs.is_empty() {
             return Vec::new();
         }
-        let pos = self.project_positions(pos, len);
+        let pos = check_positions(pos, len);
         let shape = self.shape(len);
         let per_group: Vec<Vec<R>> =
             par::map_collect("attention.summed_logits", Self::groups(seqs).par_iter(), |group| {
@@ -344,7 +370,7 @@ impl MultiheadAttentionRelative {
                     bufs.summed.resize(len * len, 0.0);
                     let mut results = Vec::with_capacity(group.len());
                     for (i, b) in group.clone().enumerate() {
-                        let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, &pos);
+                        let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, pos);
                         kernel::summed_logits(self.isa, shape, &p, mask, &mut bufs.scratch, &mut bufs.summed);
                         results.push(f(b, &bufs.summed));
                     }
@@ -361,6 +387,12 @@ fn check_buffers(seqs: Sequences, c: usize, query: &[f32], kv: Option<&[f32]>, o
         query.len() == n && kv.is_none_or(|kv| kv.len() == n) && out_len == n,
         "attention buffers must hold {n} values"
     );
+}
+
+/// The projected encodings' values, once checked to be for sequences of length `len`.
+fn check_positions(pos: &ProjectedPositions, len: usize) -> &[f32] {
+    assert_eq!(pos.len, len, "encodings projected for another sequence length");
+    &pos.data
 }
 
 /// The kernel's view of sequence `i` of a group: rows of `qkv` (`[n, 3C]`) and the projected
@@ -438,6 +470,7 @@ mod tests {
             let (column, mut row) = (attention(dim, heads, 1), attention(dim, heads, 10));
             let x = noise(2 * h * w * dim, 20);
             let (pos_y, pos_x) = (relative_sine_encoding(h, dim), relative_sine_encoding(w, dim));
+            let (pos_y, pos_x) = (column.project_positions(&pos_y, h), row.project_positions(&pos_x, w));
             let (columns, rows) =
                 (Sequences { images: 2, h, w, axis: Axis::Columns }, Sequences { images: 2, h, w, axis: Axis::Rows });
             let mut mid = vec![0f32; x.len()];

@@ -20,6 +20,7 @@ pub mod regression_head;
 pub mod tokenizer;
 pub mod transformer;
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
@@ -31,12 +32,12 @@ use rayon::prelude::*;
 use self::backbone::SppBackbone;
 use self::blocks::{FeatureMap, resize_nearest};
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
-use self::position_encoding::{context_encoding_width, relative_sine_encoding};
+use self::position_encoding::{SizeCache, context_encoding_width, relative_sine_encoding};
 use self::profile::StageClock;
 pub use self::profile::{Profile, Stage};
 use self::regression_head::{RegressionHead, SCALE, assemble, convex_upsample, regress_logits_row};
 use self::tokenizer::Tokenizer;
-use self::transformer::{Encodings, PairFeatures, Transformer};
+use self::transformer::{Encodings, PairFeatures, Positions, Transformer};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::{StateDict, WeightTaker};
@@ -103,6 +104,16 @@ pub struct Cstr {
     regression_head: RegressionHead,
     cal: ContextAdjustmentLayer,
     isa: Isa,
+    /// The encodings of the last few input sizes, projected by every attention.
+    positions: SizeCache<SizePositions>,
+}
+
+/// What one input size's forward passes read of the position encodings: the tables `[x, y,
+/// x_context]` (for the [`Trace`]) and their projections.
+#[derive(Debug)]
+struct SizePositions {
+    tables: [Vec<f32>; 3],
+    projected: Positions,
 }
 
 /// The tokens of both images (`[C, h, w]` each) as host features `[2, h, w, C]`.
@@ -135,6 +146,7 @@ impl Cstr {
             cal: ContextAdjustmentLayer::load(&mut w, config.cal)?,
             config,
             isa: Isa::detected(),
+            positions: SizeCache::default(),
         };
         w.finish()?;
         model.set_isa(isa);
@@ -149,6 +161,7 @@ impl Cstr {
         self.regression_head.set_isa(isa);
         self.cal.set_isa(isa);
         self.isa = isa;
+        self.positions.clear();
     }
 
     pub fn isa(&self) -> Isa {
@@ -159,6 +172,13 @@ impl Cstr {
     /// the level in use runs it: bf16 needs a level with a bf16 dot product).
     pub fn set_precision(&mut self, precision: Precision) {
         self.transformer.set_precision(precision);
+        self.positions.clear();
+    }
+
+    /// How many times the position encodings and their projections were built: once per input
+    /// size while it stays among the last few sizes.
+    pub fn position_builds(&self) -> usize {
+        self.positions.builds()
     }
 
     pub fn config(&self) -> &CstrConfig {
@@ -179,6 +199,15 @@ impl Cstr {
             x_context: xc.clone(),
         };
         (enc, [x, y, xc])
+    }
+
+    /// The encodings of main features `h4 × w4` and context ones `context_w` wide, projected,
+    /// from the cache when this size ran recently.
+    fn positions(&self, h4: usize, w4: usize, context_w: usize) -> Arc<SizePositions> {
+        self.positions.get_or_build((h4, w4), || {
+            let (enc, tables) = self.encodings(h4, w4);
+            SizePositions { projected: self.transformer.project_positions(&enc, h4, w4, context_w), tables }
+        })
     }
 
     /// One pair of normalised images, `[3, h, w]` each (h, w ≥ [`MIN_INPUT_SIZE`]).
@@ -248,7 +277,7 @@ impl Cstr {
         let tokens = self.tokenizer.forward(&features);
         clock.lap(Stage::Tokenizer);
         let (h4, w4) = (tokens.main[0].h, tokens.main[0].w);
-        let (enc, pos) = self.encodings(h4, w4);
+        let positions = self.positions(h4, w4, tokens.context[0].w);
         clock.lap(Stage::PositionEncodings);
         if let Some(t) = trace.as_deref_mut() {
             t.backbone = [&features.quarter, &features.eighth, &features.sixteenth]
@@ -256,7 +285,7 @@ impl Cstr {
                 .to_vec();
             t.tokens = [tokens.main[0].data.as_slice(), &tokens.main[1].data].concat();
             t.tokens_ctx = [tokens.context[0].data.as_slice(), &tokens.context[1].data].concat();
-            [t.pos_x, t.pos_y, t.pos_x_ctx] = pos;
+            [t.pos_x, t.pos_y, t.pos_x_ctx] = positions.tables.clone();
         }
         drop(features);
         let mask = self.regression_head.upsample_mask(&tokens.main[0]);
@@ -276,7 +305,7 @@ impl Cstr {
             }
             row
         };
-        let rows = self.transformer.forward(main, context, &enc, &mut clock, regress);
+        let rows = self.transformer.forward(main, context, &positions.projected, &mut clock, regress);
         let last = Stage::Attention(self.transformer.num_layers() - 1);
         let threads = rayon::current_num_threads().max(1) as u64;
         clock.reassign(last, Stage::Regression, Duration::from_nanos(regression_nanos.into_inner() / threads));

@@ -18,7 +18,7 @@
 //!   regression head uses (the official code also computes a fusion, a context cross-attention
 //!   and an attention output there, and drops them).
 
-use super::attention::{Axis, Mask, MultiheadAttentionRelative, Sequences};
+use super::attention::{Axis, Mask, MultiheadAttentionRelative, ProjectedPositions, Sequences};
 use super::blocks::{Conv2d, ConvSpec, LayerNorm, Linear, linear_taps};
 use super::profile::{Stage, StageClock};
 use cstr_kernels::gemm::Accumulate;
@@ -39,6 +39,42 @@ pub struct Encodings {
     pub y: Vec<f32>,
     pub x_context: Vec<f32>,
     pub x_context_flipped: Vec<f32>,
+}
+
+/// The encodings of one input size through every attention of one layer (what its calls read).
+#[derive(Debug, Clone)]
+struct LayerPositions {
+    /// `self_attn2` over the main columns, `self_attn1` over its rows.
+    main_column: ProjectedPositions,
+    main_row: ProjectedPositions,
+    /// `cross_attn`: the right update (flipped encoding), then the left one.
+    right: ProjectedPositions,
+    left: ProjectedPositions,
+    /// The context path's; the last layer has none (it stops at the main left update).
+    context: Option<ContextPositions>,
+}
+
+/// The context path's projected encodings of one layer.
+#[derive(Debug, Clone)]
+struct ContextPositions {
+    /// `self_attn4` over the context columns, `self_attn3` over its rows.
+    column: ProjectedPositions,
+    row: ProjectedPositions,
+    /// `cross_attn1`: the right update (flipped encoding), then the left one.
+    right: ProjectedPositions,
+    left: ProjectedPositions,
+}
+
+impl LayerPositions {
+    fn context(&self) -> &ContextPositions {
+        self.context.as_ref().expect("the context path's encodings, projected for every layer but the last")
+    }
+}
+
+/// Every layer's projected encodings for one input size ([`Transformer::project_positions`]).
+#[derive(Debug, Clone)]
+pub struct Positions {
+    layers: Vec<LayerPositions>,
 }
 
 /// Channels-last features of a stereo pair: `data` is `[2, h, w, c]`, left image first.
@@ -102,8 +138,8 @@ fn axial_attention(
     norm: &LayerNorm,
     column: &MultiheadAttentionRelative,
     row: &MultiheadAttentionRelative,
-    pos_x: &[f32],
-    pos_y: &[f32],
+    pos_x: &ProjectedPositions,
+    pos_y: &ProjectedPositions,
     ws: &mut Workspace,
 ) {
     let n = feat.data.len();
@@ -145,12 +181,13 @@ impl TransformerSelfAttnLayer {
         self.norm2.set_isa(isa);
     }
 
-    fn forward_main(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
-        axial_attention(feat, &self.norm1, &self.self_attn2, &self.self_attn1, &enc.x, &enc.y, ws);
+    fn forward_main(&self, feat: &mut PairFeatures, pos: &LayerPositions, ws: &mut Workspace) {
+        axial_attention(feat, &self.norm1, &self.self_attn2, &self.self_attn1, &pos.main_row, &pos.main_column, ws);
     }
 
-    fn forward_context(&self, ctx: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
-        axial_attention(ctx, &self.norm2, &self.self_attn4, &self.self_attn3, &enc.x_context, &enc.y, ws);
+    fn forward_context(&self, ctx: &mut PairFeatures, pos: &LayerPositions, ws: &mut Workspace) {
+        let pos = pos.context();
+        axial_attention(ctx, &self.norm2, &self.self_attn4, &self.self_attn3, &pos.row, &pos.column, ws);
     }
 }
 
@@ -194,7 +231,7 @@ fn cross_update(
     rows: Sequences,
     query: &[f32],
     kv: &[f32],
-    pos: &[f32],
+    pos: &ProjectedPositions,
     target: &mut [f32],
 ) {
     attn.forward(rows, query, Some(kv), pos, target, Accumulate::Add);
@@ -232,26 +269,26 @@ impl TransformerCrossAttnLayer {
 
     /// The main path up to the left update: right ← right + attn(norm(right), norm(left)); then
     /// `ws.normed` holds [norm(left), norm(new right)].
-    fn update_right(&self, feat: &mut PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+    fn update_right(&self, feat: &mut PairFeatures, pos: &LayerPositions, ws: &mut Workspace) {
         let half = feat.image_len();
         let normed = sized(&mut ws.normed, 2 * half);
         self.norm1.forward_into(&feat.data, normed);
         let (left_n, right_n) = normed.split_at_mut(half);
         let rows = feat.sequences(1, Axis::Rows);
         let right = &mut feat.data[half..];
-        cross_update(&self.cross_attn, rows, right_n, left_n, &enc.x_flipped, right);
+        cross_update(&self.cross_attn, rows, right_n, left_n, &pos.right, right);
         self.norm1.forward_into(right, right_n);
     }
 
     /// The layer's cross-attentions on the main features and on a copy of `ctx` (the context
     /// path after its self-attention, only read: its cross-attended copy, left in `ws.tmp`,
     /// feeds [`Self::fuse`], the path itself carries on).
-    fn attend(&self, feat: &mut PairFeatures, ctx: &PairFeatures, enc: &Encodings, ws: &mut Workspace) {
+    fn attend(&self, feat: &mut PairFeatures, ctx: &PairFeatures, pos: &LayerPositions, ws: &mut Workspace) {
         let half = feat.image_len();
-        self.update_right(feat, enc, ws);
+        self.update_right(feat, pos, ws);
         let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
         let rows = feat.sequences(1, Axis::Rows);
-        cross_update(&self.cross_attn, rows, left_n, right_n, &enc.x, &mut feat.data[..half]);
+        cross_update(&self.cross_attn, rows, left_n, right_n, &pos.left, &mut feat.data[..half]);
 
         let ctx_half = ctx.image_len();
         let ctx_n = sized(&mut ws.normed, 2 * ctx_half);
@@ -261,9 +298,10 @@ impl TransformerCrossAttnLayer {
         buffers::copy(updated, &ctx.data);
         let (ctx_left, ctx_right) = updated.split_at_mut(ctx_half);
         let ctx_rows = ctx.sequences(1, Axis::Rows);
-        cross_update(&self.cross_attn1, ctx_rows, ctx_right_n, ctx_left_n, &enc.x_context_flipped, ctx_right);
+        let pos = pos.context();
+        cross_update(&self.cross_attn1, ctx_rows, ctx_right_n, ctx_left_n, &pos.right, ctx_right);
         // Quirk: the context left update attends to the right features before their update.
-        cross_update(&self.cross_attn1, ctx_rows, ctx_left_n, ctx_right_n, &enc.x_context, ctx_left);
+        cross_update(&self.cross_attn1, ctx_rows, ctx_left_n, ctx_right_n, &pos.left, ctx_left);
     }
 
     /// The path fusion: the main features become `merge(cross-attended context in ws.tmp,
@@ -305,18 +343,18 @@ impl TransformerCrossAttnLayer {
     fn forward_last<R: Send>(
         &self,
         feat: &mut PairFeatures,
-        enc: &Encodings,
+        pos: &LayerPositions,
         ws: &mut Workspace,
         per_row: impl Fn(usize, &[f32]) -> R + Sync,
     ) -> Vec<R> {
         let half = feat.image_len();
-        self.update_right(feat, enc, ws);
+        self.update_right(feat, pos, ws);
         let (left_n, right_n) = ws.normed[..2 * half].split_at(half);
         self.cross_attn.map_raw_logits(
             feat.sequences(1, Axis::Rows),
             left_n,
             Some(right_n),
-            &enc.x,
+            &pos.left,
             Mask::FutureKeys,
             per_row,
         )
@@ -356,7 +394,51 @@ impl Transformer {
         self.cross_attn_layers.iter_mut().for_each(|l| l.set_isa(isa));
     }
 
-    /// `main`, `context`: the tokenizer's features of both images. The last layer's masked
+    /// The encodings `enc` through every attention, for main features of `h × w` and context
+    /// features `context_w` wide: what [`Self::forward`] reads of them, for one input size.
+    /// The projections are independent: one parallel loop over all of them.
+    pub fn project_positions(&self, enc: &Encodings, h: usize, w: usize, context_w: usize) -> Positions {
+        let last = self.num_layers() - 1;
+        let layers = self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate();
+        let jobs: Vec<(&MultiheadAttentionRelative, &[f32], usize)> = layers
+            .flat_map(|(i, (s, c))| {
+                let main = [(&s.self_attn2, enc.y.as_slice(), h), (&s.self_attn1, &enc.x, w)];
+                let cross = [(&c.cross_attn, enc.x_flipped.as_slice(), w), (&c.cross_attn, &enc.x, w)];
+                let context = [
+                    (&s.self_attn4, enc.y.as_slice(), h),
+                    (&s.self_attn3, &enc.x_context, context_w),
+                    (&c.cross_attn1, &enc.x_context_flipped, context_w),
+                    (&c.cross_attn1, &enc.x_context, context_w),
+                ];
+                main.into_iter().chain(cross).chain(context.into_iter().filter(move |_| i < last))
+            })
+            .collect();
+        let projected: Vec<ProjectedPositions> =
+            par::map_collect("transformer.project_positions", jobs.par_iter(), |&(attn, table, len)| {
+                attn.project_positions(table, len)
+            });
+        // In the order of `jobs`: four per layer, four more for the context path but in the last.
+        let mut projected = projected.into_iter();
+        let mut next = || projected.next().expect("a projection per job");
+        let layers = (0..=last)
+            .map(|i| LayerPositions {
+                main_column: next(),
+                main_row: next(),
+                right: next(),
+                left: next(),
+                context: (i < last).then(|| ContextPositions {
+                    column: next(),
+                    row: next(),
+                    right: next(),
+                    left: next(),
+                }),
+            })
+            .collect();
+        Positions { layers }
+    }
+
+    /// `main`, `context`: the tokenizer's features of both images; `positions`: the encodings
+    /// projected for their size ([`Self::project_positions`]). The last layer's masked
     /// cross-attention logits summed over heads (`[w, w]`, left × right, per image row) go to
     /// `per_row(row, logits)` one row at a time; returns its results in row order. `clock`
     /// charges each layer's attentions and its fusion (the last layer: with `per_row`).
@@ -364,21 +446,22 @@ impl Transformer {
         &self,
         mut feat: PairFeatures,
         mut ctx: PairFeatures,
-        enc: &Encodings,
+        positions: &Positions,
         clock: &mut StageClock,
         per_row: impl Fn(usize, &[f32]) -> R + Sync,
     ) -> Vec<R> {
         let mut ws = Workspace::default();
         let last = self.num_layers() - 1;
-        for (i, (self_layer, cross_layer)) in self.self_attn_layers.iter().zip(&self.cross_attn_layers).enumerate() {
-            self_layer.forward_main(&mut feat, enc, &mut ws);
+        let layers = self.self_attn_layers.iter().zip(&self.cross_attn_layers).zip(&positions.layers);
+        for (i, ((self_layer, cross_layer), pos)) in layers.enumerate() {
+            self_layer.forward_main(&mut feat, pos, &mut ws);
             if i == last {
-                let rows = cross_layer.forward_last(&mut feat, enc, &mut ws, per_row);
+                let rows = cross_layer.forward_last(&mut feat, pos, &mut ws, per_row);
                 clock.lap(Stage::Attention(i));
                 return rows;
             }
-            self_layer.forward_context(&mut ctx, enc, &mut ws);
-            cross_layer.attend(&mut feat, &ctx, enc, &mut ws);
+            self_layer.forward_context(&mut ctx, pos, &mut ws);
+            cross_layer.attend(&mut feat, &ctx, pos, &mut ws);
             clock.lap(Stage::Attention(i));
             cross_layer.fuse(&mut feat, &ctx, &mut ws);
             clock.lap(Stage::PathFusion);
