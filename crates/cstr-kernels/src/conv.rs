@@ -503,12 +503,24 @@ fn rows_per_tile(batch: usize, h: usize, w: usize) -> usize {
     for_cache.min(for_threads)
 }
 
-/// `y = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
-/// `weight`: `[cout, cin, k, k]` (PyTorch layout), result `[N, cout, h, w]`.
-pub fn conv2d_same(isa: Isa, x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
-    conv2d_same_using(isa, Method::best(isa, s.kernel), x, weight, bias, s)
+/// `out = conv(x, weight) + bias` with stride 1 and padding k/2. `x`: `[N, cin, h, w]`,
+/// `weight`: `[cout, cin, k, k]` (PyTorch layout), `out` `[N, cout, h, w]` (a caller's buffer,
+/// every value overwritten), then a ReLU where `relu`: each tile clamps its own outputs while
+/// they are in cache, so that no separate pass over the tensor is needed (the same values as
+/// a later `max(0)`).
+pub fn conv2d_same_into(
+    isa: Isa,
+    x: &[f32],
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    s: ConvShape,
+    relu: bool,
+    out: &mut [f32],
+) {
+    conv2d_same_using(isa, Method::best(isa, s.kernel), x, weight, bias, s, relu, out)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn conv2d_same_using(
     isa: Isa,
     method: Method,
@@ -516,10 +528,12 @@ fn conv2d_same_using(
     weight: &[f32],
     bias: Option<&[f32]>,
     s: ConvShape,
-) -> Vec<f32> {
+    relu: bool,
+    out: &mut [f32],
+) {
     let hw = s.h * s.w;
     assert_eq!(x.len(), s.batch * s.cin * hw, "conv input size");
-    let mut out = buffers::zeros(s.batch * s.cout * hw);
+    assert_eq!(out.len(), s.batch * s.cout * hw, "conv output size");
     let rows_per_tile = rows_per_tile(s.batch, s.h, s.w);
     let tiles: Vec<(usize, usize)> =
         (0..s.batch).flat_map(|n| (0..s.h).step_by(rows_per_tile).map(move |y| (n, y))).collect();
@@ -527,30 +541,23 @@ fn conv2d_same_using(
     par::for_each_init("conv.same", tiles.par_iter(), ConvScratch::default, |scratch, &(n, y0)| {
         let rows = rows_per_tile.min(s.h - y0);
         let image = Planes::Image(&x[n * s.cin * hw..(n + 1) * s.cin * hw]);
+        let tile = n * s.cout * hw + y0 * s.w;
         // SAFETY: rows y0..y0+rows of each output plane of image n belong to this tile only.
-        unsafe {
-            conv_rows_using(
-                isa,
-                method,
-                image,
-                weight,
-                bias,
-                s,
-                y0,
-                rows,
-                scratch,
-                out_ptr.get().add(n * s.cout * hw + y0 * s.w),
-                hw,
-            )
-        };
+        unsafe { conv_rows_using(isa, method, image, weight, bias, s, y0, rows, scratch, out_ptr.get().add(tile), hw) };
+        if relu {
+            for co in 0..s.cout {
+                // SAFETY: as above: this tile's rows of plane co, just written.
+                let plane = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(tile + co * hw), rows * s.w) };
+                plane.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+        }
     });
-    out
 }
 
 /// Output pixels per tile of the channels-last convolution (whole padded rows).
 const NHWC_TILE_PIXELS: usize = 1024;
 
-/// Channels-last twin of [`conv2d_same`]: `x` `[N, h, w, cin]` → `out` `[N, h, w, cout]` (a
+/// Channels-last twin of [`conv2d_same_into`]: `x` `[N, h, w, cin]` → `out` `[N, h, w, cout]` (a
 /// caller's buffer, so that it can be reused), weight in PyTorch layout `[cout, cin, k, k]`.
 ///
 /// Each tile of output rows copies its input rows, with a `k/2`-row halo, into a zero-bordered
@@ -702,7 +709,7 @@ pub fn conv2d_strided(
     out
 }
 
-/// Naive direct convolution with f64 sums: the twin [`conv2d_same`] is tested against.
+/// Naive direct convolution with f64 sums: the twin [`conv2d_same_into`] is tested against.
 #[cfg(any(test, feature = "reference"))]
 pub fn reference(x: &[f32], weight: &[f32], bias: Option<&[f32]>, s: ConvShape) -> Vec<f32> {
     reference_strided(x, weight, bias, s, 1, s.kernel / 2)
@@ -829,11 +836,12 @@ mod tests {
                     let want_nhwc = to_channels_last(&want, batch, cout, h * w);
                     let mut results = vec![(format!("{isa} nhwc"), nhwc, want_nhwc)];
                     for method in Method::all(isa, kernel) {
-                        results.push((
-                            format!("{isa} nchw {method:?}"),
-                            conv2d_same_using(isa, method, &x, &weight, b, s),
-                            want.clone(),
-                        ));
+                        for relu in [false, true] {
+                            let mut got = vec![f32::NAN; want.len()];
+                            conv2d_same_using(isa, method, &x, &weight, b, s, relu, &mut got);
+                            let want = want.iter().map(|&v| if relu { v.max(0.0) } else { v }).collect();
+                            results.push((format!("{isa} nchw {method:?} relu={relu}"), got, want));
+                        }
                     }
                     for (layout, got, want) in &results {
                         // Relative to the output's size: fp32 sums over cin·k² up to 576 terms.

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use cstr_kernels::conv::layer::Conv;
 pub use cstr_kernels::conv::layer::ConvSpec;
 pub use cstr_kernels::linear::Linear;
-use cstr_kernels::{Isa, buffers, layer_norm};
+use cstr_kernels::{Isa, layer_norm};
 
 use crate::error::Result;
 use crate::precision::Precision;
@@ -92,17 +92,19 @@ impl Affine {
     }
 
     /// `relu(x·scale + shift)` of one image `[C, hw]`, planes in parallel.
-    pub fn forward_relu(&self, x: &[f32], hw: usize) -> Vec<f32> {
-        assert_eq!(x.len(), self.scale.len() * hw, "affine input size");
-        let mut out = buffers::zeros(x.len());
+    /// `relu(x·scale + shift)` of the channel planes `planes` (one per channel, `hw` values each:
+    /// a concatenation that is never built) into `out` (`[C, hw]`, every value overwritten).
+    pub fn forward_relu_into(&self, planes: &[&[f32]], out: &mut [f32]) {
+        assert_eq!(planes.len(), self.scale.len(), "affine input channels");
+        let hw = out.len() / planes.len().max(1);
+        assert!(out.len() == planes.len() * hw && planes.iter().all(|p| p.len() == hw), "affine input size");
         par::for_each(
             "blocks.affine_relu",
-            out.par_chunks_mut(hw).zip(x.par_chunks(hw)).zip(self.scale.par_iter().zip(&self.shift)),
+            out.par_chunks_mut(hw).zip(planes.par_iter()).zip(self.scale.par_iter().zip(&self.shift)),
             |((o, x), (&a, &b))| {
-                o.iter_mut().zip(x).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
+                o.iter_mut().zip(x.iter()).for_each(|(o, &x)| *o = (x * a + b).max(0.0));
             },
         );
-        out
     }
 }
 
@@ -177,6 +179,12 @@ impl Conv2d {
     /// (`[batch, h, w, cout]`); stride-1, same-padded convolutions only.
     pub fn forward_channels_last(&self, x: &[f32], batch: usize, h: usize, w: usize, out: &mut [f32]) {
         self.conv.forward_channels_last(x, batch, h, w, out);
+    }
+
+    /// A stride-1 "same" convolution of one host image `[cin, h, w]` into `out` (`[cout, h, w]`,
+    /// every value overwritten), clamped at zero as it is written where `relu`.
+    pub fn forward_same_into(&self, x: &[f32], h: usize, w: usize, relu: bool, out: &mut [f32]) {
+        self.conv.forward_same_into(x, 1, h, w, relu, out);
     }
 
     /// A stride-1 "same" convolution over one host image `[cin, h, w]`, giving `[cout, h, w]`.

@@ -6,12 +6,16 @@
 //! its last 128, which include 64 channels of the 1/4 backbone skip. The context path's input is
 //! that output average-pooled 1×2 along the width.
 //!
-//! Runs on host planes, one image at a time: the dense blocks append channels in place, the
-//! transposed convolutions are one GEMM per block of output channels and chunk of input rows,
-//! scattered by tap.
+//! Runs on host planes, one image at a time, with no copy of a whole tensor on the calling
+//! thread: a dense block reads its input as a list of channel planes (the upsampled map and the
+//! skip are never concatenated) and its layers write their new channels straight into the one
+//! buffer the block hands on, so nothing is appended, reallocated or cut off. The transposed
+//! convolutions are one GEMM per block of output channels and chunk of input rows, scattered
+//! by tap.
 
 use cstr_kernels::conv::transposed::{ConvTranspose3x3S2, Crop};
-use cstr_kernels::{Isa, buffers};
+use cstr_kernels::{Isa, buffers, par};
+use rayon::prelude::*;
 
 use super::backbone::BackboneFeatures;
 use super::blocks::{Affine, Conv2d, ConvSpec, FeatureMap};
@@ -23,6 +27,24 @@ const GROWTH: usize = 16;
 const BOTTLENECK: usize = 4 * GROWTH;
 /// Channels a dense block adds: what the bottleneck and middle block pass on.
 const NEW_CHANNELS: usize = LAYERS_PER_BLOCK * GROWTH;
+/// Channels of the 1/4 backbone skip that the last dense block reads.
+const QUARTER_SKIP: usize = 64;
+
+/// Buffers the dense layers reuse (one set for a whole forward pass, grown to the largest
+/// layer): the normalised input and the bottleneck.
+#[derive(Debug, Default)]
+struct Scratch {
+    normed: Vec<f32>,
+    bottleneck: Vec<f32>,
+}
+
+/// The first `len` values of `buf`, grown (zeroed in parallel) where it is shorter.
+fn prefix(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if buf.len() < len {
+        buffers::resize_zeroed(buf, len);
+    }
+    &mut buf[..len]
+}
 
 /// torchvision `_DenseLayer`: BN-ReLU-conv1×1-BN-ReLU-conv3×3 (norm2 folded into conv1).
 #[derive(Debug, Clone)]
@@ -46,19 +68,23 @@ impl DenseLayer {
         })
     }
 
-    /// The layer's GROWTH new channels.
-    fn forward(&self, x: &FeatureMap) -> Vec<f32> {
-        let (h, w) = (x.h, x.w);
-        let normed = self.norm1.forward_relu(&x.data, x.hw());
-        let mut bottleneck = self.conv1.forward_host(&normed, h, w);
-        bottleneck.iter_mut().for_each(|v| *v = v.max(0.0));
-        self.conv2.forward_host(&bottleneck, h, w)
+    /// The layer's GROWTH new channels of the input `planes` (`h × w` each) into `out`; the
+    /// second ReLU is done by conv1 as it writes.
+    fn forward(&self, planes: &[&[f32]], h: usize, w: usize, scratch: &mut Scratch, out: &mut [f32]) {
+        let hw = h * w;
+        let normed = prefix(&mut scratch.normed, planes.len() * hw);
+        self.norm1.forward_relu_into(planes, normed);
+        let bottleneck = prefix(&mut scratch.bottleneck, BOTTLENECK * hw);
+        self.conv1.forward_same_into(normed, h, w, true, bottleneck);
+        self.conv2.forward_same_into(bottleneck, h, w, false, out);
     }
 }
 
 #[derive(Debug, Clone)]
 struct DenseBlock {
     layers: Vec<DenseLayer>,
+    /// Channels of the block's input.
+    inp: usize,
 }
 
 impl DenseBlock {
@@ -66,17 +92,37 @@ impl DenseBlock {
         let layers = (0..LAYERS_PER_BLOCK)
             .map(|i| DenseLayer::load(w, &format!("{p}.denselayer{}", i + 1), inp + i * GROWTH))
             .collect::<Result<_>>()?;
-        Ok(Self { layers })
+        Ok(Self { layers, inp })
     }
 
-    /// The input with every layer's new channels appended (in place: channels are outermost).
-    fn forward(&self, mut x: FeatureMap) -> FeatureMap {
-        x.data.reserve(self.layers.len() * GROWTH * x.hw());
+    /// The most channels one of its layers reads (the last one's input).
+    fn widest_input(&self) -> usize {
+        self.inp + (self.layers.len() - 1) * GROWTH
+    }
+
+    /// Every layer's new channels, in order, into `new` (`[NEW_CHANNELS, h, w]`): what the
+    /// block appends to its input, which is the channels of `input` (whole `h × w` planes) in
+    /// order. Layer i reads the input's planes and the new ones of layers before it.
+    fn forward(&self, input: &[&[f32]], h: usize, w: usize, scratch: &mut Scratch, new: &mut [f32]) {
+        let hw = h * w;
+        let mut planes: Vec<&[f32]> = input.iter().flat_map(|x| x.chunks_exact(hw)).collect();
+        assert_eq!(planes.len(), self.inp, "dense block input channels");
+        assert_eq!(new.len(), self.layers.len() * GROWTH * hw, "dense block output size");
+        let mut rest = new;
         for layer in &self.layers {
-            let new = layer.forward(&x);
-            buffers::extend(&mut x.data, &new);
+            let (out, tail) = rest.split_at_mut(GROWTH * hw);
+            layer.forward(&planes, h, w, scratch, out);
+            let out: &[f32] = out;
+            planes.extend(out.chunks_exact(hw));
+            rest = tail;
         }
-        x
+    }
+
+    /// The block's new channels as a map of their own.
+    fn forward_new(&self, input: &[&[f32]], h: usize, w: usize, scratch: &mut Scratch) -> FeatureMap {
+        let mut data = buffers::zeros(self.layers.len() * GROWTH * h * w);
+        self.forward(input, h, w, scratch, &mut data);
+        FeatureMap { data, h, w }
     }
 
     fn set_isa(&mut self, isa: Isa) {
@@ -87,7 +133,8 @@ impl DenseBlock {
     }
 }
 
-/// `ConvTranspose2d(C, C, k3, s2, p0)` on host planes, centre-cropped, then the skip.
+/// `ConvTranspose2d(C, C, k3, s2, p0)` on host planes, centre-cropped to the skip's size (the
+/// skip itself is not copied: the next dense block reads it where it is).
 #[derive(Debug, Clone)]
 struct TransitionUp {
     conv_trans: ConvTranspose3x3S2,
@@ -100,19 +147,11 @@ impl TransitionUp {
         Ok(Self { conv_trans: ConvTranspose3x3S2::new(&weight, bias, channels) })
     }
 
-    /// Upsamples both images, centre-crops each to its skip's size, puts it before the skip.
-    fn forward(&self, x: [FeatureMap; 2], skip: [FeatureMap; 2]) -> [FeatureMap; 2] {
-        let [left_skip, right_skip] = skip;
-        [self.forward_image(&x[0], left_skip), self.forward_image(&x[1], right_skip)]
-    }
-
-    fn forward_image(&self, x: &FeatureMap, skip: FeatureMap) -> FeatureMap {
-        let crop = Crop::centred(x.h, x.w, skip.h, skip.w);
-        let upsampled = self.conv_trans.channels() * crop.h * crop.w;
-        let mut data = buffers::zeros(upsampled + skip.data.len());
-        let (up, rest) = data.split_at_mut(upsampled);
-        buffers::copy(rest, &skip.data);
-        self.conv_trans.forward_cropped(&x.data, x.h, x.w, crop, up);
+    /// `x` upsampled and centre-cropped to `h × w`.
+    fn forward(&self, x: &FeatureMap, h: usize, w: usize) -> FeatureMap {
+        let crop = Crop::centred(x.h, x.w, h, w);
+        let mut data = buffers::zeros(self.conv_trans.channels() * crop.h * crop.w);
+        self.conv_trans.forward_cropped(&x.data, x.h, x.w, crop, &mut data);
         FeatureMap { data, h: crop.h, w: crop.w }
     }
 }
@@ -124,13 +163,24 @@ pub struct Tokens {
     pub context: [FeatureMap; 2],
 }
 
-/// 1×2 average pooling along the width (stride 2, the odd last column dropped).
+/// 1×2 average pooling along the width (stride 2, the odd last column dropped), in tasks of
+/// whole rows sized for the pool.
 fn pool_width(x: &FeatureMap) -> FeatureMap {
     let (h, w) = (x.h, x.w);
     let wc = w / 2;
-    let mut data = Vec::with_capacity(x.channels() * h * wc);
-    for row in x.data.chunks(w) {
-        data.extend((0..wc).map(|i| (row[2 * i] + row[2 * i + 1]) / 2.0));
+    let rows = x.channels() * h;
+    let mut data = buffers::zeros(rows * wc);
+    if wc > 0 {
+        let rows_per_task = rows.div_ceil(4 * par::threads()).max(1);
+        par::for_each(
+            "tokenizer.pool_width",
+            data.par_chunks_mut(rows_per_task * wc).zip(x.data.par_chunks(rows_per_task * w)),
+            |(out, input)| {
+                for (o, row) in out.chunks_exact_mut(wc).zip(input.chunks_exact(w)) {
+                    o.iter_mut().enumerate().for_each(|(i, o)| *o = (row[2 * i] + row[2 * i + 1]) / 2.0);
+                }
+            },
+        );
     }
     FeatureMap { data, h, w: wc }
 }
@@ -149,24 +199,59 @@ impl Tokenizer {
         let up =
             (0..2).map(|i| TransitionUp::load(w, &format!("tokenizer.up.{i}"), NEW_CHANNELS)).collect::<Result<_>>()?;
         // Inputs: upsampled 64 + skip (128 at 1/8, 64 at 1/4).
-        let dense_block = [NEW_CHANNELS + 128, NEW_CHANNELS + 64]
+        let dense_block = [NEW_CHANNELS + 128, NEW_CHANNELS + QUARTER_SKIP]
             .iter()
             .enumerate()
             .map(|(i, &inp)| DenseBlock::load(w, &format!("tokenizer.dense_block.{i}"), inp))
             .collect::<Result<_>>()?;
+        // The last block's output keeps its new channels and the skip's last ones.
+        assert!(
+            (NEW_CHANNELS..=NEW_CHANNELS + QUARTER_SKIP).contains(&hidden_dim),
+            "a hidden size of {hidden_dim}: the tokens are the last block's {NEW_CHANNELS} new channels and up to \
+             {QUARTER_SKIP} of the skip's"
+        );
         Ok(Self { bottle_neck, up, dense_block, hidden_dim })
     }
 
     pub fn forward(&self, features: &BackboneFeatures) -> Tokens {
-        let per_image =
-            |f: [FeatureMap; 2], block: &DenseBlock, keep: usize| f.map(|x| block.forward(x).last_channels(keep));
-        let x = per_image(features.sixteenth.clone(), &self.bottle_neck, NEW_CHANNELS);
-        let x = self.up[0].forward(x, features.eighth.clone());
-        let x = per_image(x, &self.dense_block[0], NEW_CHANNELS);
-        let x = self.up[1].forward(x, features.quarter.clone());
-        let main = per_image(x, &self.dense_block[1], self.hidden_dim);
+        let mut scratch = Scratch::default();
+        self.reserve(&mut scratch, features);
+        let main = [0, 1].map(|i| {
+            self.forward_image([&features.sixteenth[i], &features.eighth[i], &features.quarter[i]], &mut scratch)
+        });
         let context = [pool_width(&main[0]), pool_width(&main[1])];
         Tokens { main, context }
+    }
+
+    /// Grows `scratch` once to the largest layer's needs, so that no later layer reallocates
+    /// (and copies) it.
+    fn reserve(&self, scratch: &mut Scratch, features: &BackboneFeatures) {
+        let blocks = [
+            (&self.bottle_neck, features.sixteenth[0].hw()),
+            (&self.dense_block[0], features.eighth[0].hw()),
+            (&self.dense_block[1], features.quarter[0].hw()),
+        ];
+        let normed = blocks.iter().map(|(block, hw)| block.widest_input() * hw).max().unwrap_or(0);
+        let bottleneck = blocks.iter().map(|(_, hw)| BOTTLENECK * hw).max().unwrap_or(0);
+        prefix(&mut scratch.normed, normed);
+        prefix(&mut scratch.bottleneck, bottleneck);
+    }
+
+    /// One image's main tokens from its 1/16, 1/8 and 1/4 features: the last `hidden_dim`
+    /// channels of the last block's [upsampled, skip, new], i.e. the skip's last channels and
+    /// the new ones, which that block writes in place behind the copied skip channels.
+    fn forward_image(&self, [sixteenth, eighth, quarter]: [&FeatureMap; 3], scratch: &mut Scratch) -> FeatureMap {
+        let x = self.bottle_neck.forward_new(&[&sixteenth.data], sixteenth.h, sixteenth.w, scratch);
+        let x = self.up[0].forward(&x, eighth.h, eighth.w);
+        let x = self.dense_block[0].forward_new(&[&x.data, &eighth.data], eighth.h, eighth.w, scratch);
+        let x = self.up[1].forward(&x, quarter.h, quarter.w);
+        let hw = quarter.hw();
+        let kept_skip = (self.hidden_dim - NEW_CHANNELS) * hw;
+        let mut data = buffers::zeros(self.hidden_dim * hw);
+        let (skip, new) = data.split_at_mut(kept_skip);
+        buffers::copy(skip, &quarter.data[quarter.data.len() - kept_skip..]);
+        self.dense_block[1].forward(&[&x.data, &quarter.data], quarter.h, quarter.w, scratch, new);
+        FeatureMap { data, h: quarter.h, w: quarter.w }
     }
 
     pub fn set_isa(&mut self, isa: Isa) {

@@ -5,8 +5,10 @@
 use std::sync::OnceLock;
 
 use super::{
-    ConvShape, bf16 as pairs, conv_output_size, conv2d_same, conv2d_same_nhwc, conv2d_strided, winograd, winograd_nhwc,
+    ConvShape, bf16 as pairs, conv_output_size, conv2d_same_into, conv2d_same_nhwc, conv2d_strided, winograd,
+    winograd_nhwc,
 };
+use crate::buffers;
 use crate::isa::Isa;
 #[cfg(amx)]
 use crate::x86_64::amx;
@@ -151,19 +153,33 @@ impl Conv {
     /// ones run as Winograd at the levels that have it where they have enough outputs.
     pub fn forward_batch(&self, x: &[f32], batch: usize, h: usize, w: usize) -> (Vec<f32>, usize, usize) {
         let s = self.spec;
-        if let Some(filters) = self.winograd_filters() {
-            let kernel = self.winograd_pair_kernel();
-            return (winograd::conv2d_same(kernel, x, filters, self.bias.as_deref(), batch, h, w), h, w);
-        }
-        let shape = s.shape(batch, h, w);
         if s.is_same() {
-            (conv2d_same(self.isa, x, &self.weight, self.bias.as_deref(), shape), h, w)
+            let mut out = buffers::zeros(batch * s.out_channels * h * w);
+            self.forward_same_into(x, batch, h, w, false, &mut out);
+            (out, h, w)
         } else {
             let (oh, ow) = (
                 conv_output_size(h, s.kernel, s.stride, s.padding),
                 conv_output_size(w, s.kernel, s.stride, s.padding),
             );
+            let shape = s.shape(batch, h, w);
             (conv2d_strided(self.isa, x, &self.weight, self.bias.as_deref(), shape, s.stride, s.padding), oh, ow)
+        }
+    }
+
+    /// A stride-1 "same" convolution of `[batch, cin, h, w]` into a caller's buffer `out`
+    /// (`[batch, cout, h, w]`, every value overwritten), each output clamped at zero as it is
+    /// written where `relu`: the same values as [`Self::forward_batch`] and a separate ReLU pass,
+    /// without that pass or a fresh buffer.
+    pub fn forward_same_into(&self, x: &[f32], batch: usize, h: usize, w: usize, relu: bool, out: &mut [f32]) {
+        let s = self.spec;
+        assert!(s.is_same(), "forward_same_into: stride-1, same-padded convolutions only");
+        match self.winograd_filters() {
+            Some(filters) => {
+                let kernel = self.winograd_pair_kernel();
+                winograd::conv2d_same_into(kernel, x, filters, self.bias.as_deref(), batch, h, w, relu, out)
+            }
+            None => conv2d_same_into(self.isa, x, &self.weight, self.bias.as_deref(), s.shape(batch, h, w), relu, out),
         }
     }
 
@@ -255,6 +271,16 @@ mod tests {
                 let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs() / (1.0 + w.abs())).fold(0f32, f32::max);
                 assert!(got.len() == want.len() && worst < 1e-5, "{isa} {spec:?} {h}x{w}: {worst}");
                 if spec.is_same() {
+                    let mut into = vec![f32::NAN; want.len()];
+                    for relu in [false, true] {
+                        conv.forward_same_into(&x, 2, h, w, relu, &mut into);
+                        let clamped = |g: f32| if relu { g.max(0.0) } else { g };
+                        let same = into.iter().zip(&got).all(|(i, &g)| i.to_bits() == clamped(g).to_bits());
+                        assert!(
+                            same,
+                            "{isa} {spec:?} {h}x{w}: forward_same_into relu={relu} differs from forward_batch"
+                        );
+                    }
                     let hw = h * w;
                     let nhwc = |v: &[f32], c: usize| -> Vec<f32> {
                         (0..2 * hw * c).map(|i| v[((i / (hw * c)) * c + i % c) * hw + (i / c) % hw]).collect()

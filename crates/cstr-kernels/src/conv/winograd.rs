@@ -12,7 +12,7 @@
 //! the tests.
 //!
 //! Input rows come from a four-slot [`RowRing`]: one row-pair step (a [`PairFn`]) turns ring
-//! rows `top ..= top + 3` into output rows `top + 1` and `top + 2`; [`conv2d_same`] walks bands
+//! rows `top ..= top + 3` into output rows `top + 1` and `top + 2`; [`conv2d_same_into`] walks bands
 //! of rows that way (the context adjustment chains two such walks per residual block,
 //! `conv::residual`). Column tiles (output column pairs) run along the vector lanes, in
 //! chunks of `CHUNK_TILES` so that the transformed input and the products stay in L1/L2.
@@ -33,7 +33,6 @@ use rayon::prelude::*;
 
 use crate::par;
 
-use crate::buffers;
 use crate::conv::Planes;
 use crate::gemm::SharedMut;
 use crate::isa::{Isa, Level};
@@ -502,7 +501,7 @@ pub(crate) unsafe fn broadcast_block<V: F32Vector, const ROWS: usize, const VECS
     }
 }
 
-/// Columns per strip of [`conv2d_same`]: 2·48·5 − 2, whole chunks of column pairs once the
+/// Columns per strip of [`conv2d_same_into`]: 2·48·5 − 2, whole chunks of column pairs once the
 /// padding is added.
 pub const STRIP_COLUMNS: usize = 478;
 
@@ -511,7 +510,14 @@ pub const STRIP_COLUMNS: usize = 478;
 /// [`pair_kernel`]). Tasks are bands of rows × strips of columns (bands short enough for every
 /// thread to get several); each walks down its band two output rows at a time over a four-row
 /// input ring.
-pub fn conv2d_same(
+/// The 3×3 stride-1 "same" convolution of `x` `[batch, cin, h, w]` with `filters`, plus
+/// `bias`, into `out` (`[batch, cout, h, w]`, every value overwritten), clamped at zero as it
+/// is stored where `relu`. Each row pair is computed by `kernel` (a level's row-pair step,
+/// [`pair_kernel`]). Tasks are bands of rows × strips of columns (bands short enough for every
+/// thread to get several); each walks down its band two output rows at a time over a four-row
+/// input ring.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_same_into(
     kernel: PairFn,
     x: &[f32],
     filters: &Filters,
@@ -519,11 +525,13 @@ pub fn conv2d_same(
     batch: usize,
     h: usize,
     w: usize,
-) -> Vec<f32> {
+    relu: bool,
+    out: &mut [f32],
+) {
     let (cin, cout, hw) = (filters.cin, filters.cout, h * w);
     assert_eq!(x.len(), batch * cin * hw, "conv input size");
+    assert_eq!(out.len(), batch * cout * hw, "conv output size");
     assert!(bias.is_none_or(|b| b.len() == cout), "conv bias size");
-    let mut out = buffers::zeros(batch * cout * hw);
     let out_ptr = SharedMut(out.as_mut_ptr());
     let strips = w.div_ceil(STRIP_COLUMNS);
     let band = (batch * strips * h).div_ceil(8 * par::threads()).clamp(2, 32).next_multiple_of(2);
@@ -554,13 +562,16 @@ pub fn conv2d_same(
                         // SAFETY: row `row`, columns x0..x1 of plane (n, co) belong to this task only.
                         let dst = unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add(at), cols) };
                         let b = bias.map_or(0.0, |b| b[co]);
-                        dst.iter_mut().zip(&pair[(2 * co + k) * stride..]).for_each(|(o, v)| *o = v + b);
+                        let values = dst.iter_mut().zip(&pair[(2 * co + k) * stride..]);
+                        match relu {
+                            false => values.for_each(|(o, v)| *o = v + b),
+                            true => values.for_each(|(o, v)| *o = (v + b).max(0.0)),
+                        }
                     }
                 }
             }
         })
     });
-    out
 }
 
 /// `Bᵀ d B` of a 4×4 patch `d[row][column]` (one vector per position): frequency ξ = 4i + j
@@ -654,9 +665,18 @@ mod tests {
                 let (x, weight, bias) =
                     (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
                 let want = reference(&x, &weight, Some(&bias), ConvShape { batch, cin, cout, h, w, kernel: 3 });
-                let got = conv2d_same(kernel, &x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
+                let filters = Filters::new(&weight, cin, cout);
+                let mut got = vec![f32::NAN; want.len()];
+                conv2d_same_into(kernel, &x, &filters, Some(&bias), batch, h, w, false, &mut got);
                 let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
                 assert!(worst < 2e-5, "{isa} {batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
+                // The fused ReLU is the same values clamped.
+                let mut clamped = vec![f32::NAN; got.len()];
+                conv2d_same_into(kernel, &x, &filters, Some(&bias), batch, h, w, true, &mut clamped);
+                assert!(
+                    clamped.iter().zip(&got).all(|(c, g)| c.to_bits() == g.max(0.0).to_bits()),
+                    "{isa} {batch}x{cin}->{cout} {h}x{w}: fused ReLU"
+                );
             }
         }
     }
