@@ -94,6 +94,14 @@ fn split_pair(x: Pair) -> [FeatureMap; 2] {
     [FeatureMap { data: first, h, w }, FeatureMap { data: second, h, w }]
 }
 
+/// `[a, b]` in one new buffer, copied by the pool (a `clone` or `concat` is one thread's copy).
+fn parallel_concat(a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut data = Vec::with_capacity(a.len() + b.len());
+    buffers::extend(&mut data, a);
+    buffers::extend(&mut data, b);
+    data
+}
+
 /// Three BasicBlocks, the first strided by 2.
 fn load_stage(w: &mut WeightTaker, p: &str, inp: usize, out: usize) -> Result<Vec<BasicBlock>> {
     (0..3)
@@ -194,19 +202,18 @@ impl SppBackbone {
         self.resblock_1.iter_mut().chain(&mut self.resblock_2).for_each(|b| b.set_isa(isa));
     }
 
-    /// Both images, `[3, H, W]` each (normalised; H and W at least
+    /// Both images, `[3, h, w]` each (normalised; h and w at least
     /// [`super::MIN_INPUT_SIZE`]), as one batch of two: every convolution is one parallel loop
     /// over both images' tiles, twice the tasks of one image (the per-plane steps take the
     /// pair's planes as they come).
-    pub fn forward(&self, images: [FeatureMap; 2]) -> BackboneFeatures {
-        let [left, right] = images;
-        let (h16, w16) = (left.h.div_ceil(16), left.w.div_ceil(16));
-        let mut data = left.data;
-        buffers::extend(&mut data, &right.data);
-        let x = FeatureMap { data, h: left.h, w: left.w };
+    pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize) -> BackboneFeatures {
+        let (h16, w16) = (h.div_ceil(16), w.div_ceil(16));
+        let x = FeatureMap { data: parallel_concat(left, right), h, w };
         let half = self.in_conv.iter().fold(x, |x, conv| conv_pair_relu(conv, &x));
         let quarter = self.resblock_1.iter().fold(half, |x, b| b.forward(x));
-        let eighth = self.resblock_2.iter().fold(quarter.clone(), |x, b| b.forward(x));
+        // The 1/4 map is an output too: the 1/8 path goes on from a copy made by the pool.
+        let kept = FeatureMap { data: parallel_concat(&quarter.data, &[]), ..quarter };
+        let eighth = self.resblock_2.iter().fold(kept, |x, b| b.forward(x));
         // Each image's pyramid is its four branches' 32 channels in turn.
         let mut pyramids = [Vec::new(), Vec::new()];
         for (&k, conv) in SPP_KERNELS.iter().zip(&self.branches) {

@@ -271,8 +271,7 @@ impl Cstr {
         mut clock: StageClock,
     ) -> RawOutput {
         debug_assert!(h >= MIN_INPUT_SIZE && w >= MIN_INPUT_SIZE);
-        let image = |data: &[f32]| FeatureMap { data: data.to_vec(), h, w };
-        let features = self.backbone.forward([image(left), image(right)]);
+        let features = self.backbone.forward(left, right, h, w);
         clock.lap(Stage::Backbone);
         let tokens = self.tokenizer.forward(&features);
         clock.lap(Stage::Tokenizer);
