@@ -11,7 +11,8 @@
 //! `work` row rather than hiding in the efficiency), then checks itself: the real 1- and 2-thread forward passes of the same build, in
 //! the same run (median of `CSTR_SCALING_REPS`, default 3), against the model's T = 1 and 2
 //! (the model is trusted within 10 %). Each T's trace is the least, task by task, of
-//! `CSTR_SCALING_TRACES` (default 3) traced runs. `CSTR_SCALING_GAPS=n` lists the `n` longest
+//! `CSTR_SCALING_TRACES` (default 3) traced runs, after one untraced pass that fills the model's
+//! cache of position encodings (a run's first frame also builds them: not in the model). `CSTR_SCALING_GAPS=n` lists the `n` longest
 //! serial gaps at the largest T with the loops around them. `CSTR_SCALING_JSON=path` writes
 //! `{"threads": {"1": {"predicted_s", "efficiency"}, …}, "measured_s": {"1", "2"}}`.
 //!
@@ -205,6 +206,9 @@ fn main() {
     );
 
     let traces = env_count("CSTR_SCALING_TRACES", 3);
+    // One pass first, so that every traced one finds the position encodings of this size in
+    // the model's cache, as every frame but a run's first does (the same loops in each trace).
+    std::hint::black_box(model.forward(&left.data, &right.data, h, w, None));
     let pair = (left, right);
     let mut predictions = Vec::new();
     for &t in &THREADS {

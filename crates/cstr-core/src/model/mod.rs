@@ -129,6 +129,14 @@ fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
     PairFeatures::new(data, h, w, c)
 }
 
+/// Runs `f` on a thread of the rayon pool: on this one when it is a worker of a pool (a job's,
+/// the one a caller installed), else on one of the process-wide pool's (`rayon::scope` runs
+/// its body there). From a thread outside the pool, each of the forward pass's ~400 parallel
+/// loops would be handed to the pool and waited for; from a worker, they start where it is.
+fn in_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| f())
+}
+
 impl Cstr {
     /// Builds the model from an official state dict (strict about names and shapes), its
     /// kernels at `isa`.
@@ -212,7 +220,7 @@ impl Cstr {
 
     /// One pair of normalised images, `[3, h, w]` each (h, w ≥ [`MIN_INPUT_SIZE`]).
     pub fn forward(&self, left: &[f32], right: &[f32], h: usize, w: usize, trace: Option<&mut Trace>) -> RawOutput {
-        self.run(left, right, h, w, trace, StageClock::off())
+        in_pool(|| self.run(left, right, h, w, trace, StageClock::off()))
     }
 
     /// [`Self::forward`], recording the wall time of each [`Stage`] into `profile` (added to
@@ -227,7 +235,7 @@ impl Cstr {
         w: usize,
         profile: &mut Profile,
     ) -> RawOutput {
-        self.run(left, right, h, w, None, StageClock::on(profile))
+        in_pool(|| self.run(left, right, h, w, None, StageClock::on(profile)))
     }
 
     /// [`Self::forward_profiled`] with a task trace: every parallel loop's tasks timed, the
