@@ -23,10 +23,9 @@ pub mod transformer;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use cstr_kernels::Isa;
 use cstr_kernels::par;
 use cstr_kernels::par::replay::{Step, steps_between};
-use cstr_kernels::{Isa, buffers};
-use rayon::prelude::*;
 
 use self::backbone::SppBackbone;
 use self::blocks::{FeatureMap, resize_nearest};
@@ -36,7 +35,7 @@ use self::profile::StageClock;
 pub use self::profile::{Profile, Stage};
 use self::regression_head::{RegressionHead, SCALE, assemble, convex_upsample, regress_logits_row};
 use self::tokenizer::Tokenizer;
-use self::transformer::{Encodings, PairFeatures, Transformer};
+use self::transformer::{Encodings, Transformer};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::{StateDict, WeightTaker};
@@ -103,19 +102,6 @@ pub struct Cstr {
     regression_head: RegressionHead,
     cal: ContextAdjustmentLayer,
     isa: Isa,
-}
-
-/// The tokens of both images (`[C, h, w]` each) as host features `[2, h, w, C]`.
-fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
-    let (c, h, w) = (tokens[0].channels(), tokens[0].h, tokens[0].w);
-    let hw = h * w;
-    let mut data = buffers::zeros(2 * hw * c);
-    for (image, planes) in data.chunks_mut(hw * c).zip(tokens) {
-        par::for_each("model.channels_last", image.par_chunks_mut(c).enumerate().with_min_len(1024), |(p, pixel)| {
-            pixel.iter_mut().enumerate().for_each(|(ch, v)| *v = planes.data[ch * hw + p]);
-        });
-    }
-    PairFeatures::new(data, h, w, c)
 }
 
 impl Cstr {
@@ -261,7 +247,7 @@ impl Cstr {
         drop(features);
         let mask = self.regression_head.upsample_mask(&tokens.main[0]);
         clock.lap(Stage::Upsampling);
-        let (main, context) = (channels_last(&tokens.main), channels_last(&tokens.context));
+        let (main, context) = tokens.channels_last();
         drop(tokens);
         clock.lap(Stage::Tokenizer);
         // Rows are independent from the last cross-attention on: each row's logits go through

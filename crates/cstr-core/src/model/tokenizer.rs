@@ -19,6 +19,7 @@ use rayon::prelude::*;
 
 use super::backbone::BackboneFeatures;
 use super::blocks::{Affine, Conv2d, ConvSpec, FeatureMap};
+use super::transformer::PairFeatures;
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -29,6 +30,9 @@ const BOTTLENECK: usize = 4 * GROWTH;
 const NEW_CHANNELS: usize = LAYERS_PER_BLOCK * GROWTH;
 /// Channels of the 1/4 backbone skip that the last dense block reads.
 const QUARTER_SKIP: usize = 64;
+/// Pixels per tile of the channels-last transpose: a `[pixels, C]` tile stays in L1 while
+/// every plane is read in order.
+const TRANSPOSE_PIXELS: usize = 32;
 
 /// Buffers the dense layers reuse (one set for a whole forward pass, grown to the largest
 /// layer): the normalised input and the bottleneck.
@@ -163,6 +167,42 @@ pub struct Tokens {
     pub context: [FeatureMap; 2],
 }
 
+impl Tokens {
+    /// The main and context tokens of both images channels-last, `[2, h, w, C]` each: the
+    /// layout the transformer reads.
+    pub fn channels_last(&self) -> (PairFeatures, PairFeatures) {
+        (channels_last(&self.main), channels_last(&self.context))
+    }
+}
+
+/// `[C, h, w]` maps of both images as `[2, h, w, C]`: one loop over both, in runs of pixels
+/// sized for about four tasks per thread of the pool.
+fn channels_last(images: &[FeatureMap; 2]) -> PairFeatures {
+    let (c, h, w) = (images[0].channels(), images[0].h, images[0].w);
+    let hw = h * w;
+    let mut data = buffers::zeros(2 * hw * c);
+    if !data.is_empty() {
+        let run = hw.div_ceil(2 * par::threads()).max(1);
+        let runs = data.par_chunks_mut(hw * c).zip(images.par_iter()).flat_map(|(image, planes)| {
+            image.par_chunks_mut(run * c).enumerate().map(move |(i, out)| (planes, i, out))
+        });
+        par::for_each("model.channels_last", runs, |(planes, i, out)| transpose_run(&planes.data, hw, i * run, out, c));
+    }
+    PairFeatures::new(data, h, w, c)
+}
+
+/// Pixels `first..` of the planes `[c, hw]` into `out` (`[pixels, c]`), a tile of
+/// [`TRANSPOSE_PIXELS`] at a time.
+fn transpose_run(planes: &[f32], hw: usize, first: usize, out: &mut [f32], c: usize) {
+    for (t, tile) in out.chunks_mut(TRANSPOSE_PIXELS * c).enumerate() {
+        let (start, pixels) = (first + t * TRANSPOSE_PIXELS, tile.len() / c);
+        for ch in 0..c {
+            let src = &planes[ch * hw + start..][..pixels];
+            src.iter().enumerate().for_each(|(i, &v)| tile[i * c + ch] = v);
+        }
+    }
+}
+
 /// 1×2 average pooling along the width (stride 2, the odd last column dropped), in tasks of
 /// whole rows sized for the pool.
 fn pool_width(x: &FeatureMap) -> FeatureMap {
@@ -258,5 +298,31 @@ impl Tokenizer {
         self.bottle_neck.set_isa(isa);
         self.dense_block.iter_mut().for_each(|b| b.set_isa(isa));
         self.up.iter_mut().for_each(|u| u.conv_trans.set_isa(isa));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_last_is_the_transpose_for_any_task_count() {
+        // Odd sizes: runs that end inside a tile, a one-pixel image, more threads than pixels.
+        for (c, h, w) in [(3, 5, 7), (128, 3, 37), (2, 1, 1)] {
+            let hw = h * w;
+            let image = |n: usize| FeatureMap { data: (0..c * hw).map(|i| (n * c * hw + i) as f32).collect(), h, w };
+            let images = [image(0), image(1)];
+            let want: Vec<f32> = (0..2 * hw * c)
+                .map(|i| {
+                    let (n, p, ch) = (i / (hw * c), (i / c) % hw, i % c);
+                    images[n].data[ch * hw + p]
+                })
+                .collect();
+            for threads in [1, 3, 64] {
+                let got = par::record(threads, || channels_last(&images)).0;
+                assert_eq!((got.h, got.w, got.c), (h, w, c));
+                assert_eq!(got.data, want, "{c}x{h}x{w} split for {threads} threads");
+            }
+        }
     }
 }
