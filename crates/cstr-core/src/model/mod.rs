@@ -24,20 +24,19 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use cstr_kernels::Isa;
 use cstr_kernels::par;
 use cstr_kernels::par::replay::{Step, steps_between};
-use cstr_kernels::{Isa, buffers};
-use rayon::prelude::*;
 
 use self::backbone::SppBackbone;
-use self::blocks::{FeatureMap, resize_nearest};
+use self::blocks::resize_nearest;
 use self::context_adjustment::{CalConfig, ContextAdjustmentLayer};
 use self::position_encoding::{SizeCache, context_encoding_width, relative_sine_encoding};
 use self::profile::StageClock;
 pub use self::profile::{Profile, Stage};
 use self::regression_head::{RegressionHead, SCALE, assemble, convex_upsample, regress_logits_row};
 use self::tokenizer::Tokenizer;
-use self::transformer::{Encodings, PairFeatures, Positions, Transformer};
+use self::transformer::{Encodings, Positions, Transformer};
 use crate::error::Result;
 use crate::precision::Precision;
 use crate::weights::{StateDict, WeightTaker};
@@ -114,19 +113,6 @@ pub struct Cstr {
 struct SizePositions {
     tables: [Vec<f32>; 3],
     projected: Positions,
-}
-
-/// The tokens of both images (`[C, h, w]` each) as host features `[2, h, w, C]`.
-fn channels_last(tokens: &[FeatureMap; 2]) -> PairFeatures {
-    let (c, h, w) = (tokens[0].channels(), tokens[0].h, tokens[0].w);
-    let hw = h * w;
-    let mut data = buffers::zeros(2 * hw * c);
-    for (image, planes) in data.chunks_mut(hw * c).zip(tokens) {
-        par::for_each("model.channels_last", image.par_chunks_mut(c).enumerate().with_min_len(1024), |(p, pixel)| {
-            pixel.iter_mut().enumerate().for_each(|(ch, v)| *v = planes.data[ch * hw + p]);
-        });
-    }
-    PairFeatures::new(data, h, w, c)
 }
 
 /// Runs `f` on a thread of the rayon pool: on this one when it is a worker of a pool (a job's,
@@ -297,7 +283,7 @@ impl Cstr {
         drop(features);
         let mask = self.regression_head.upsample_mask(&tokens.main[0]);
         clock.lap(Stage::Upsampling);
-        let (main, context) = (channels_last(&tokens.main), channels_last(&tokens.context));
+        let (main, context) = tokens.channels_last();
         drop(tokens);
         clock.lap(Stage::Tokenizer);
         // Rows are independent from the last cross-attention on: each row's logits go through
