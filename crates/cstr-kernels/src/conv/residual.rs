@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use crate::par;
 
 use super::layer::Conv;
-use super::winograd::{Filters, Workspace, with_workspace};
+use super::winograd::{Filters, Workspace, grid, with_workspace};
 use super::{ConvScratch, ConvShape, Planes, conv_rows};
 use crate::buffers;
 use crate::gemm::SharedMut;
@@ -47,12 +47,12 @@ fn check_block(inner: &Conv, outer: &Conv, x: &[f32], disp: &[f32], h: usize, w:
     assert!(inner.weights().1.is_some() && outer.weights().1.is_some(), "residual convs have a bias");
 }
 
-/// Rows per band of the Winograd residual block: [`BAND_ROWS`], fewer where that would leave
-/// under four bands × strips per thread. Even, so that every band starts on an even row and
-/// pairs its rows as any other split does: the outputs do not depend on it.
-fn band_rows(h: usize, w: usize) -> usize {
-    let strips = w.div_ceil(STRIP_COLUMNS);
-    (strips * h).div_ceil(4 * par::threads()).next_multiple_of(2).clamp(2, BAND_ROWS)
+/// Rows per band and columns per strip of the Winograd residual block ([`grid`]): strips of
+/// [`STRIP_COLUMNS`] and bands of [`BAND_ROWS`], fewer where that would leave under four tasks
+/// per thread; the inner conv adds a column each side of a strip.
+fn band_and_strip(h: usize, w: usize) -> (usize, usize) {
+    const { assert!(BAND_ROWS == 32, "grid's longest band") };
+    grid(1, h, w, STRIP_COLUMNS, 2, 4)
 }
 
 /// Rows per tile and the tiles' first rows.
@@ -88,13 +88,13 @@ fn forward_winograd(
     let out_ptr = SharedMut(out.as_mut_ptr());
     let planes: Vec<&[f32]> = std::iter::once(disp).chain(x.chunks(hw)).collect();
     let planes = Planes::Split(&planes);
-    let band = band_rows(h, w);
+    let (band, strip) = band_and_strip(h, w);
     let tasks: Vec<(usize, usize)> =
-        (0..h).step_by(band).flat_map(|y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (y, x0))).collect();
+        (0..h).step_by(band).flat_map(|y| (0..w).step_by(strip).map(move |x0| (y, x0))).collect();
     par::for_each("conv.residual_winograd", tasks.par_iter(), |&(y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [input, act], scratch, pair } = ws;
-            let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
+            let (y1, x1) = ((y0 + band).min(h), (x0 + strip).min(w));
             let cols = x1 - x0;
             // Ring columns: the input from image column x0 − 2, the activation from x0 − 1.
             input.reset(cin, cols + 4);
@@ -212,6 +212,34 @@ mod tests {
         act.iter_mut().for_each(|v| *v = v.max(0.0));
         let update = reference(&act, w2, b2, ConvShape { batch: 1, cin: mid, cout, h, w, kernel: 3 });
         update.iter().zip(x).map(|(u, x)| u + x).collect()
+    }
+
+    /// The Winograd block's bands and strips as many threads cut them (strips down to 30
+    /// columns) give the bytes of one thread's, at every level with a Winograd kernel.
+    #[test]
+    fn winograd_block_is_the_same_bytes_on_any_grid() {
+        let conv = |cin, cout, seed| {
+            Conv::new(ConvSpec::new(cin, cout, 3), noise(cout * cin * 9, seed), Some(noise(cout, seed + 1)))
+        };
+        for (seed, (f, mid, h, w)) in
+            [(8, 16, 20, 311), (8, 8, 7, 61), (16, 64, 5, 95), (8, 8, 3, 2)].into_iter().enumerate()
+        {
+            let (mut inner, mut outer) = (conv(f + 1, mid, 5 * seed as u64), conv(mid, f, 5 * seed as u64 + 2));
+            let (x, disp) = (noise(f * h * w, 30 + seed as u64), noise(h * w, 40 + seed as u64));
+            for isa in Isa::available() {
+                inner.set_isa(isa);
+                outer.set_isa(isa);
+                let (Some(f1), Some(f2)) = (inner.winograd_filters(), outer.winograd_filters()) else { continue };
+                let run = |threads| {
+                    crate::par::record(threads, || forward_winograd(&inner, &outer, f1, f2, &x, &disp, h, w)).0
+                };
+                let want = run(1);
+                for threads in [16, 64, 1000] {
+                    let same = run(threads).iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{isa} {f}/{mid} {h}x{w}: {threads} threads' grid differs from one's");
+                }
+            }
+        }
     }
 
     #[test]

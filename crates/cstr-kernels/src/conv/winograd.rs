@@ -506,6 +506,37 @@ pub(crate) unsafe fn broadcast_block<V: F32Vector, const ROWS: usize, const VECS
 /// padding is added.
 pub const STRIP_COLUMNS: usize = 478;
 
+/// Columns per vector of column pairs at the widest level (16 tiles): narrowed strips are
+/// whole numbers of them, so that no vector of a strip runs mostly empty.
+const STRIP_STEP: usize = 2 * TILE_ALIGN;
+
+/// Rows per band and columns per strip of a Winograd loop over `images` planes of `h × w`,
+/// for [`par::threads`] threads and `tasks_per_thread` tasks each: strips of `widest` columns
+/// and bands of at most 32 rows, shortened towards that many tasks; where bands of 2 rows
+/// still give too few (small planes, many threads), strips narrowed to `k·STRIP_STEP − margin`
+/// columns (`margin`: the columns a strip's first convolution adds around it), no fewer than
+/// one such step. Bands and strips are even, so every one starts on an even row and column and
+/// pairs rows and columns into tiles as any other grid does: the outputs do not depend on it.
+pub(crate) fn grid(
+    images: usize,
+    h: usize,
+    w: usize,
+    widest: usize,
+    margin: usize,
+    tasks_per_thread: usize,
+) -> (usize, usize) {
+    let wanted = tasks_per_thread * par::threads();
+    let strips = w.div_ceil(widest);
+    let band = (images * strips * h).div_ceil(wanted).clamp(2, 32).next_multiple_of(2);
+    let bands = images * h.div_ceil(band);
+    if bands * strips >= wanted {
+        return (band, widest);
+    }
+    let columns = w.div_ceil(wanted.div_ceil(bands));
+    let strip = (columns + margin).next_multiple_of(STRIP_STEP).max(STRIP_STEP) - margin;
+    (band, strip.min(widest))
+}
+
 /// The 3×3 stride-1 "same" convolution of `x` `[batch, cin, h, w]` with `filters`, plus
 /// `bias`: `[batch, cout, h, w]`, each row pair computed by `kernel` (a level's row-pair step,
 /// [`pair_kernel`]). Tasks are bands of rows × strips of columns (bands short enough for every
@@ -525,15 +556,14 @@ pub fn conv2d_same(
     assert!(bias.is_none_or(|b| b.len() == cout), "conv bias size");
     let mut out = buffers::zeros(batch * cout * hw);
     let out_ptr = SharedMut(out.as_mut_ptr());
-    let strips = w.div_ceil(STRIP_COLUMNS);
-    let band = (batch * strips * h).div_ceil(8 * par::threads()).clamp(2, 32).next_multiple_of(2);
+    let (band, strip) = grid(batch, h, w, STRIP_COLUMNS, 0, 8);
     let tasks: Vec<(usize, usize, usize)> = (0..batch)
-        .flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(STRIP_COLUMNS).map(move |x0| (n, y, x0))))
+        .flat_map(|n| (0..h).step_by(band).flat_map(move |y| (0..w).step_by(strip).map(move |x0| (n, y, x0))))
         .collect();
     par::for_each("conv.winograd", tasks.par_iter(), |&(n, y0, x0)| {
         with_workspace(|ws| {
             let Workspace { rings: [ring, _], scratch, pair } = ws;
-            let (y1, x1) = ((y0 + band).min(h), (x0 + STRIP_COLUMNS).min(w));
+            let (y1, x1) = ((y0 + band).min(h), (x0 + strip).min(w));
             let cols = x1 - x0;
             let planes = Planes::Image(&x[n * cin * hw..][..cin * hw]);
             // Ring position i is image column x0 − 1 + i.
@@ -657,6 +687,50 @@ mod tests {
                 let got = conv2d_same(kernel, &x, &Filters::new(&weight, cin, cout), Some(&bias), batch, h, w);
                 let worst = got.iter().zip(&want).map(|(g, e)| (g - e).abs() / (1.0 + e.abs())).fold(0f32, f32::max);
                 assert!(worst < 2e-5, "{isa} {batch}x{cin}->{cout} {h}x{w}: max relative |Δ| {worst}");
+            }
+        }
+    }
+
+    /// The grid for many threads narrows the strips once bands are down to two rows: the
+    /// backbone's 1/8 stage at KITTI (two 47 × 156 planes) goes from 48 tasks to 240 at 64
+    /// threads, in strips of 32 columns, and the context adjustment's residual blocks at KITTI
+    /// (375 × 1242) from 189 to 315; one and two threads keep the widest strips.
+    #[test]
+    fn grids_for_many_threads_narrow_the_strips() {
+        let at = |threads: usize, f: fn() -> (usize, usize)| crate::par::record(threads, f).0;
+        assert_eq!(at(1, || grid(2, 47, 156, STRIP_COLUMNS, 0, 8)), (12, STRIP_COLUMNS));
+        assert_eq!(at(2, || grid(2, 47, 156, STRIP_COLUMNS, 0, 8)), (6, STRIP_COLUMNS));
+        assert_eq!(at(64, || grid(2, 47, 156, STRIP_COLUMNS, 0, 8)), (2, 32));
+        // The residual block's strips leave room for its two halo columns.
+        assert_eq!(at(2, || grid(1, 375, 1242, STRIP_COLUMNS, 2, 4)), (32, STRIP_COLUMNS));
+        assert_eq!(at(64, || grid(1, 375, 1242, STRIP_COLUMNS, 2, 4)), (6, 254));
+        assert_eq!(at(64, || grid(1, 94, 311, STRIP_COLUMNS, 2, 4)), (2, 62));
+    }
+
+    /// Bands and strips as many threads cut them give the bytes of one thread's, at every level
+    /// with a Winograd kernel: odd and tiny shapes, batches, strips down to the narrowest.
+    #[test]
+    fn same_convolution_is_the_same_bytes_on_any_grid() {
+        let shapes = [(2, 8, 16, 47, 156), (1, 5, 12, 3, 25), (1, 8, 8, 9, 1), (3, 16, 8, 2, 95), (1, 4, 8, 13, 479)];
+        for (isa, kernel) in kernels() {
+            for (seed, (batch, cin, cout, h, w)) in shapes.into_iter().enumerate() {
+                let seed = 3 + seed as u64 * 10;
+                let (x, weight, bias) =
+                    (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
+                let filters = Filters::new(&weight, cin, cout);
+                let run = |threads| {
+                    crate::par::record(threads, || conv2d_same(kernel, &x, &filters, Some(&bias), batch, h, w))
+                };
+                let (want, _) = run(1);
+                for threads in [16, 64, 1000] {
+                    let (got, trace) = run(threads);
+                    let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    let tasks = trace.regions[0].tasks.len();
+                    assert!(
+                        same,
+                        "{isa} {batch}x{cin}->{cout} {h}x{w}: {threads} threads' grid ({tasks} tasks) differs"
+                    );
+                }
             }
         }
     }
