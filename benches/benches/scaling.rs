@@ -9,10 +9,11 @@
 //! predicted time and efficiency (the predicted 1-thread time ÷ (T × the predicted T-thread
 //! time), both replays of the one trace, so that a finer split's extra work shows in the
 //! `work` row rather than hiding in the efficiency), then checks itself: the real 1- and 2-thread forward passes of the same build, in
-//! the same run (median of `CSTR_SCALING_REPS`, default 3), against the model's T = 1 and 2
-//! (the model is trusted within 10 %). Each T's trace is the median, task by task, of
-//! `CSTR_SCALING_TRACES` (default 3) traced runs, after one untraced pass that fills the model's
-//! cache of position encodings (a run's first frame also builds them: not in the model). Then
+//! the same run, against the model's T = 1 and 2 (the model is trusted within 10 %). Each T's
+//! trace is the median, task by task, of `CSTR_SCALING_TRACES` (default 3) traced runs, after
+//! one untraced pass that fills the model's cache of position encodings (a run's first frame
+//! also builds them: not in the model) and one traced run per split that is left out (it grows
+//! that split's scratch buffers); the traces and the real runs alternate, round by round. Then
 //! what the model leaves out, measured: a traced run on a real 2-thread pool, each stage's wall
 //! time and how much its work stretched against the one-thread trace (memory bandwidth and
 //! caches the two cores share). `CSTR_SCALING_GAPS=n` lists the `n` longest serial gaps at the
@@ -30,7 +31,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use cstr_benches::{six_layer_weights, synthetic_pair};
-use cstr_core::model::{Cstr, Profile, StageSteps};
+use cstr_core::model::{Cstr, Profile, Stage, StageSteps};
 use cstr_core::{Isa, NormalizedImage, StateDict, load_image};
 use cstr_kernels::par::replay::{Step, makespan, median_of, replay};
 
@@ -77,27 +78,43 @@ fn env_count(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default).max(1)
 }
 
-/// `traces` one-thread traces of the forward pass split for `threads`, each step at its median
-/// time over them.
-fn trace(model: &Cstr, pair: &(NormalizedImage, NormalizedImage), threads: usize, traces: usize) -> StageSteps {
+/// One one-thread trace of the forward pass split for `threads`.
+fn trace_once(model: &Cstr, pair: &(NormalizedImage, NormalizedImage), threads: usize) -> StageSteps {
     let (left, right) = pair;
-    let (h, w) = (left.height, left.width);
-    let one = pool(1);
-    let runs: Vec<StageSteps> = (0..traces)
-        .map(|_| {
-            let mut profile = Profile::default();
-            one.install(|| model.forward_traced(&left.data, &right.data, h, w, threads, &mut profile)).1
-        })
-        .collect();
+    let mut profile = Profile::default();
+    pool(1).install(|| model.forward_traced(&left.data, &right.data, left.height, left.width, threads, &mut profile)).1
+}
+
+/// Several traces of one split as one, each step at its median time over them.
+fn median_trace(runs: &[StageSteps]) -> StageSteps {
     let stages = runs[0].iter().map(|(stage, _)| *stage);
     stages
         .enumerate()
         .map(|(i, stage)| {
             let steps: Vec<Vec<Step>> = runs.iter().map(|run| run[i].1.clone()).collect();
             assert!(runs.iter().all(|run| run[i].0 == stage), "the same stages in every run");
-            (stage, median_of(&steps).expect("the same loops in every run of one split"))
+            let median = median_of(&steps).unwrap_or_else(|| panic!("{}", first_difference(stage, &steps)));
+            (stage, median)
         })
         .collect()
+}
+
+/// Where runs of one split differ in shape (which a split that follows only the thread count
+/// and the input size never does): the stage, the step, and each run's form of it.
+fn first_difference(stage: Stage, runs: &[Vec<Step>]) -> String {
+    let shape = |step: Option<&Step>| match step {
+        None => "nothing".to_string(),
+        Some(Step::Serial(_)) => "a serial gap".to_string(),
+        Some(Step::Region { name, tasks, .. }) => format!("{name} with {} tasks", tasks.len()),
+    };
+    let steps = runs.iter().map(Vec::len).max().unwrap_or(0);
+    for i in 0..steps {
+        let forms: Vec<String> = runs.iter().map(|run| shape(run.get(i))).collect();
+        if forms.iter().any(|f| *f != forms[0]) {
+            return format!("{}: runs differ at step {i}: {}", stage.name(), forms.join(" / "));
+        }
+    }
+    format!("{}: runs differ", stage.name())
 }
 
 /// The tasks' and serial steps' time, without the loops' own overheads (which a trace taken on
@@ -245,6 +262,9 @@ fn main() {
         println!("scaling: nothing measured (run it with `cargo bench`, which passes --bench)");
         return;
     }
+    // The allocator as `cstr-cli` sets it up for the native engine (no huge pages, a short purge
+    // delay), so that the measured runs are the program users run.
+    cstr_alloc::tune_for_native(cstr_alloc::Scope::Process);
     let (dict, weights_name) = weights();
     let isa = Isa::from_env().expect("CSTR_ISA names a level this CPU has");
     let model = Cstr::from_state_dict(&dict, isa).expect("model");
@@ -261,9 +281,29 @@ fn main() {
     // the model's cache, as every frame but a run's first does (the same loops in each trace).
     std::hint::black_box(model.forward(&left.data, &right.data, h, w, None));
     let pair = (left, right);
+    // The first run of each split grows the scratch buffers that split needs (their zero-fills
+    // are loops of their own), which every later frame finds grown: it is left out.
+    for &t in &THREADS {
+        std::hint::black_box(trace_once(&model, &pair, t));
+    }
+    // Rounds of one trace per split and one real run at 1 and 2 threads each (inside their
+    // pools), so that a spell of a neighbour's load on a shared machine falls on every split
+    // and on the check alike rather than on one of them.
+    let pools = [(1, pool(1)), (2, pool(2))];
+    let (mut runs, mut times): (BTreeMap<usize, Vec<StageSteps>>, BTreeMap<usize, Vec<f64>>) = Default::default();
+    for _ in 0..traces {
+        for &t in &THREADS {
+            runs.entry(t).or_default().push(trace_once(&model, &pair, t));
+        }
+        for (t, pool) in &pools {
+            let start = Instant::now();
+            std::hint::black_box(pool.install(|| model.forward(&pair.0.data, &pair.1.data, h, w, None)));
+            times.entry(*t).or_default().push(start.elapsed().as_secs_f64());
+        }
+    }
     let (mut predictions, mut traced) = (Vec::new(), Vec::new());
     for &t in &THREADS {
-        let stages = trace(&model, &pair, t, traces);
+        let stages = median_trace(&runs[&t]);
         // The trace for T threads, replayed on T workers and, for the efficiency, on one.
         let (p, serial) = (predict(&stages, t), predict(&stages, 1));
         eprintln!(
@@ -307,16 +347,7 @@ fn main() {
     let work: Vec<String> = predictions.iter().map(|(_, _, serial)| format!("{:.3}", serial.total / base)).collect();
     println!("| work vs T=1's split | {} |", work.join(" | "));
 
-    // The check: real runs of this build, 1 and 2 threads alternated, each inside its pool.
-    let pools = [(1, pool(1)), (2, pool(2))];
-    let mut times: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-    for _ in 0..env_count("CSTR_SCALING_REPS", 3) {
-        for (t, pool) in &pools {
-            let start = Instant::now();
-            std::hint::black_box(pool.install(|| model.forward(&left.data, &right.data, h, w, None)));
-            times.entry(*t).or_default().push(start.elapsed().as_secs_f64());
-        }
-    }
+    // The check: the real runs of this build against the model's T = 1 and 2.
     let measured: Vec<(usize, f64)> = times.into_iter().map(|(t, v)| (t, median(v))).collect();
     println!();
     for &(t, real) in &measured {
@@ -325,7 +356,7 @@ fn main() {
         let verdict = if error.abs() <= TRUSTED_ERROR { "within" } else { "NOT within" };
         println!(
             "T={t}: measured {real:.3} s (median of {}), predicted {predicted:.3} s: error {:+.1} % ({verdict} {:.0} %)",
-            env_count("CSTR_SCALING_REPS", 3),
+            traces,
             100.0 * error,
             100.0 * TRUSTED_ERROR
         );
