@@ -174,7 +174,7 @@ def test_predict_batch_jobs_must_be_positive(model, pair):
 
 def test_default_plan_splits_a_machine_by_the_scaling_curve():
     assert cstr_rs.default_plan(2) == (1, 2)
-    assert cstr_rs.default_plan(64) == (8, 8)
+    assert cstr_rs.default_plan(64) == (4, 16)
     # Two KITTI pairs' peak estimates (about 270 MiB each) fit in 600 MiB, three do not.
     assert cstr_rs.default_plan(64, memory_limit=600 << 20) == (2, 32)
     assert 1 <= cstr_rs.physical_cores() <= os.cpu_count()

@@ -20,7 +20,7 @@ use crate::{Backend, Error, Result, estimate_peak_bytes};
 /// splits of issue 35 on the 2-core AMD EPYC (Zen 5 class) VM with nothing else running
 /// (2026-12-25). Rerun it and replace the rows when the splits change.
 pub const SCALING_CURVE: &[(usize, f64)] =
-    &[(1, 1.0), (2, 0.982), (4, 0.946), (8, 0.897), (16, 0.799), (32, 0.669), (64, 0.471)];
+    &[(1, 1.0), (2, 0.983), (4, 0.951), (8, 0.905), (16, 0.818), (32, 0.683), (64, 0.516)];
 
 /// The least predicted efficiency a pair's thread count may have: past it, the cores do more
 /// for the batch as another pair in flight than as more threads on this one. Running every pair
@@ -181,8 +181,10 @@ mod tests {
         assert_eq!(threads_per_pair(1), 1);
         assert_eq!(threads_per_pair(2), 2);
         assert_eq!(threads_per_pair(3), 2, "between rows: the row below");
-        assert_eq!(threads_per_pair(16), 8, "at 16 the curve is under {MIN_EFFICIENCY}");
-        assert_eq!(threads_per_pair(64), 8);
+        assert_eq!(threads_per_pair(15), 8, "between rows: the row below");
+        assert_eq!(threads_per_pair(16), 16);
+        assert_eq!(threads_per_pair(31), 16, "at 32 the curve is under {MIN_EFFICIENCY}");
+        assert_eq!(threads_per_pair(64), 16);
         assert_eq!(threads_per_pair(0), 1);
     }
 
@@ -191,10 +193,11 @@ mod tests {
         let kitti = crate::estimate_peak_bytes(375, 1242);
         assert_eq!(default_jobs(2, Some(16 << 30), kitti), 1);
         assert_eq!(default_jobs(8, Some(16 << 30), kitti), 1);
-        assert_eq!(default_jobs(16, Some(16 << 30), kitti), 2);
-        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 8);
-        assert_eq!(default_jobs(128, None, kitti), 16);
-        assert_eq!(default_jobs(44, None, kitti), 5, "44 cores: 5 jobs of 8 threads, 4 cores left");
+        assert_eq!(default_jobs(16, Some(16 << 30), kitti), 1);
+        assert_eq!(default_jobs(15, Some(16 << 30), kitti), 1);
+        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 4);
+        assert_eq!(default_jobs(128, None, kitti), 8);
+        assert_eq!(default_jobs(44, None, kitti), 2, "44 cores: 2 jobs of 16 threads, 12 cores left");
     }
 
     #[test]
@@ -207,7 +210,7 @@ mod tests {
     fn the_default_plan_splits_the_threads_on_the_native_engine_only() {
         let kitti = (375, 1242);
         let native = default_plan(Backend::Native, 64, None, kitti, 1000);
-        assert_eq!(native, JobPlan { jobs: 8, threads_per_job: 8 });
+        assert_eq!(native, JobPlan { jobs: 4, threads_per_job: 16 });
         assert_eq!(default_plan(Backend::Native, 64, None, kitti, 2), JobPlan { jobs: 2, threads_per_job: 32 });
         let tight = default_plan(Backend::Native, 64, Some(600 * MIB), kitti, 1000);
         assert_eq!(tight, JobPlan { jobs: 2, threads_per_job: 32 }, "two KITTI pairs' estimates fit in 600 MiB");

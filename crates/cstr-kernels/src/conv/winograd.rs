@@ -739,7 +739,11 @@ mod tests {
                     (noise(batch * cin * h * w, seed), noise(cout * cin * 9, seed + 1), noise(cout, seed + 2));
                 let filters = Filters::new(&weight, cin, cout);
                 let run = |threads| {
-                    crate::par::record(threads, || conv2d_same(kernel, &x, &filters, Some(&bias), batch, h, w))
+                    crate::par::record(threads, || {
+                        let mut out = vec![0.0; batch * cout * h * w];
+                        conv2d_same_into(kernel, &x, &filters, Some(&bias), batch, h, w, false, &mut out);
+                        out
+                    })
                 };
                 let (want, _) = run(1);
                 for threads in [16, 64, 1000] {

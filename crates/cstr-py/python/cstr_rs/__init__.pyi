@@ -156,7 +156,7 @@ def default_plan(
 
     Example:
         >>> cstr_rs.default_plan(64)
-        (8, 8)
+        (4, 16)
     """
 
 def isa_levels() -> List[str]:
