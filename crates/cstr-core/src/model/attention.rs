@@ -376,8 +376,8 @@ impl MultiheadAttentionRelative {
 
     /// Attention over every sequence of `seqs`: queries from `query`, keys and values from the
     /// same positions of `kv` (or of `query` when `None`), relative encodings `pos` (this
-    /// attention's [`Self::project_positions`] for the sequences' length). The result is written to or added into `out` at the query positions.
-    /// All buffers are `[images·h·w, C]`.
+    /// attention's [`Self::project_positions`] for the sequences' length). The result is
+    /// written to or added into `out` at the query positions. All buffers are `[images·h·w, C]`.
     pub fn forward(
         &self,
         seqs: Sequences,
