@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use cstr_kernels::conv::layer::Conv;
 pub use cstr_kernels::conv::layer::ConvSpec;
 pub use cstr_kernels::linear::Linear;
-use cstr_kernels::{Isa, layer_norm};
+use cstr_kernels::{Isa, buffers, layer_norm};
 
 use crate::error::Result;
 use crate::precision::Precision;
@@ -272,15 +272,25 @@ pub fn nearest_indices(input: usize, output: usize) -> Vec<usize> {
     (0..output).map(|o| ((o as f32 * scale).floor() as usize).min(input - 1)).collect()
 }
 
-/// Nearest resize of a row-major `[h, w]` plane.
+/// Nearest resize of a row-major `[h, w]` plane, bands of output rows in parallel (each row a
+/// gather from one source row: no sums, so any split gives the same values).
 pub fn resize_nearest(plane: &[f32], h: usize, w: usize, out_h: usize, out_w: usize) -> Vec<f32> {
-    let rows = nearest_indices(h, out_h);
-    let cols = nearest_indices(w, out_w);
-    let mut out = Vec::with_capacity(out_h * out_w);
-    for &r in &rows {
-        let src = &plane[r * w..(r + 1) * w];
-        out.extend(cols.iter().map(|&c| src[c]));
+    if out_h == 0 || out_w == 0 {
+        return Vec::new();
     }
+    let (rows, cols) = (nearest_indices(h, out_h), nearest_indices(w, out_w));
+    let mut out = buffers::zeros(out_h * out_w);
+    let band = out_h.div_ceil(4 * par::threads());
+    par::for_each(
+        "blocks.resize_nearest",
+        out.par_chunks_mut(band * out_w).zip(rows.par_chunks(band)),
+        |(out, rows)| {
+            for (row, &r) in out.chunks_mut(out_w).zip(rows) {
+                let src = &plane[r * w..(r + 1) * w];
+                row.iter_mut().zip(&cols).for_each(|(o, &c)| *o = src[c]);
+            }
+        },
+    );
     out
 }
 
@@ -295,6 +305,21 @@ mod tests {
         let value = |(i0, i1, l): (usize, usize, f64)| [10.0, 20.0][i0] * (1.0 - l) + [10.0, 20.0][i1] * l;
         let got: Vec<f64> = taps.into_iter().map(value).collect();
         assert_eq!(got, vec![10.0, 12.5, 17.5, 20.0]);
+    }
+
+    /// Every band split (one thread's, 64 threads' in a recording) gives the naive gather.
+    #[test]
+    fn nearest_resize_is_the_gather_of_the_nearest_indices_on_any_split() {
+        for (h, w, out_h, out_w) in [(94, 311, 375, 1242), (3, 5, 7, 2), (1, 1, 4, 3), (6, 9, 1, 1), (4, 4, 0, 3)] {
+            let plane: Vec<f32> = (0..h * w).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let (rows, cols) = (nearest_indices(h, out_h), nearest_indices(w, out_w));
+            let want: Vec<f32> =
+                rows.iter().flat_map(|&r| cols.iter().map(|&c| plane[r * w + c]).collect::<Vec<_>>()).collect();
+            let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+            assert_eq!(one.install(|| resize_nearest(&plane, h, w, out_h, out_w)), want, "{h}x{w} -> {out_h}x{out_w}");
+            let (many, _) = par::record(64, || resize_nearest(&plane, h, w, out_h, out_w));
+            assert_eq!(many, want, "{h}x{w} -> {out_h}x{out_w}, split for 64 threads");
+        }
     }
 
     #[test]
