@@ -11,7 +11,7 @@
 use cstr_kernels::par;
 use rayon::prelude::*;
 
-use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps, relu_in_place};
+use super::blocks::{Conv2d, ConvSpec, FeatureMap, linear_taps, relu_in_place, zip_map_in_place};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 use cstr_kernels::{Isa, buffers};
@@ -56,14 +56,7 @@ impl BasicBlock {
             Some(ds) => conv_pair(ds, &x),
             None => x,
         };
-        const CHUNK: usize = 1 << 14;
-        par::for_each(
-            "backbone.residual_add",
-            y.data.par_chunks_mut(CHUNK).zip(identity.data.par_chunks(CHUNK)),
-            |(o, i)| {
-                o.iter_mut().zip(i).for_each(|(o, &i)| *o = (*o + i).max(0.0));
-            },
-        );
+        zip_map_in_place("backbone.residual_add", &mut y.data, &identity.data, |o, i| (o + i).max(0.0));
         y
     }
 }

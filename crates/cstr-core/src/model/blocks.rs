@@ -32,6 +32,16 @@ pub fn map_in_place(name: &'static str, x: &mut [f32], f: impl Fn(f32) -> f32 + 
     par::for_each(name, x.par_chunks_mut(chunk), |c| c.iter_mut().for_each(|v| *v = f(*v)));
 }
 
+/// `x = f(x, y)` elementwise over two slices of one length, in parallel chunks, as region
+/// `name`.
+pub fn zip_map_in_place(name: &'static str, x: &mut [f32], y: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) {
+    assert_eq!(x.len(), y.len(), "{name}: slices of one length");
+    let chunk = elementwise_chunk(x.len());
+    par::for_each(name, x.par_chunks_mut(chunk).zip(y.par_chunks(chunk)), |(x, y)| {
+        x.iter_mut().zip(y).for_each(|(x, &y)| *x = f(*x, y));
+    });
+}
+
 /// `x = max(x, 0)` elementwise, in parallel chunks.
 pub fn relu_in_place(x: &mut [f32]) {
     map_in_place("blocks.relu", x, |v| v.max(0.0));

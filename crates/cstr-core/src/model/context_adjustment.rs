@@ -14,10 +14,9 @@
 //! activation rows of a column strip.
 
 use cstr_kernels::conv::residual::residual_block;
-use cstr_kernels::{Isa, buffers, par};
-use rayon::prelude::*;
+use cstr_kernels::{Isa, buffers};
 
-use super::blocks::{Conv2d, ConvSpec, elementwise_chunk, map_in_place, relu_in_place};
+use super::blocks::{Conv2d, ConvSpec, map_in_place, relu_in_place, zip_map_in_place};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -132,20 +131,9 @@ impl ContextAdjustmentLayer {
         }
         let mut disparity = self.out_conv.forward_host(&feat, h, w);
         drop(feat);
-        let chunk = elementwise_chunk(hw);
-        par::for_each(
-            "cal.denormalise",
-            disparity.par_chunks_mut(chunk).zip(disp_n.par_chunks(chunk)),
-            |(residual, disp_n)| {
-                residual.iter_mut().zip(disp_n).for_each(|(r, &d)| *r = ((d + *r) as f64 * std + mean) as f32);
-            },
-        );
+        zip_map_in_place("cal.denormalise", &mut disparity, disp_n, |r, d| ((d + r) as f64 * std + mean) as f32);
 
-        par::for_each(
-            "cal.normalise_occlusion",
-            input[..hw].par_chunks_mut(chunk).zip(occlusion.par_chunks(chunk)),
-            |(o_n, o)| o_n.iter_mut().zip(o).for_each(|(o_n, &o)| *o_n = (o - 0.5) / 0.5),
-        );
+        zip_map_in_place("cal.normalise_occlusion", &mut input[..hw], occlusion, |_, o| (o - 0.5) / 0.5);
         let [c0, c1, c3, c4, c6] = &self.occ_head;
         let mut x = c1.forward_host(&c0.forward_host(&input, h, w), h, w);
         drop(input);
