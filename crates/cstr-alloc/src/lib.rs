@@ -16,6 +16,12 @@
 //! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back; what
 //! was freed before then is purged at once, or it would keep the default delay's expiry.
 //!
+//! Its large blocks are not mimalloc's (module `large`): a block of 1 MiB or more is mapped by
+//! itself, kept when freed for the next request it fits (never more kept and in use together than
+//! the most ever in use at once), and unmapped by a thread of its own. With mimalloc's short purge
+//! delay, the forward pass's activations were purged and faulted in again a few hundred times a
+//! frame, on the thread every other one waited for.
+//!
 //! The wheel lives in the user's Python process, whose other libraries' pages are not ours to
 //! change: there the native engine sets only mimalloc's options ([`Scope::Allocator`]). With
 //! `allow_thp` off mimalloc stops advising the regions it maps from then on `MADV_HUGEPAGE`, so
@@ -24,8 +30,10 @@
 
 use std::ffi::{c_int, c_long};
 
+mod large;
+
 #[global_allocator]
-static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOCATOR: large::Allocator = large::Allocator;
 
 /// mimalloc 3's option numbers (`mi_option_t` in `mimalloc.h` of the bundled v3 sources; the
 /// `libmimalloc-sys` crate does not export them). The test below checks them against the
@@ -87,8 +95,9 @@ pub enum Scope {
     Allocator,
 }
 
-/// Sets the allocator up for the native engine before its model is loaded: no huge pages and a
-/// short purge delay (the burn engine keeps mimalloc's defaults: call nothing for it).
+/// Sets the allocator up for the native engine before its model is loaded: no huge pages, a
+/// short purge delay, and freed large blocks kept for the next ones (`large`; the burn engine
+/// keeps mimalloc's defaults: call nothing for it).
 pub fn tune_for_native(scope: Scope) {
     if scope == Scope::Process {
         disable_huge_pages();
@@ -96,6 +105,7 @@ pub fn tune_for_native(scope: Scope) {
     set_option(ALLOW_THP, 0);
     set_option(PURGE_DELAY, NATIVE_PURGE_DELAY_MS);
     purge_what_was_freed();
+    large::enable();
 }
 
 /// Hands what was freed before the tuning back to the OS now. mimalloc keeps one purge expiry
