@@ -74,7 +74,8 @@ pub struct Buffers {
     rows: Vec<f32>,
     /// `[32, QUERIES, LANES]`, empty unless the level asks for it
     splats: Vec<f32>,
-    /// bf16: `[VALUE_ROWS, ⌈L/2⌉]` pairs of probabilities (keys 2m, 2m + 1) of one value block
+    /// bf16: `[QUERIES, ⌈L/2⌉]` pairs of softmax numerators (keys 2m, 2m + 1) of one block of
+    /// queries, as its softmax writes them
     probs: Vec<f32>,
 }
 
@@ -274,17 +275,19 @@ pub(crate) trait Products<K: Kernel> {
         None
     }
 
-    /// The probabilities of `count` rows as the value product reads them, from `rows` (the
-    /// first row's first probability, rows `row` apart, `len` each): `(slice, row stride,
-    /// steps)`, the rows themselves in f32, pairs of keys in `pairs` in bf16.
+    /// The softmax of a block's first `valid` rows of logits (`row_len_valid = (row, len,
+    /// valid)`: row r's `len` logits at `rows[r·row..]`): `inv[r]` = 1 / the sum of its numerators, and the numerators as the
+    /// value product reads them, `(slice, row stride, steps)` from the block's first row,
+    /// `QUERIES` rows of it. In f32 the numerators overwrite the logits; in bf16 they are
+    /// rounded into pairs of keys in `pairs` as they are computed, in the same pass (the f32
+    /// numerators are never stored).
     ///
     /// # Safety
-    /// As [`Products::prepare`]; `rows` holds `(count − 1)·row + len` values.
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    /// As [`Products::prepare`]; `rows` holds `(QUERIES − 1)·row + len` values, `valid ≤ QUERIES`.
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        row_len_valid: (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize);
 }
@@ -350,19 +353,22 @@ impl<K: Kernel> Products<K> for F32 {
     }
 
     #[inline(always)]
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        (row, len, valid): (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         _pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize) {
-        (&rows[..(count - 1) * row + len], row, len)
+        for (r, inv) in inv.iter_mut().enumerate().take(valid) {
+            // SAFETY: the level's features (this function's contract).
+            *inv = 1.0 / unsafe { softmax_numerators::<K>(&mut rows[r * row..][..len]) };
+        }
+        (&rows[..(QUERIES - 1) * row + len], row, len)
     }
 }
 
 /// The bf16 products: q, k, v and the encodings rounded to bf16 (to nearest even) once per
-/// head, the softmax numerators once per value block, and every product a [`PairDot`] of two
+/// head, the softmax numerators as the softmax computes them, and every product a [`PairDot`] of two
 /// exact products summed in f32. A logit sums 16 channel pairs, `q·key + q·k_r + key·q_r` each
 /// (three dot products: `key + k_r` would be a second rounding); the value product sums pairs
 /// of keys. Everything else (the softmax, its denominators) stays f32.
@@ -512,18 +518,17 @@ impl<K: PairDot> Products<K> for Bf16 {
     }
 
     #[inline(always)]
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        (row, len, valid): (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize) {
         let steps = len.div_ceil(2);
-        pairs.resize(count * steps, 0.0);
-        for (r, dst) in pairs.chunks_mut(steps).enumerate() {
-            // SAFETY: the features (this function's contract); row r < count holds len values.
-            unsafe { Self::pack_consecutive::<K>(&rows[r * row..][..len], dst) };
+        pairs.resize(QUERIES * steps, 0.0);
+        for (r, (inv, dst)) in inv.iter_mut().zip(pairs.chunks_mut(steps)).enumerate().take(valid) {
+            // SAFETY: the features (this function's contract); row r < valid holds len logits.
+            *inv = 1.0 / unsafe { softmax_pairs::<K>(&mut rows[r * row..][..len], dst) };
         }
         (&pairs[..], steps, steps)
     }
@@ -638,14 +643,9 @@ pub(crate) unsafe fn softmax_numerators<K: Kernel>(row: &mut [f32]) -> f32 {
     let (n, lanes) = (row.len(), K::V::LANES);
     let full = n / lanes * lanes;
     // SAFETY: the level's features; every unmasked access is inside `j0 + LANES ≤ full ≤ n`,
-    // the masked ones touch only lanes below n.
+    // the tail's touch only lanes below n.
     unsafe {
-        let mut max = K::V::splat(f32::NEG_INFINITY);
-        for j0 in (0..full).step_by(lanes) {
-            max = max.max(K::V::load(row.as_ptr().add(j0)));
-        }
-        // The maximum is exact in any order: the tail may join it as scalars.
-        let max = K::V::splat(row[full..].iter().copied().fold(max.reduce_max(), f32::max));
+        let max = row_max::<K>(row);
         let ptr = row.as_mut_ptr();
         let mut sum = K::V::zero();
         for j0 in (0..full).step_by(lanes) {
@@ -654,11 +654,94 @@ pub(crate) unsafe fn softmax_numerators<K: Kernel>(row: &mut [f32]) -> f32 {
             sum = sum.add(e);
         }
         if full < n {
-            let m = K::V::range_mask(full as isize, n as isize);
-            let e = exp::<K>(K::V::load_masked(m, ptr.add(full)).sub(max));
-            e.store_masked(m, ptr.add(full));
-            // Read back: the tail's numerators and zeros, so the other lanes' sums stay as they were.
-            sum = sum.add(K::V::load_masked(m, ptr.add(full)));
+            sum = sum.add(tail_numerators::<K>(ptr.add(full), n - full, max));
+        }
+        sum.reduce_add()
+    }
+}
+
+/// The maximum of a row, as a vector of copies (exact in any order, so every softmax below
+/// shares it).
+///
+/// # Safety
+/// The level's CPU features.
+#[inline(always)]
+unsafe fn row_max<K: Kernel>(row: &[f32]) -> K::V {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    let full = n / lanes * lanes;
+    // SAFETY: the level's features; every load is inside `j0 + LANES ≤ full ≤ n`.
+    unsafe {
+        let mut max = K::V::splat(f32::NEG_INFINITY);
+        for j0 in (0..full).step_by(lanes) {
+            max = max.max(K::V::load(row.as_ptr().add(j0)));
+        }
+        // The tail may join as scalars.
+        K::V::splat(row[full..].iter().copied().fold(max.reduce_max(), f32::max))
+    }
+}
+
+/// The numerators `e^(x − max)` of the `lanes` values from `p` (the first `count` of them, the
+/// rest zero), with `p` valid for those `count` and writable there: a masked tail is stored and
+/// read back, so that its other lanes are zeros as the full vectors' sums and pairs expect.
+///
+/// # Safety
+/// The level's CPU features; `p` valid for `count ≤ LANES` values.
+#[inline(always)]
+unsafe fn tail_numerators<K: Kernel>(p: *mut f32, count: usize, max: K::V) -> K::V {
+    // SAFETY: the level's features; the mask keeps every access below `count`.
+    unsafe {
+        let m = K::V::range_mask(0, count as isize);
+        let e = exp::<K>(K::V::load_masked(m, p).sub(max));
+        e.store_masked(m, p);
+        K::V::load_masked(m, p)
+    }
+}
+
+/// [`softmax_numerators`] of one row, rounded into pairs of neighbours
+/// (`pairs[m] = pair(e_2m, e_2m+1)`, the value past an odd row's end zero) as they are
+/// computed, for the bf16 value product: the same numerators, sum and rounding as
+/// [`softmax_numerators`] then [`PairDot::round_consecutive`] of its output (the same bits), in
+/// one pass. The row is overwritten where its last vector is partial (the numerators of that
+/// tail); the rest keeps its logits. Returns the sum.
+///
+/// # Safety
+/// The level's CPU features and its bf16 dot product; `pairs` holds `⌈len / 2⌉` values.
+#[inline(always)]
+pub(crate) unsafe fn softmax_pairs<K: PairDot>(row: &mut [f32], pairs: &mut [f32]) -> f32 {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    assert_eq!(pairs.len(), n.div_ceil(2), "bf16 softmax pairs");
+    // SAFETY: the level's features; the unmasked loads read below `j0 + 2·LANES ≤ n` and store
+    // pairs below `j0/2 + LANES ≤ n/2`; the tail's accesses are masked to `n` and `⌈n/2⌉`.
+    unsafe {
+        let max = row_max::<K>(row);
+        let (src, dst) = (row.as_mut_ptr(), pairs.as_mut_ptr());
+        let mut sum = K::V::zero();
+        let mut j0 = 0;
+        // The sum adds the vectors in the row's order, as `softmax_numerators` does.
+        while j0 + 2 * lanes <= n {
+            let a = exp::<K>(K::V::load(src.add(j0)).sub(max));
+            let b = exp::<K>(K::V::load(src.add(j0 + lanes)).sub(max));
+            sum = sum.add(a).add(b);
+            K::round_consecutive(a, b).store(dst.add(j0 / 2));
+            j0 += 2 * lanes;
+        }
+        if j0 < n {
+            let rest = n - j0;
+            let a = if rest >= lanes {
+                exp::<K>(K::V::load(src.add(j0)).sub(max))
+            } else {
+                tail_numerators::<K>(src.add(j0), rest, max)
+            };
+            sum = sum.add(a);
+            let b = if rest > lanes {
+                let b = tail_numerators::<K>(src.add(j0 + lanes), rest - lanes, max);
+                sum = sum.add(b);
+                b
+            } else {
+                K::V::zero()
+            };
+            let stored = K::V::range_mask(0, rest.div_ceil(2) as isize);
+            K::round_consecutive(a, b).store_masked(stored, dst.add(j0 / 2));
         }
         sum.reduce_add()
     }
@@ -742,14 +825,11 @@ impl<
             // SAFETY: see `logits_block`.
             unsafe { Self::logits_block::<P>(h, &ops, &mut bufs.splats, i0, &mut bufs.rows) };
             let mut inv = [0f32; QUERIES];
-            for (r, inv) in inv.iter_mut().enumerate().take(valid) {
-                // SAFETY: the level's features (this function's contract).
-                *inv = 1.0 / unsafe { softmax_numerators::<K>(Self::logits_row(&mut bufs.rows, l, r)) };
-            }
+            let rows = &mut bufs.rows[Self::PAD..][..(QUERIES - 1) * row + l];
+            // SAFETY: the features (this function's contract); `rows` as asked.
+            let (probs, prob_row, steps) = unsafe { P::softmax(rows, (row, l, valid), &mut inv, &mut bufs.probs) };
             for r0 in (0..valid).step_by(VALUE_ROWS) {
-                let rows = &bufs.rows[r0 * row + Self::PAD..][..(VALUE_ROWS - 1) * row + l];
-                // SAFETY: the features (this function's contract); `rows` as asked.
-                let probs = unsafe { P::probabilities(rows, row, l, VALUE_ROWS, &mut bufs.probs) };
+                let probs = (&probs[r0 * prob_row..], prob_row, steps);
                 let inv: &[f32; VALUE_ROWS] = inv[r0..r0 + VALUE_ROWS].try_into().expect("value block rows");
                 for c0 in (0..HEAD_DIM).step_by(VALUE_VECS * Self::LANES) {
                     let block = ValueBlock { i0: i0 + r0, valid: VALUE_ROWS.min(valid - r0), c0 };
@@ -948,7 +1028,7 @@ impl<
 
     /// `out[i, c0..] = inv[r] · Σ_j probs[r·prob_row + j] · values[j, c0..]` over the value
     /// product's steps j (keys, or pairs of keys) for the `valid` queries i = i0 + r,
-    /// `VALUE_VECS` vectors of channels from c0; `probs` as [`Products::probabilities`] gives
+    /// `VALUE_VECS` vectors of channels from c0; `probs` as [`Products::softmax`] gives
     /// them.
     ///
     /// # Safety
@@ -1053,6 +1133,8 @@ pub(crate) mod levels {
         pub round_pairs: fn(&[f32], &[f32], &mut [u32]),
         /// `(a, b) → pairs of neighbours` of `LANES` values each
         pub round_consecutive: fn(&[f32], &[f32], &mut [u32]),
+        /// [`softmax_pairs`]: `(row, pairs) → sum`
+        pub softmax_pairs: fn(&mut [f32], &mut [u32]) -> f32,
     }
 
     fn bf16_level<K: PairDot>(name: &'static str) -> Option<Bf16Level> {
@@ -1069,7 +1151,22 @@ pub(crate) mod levels {
             add_logits: add_head_logits_bf16::<K>,
             round_pairs: round::<K, false>,
             round_consecutive: round::<K, true>,
+            softmax_pairs: |row, pairs| {
+                // SAFETY: the level and its dot product were checked when `Bf16Level` was made.
+                unsafe { bf16_softmax::<K>(row, pairs) }
+            },
         })
+    }
+
+    /// [`softmax_pairs`] with the x86 bf16 levels' features, as [`rounded`].
+    ///
+    /// # Safety
+    /// The level's features and its dot product.
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512bf16"))]
+    #[cfg_attr(target_arch = "aarch64", target_feature(enable = "bf16"))]
+    unsafe fn bf16_softmax<K: PairDot>(row: &mut [f32], pairs: &mut [u32]) -> f32 {
+        // SAFETY: this function's contract; u32 and f32 have the same size and alignment.
+        unsafe { softmax_pairs::<K>(row, std::slice::from_raw_parts_mut(pairs.as_mut_ptr().cast(), pairs.len())) }
     }
 
     /// The level's [`PairDot::round_consecutive`] or [`PairDot::round_pairs`] of one vector
@@ -1197,6 +1294,40 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// The bf16 softmax's pairs are the f32 softmax's numerators rounded as the vector
+    /// conversions round them, and its sum is the f32 softmax's, bit for bit, on lengths
+    /// around every multiple of the lane width (odd ones: the last pair's second value is
+    /// zero) and on rows whose numerators reach the subnormals and zero.
+    #[test]
+    fn bf16_softmax_pairs_are_the_f32_softmax_rounded() {
+        let f32_levels = levels::available();
+        for level in levels::bf16() {
+            let f32_softmax =
+                f32_levels.iter().find(|l| l.name == level.name).expect("the bf16 level's f32 form").softmax;
+            for (seed, len) in
+                [1, 2, 3, 5, 15, 16, 17, 31, 32, 33, 47, 48, 63, 64, 65, 100, 311].into_iter().enumerate()
+            {
+                let mut row: Vec<f32> = noise(len, 40 + seed as u64).iter().map(|&x| x * 60.0).collect();
+                row[len / 2] = -f32::MAX;
+                let mut numerators = row.clone();
+                let want_sum = f32_softmax(&mut numerators);
+                let mut pairs = vec![0u32; len.div_ceil(2)];
+                let sum = (level.softmax_pairs)(&mut row.clone(), &mut pairs);
+                assert_eq!(sum.to_bits(), want_sum.to_bits(), "{} len {len}: sum {sum} vs {want_sum}", level.name);
+                for (m, &got) in pairs.iter().enumerate() {
+                    let (a, b) = (numerators[2 * m], numerators.get(2 * m + 1).copied().unwrap_or(0.0));
+                    assert_eq!(
+                        got,
+                        converted(a) | converted(b) << 16,
+                        "{} len {len}: pair {m} ({a:e}, {b:e})",
+                        level.name
+                    );
+                }
+                assert!(numerators.iter().any(|&e| e == 0.0 || e.is_subnormal()) || len < 3, "len {len}: no underflow");
             }
         }
     }
