@@ -86,6 +86,8 @@ pub struct Buffers {
 pub(crate) struct Packed {
     /// `[32, PAD + L + PAD]` f32 keys, transposed
     keys_t: Vec<f32>,
+    /// bf16: `[L, 16]` the channel pairs of each key, before they are transposed into `key_pairs`
+    key_rows: Vec<f32>,
     /// bf16: `[16, PAD + L + PAD]`, channel pairs (2p, 2p + 1) of the transposed keys
     key_pairs: Vec<f32>,
     /// bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r` by position, zero
@@ -109,6 +111,26 @@ pub(crate) struct Operands<'a> {
     enc_start: usize,
     values: &'a [f32],
     value_row: usize,
+}
+
+/// A row-major matrix that [`Kernel::transpose`] reads: `len` rows of `columns` values, `stride`
+/// apart, in `data`.
+pub(crate) struct Rows<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub len: usize,
+    pub columns: usize,
+}
+
+impl Rows<'_> {
+    /// Panics unless every value of the rows lies inside `data`.
+    fn check(&self) {
+        assert!(
+            self.stride >= self.columns
+                && (self.len == 0 || self.data.len() >= (self.len - 1) * self.stride + self.columns),
+            "transposed rows"
+        );
+    }
 }
 
 /// What [`Kernel::run`] computes for one head.
@@ -154,13 +176,14 @@ pub(crate) trait Kernel {
     /// The level's CPU features.
     unsafe fn scale(p: Self::V, n: Self::V, x: Self::V) -> Self::V;
 
-    /// `keys_t[ch·row + j] = k[j·stride + ch]` for `j < L`, `row ≥ L`, `keys_t` holding
-    /// `31·row + L` values.
+    /// `dst[c·row + j] = src[j·stride + c]` for the rows `j < len` and columns `c < columns` of
+    /// `src` ([`Rows`], checked), `row ≥ len`, `dst` holding `(columns − 1)·row + len` values:
+    /// the keys' channels (f32), or their channel pairs (bf16), by key.
     ///
     /// # Safety
-    /// The level's CPU features; `h` checked.
-    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32], row: usize) {
-        copy_keys(h, 0, keys_t, row);
+    /// The level's CPU features.
+    unsafe fn transpose(src: &Rows, dst: &mut [f32], row: usize) {
+        copy_columns(src, 0, dst, row);
     }
 
     /// [`Blocking::run`] with the level's CPU features and blocking.
@@ -303,9 +326,10 @@ impl<K: Kernel> Products<K> for F32 {
     #[inline(always)]
     unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
         packed.keys_t.resize(HEAD_DIM * key_row, 0.0);
-        // SAFETY: the level's features, `h` checked (this function's contract); from the first
-        // margin on, `keys_t` holds 31·row + L values.
-        unsafe { K::transpose_keys(h, &mut packed.keys_t[pad..], key_row) };
+        let keys = Rows { data: h.p.k, stride: h.p.stride, len: h.len, columns: HEAD_DIM };
+        // SAFETY: the level's features (this function's contract); from the first margin on,
+        // `keys_t` holds 31·row + L values.
+        unsafe { transpose_checked::<K>(&keys, &mut packed.keys_t[pad..], key_row) };
     }
 
     fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
@@ -446,15 +470,20 @@ impl<K: PairDot> Products<K> for Bf16 {
 
     #[inline(always)]
     unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
-        // SAFETY: as for f32 (this function's contract).
-        unsafe { <F32 as Products<K>>::prepare(h, packed, key_row, pad) };
         let pairs = HEAD_DIM / 2;
-        packed.key_pairs.resize(pairs * key_row, 0.0);
-        for (p, dst) in packed.key_pairs.chunks_mut(key_row).enumerate() {
-            let (lo, hi) = (&packed.keys_t[2 * p * key_row..], &packed.keys_t[(2 * p + 1) * key_row..]);
-            // SAFETY: the features (this function's contract).
-            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        // Each key's channels rounded into their pairs (one conversion per key), then those rows
+        // transposed: half the values of transposing the f32 keys, and no second pass over them.
+        packed.key_rows.resize(h.len * pairs, 0.0);
+        for (key, dst) in h.p.k.chunks(h.p.stride).zip(packed.key_rows.chunks_mut(pairs)) {
+            // SAFETY: the features (this function's contract); each of the L keys (checked `h`)
+            // has 32 channels.
+            unsafe { Self::pack_consecutive::<K>(&key[..HEAD_DIM], dst) };
         }
+        packed.key_pairs.resize(pairs * key_row, 0.0);
+        let key_rows = Rows { data: &packed.key_rows, stride: pairs, len: h.len, columns: pairs };
+        // SAFETY: the features (this function's contract); from the first margin on,
+        // `key_pairs` holds 15·row + L values.
+        unsafe { transpose_checked::<K>(&key_rows, &mut packed.key_pairs[pad..], key_row) };
         let (np, before, enc_row) = (2 * h.len - 1, Self::BEFORE, Self::encoding_row(h.len, K::V::LANES));
         for (dst, src) in [(&mut packed.k_r_pairs, h.p.k_r), (&mut packed.q_r_pairs, h.p.q_r)] {
             dst.resize(pairs * enc_row, 0.0);
@@ -598,13 +627,28 @@ pub(crate) fn add_head_logits_bf16<K: PairDot>(h: &Head, bufs: &mut Buffers, sum
     unsafe { K::run_bf16(h, bufs, Task::AddLogits { summed }) }
 }
 
-/// `keys_t[ch·row + j] = k[j·stride + ch]` for the keys `j ≥ from` (`h` checked, `keys_t`
-/// holding `31·row + L` values).
+/// [`Kernel::transpose`] after checking `src` and `dst` against each other.
+///
+/// # Safety
+/// The level's CPU features.
 #[inline(always)]
-pub(crate) fn copy_keys(h: &Head, from: usize, keys_t: &mut [f32], row: usize) {
-    for (j, key) in h.p.k.chunks(h.p.stride).take(h.len).enumerate().skip(from) {
-        for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
-            keys_t[ch * row + j] = x;
+unsafe fn transpose_checked<K: Kernel>(src: &Rows, dst: &mut [f32], row: usize) {
+    src.check();
+    assert!(
+        src.len == 0 || row >= src.len && dst.len() >= (src.columns - 1) * row + src.len,
+        "transposed rows' destination"
+    );
+    // SAFETY: the features (this function's contract); `src` and `dst` checked.
+    unsafe { K::transpose(src, dst, row) }
+}
+
+/// `dst[c·row + j] = src[j·stride + c]` for the rows `j ≥ from` ([`Kernel::transpose`]'s
+/// bounds; out-of-bounds indices panic).
+#[inline(always)]
+pub(crate) fn copy_columns(src: &Rows, from: usize, dst: &mut [f32], row: usize) {
+    for (j, values) in src.data.chunks(src.stride).take(src.len).enumerate().skip(from) {
+        for (c, &x) in values[..src.columns].iter().enumerate() {
+            dst[c * row + j] = x;
         }
     }
 }
@@ -680,6 +724,29 @@ unsafe fn row_max<K: Kernel>(row: &[f32]) -> K::V {
     }
 }
 
+/// [`row_max`] with a partial last vector taken as one more whole vector that ends with the row
+/// (overlapping the one before: the maximum does not mind) rather than value by value: the
+/// same maximum for rows of at least `LANES` values that are not NaN.
+///
+/// # Safety
+/// The level's CPU features.
+#[inline(always)]
+unsafe fn row_max_overlapping<K: Kernel>(row: &[f32]) -> K::V {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    if n < lanes || n.is_multiple_of(lanes) {
+        // SAFETY: the level's features (this function's contract).
+        return unsafe { row_max::<K>(row) };
+    }
+    // SAFETY: the level's features; every load is inside `j0 + LANES ≤ n`.
+    unsafe {
+        let mut max = K::V::load(row.as_ptr().add(n - lanes));
+        for j0 in (0..n - lanes).step_by(lanes) {
+            max = max.max(K::V::load(row.as_ptr().add(j0)));
+        }
+        K::V::splat(max.reduce_max())
+    }
+}
+
 /// The numerators `e^(x − max)` of the `lanes` values from `p` (the first `count` of them, the
 /// rest zero), with `p` valid for those `count` and writable there: a masked tail is stored and
 /// read back, so that its other lanes are zeros as the full vectors' sums and pairs expect.
@@ -700,8 +767,8 @@ unsafe fn tail_numerators<K: Kernel>(p: *mut f32, count: usize, max: K::V) -> K:
 /// [`softmax_numerators`] of one row, rounded into pairs of neighbours
 /// (`pairs[m] = pair(e_2m, e_2m+1)`, the value past an odd row's end zero) as they are
 /// computed, for the bf16 value product: the same numerators, sum and rounding as
-/// [`softmax_numerators`] then [`PairDot::round_consecutive`] of its output (the same bits), in
-/// one pass. The row is overwritten where its last vector is partial (the numerators of that
+/// [`softmax_numerators`] then [`PairDot::round_consecutive`] of its output (the same bits for
+/// logits that are not NaN), in one pass. The row is overwritten where its last vector is partial (the numerators of that
 /// tail); the rest keeps its logits. Returns the sum.
 ///
 /// # Safety
@@ -713,7 +780,7 @@ pub(crate) unsafe fn softmax_pairs<K: PairDot>(row: &mut [f32], pairs: &mut [f32
     // SAFETY: the level's features; the unmasked loads read below `j0 + 2·LANES ≤ n` and store
     // pairs below `j0/2 + LANES ≤ n/2`; the tail's accesses are masked to `n` and `⌈n/2⌉`.
     unsafe {
-        let max = row_max::<K>(row);
+        let max = row_max_overlapping::<K>(row);
         let (src, dst) = (row.as_mut_ptr(), pairs.as_mut_ptr());
         let mut sum = K::V::zero();
         let mut j0 = 0;
@@ -1108,6 +1175,8 @@ pub(crate) mod levels {
         /// `e^x` of `LANES` values
         pub exp: fn(&[f32], &mut [f32]),
         pub softmax: fn(&mut [f32]) -> f32,
+        /// [`Kernel::transpose`], checked: `(src, dst, row)`
+        pub transpose: fn(&Rows, &mut [f32], usize),
     }
 
     fn level<K: Kernel>(name: &'static str) -> Option<Level> {
@@ -1120,7 +1189,17 @@ pub(crate) mod levels {
             // SAFETY: the level was checked when `Level` was made.
             unsafe { softmax_numerators::<K>(row) }
         }
-        K::available().then_some(Level { name, lanes: K::V::LANES, exp: exp_lanes::<K>, softmax: softmax::<K> })
+        fn transpose<K: Kernel>(src: &Rows, dst: &mut [f32], row: usize) {
+            // SAFETY: the level was checked when `Level` was made.
+            unsafe { transpose_checked::<K>(src, dst, row) }
+        }
+        K::available().then_some(Level {
+            name,
+            lanes: K::V::LANES,
+            exp: exp_lanes::<K>,
+            softmax: softmax::<K>,
+            transpose: transpose::<K>,
+        })
     }
 
     /// One level's bf16 form under test: its name, its summed logits, and its rounding into
@@ -1216,7 +1295,7 @@ pub(crate) mod levels {
 #[cfg(test)]
 mod tests {
     use super::levels;
-    use super::{HEAD_DIM, Head};
+    use super::{HEAD_DIM, Head, Rows};
     use crate::attention::Projections;
     use crate::bf16;
     use crate::testing::noise;
@@ -1328,6 +1407,34 @@ mod tests {
                     );
                 }
                 assert!(numerators.iter().any(|&e| e == 0.0 || e.is_subnormal()) || len < 3, "len {len}: no underflow");
+            }
+        }
+    }
+
+    /// Every level's transpose moves each value's bits to its place and writes nothing else,
+    /// for the keys' shapes (32 channels at the model's strides, 16 pairs packed tight) at
+    /// lengths around the lane widths, tiny and odd ones included.
+    #[test]
+    fn transpose_moves_every_value_and_nothing_else() {
+        let levels = levels::available();
+        if levels.is_empty() {
+            eprintln!("skipped: this CPU has no level of the blocked attention kernel");
+        }
+        let shapes = [(1, 16, 16), (1, 32, 35), (3, 16, 16), (15, 16, 17), (16, 32, 32), (17, 16, 16), (33, 32, 96)];
+        for level in levels {
+            for (seed, (len, columns, stride)) in shapes.into_iter().chain([(311, 16, 16), (311, 32, 384)]).enumerate()
+            {
+                let data = noise((len - 1) * stride + columns, 60 + seed as u64);
+                let src = Rows { data: &data, stride, len, columns };
+                let row = len + 3;
+                let sentinel = f32::from_bits(0x7fc0_1234);
+                let mut dst = vec![sentinel; columns * row];
+                (level.transpose)(&src, &mut dst, row);
+                for (i, &got) in dst.iter().enumerate() {
+                    let (c, j) = (i / row, i % row);
+                    let want = if j < len { data[j * stride + c] } else { sentinel };
+                    assert_eq!(got.to_bits(), want.to_bits(), "{} {len}×{columns}: column {c}, row {j}", level.name);
+                }
             }
         }
     }

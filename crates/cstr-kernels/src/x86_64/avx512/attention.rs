@@ -10,7 +10,7 @@
 
 use std::arch::x86_64::*;
 
-use crate::attention::blocked::{Bf16, Blocking, Buffers, F32, HEAD_DIM, Head, Kernel, PairDot, Task, copy_keys};
+use crate::attention::blocked::{Bf16, Blocking, Buffers, F32, Head, Kernel, PairDot, Rows, Task, copy_columns};
 use crate::isa::{Bf16Dot, Isa, Level};
 
 const LANES: usize = 16;
@@ -41,28 +41,28 @@ impl Kernel for Avx512 {
         unsafe { _mm512_scalef_ps(p, n) }
     }
 
-    /// Blocks of 16 keys of one channel per gather, the last keys one by one.
+    /// Blocks of 16 rows of one column per gather, the last rows one by one.
     #[inline(always)]
-    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32], row: usize) {
-        let (l, full) = (h.len, h.len / LANES * LANES);
-        assert!(row >= l && keys_t.len() >= (HEAD_DIM - 1) * row + l, "key transpose bounds");
-        let stride = i32::try_from(h.p.stride).expect("attention stride fits i32");
-        // SAFETY: AVX-512F (the trait's contract); the gather reads k[(j0 + lane)·stride + ch]
-        // for keys < full ≤ L, inside `h.p.k` (checked head); the store writes
-        // keys_t[ch·row + j0..+16] < 31·row + L.
+    unsafe fn transpose(src: &Rows, dst: &mut [f32], row: usize) {
+        let (l, full) = (src.len, src.len / LANES * LANES);
+        assert!(row >= l && (l == 0 || dst.len() >= (src.columns - 1) * row + l), "transpose bounds");
+        let stride = i32::try_from(src.stride).expect("transposed stride fits i32");
+        // SAFETY: AVX-512F (the trait's contract); the gather reads src[(j0 + lane)·stride + c]
+        // for rows < full ≤ len and c < columns, inside `src` (checked rows); the store writes
+        // dst[c·row + j0..+16] < (columns − 1)·row + len.
         unsafe {
             let offsets = _mm512_mullo_epi32(
                 _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
                 _mm512_set1_epi32(stride),
             );
             for j0 in (0..full).step_by(LANES) {
-                for ch in 0..HEAD_DIM {
-                    let column = _mm512_i32gather_ps::<4>(offsets, h.p.k.as_ptr().add(j0 * h.p.stride + ch).cast());
-                    _mm512_storeu_ps(keys_t.as_mut_ptr().add(ch * row + j0), column);
+                for c in 0..src.columns {
+                    let column = _mm512_i32gather_ps::<4>(offsets, src.data.as_ptr().add(j0 * src.stride + c).cast());
+                    _mm512_storeu_ps(dst.as_mut_ptr().add(c * row + j0), column);
                 }
             }
         }
-        copy_keys(h, full, keys_t, row);
+        copy_columns(src, full, dst, row);
     }
 
     #[target_feature(enable = "avx512f")]
