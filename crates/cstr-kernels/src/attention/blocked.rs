@@ -20,11 +20,12 @@
 //! # The interface a level implements
 //! A level contributes only its half, the [`Kernel`] trait: its vector type ([`F32Vector`]),
 //! the two steps of `e^x` that differ between instruction sets (rounding to an integer and
-//! scaling by `2^n`, with its underflow), optionally its key transpose (AVX-512 gathers), and
-//! its entry point [`Kernel::run`], which compiles [`Blocking::run`] with the level's CPU
-//! features and its register blocking (the [`Blocking`] type's constants), and optionally its
-//! own instruction stream for a block's products ([`Kernel::own_diagonal`]; AVX2 has one in
-//! assembly, tested bit for bit against the driver's loop). The levels:
+//! scaling by `2^n`, with its underflow), optionally its transpose of the keys
+//! ([`Kernel::transpose`]; AVX-512 gathers), and its entry point [`Kernel::run`], which
+//! compiles [`Blocking::run`] with the level's CPU features and its register blocking (the
+//! [`Blocking`] type's constants), and optionally its own instruction stream for a block's
+//! products ([`Kernel::own_diagonal`]; AVX2 has one in assembly, tested bit for bit against the
+//! driver's loop). The levels:
 //! `x86_64::avx512::attention` (16 lanes, 16 queries = 2 groups × 8 shifts, values 8 rows × 2
 //! vectors), `x86_64::avx2::attention` (8 lanes, 8 queries = 2 groups × 4 shifts, values 4 × 2) and
 //! `aarch64::neon::attention` (4 lanes, 16 queries = 4 × 4, values 4 × 4). A new level is one
