@@ -49,6 +49,8 @@ impl Inputs {
     /// Every sequence once, one after the other on this thread.
     fn run_serial(&self, isa: Isa, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
         for b in 0..SEQUENCES {
+            // The sequences share the encodings, unchanged, as the model's do within a layer.
+            scratch.reuse_positions();
             attend(isa, self.shape, &self.projections(b), bf16, scratch, out);
         }
     }
@@ -56,6 +58,8 @@ impl Inputs {
     /// Every sequence once, in parallel over rayon's pool.
     fn run_parallel(&self, isa: Isa, bf16: bool, outs: &mut [Vec<f32>]) {
         outs.par_iter_mut().enumerate().for_each_init(Scratch::default, |scratch, (b, out)| {
+            // As in `run_serial`.
+            scratch.reuse_positions();
             attend(isa, self.shape, &self.projections(b), bf16, scratch, out);
         });
     }

@@ -98,6 +98,17 @@ pub struct Scratch {
 }
 
 impl Scratch {
+    /// Tells the next [`attend`] with this scratch that its `q_r` and `k_r` hold the same values
+    /// at the same addresses as the previous call's: the next sequence of the same layer, whose
+    /// encodings depend only on the positions. The bf16 kernel then keeps the pairs it rounded
+    /// them into instead of rounding them again for every sequence (the same bits). Where the
+    /// addresses or the length differ it rounds them anyway; values changed in place would give
+    /// wrong outputs (never unsound ones), so only a caller that knows says it. The word holds for
+    /// one call.
+    pub fn reuse_positions(&mut self) {
+        self.blocked.reuse_encodings();
+    }
+
     fn fit(&mut self, s: Shape) {
         let len = s.len;
         let grow = |v: &mut Vec<f32>, n: usize| {
@@ -229,6 +240,7 @@ fn head<'a>(s: Shape, p: &Projections<'a>, e: usize) -> Head<'a> {
 /// sizes (the portable path) and levels whose bf16 dot product has no attention kernel yet.
 pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scratch, out: &mut [f32]) {
     let dot = bf16.then(|| isa.bf16_dot().unwrap_or_else(|| panic!("bf16 attention at {isa} needs {BF16_DOT_NEEDS}")));
+    let reuse = scratch.blocked.take_reuse();
     let Some(kernel) = blocked_kernel(isa, s) else {
         return attend_portable(isa, s, p, scratch, out);
     };
@@ -246,8 +258,10 @@ pub fn attend(isa: Isa, s: Shape, p: &Projections, bf16: bool, scratch: &mut Scr
         _ => kernel.attend_head,
     };
     for e in 0..s.heads {
+        scratch.blocked.select_head(e, reuse);
         attend_head(&head(s, p, e), &mut scratch.blocked, &mut out[e * d..], s.dim);
     }
+    scratch.blocked.select_head(0, false);
 }
 
 /// Whether [`attend`] with `bf16` runs a bf16 kernel for this shape at this level (heads of
@@ -526,6 +540,49 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// [`Scratch::reuse_positions`] between sequences that share their encodings (as a layer's
+    /// do) gives each sequence the bits of a fresh scratch; told so but handed other encodings or
+    /// another length, the kernel rounds them again (the bits of a fresh scratch still). And the
+    /// pairs are really kept: encodings changed in place after the word are not read again.
+    #[test]
+    fn bf16_reused_positions_give_the_bits_of_a_fresh_scratch() {
+        let shape = |len| Shape { len, dim: 2 * blocked::HEAD_DIM, heads: 2 };
+        let blocked_bf16 = |isa: Isa| has_bf16_attention(isa, shape(1)) && isa.bf16_dot() != Some(Bf16Dot::Amx);
+        let levels: Vec<Isa> = Isa::available().into_iter().filter(|&isa| blocked_bf16(isa)).collect();
+        if levels.is_empty() {
+            eprintln!("skipped: no level of this CPU has the blocked kernel's bf16 form (AVX512-BF16 or FEAT_BF16)");
+        }
+        let encodings: Vec<(usize, Vec<Vec<f32>>)> = [(17, 900), (17, 901), (5, 902)]
+            .into_iter()
+            .map(|(len, seed)| (len, inputs(shape(len), 64, seed)))
+            .collect();
+        let run = |isa, len, data: &[Vec<f32>], enc: &[Vec<f32>], scratch: &mut Scratch| {
+            let p = Projections { q: &data[0], k: &data[1], v: &data[2], stride: 64, q_r: &enc[3], k_r: &enc[4] };
+            let mut out = vec![0f32; len * 64];
+            attend(isa, shape(len), &p, true, scratch, &mut out);
+            out.iter().map(|x| x.to_bits()).collect::<Vec<u32>>()
+        };
+        for &isa in &levels {
+            let mut scratch = Scratch::default();
+            for (n, which) in [0, 0, 1, 0, 2, 2, 0].into_iter().enumerate() {
+                let (len, enc) = &encodings[which];
+                let data = inputs(shape(*len), 64, 1000 + n as u64);
+                let fresh = run(isa, *len, &data, enc, &mut Scratch::default());
+                if n > 0 {
+                    scratch.reuse_positions();
+                }
+                assert_eq!(run(isa, *len, &data, enc, &mut scratch), fresh, "{isa}: sequence {n}");
+            }
+            let (len, mut enc) = (17, encodings[0].1.clone());
+            let data = inputs(shape(len), 64, 2000);
+            let before = run(isa, len, &data, &enc, &mut scratch);
+            enc[3..].iter_mut().flatten().for_each(|x| *x = -*x);
+            scratch.reuse_positions();
+            assert_eq!(run(isa, len, &data, &enc, &mut scratch), before, "{isa}: the kept pairs");
+            assert_ne!(run(isa, len, &data, &enc, &mut scratch), before, "{isa}: the word holds for one call");
         }
     }
 

@@ -433,6 +433,10 @@ impl MultiheadAttentionRelative {
                 for i in 0..group.len() {
                     let p = sequence_projections(bufs.qkv.as_slice(), i, len, c, pos);
                     let (bf16, heads) = (self.precision == Precision::Bf16, &mut bufs.heads[i * len * c..]);
+                    if i > 0 {
+                        // Every sequence reads the layer's encodings, `pos`, unchanged.
+                        bufs.scratch.reuse_positions();
+                    }
                     kernel::attend(self.isa, shape, &p, bf16, &mut bufs.scratch, heads);
                 }
                 match (seqs.contiguous(group), output) {
@@ -502,6 +506,10 @@ impl MultiheadAttentionRelative {
                 for i in 0..group.len() {
                     let p = head_projections(sequence_projections(bufs.qkv.as_slice(), i, len, c, pos), block, d, len);
                     let (bf16, dst) = (self.precision == Precision::Bf16, &mut bufs.heads[i * len * width..]);
+                    if i > 0 {
+                        // As in `run`: the layer's encodings, unchanged.
+                        bufs.scratch.reuse_positions();
+                    }
                     kernel::attend(self.isa, shape, &p, bf16, &mut bufs.scratch, dst);
                 }
                 let tokens = group.clone().flat_map(|b| (0..len).map(move |t| seqs.token(b, t)));

@@ -78,6 +78,8 @@ pub struct Buffers {
     /// bf16: `[QUERIES, ⌈L/2⌉]` pairs of softmax numerators (keys 2m, 2m + 1) of one block of
     /// queries, as its softmax writes them
     probs: Vec<f32>,
+    /// The caller's word for the next call ([`Buffers::reuse_encodings`]).
+    reuse_next: bool,
 }
 
 /// One head's operands laid out for the products. The bf16 ones hold pairs: each f32 slot is
@@ -91,12 +93,64 @@ pub(crate) struct Packed {
     key_rows: Vec<f32>,
     /// bf16: `[16, PAD + L + PAD]`, channel pairs (2p, 2p + 1) of the transposed keys
     key_pairs: Vec<f32>,
-    /// bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r` by position, zero
-    /// margins on both sides ([`Bf16::BEFORE`], [`Bf16::AFTER`])
-    k_r_pairs: Vec<f32>,
-    q_r_pairs: Vec<f32>,
+    /// bf16: the encodings' pairs of each head of the call ([`Packed::encodings`] the current
+    /// one's), kept for the next call where its caller says that the encodings are the same
+    encodings: Vec<EncodingPairs>,
+    /// The head of the call whose encodings the products read.
+    slot: usize,
+    /// Whether the current head's encodings hold what the previous call's head `slot`'s did
+    /// (the caller's word, [`Buffers::reuse_encodings`]): its pairs are then kept where they
+    /// came from the same addresses and length.
+    reuse: bool,
     /// bf16: `[⌈L/2⌉, 32]` values of keys 2m and 2m + 1 per channel (zero past L)
     value_pairs: Vec<f32>,
+}
+
+/// One head's encodings in bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r`
+/// by position, zero margins on both sides ([`Bf16::BEFORE`], [`Bf16::AFTER`]), and where they
+/// were rounded from.
+#[derive(Debug, Default)]
+struct EncodingPairs {
+    k_r: Vec<f32>,
+    q_r: Vec<f32>,
+    from: Option<EncodingSource>,
+}
+
+/// The addresses and length of the f32 encodings a head's pairs were rounded from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct EncodingSource {
+    k_r: usize,
+    q_r: usize,
+    len: usize,
+}
+
+impl Buffers {
+    /// The next call's encodings hold the same values at the same addresses as the previous
+    /// call's (the caller's word: a layer's encodings depend only on the positions, so every
+    /// sequence of a layer shares them). Returns the word for this call and forgets it for the
+    /// next one.
+    pub(crate) fn take_reuse(&mut self) -> bool {
+        std::mem::take(&mut self.reuse_next)
+    }
+
+    /// See [`Self::take_reuse`].
+    pub(crate) fn reuse_encodings(&mut self) {
+        self.reuse_next = true;
+    }
+
+    /// Head `slot` of the call is next, its encodings the same as the previous call's head
+    /// `slot`'s where `reuse` (the default: head 0, packed afresh).
+    pub(crate) fn select_head(&mut self, slot: usize, reuse: bool) {
+        self.packed.slot = slot;
+        self.packed.reuse = reuse;
+    }
+}
+
+impl Packed {
+    /// The current head's bf16 encodings.
+    fn encodings(&self) -> &EncodingPairs {
+        &self.encodings[self.slot]
+    }
 }
 
 /// Where the products of one head read their operands ([`Products::operands`]): `depth` rows
@@ -465,6 +519,25 @@ impl Bf16 {
     }
 }
 
+impl Bf16 {
+    /// The values' pairs of keys: `[⌈L/2⌉, 32]`, zero past L.
+    ///
+    /// # Safety
+    /// As [`Self::pack_pairs`]; `h` checked.
+    #[inline(always)]
+    unsafe fn pack_values<K: PairDot>(h: &Head, packed: &mut Packed) {
+        let steps = h.len.div_ceil(2);
+        packed.value_pairs.resize(steps * HEAD_DIM, 0.0);
+        let zeros = [0f32; HEAD_DIM];
+        for (m, dst) in packed.value_pairs.chunks_mut(HEAD_DIM).enumerate() {
+            let lo = &h.p.v[2 * m * h.p.stride..][..HEAD_DIM];
+            let hi = if 2 * m + 1 < h.len { &h.p.v[(2 * m + 1) * h.p.stride..][..HEAD_DIM] } else { &zeros };
+            // SAFETY: the features (this function's contract).
+            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        }
+    }
+}
+
 impl<K: PairDot> Products<K> for Bf16 {
     const DEPTH: usize = HEAD_DIM / 2;
     const PADDED_ENCODINGS: bool = true;
@@ -485,8 +558,19 @@ impl<K: PairDot> Products<K> for Bf16 {
         // SAFETY: the features (this function's contract); from the first margin on,
         // `key_pairs` holds 15·row + L values.
         unsafe { transpose_checked::<K>(&key_rows, &mut packed.key_pairs[pad..], key_row) };
+        let from = EncodingSource { k_r: h.p.k_r.as_ptr() as usize, q_r: h.p.q_r.as_ptr() as usize, len: h.len };
+        if packed.encodings.len() <= packed.slot {
+            packed.encodings.resize_with(packed.slot + 1, Default::default);
+        }
+        let reuse = packed.reuse;
+        let encodings = &mut packed.encodings[packed.slot];
+        if reuse && encodings.from == Some(from) {
+            // SAFETY: the features (this function's contract).
+            return unsafe { Self::pack_values::<K>(h, packed) };
+        }
+        encodings.from = Some(from);
         let (np, before, enc_row) = (2 * h.len - 1, Self::BEFORE, Self::encoding_row(h.len, K::V::LANES));
-        for (dst, src) in [(&mut packed.k_r_pairs, h.p.k_r), (&mut packed.q_r_pairs, h.p.q_r)] {
+        for (dst, src) in [(&mut encodings.k_r, h.p.k_r), (&mut encodings.q_r, h.p.q_r)] {
             dst.resize(pairs * enc_row, 0.0);
             for (p, dst) in dst[..pairs * enc_row].chunks_mut(enc_row).enumerate() {
                 let (lo, hi) = (&src[2 * p * np..][..np], &src[(2 * p + 1) * np..][..np]);
@@ -498,22 +582,15 @@ impl<K: PairDot> Products<K> for Bf16 {
                 unsafe { Self::pack_pairs::<K>(lo, hi, row) };
             }
         }
-        let steps = h.len.div_ceil(2);
-        packed.value_pairs.resize(steps * HEAD_DIM, 0.0);
-        let zeros = [0f32; HEAD_DIM];
-        for (m, dst) in packed.value_pairs.chunks_mut(HEAD_DIM).enumerate() {
-            let lo = &h.p.v[2 * m * h.p.stride..][..HEAD_DIM];
-            let hi = if 2 * m + 1 < h.len { &h.p.v[(2 * m + 1) * h.p.stride..][..HEAD_DIM] } else { &zeros };
-            // SAFETY: the features (this function's contract).
-            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
-        }
+        // SAFETY: the features (this function's contract).
+        unsafe { Self::pack_values::<K>(h, packed) }
     }
 
     fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
         Operands {
             keys: &packed.key_pairs,
-            k_r: &packed.k_r_pairs,
-            q_r: &packed.q_r_pairs,
+            k_r: &packed.encodings().k_r,
+            q_r: &packed.encodings().q_r,
             enc_row: Self::encoding_row(h.len, K::V::LANES),
             enc_start: Self::BEFORE,
             values: &packed.value_pairs,
