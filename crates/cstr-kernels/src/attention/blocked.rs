@@ -20,11 +20,12 @@
 //! # The interface a level implements
 //! A level contributes only its half, the [`Kernel`] trait: its vector type ([`F32Vector`]),
 //! the two steps of `e^x` that differ between instruction sets (rounding to an integer and
-//! scaling by `2^n`, with its underflow), optionally its key transpose (AVX-512 gathers), and
-//! its entry point [`Kernel::run`], which compiles [`Blocking::run`] with the level's CPU
-//! features and its register blocking (the [`Blocking`] type's constants), and optionally its
-//! own instruction stream for a block's products ([`Kernel::own_diagonal`]; AVX2 has one in
-//! assembly, tested bit for bit against the driver's loop). The levels:
+//! scaling by `2^n`, with its underflow), optionally its transpose of the keys
+//! ([`Kernel::transpose`]; AVX-512 gathers), and its entry point [`Kernel::run`], which
+//! compiles [`Blocking::run`] with the level's CPU features and its register blocking (the
+//! [`Blocking`] type's constants), and optionally its own instruction stream for a block's
+//! products ([`Kernel::own_diagonal`]; AVX2 has one in assembly, tested bit for bit against the
+//! driver's loop). The levels:
 //! `x86_64::avx512::attention` (16 lanes, 16 queries = 2 groups × 8 shifts, values 8 rows × 2
 //! vectors), `x86_64::avx2::attention` (8 lanes, 8 queries = 2 groups × 4 shifts, values 4 × 2) and
 //! `aarch64::neon::attention` (4 lanes, 16 queries = 4 × 4, values 4 × 4). A new level is one
@@ -74,8 +75,11 @@ pub struct Buffers {
     rows: Vec<f32>,
     /// `[32, QUERIES, LANES]`, empty unless the level asks for it
     splats: Vec<f32>,
-    /// bf16: `[VALUE_ROWS, ⌈L/2⌉]` pairs of probabilities (keys 2m, 2m + 1) of one value block
+    /// bf16: `[QUERIES, ⌈L/2⌉]` pairs of softmax numerators (keys 2m, 2m + 1) of one block of
+    /// queries, as its softmax writes them
     probs: Vec<f32>,
+    /// The caller's word for the next call ([`Buffers::reuse_encodings`]).
+    reuse_next: bool,
 }
 
 /// One head's operands laid out for the products. The bf16 ones hold pairs: each f32 slot is
@@ -85,14 +89,68 @@ pub struct Buffers {
 pub(crate) struct Packed {
     /// `[32, PAD + L + PAD]` f32 keys, transposed
     keys_t: Vec<f32>,
+    /// bf16: `[L, 16]` the channel pairs of each key, before they are transposed into `key_pairs`
+    key_rows: Vec<f32>,
     /// bf16: `[16, PAD + L + PAD]`, channel pairs (2p, 2p + 1) of the transposed keys
     key_pairs: Vec<f32>,
-    /// bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r` by position, zero
-    /// margins on both sides ([`Bf16::BEFORE`], [`Bf16::AFTER`])
-    k_r_pairs: Vec<f32>,
-    q_r_pairs: Vec<f32>,
+    /// bf16: the encodings' pairs of each head of the call ([`Packed::encodings`] the current
+    /// one's), kept for the next call where its caller says that the encodings are the same
+    encodings: Vec<EncodingPairs>,
+    /// The head of the call whose encodings the products read.
+    slot: usize,
+    /// Whether the current head's encodings hold what the previous call's head `slot`'s did
+    /// (the caller's word, [`Buffers::reuse_encodings`]): its pairs are then kept where they
+    /// came from the same addresses and length.
+    reuse: bool,
     /// bf16: `[⌈L/2⌉, 32]` values of keys 2m and 2m + 1 per channel (zero past L)
     value_pairs: Vec<f32>,
+}
+
+/// One head's encodings in bf16: `[16, BEFORE + 2L−1 + AFTER]` channel pairs of `k_r` and `q_r`
+/// by position, zero margins on both sides ([`Bf16::BEFORE`], [`Bf16::AFTER`]), and where they
+/// were rounded from.
+#[derive(Debug, Default)]
+struct EncodingPairs {
+    k_r: Vec<f32>,
+    q_r: Vec<f32>,
+    from: Option<EncodingSource>,
+}
+
+/// The addresses and length of the f32 encodings a head's pairs were rounded from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct EncodingSource {
+    k_r: usize,
+    q_r: usize,
+    len: usize,
+}
+
+impl Buffers {
+    /// The next call's encodings hold the same values at the same addresses as the previous
+    /// call's (the caller's word: a layer's encodings depend only on the positions, so every
+    /// sequence of a layer shares them). Returns the word for this call and forgets it for the
+    /// next one.
+    pub(crate) fn take_reuse(&mut self) -> bool {
+        std::mem::take(&mut self.reuse_next)
+    }
+
+    /// See [`Self::take_reuse`].
+    pub(crate) fn reuse_encodings(&mut self) {
+        self.reuse_next = true;
+    }
+
+    /// Head `slot` of the call is next, its encodings the same as the previous call's head
+    /// `slot`'s where `reuse` (the default: head 0, packed afresh).
+    pub(crate) fn select_head(&mut self, slot: usize, reuse: bool) {
+        self.packed.slot = slot;
+        self.packed.reuse = reuse;
+    }
+}
+
+impl Packed {
+    /// The current head's bf16 encodings.
+    fn encodings(&self) -> &EncodingPairs {
+        &self.encodings[self.slot]
+    }
 }
 
 /// Where the products of one head read their operands ([`Products::operands`]): `depth` rows
@@ -108,6 +166,26 @@ pub(crate) struct Operands<'a> {
     enc_start: usize,
     values: &'a [f32],
     value_row: usize,
+}
+
+/// A row-major matrix that [`Kernel::transpose`] reads: `len` rows of `columns` values, `stride`
+/// apart, in `data`.
+pub(crate) struct Rows<'a> {
+    pub data: &'a [f32],
+    pub stride: usize,
+    pub len: usize,
+    pub columns: usize,
+}
+
+impl Rows<'_> {
+    /// Panics unless every value of the rows lies inside `data`.
+    fn check(&self) {
+        assert!(
+            self.stride >= self.columns
+                && (self.len == 0 || self.data.len() >= (self.len - 1) * self.stride + self.columns),
+            "transposed rows"
+        );
+    }
 }
 
 /// What [`Kernel::run`] computes for one head.
@@ -153,13 +231,14 @@ pub(crate) trait Kernel {
     /// The level's CPU features.
     unsafe fn scale(p: Self::V, n: Self::V, x: Self::V) -> Self::V;
 
-    /// `keys_t[ch·row + j] = k[j·stride + ch]` for `j < L`, `row ≥ L`, `keys_t` holding
-    /// `31·row + L` values.
+    /// `dst[c·row + j] = src[j·stride + c]` for the rows `j < len` and columns `c < columns` of
+    /// `src` ([`Rows`], checked), `row ≥ len`, `dst` holding `(columns − 1)·row + len` values:
+    /// the keys' channels (f32), or their channel pairs (bf16), by key.
     ///
     /// # Safety
-    /// The level's CPU features; `h` checked.
-    unsafe fn transpose_keys(h: &Head, keys_t: &mut [f32], row: usize) {
-        copy_keys(h, 0, keys_t, row);
+    /// The level's CPU features.
+    unsafe fn transpose(src: &Rows, dst: &mut [f32], row: usize) {
+        copy_columns(src, 0, dst, row);
     }
 
     /// [`Blocking::run`] with the level's CPU features and blocking.
@@ -274,17 +353,19 @@ pub(crate) trait Products<K: Kernel> {
         None
     }
 
-    /// The probabilities of `count` rows as the value product reads them, from `rows` (the
-    /// first row's first probability, rows `row` apart, `len` each): `(slice, row stride,
-    /// steps)`, the rows themselves in f32, pairs of keys in `pairs` in bf16.
+    /// The softmax of a block's first `valid` rows of logits (`row_len_valid = (row, len,
+    /// valid)`: row r's `len` logits at `rows[r·row..]`): `inv[r]` = 1 / the sum of its numerators, and the numerators as the
+    /// value product reads them, `(slice, row stride, steps)` from the block's first row,
+    /// `QUERIES` rows of it. In f32 the numerators overwrite the logits; in bf16 they are
+    /// rounded into pairs of keys in `pairs` as they are computed, in the same pass (the f32
+    /// numerators are never stored).
     ///
     /// # Safety
-    /// As [`Products::prepare`]; `rows` holds `(count − 1)·row + len` values.
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    /// As [`Products::prepare`]; `rows` holds `(QUERIES − 1)·row + len` values, `valid ≤ QUERIES`.
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        row_len_valid: (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize);
 }
@@ -300,9 +381,10 @@ impl<K: Kernel> Products<K> for F32 {
     #[inline(always)]
     unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
         packed.keys_t.resize(HEAD_DIM * key_row, 0.0);
-        // SAFETY: the level's features, `h` checked (this function's contract); from the first
-        // margin on, `keys_t` holds 31·row + L values.
-        unsafe { K::transpose_keys(h, &mut packed.keys_t[pad..], key_row) };
+        let keys = Rows { data: h.p.k, stride: h.p.stride, len: h.len, columns: HEAD_DIM };
+        // SAFETY: the level's features (this function's contract); from the first margin on,
+        // `keys_t` holds 31·row + L values.
+        unsafe { transpose_checked::<K>(&keys, &mut packed.keys_t[pad..], key_row) };
     }
 
     fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
@@ -350,19 +432,22 @@ impl<K: Kernel> Products<K> for F32 {
     }
 
     #[inline(always)]
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        (row, len, valid): (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         _pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize) {
-        (&rows[..(count - 1) * row + len], row, len)
+        for (r, inv) in inv.iter_mut().enumerate().take(valid) {
+            // SAFETY: the level's features (this function's contract).
+            *inv = 1.0 / unsafe { softmax_numerators::<K>(&mut rows[r * row..][..len]) };
+        }
+        (&rows[..(QUERIES - 1) * row + len], row, len)
     }
 }
 
 /// The bf16 products: q, k, v and the encodings rounded to bf16 (to nearest even) once per
-/// head, the softmax numerators once per value block, and every product a [`PairDot`] of two
+/// head, the softmax numerators as the softmax computes them, and every product a [`PairDot`] of two
 /// exact products summed in f32. A logit sums 16 channel pairs, `q·key + q·k_r + key·q_r` each
 /// (three dot products: `key + k_r` would be a second rounding); the value product sums pairs
 /// of keys. Everything else (the softmax, its denominators) stays f32.
@@ -434,23 +519,58 @@ impl Bf16 {
     }
 }
 
+impl Bf16 {
+    /// The values' pairs of keys: `[⌈L/2⌉, 32]`, zero past L.
+    ///
+    /// # Safety
+    /// As [`Self::pack_pairs`]; `h` checked.
+    #[inline(always)]
+    unsafe fn pack_values<K: PairDot>(h: &Head, packed: &mut Packed) {
+        let steps = h.len.div_ceil(2);
+        packed.value_pairs.resize(steps * HEAD_DIM, 0.0);
+        let zeros = [0f32; HEAD_DIM];
+        for (m, dst) in packed.value_pairs.chunks_mut(HEAD_DIM).enumerate() {
+            let lo = &h.p.v[2 * m * h.p.stride..][..HEAD_DIM];
+            let hi = if 2 * m + 1 < h.len { &h.p.v[(2 * m + 1) * h.p.stride..][..HEAD_DIM] } else { &zeros };
+            // SAFETY: the features (this function's contract).
+            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        }
+    }
+}
+
 impl<K: PairDot> Products<K> for Bf16 {
     const DEPTH: usize = HEAD_DIM / 2;
     const PADDED_ENCODINGS: bool = true;
 
     #[inline(always)]
     unsafe fn prepare(h: &Head, packed: &mut Packed, key_row: usize, pad: usize) {
-        // SAFETY: as for f32 (this function's contract).
-        unsafe { <F32 as Products<K>>::prepare(h, packed, key_row, pad) };
         let pairs = HEAD_DIM / 2;
-        packed.key_pairs.resize(pairs * key_row, 0.0);
-        for (p, dst) in packed.key_pairs.chunks_mut(key_row).enumerate() {
-            let (lo, hi) = (&packed.keys_t[2 * p * key_row..], &packed.keys_t[(2 * p + 1) * key_row..]);
-            // SAFETY: the features (this function's contract).
-            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
+        // Each key's channels rounded into their pairs (one conversion per key), then those rows
+        // transposed: half the values of transposing the f32 keys, and no second pass over them.
+        packed.key_rows.resize(h.len * pairs, 0.0);
+        for (key, dst) in h.p.k.chunks(h.p.stride).zip(packed.key_rows.chunks_mut(pairs)) {
+            // SAFETY: the features (this function's contract); each of the L keys (checked `h`)
+            // has 32 channels.
+            unsafe { Self::pack_consecutive::<K>(&key[..HEAD_DIM], dst) };
         }
+        packed.key_pairs.resize(pairs * key_row, 0.0);
+        let key_rows = Rows { data: &packed.key_rows, stride: pairs, len: h.len, columns: pairs };
+        // SAFETY: the features (this function's contract); from the first margin on,
+        // `key_pairs` holds 15·row + L values.
+        unsafe { transpose_checked::<K>(&key_rows, &mut packed.key_pairs[pad..], key_row) };
+        let from = EncodingSource { k_r: h.p.k_r.as_ptr() as usize, q_r: h.p.q_r.as_ptr() as usize, len: h.len };
+        if packed.encodings.len() <= packed.slot {
+            packed.encodings.resize_with(packed.slot + 1, Default::default);
+        }
+        let reuse = packed.reuse;
+        let encodings = &mut packed.encodings[packed.slot];
+        if reuse && encodings.from == Some(from) {
+            // SAFETY: the features (this function's contract).
+            return unsafe { Self::pack_values::<K>(h, packed) };
+        }
+        encodings.from = Some(from);
         let (np, before, enc_row) = (2 * h.len - 1, Self::BEFORE, Self::encoding_row(h.len, K::V::LANES));
-        for (dst, src) in [(&mut packed.k_r_pairs, h.p.k_r), (&mut packed.q_r_pairs, h.p.q_r)] {
+        for (dst, src) in [(&mut encodings.k_r, h.p.k_r), (&mut encodings.q_r, h.p.q_r)] {
             dst.resize(pairs * enc_row, 0.0);
             for (p, dst) in dst[..pairs * enc_row].chunks_mut(enc_row).enumerate() {
                 let (lo, hi) = (&src[2 * p * np..][..np], &src[(2 * p + 1) * np..][..np]);
@@ -462,22 +582,15 @@ impl<K: PairDot> Products<K> for Bf16 {
                 unsafe { Self::pack_pairs::<K>(lo, hi, row) };
             }
         }
-        let steps = h.len.div_ceil(2);
-        packed.value_pairs.resize(steps * HEAD_DIM, 0.0);
-        let zeros = [0f32; HEAD_DIM];
-        for (m, dst) in packed.value_pairs.chunks_mut(HEAD_DIM).enumerate() {
-            let lo = &h.p.v[2 * m * h.p.stride..][..HEAD_DIM];
-            let hi = if 2 * m + 1 < h.len { &h.p.v[(2 * m + 1) * h.p.stride..][..HEAD_DIM] } else { &zeros };
-            // SAFETY: the features (this function's contract).
-            unsafe { Self::pack_pairs::<K>(lo, hi, dst) };
-        }
+        // SAFETY: the features (this function's contract).
+        unsafe { Self::pack_values::<K>(h, packed) }
     }
 
     fn operands<'a>(h: &Head<'a>, packed: &'a Packed) -> Operands<'a> {
         Operands {
             keys: &packed.key_pairs,
-            k_r: &packed.k_r_pairs,
-            q_r: &packed.q_r_pairs,
+            k_r: &packed.encodings().k_r,
+            q_r: &packed.encodings().q_r,
             enc_row: Self::encoding_row(h.len, K::V::LANES),
             enc_start: Self::BEFORE,
             values: &packed.value_pairs,
@@ -512,18 +625,17 @@ impl<K: PairDot> Products<K> for Bf16 {
     }
 
     #[inline(always)]
-    unsafe fn probabilities<'a>(
-        rows: &'a [f32],
-        row: usize,
-        len: usize,
-        count: usize,
+    unsafe fn softmax<'a, const QUERIES: usize>(
+        rows: &'a mut [f32],
+        (row, len, valid): (usize, usize, usize),
+        inv: &mut [f32; QUERIES],
         pairs: &'a mut Vec<f32>,
     ) -> (&'a [f32], usize, usize) {
         let steps = len.div_ceil(2);
-        pairs.resize(count * steps, 0.0);
-        for (r, dst) in pairs.chunks_mut(steps).enumerate() {
-            // SAFETY: the features (this function's contract); row r < count holds len values.
-            unsafe { Self::pack_consecutive::<K>(&rows[r * row..][..len], dst) };
+        pairs.resize(QUERIES * steps, 0.0);
+        for (r, (inv, dst)) in inv.iter_mut().zip(pairs.chunks_mut(steps)).enumerate().take(valid) {
+            // SAFETY: the features (this function's contract); row r < valid holds len logits.
+            *inv = 1.0 / unsafe { softmax_pairs::<K>(&mut rows[r * row..][..len], dst) };
         }
         (&pairs[..], steps, steps)
     }
@@ -593,13 +705,28 @@ pub(crate) fn add_head_logits_bf16<K: PairDot>(h: &Head, bufs: &mut Buffers, sum
     unsafe { K::run_bf16(h, bufs, Task::AddLogits { summed }) }
 }
 
-/// `keys_t[ch·row + j] = k[j·stride + ch]` for the keys `j ≥ from` (`h` checked, `keys_t`
-/// holding `31·row + L` values).
+/// [`Kernel::transpose`] after checking `src` and `dst` against each other.
+///
+/// # Safety
+/// The level's CPU features.
 #[inline(always)]
-pub(crate) fn copy_keys(h: &Head, from: usize, keys_t: &mut [f32], row: usize) {
-    for (j, key) in h.p.k.chunks(h.p.stride).take(h.len).enumerate().skip(from) {
-        for (ch, &x) in key[..HEAD_DIM].iter().enumerate() {
-            keys_t[ch * row + j] = x;
+unsafe fn transpose_checked<K: Kernel>(src: &Rows, dst: &mut [f32], row: usize) {
+    src.check();
+    assert!(
+        src.len == 0 || row >= src.len && dst.len() >= (src.columns - 1) * row + src.len,
+        "transposed rows' destination"
+    );
+    // SAFETY: the features (this function's contract); `src` and `dst` checked.
+    unsafe { K::transpose(src, dst, row) }
+}
+
+/// `dst[c·row + j] = src[j·stride + c]` for the rows `j ≥ from` ([`Kernel::transpose`]'s
+/// bounds; out-of-bounds indices panic).
+#[inline(always)]
+pub(crate) fn copy_columns(src: &Rows, from: usize, dst: &mut [f32], row: usize) {
+    for (j, values) in src.data.chunks(src.stride).take(src.len).enumerate().skip(from) {
+        for (c, &x) in values[..src.columns].iter().enumerate() {
+            dst[c * row + j] = x;
         }
     }
 }
@@ -638,14 +765,9 @@ pub(crate) unsafe fn softmax_numerators<K: Kernel>(row: &mut [f32]) -> f32 {
     let (n, lanes) = (row.len(), K::V::LANES);
     let full = n / lanes * lanes;
     // SAFETY: the level's features; every unmasked access is inside `j0 + LANES ≤ full ≤ n`,
-    // the masked ones touch only lanes below n.
+    // the tail's touch only lanes below n.
     unsafe {
-        let mut max = K::V::splat(f32::NEG_INFINITY);
-        for j0 in (0..full).step_by(lanes) {
-            max = max.max(K::V::load(row.as_ptr().add(j0)));
-        }
-        // The maximum is exact in any order: the tail may join it as scalars.
-        let max = K::V::splat(row[full..].iter().copied().fold(max.reduce_max(), f32::max));
+        let max = row_max::<K>(row);
         let ptr = row.as_mut_ptr();
         let mut sum = K::V::zero();
         for j0 in (0..full).step_by(lanes) {
@@ -654,11 +776,117 @@ pub(crate) unsafe fn softmax_numerators<K: Kernel>(row: &mut [f32]) -> f32 {
             sum = sum.add(e);
         }
         if full < n {
-            let m = K::V::range_mask(full as isize, n as isize);
-            let e = exp::<K>(K::V::load_masked(m, ptr.add(full)).sub(max));
-            e.store_masked(m, ptr.add(full));
-            // Read back: the tail's numerators and zeros, so the other lanes' sums stay as they were.
-            sum = sum.add(K::V::load_masked(m, ptr.add(full)));
+            sum = sum.add(tail_numerators::<K>(ptr.add(full), n - full, max));
+        }
+        sum.reduce_add()
+    }
+}
+
+/// The maximum of a row, as a vector of copies (exact in any order, so every softmax below
+/// shares it).
+///
+/// # Safety
+/// The level's CPU features.
+#[inline(always)]
+unsafe fn row_max<K: Kernel>(row: &[f32]) -> K::V {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    let full = n / lanes * lanes;
+    // SAFETY: the level's features; every load is inside `j0 + LANES ≤ full ≤ n`.
+    unsafe {
+        let mut max = K::V::splat(f32::NEG_INFINITY);
+        for j0 in (0..full).step_by(lanes) {
+            max = max.max(K::V::load(row.as_ptr().add(j0)));
+        }
+        // The tail may join as scalars.
+        K::V::splat(row[full..].iter().copied().fold(max.reduce_max(), f32::max))
+    }
+}
+
+/// [`row_max`] with a partial last vector taken as one more whole vector that ends with the row
+/// (overlapping the one before: the maximum does not mind) rather than value by value: the
+/// same maximum for rows of at least `LANES` values that are not NaN.
+///
+/// # Safety
+/// The level's CPU features.
+#[inline(always)]
+unsafe fn row_max_overlapping<K: Kernel>(row: &[f32]) -> K::V {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    if n < lanes || n.is_multiple_of(lanes) {
+        // SAFETY: the level's features (this function's contract).
+        return unsafe { row_max::<K>(row) };
+    }
+    // SAFETY: the level's features; every load is inside `j0 + LANES ≤ n`.
+    unsafe {
+        let mut max = K::V::load(row.as_ptr().add(n - lanes));
+        for j0 in (0..n - lanes).step_by(lanes) {
+            max = max.max(K::V::load(row.as_ptr().add(j0)));
+        }
+        K::V::splat(max.reduce_max())
+    }
+}
+
+/// The numerators `e^(x − max)` of the `lanes` values from `p` (the first `count` of them, the
+/// rest zero), with `p` valid for those `count` and writable there: a masked tail is stored and
+/// read back, so that its other lanes are zeros as the full vectors' sums and pairs expect.
+///
+/// # Safety
+/// The level's CPU features; `p` valid for `count ≤ LANES` values.
+#[inline(always)]
+unsafe fn tail_numerators<K: Kernel>(p: *mut f32, count: usize, max: K::V) -> K::V {
+    // SAFETY: the level's features; the mask keeps every access below `count`.
+    unsafe {
+        let m = K::V::range_mask(0, count as isize);
+        let e = exp::<K>(K::V::load_masked(m, p).sub(max));
+        e.store_masked(m, p);
+        K::V::load_masked(m, p)
+    }
+}
+
+/// [`softmax_numerators`] of one row, rounded into pairs of neighbours
+/// (`pairs[m] = pair(e_2m, e_2m+1)`, the value past an odd row's end zero) as they are
+/// computed, for the bf16 value product: the same numerators, sum and rounding as
+/// [`softmax_numerators`] then [`PairDot::round_consecutive`] of its output (the same bits for
+/// logits that are not NaN), in one pass. The row is overwritten where its last vector is partial (the numerators of that
+/// tail); the rest keeps its logits. Returns the sum.
+///
+/// # Safety
+/// The level's CPU features and its bf16 dot product; `pairs` holds `⌈len / 2⌉` values.
+#[inline(always)]
+pub(crate) unsafe fn softmax_pairs<K: PairDot>(row: &mut [f32], pairs: &mut [f32]) -> f32 {
+    let (n, lanes) = (row.len(), K::V::LANES);
+    assert_eq!(pairs.len(), n.div_ceil(2), "bf16 softmax pairs");
+    // SAFETY: the level's features; the unmasked loads read below `j0 + 2·LANES ≤ n` and store
+    // pairs below `j0/2 + LANES ≤ n/2`; the tail's accesses are masked to `n` and `⌈n/2⌉`.
+    unsafe {
+        let max = row_max_overlapping::<K>(row);
+        let (src, dst) = (row.as_mut_ptr(), pairs.as_mut_ptr());
+        let mut sum = K::V::zero();
+        let mut j0 = 0;
+        // The sum adds the vectors in the row's order, as `softmax_numerators` does.
+        while j0 + 2 * lanes <= n {
+            let a = exp::<K>(K::V::load(src.add(j0)).sub(max));
+            let b = exp::<K>(K::V::load(src.add(j0 + lanes)).sub(max));
+            sum = sum.add(a).add(b);
+            K::round_consecutive(a, b).store(dst.add(j0 / 2));
+            j0 += 2 * lanes;
+        }
+        if j0 < n {
+            let rest = n - j0;
+            let a = if rest >= lanes {
+                exp::<K>(K::V::load(src.add(j0)).sub(max))
+            } else {
+                tail_numerators::<K>(src.add(j0), rest, max)
+            };
+            sum = sum.add(a);
+            let b = if rest > lanes {
+                let b = tail_numerators::<K>(src.add(j0 + lanes), rest - lanes, max);
+                sum = sum.add(b);
+                b
+            } else {
+                K::V::zero()
+            };
+            let stored = K::V::range_mask(0, rest.div_ceil(2) as isize);
+            K::round_consecutive(a, b).store_masked(stored, dst.add(j0 / 2));
         }
         sum.reduce_add()
     }
@@ -742,14 +970,11 @@ impl<
             // SAFETY: see `logits_block`.
             unsafe { Self::logits_block::<P>(h, &ops, &mut bufs.splats, i0, &mut bufs.rows) };
             let mut inv = [0f32; QUERIES];
-            for (r, inv) in inv.iter_mut().enumerate().take(valid) {
-                // SAFETY: the level's features (this function's contract).
-                *inv = 1.0 / unsafe { softmax_numerators::<K>(Self::logits_row(&mut bufs.rows, l, r)) };
-            }
+            let rows = &mut bufs.rows[Self::PAD..][..(QUERIES - 1) * row + l];
+            // SAFETY: the features (this function's contract); `rows` as asked.
+            let (probs, prob_row, steps) = unsafe { P::softmax(rows, (row, l, valid), &mut inv, &mut bufs.probs) };
             for r0 in (0..valid).step_by(VALUE_ROWS) {
-                let rows = &bufs.rows[r0 * row + Self::PAD..][..(VALUE_ROWS - 1) * row + l];
-                // SAFETY: the features (this function's contract); `rows` as asked.
-                let probs = unsafe { P::probabilities(rows, row, l, VALUE_ROWS, &mut bufs.probs) };
+                let probs = (&probs[r0 * prob_row..], prob_row, steps);
                 let inv: &[f32; VALUE_ROWS] = inv[r0..r0 + VALUE_ROWS].try_into().expect("value block rows");
                 for c0 in (0..HEAD_DIM).step_by(VALUE_VECS * Self::LANES) {
                     let block = ValueBlock { i0: i0 + r0, valid: VALUE_ROWS.min(valid - r0), c0 };
@@ -948,7 +1173,7 @@ impl<
 
     /// `out[i, c0..] = inv[r] · Σ_j probs[r·prob_row + j] · values[j, c0..]` over the value
     /// product's steps j (keys, or pairs of keys) for the `valid` queries i = i0 + r,
-    /// `VALUE_VECS` vectors of channels from c0; `probs` as [`Products::probabilities`] gives
+    /// `VALUE_VECS` vectors of channels from c0; `probs` as [`Products::softmax`] gives
     /// them.
     ///
     /// # Safety
@@ -1028,6 +1253,8 @@ pub(crate) mod levels {
         /// `e^x` of `LANES` values
         pub exp: fn(&[f32], &mut [f32]),
         pub softmax: fn(&mut [f32]) -> f32,
+        /// [`Kernel::transpose`], checked: `(src, dst, row)`
+        pub transpose: fn(&Rows, &mut [f32], usize),
     }
 
     fn level<K: Kernel>(name: &'static str) -> Option<Level> {
@@ -1040,7 +1267,17 @@ pub(crate) mod levels {
             // SAFETY: the level was checked when `Level` was made.
             unsafe { softmax_numerators::<K>(row) }
         }
-        K::available().then_some(Level { name, lanes: K::V::LANES, exp: exp_lanes::<K>, softmax: softmax::<K> })
+        fn transpose<K: Kernel>(src: &Rows, dst: &mut [f32], row: usize) {
+            // SAFETY: the level was checked when `Level` was made.
+            unsafe { transpose_checked::<K>(src, dst, row) }
+        }
+        K::available().then_some(Level {
+            name,
+            lanes: K::V::LANES,
+            exp: exp_lanes::<K>,
+            softmax: softmax::<K>,
+            transpose: transpose::<K>,
+        })
     }
 
     /// One level's bf16 form under test: its name, its summed logits, and its rounding into
@@ -1053,6 +1290,8 @@ pub(crate) mod levels {
         pub round_pairs: fn(&[f32], &[f32], &mut [u32]),
         /// `(a, b) → pairs of neighbours` of `LANES` values each
         pub round_consecutive: fn(&[f32], &[f32], &mut [u32]),
+        /// [`softmax_pairs`]: `(row, pairs) → sum`
+        pub softmax_pairs: fn(&mut [f32], &mut [u32]) -> f32,
     }
 
     fn bf16_level<K: PairDot>(name: &'static str) -> Option<Bf16Level> {
@@ -1069,7 +1308,22 @@ pub(crate) mod levels {
             add_logits: add_head_logits_bf16::<K>,
             round_pairs: round::<K, false>,
             round_consecutive: round::<K, true>,
+            softmax_pairs: |row, pairs| {
+                // SAFETY: the level and its dot product were checked when `Bf16Level` was made.
+                unsafe { bf16_softmax::<K>(row, pairs) }
+            },
         })
+    }
+
+    /// [`softmax_pairs`] with the x86 bf16 levels' features, as [`rounded`].
+    ///
+    /// # Safety
+    /// The level's features and its dot product.
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f,avx512bw,avx512bf16"))]
+    #[cfg_attr(target_arch = "aarch64", target_feature(enable = "bf16"))]
+    unsafe fn bf16_softmax<K: PairDot>(row: &mut [f32], pairs: &mut [u32]) -> f32 {
+        // SAFETY: this function's contract; u32 and f32 have the same size and alignment.
+        unsafe { softmax_pairs::<K>(row, std::slice::from_raw_parts_mut(pairs.as_mut_ptr().cast(), pairs.len())) }
     }
 
     /// The level's [`PairDot::round_consecutive`] or [`PairDot::round_pairs`] of one vector
@@ -1119,7 +1373,7 @@ pub(crate) mod levels {
 #[cfg(test)]
 mod tests {
     use super::levels;
-    use super::{HEAD_DIM, Head};
+    use super::{HEAD_DIM, Head, Rows};
     use crate::attention::Projections;
     use crate::bf16;
     use crate::testing::noise;
@@ -1196,6 +1450,68 @@ mod tests {
                             level.name
                         );
                     }
+                }
+            }
+        }
+    }
+
+    /// The bf16 softmax's pairs are the f32 softmax's numerators rounded as the vector
+    /// conversions round them, and its sum is the f32 softmax's, bit for bit, on lengths
+    /// around every multiple of the lane width (odd ones: the last pair's second value is
+    /// zero) and on rows whose numerators reach the subnormals and zero.
+    #[test]
+    fn bf16_softmax_pairs_are_the_f32_softmax_rounded() {
+        let f32_levels = levels::available();
+        for level in levels::bf16() {
+            let f32_softmax =
+                f32_levels.iter().find(|l| l.name == level.name).expect("the bf16 level's f32 form").softmax;
+            for (seed, len) in
+                [1, 2, 3, 5, 15, 16, 17, 31, 32, 33, 47, 48, 63, 64, 65, 100, 311].into_iter().enumerate()
+            {
+                let mut row: Vec<f32> = noise(len, 40 + seed as u64).iter().map(|&x| x * 60.0).collect();
+                row[len / 2] = -f32::MAX;
+                let mut numerators = row.clone();
+                let want_sum = f32_softmax(&mut numerators);
+                let mut pairs = vec![0u32; len.div_ceil(2)];
+                let sum = (level.softmax_pairs)(&mut row.clone(), &mut pairs);
+                assert_eq!(sum.to_bits(), want_sum.to_bits(), "{} len {len}: sum {sum} vs {want_sum}", level.name);
+                for (m, &got) in pairs.iter().enumerate() {
+                    let (a, b) = (numerators[2 * m], numerators.get(2 * m + 1).copied().unwrap_or(0.0));
+                    assert_eq!(
+                        got,
+                        converted(a) | converted(b) << 16,
+                        "{} len {len}: pair {m} ({a:e}, {b:e})",
+                        level.name
+                    );
+                }
+                assert!(numerators.iter().any(|&e| e == 0.0 || e.is_subnormal()) || len < 3, "len {len}: no underflow");
+            }
+        }
+    }
+
+    /// Every level's transpose moves each value's bits to its place and writes nothing else,
+    /// for the keys' shapes (32 channels at the model's strides, 16 pairs packed tight) at
+    /// lengths around the lane widths, tiny and odd ones included.
+    #[test]
+    fn transpose_moves_every_value_and_nothing_else() {
+        let levels = levels::available();
+        if levels.is_empty() {
+            eprintln!("skipped: this CPU has no level of the blocked attention kernel");
+        }
+        let shapes = [(1, 16, 16), (1, 32, 35), (3, 16, 16), (15, 16, 17), (16, 32, 32), (17, 16, 16), (33, 32, 96)];
+        for level in levels {
+            for (seed, (len, columns, stride)) in shapes.into_iter().chain([(311, 16, 16), (311, 32, 384)]).enumerate()
+            {
+                let data = noise((len - 1) * stride + columns, 60 + seed as u64);
+                let src = Rows { data: &data, stride, len, columns };
+                let row = len + 3;
+                let sentinel = f32::from_bits(0x7fc0_1234);
+                let mut dst = vec![sentinel; columns * row];
+                (level.transpose)(&src, &mut dst, row);
+                for (i, &got) in dst.iter().enumerate() {
+                    let (c, j) = (i / row, i % row);
+                    let want = if j < len { data[j * stride + c] } else { sentinel };
+                    assert_eq!(got.to_bits(), want.to_bits(), "{} {len}×{columns}: column {c}, row {j}", level.name);
                 }
             }
         }
