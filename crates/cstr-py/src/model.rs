@@ -322,7 +322,7 @@ pub fn physical_cores() -> usize {
 ///
 /// Example:
 ///     >>> cstr_rs.default_plan(64)
-///     (4, 16)
+///     (2, 32)
 #[pyfunction]
 #[pyo3(name = "default_plan", signature = (threads = None, height = 375, width = 1242, *, memory_limit = None))]
 pub fn default_plan_for(

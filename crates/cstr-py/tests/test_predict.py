@@ -174,9 +174,10 @@ def test_predict_batch_jobs_must_be_positive(model, pair):
 
 def test_default_plan_splits_a_machine_by_the_scaling_curve():
     assert cstr_rs.default_plan(2) == (1, 2)
-    assert cstr_rs.default_plan(64) == (4, 16)
-    # Two KITTI pairs' peak estimates (about 270 MiB each) fit in 600 MiB, three do not.
-    assert cstr_rs.default_plan(64, memory_limit=600 << 20) == (2, 32)
+    assert cstr_rs.default_plan(64) == (2, 32)
+    assert cstr_rs.default_plan(128) == (4, 32)
+    # One KITTI pair's peak estimate (about 270 MiB) fits in 300 MiB, two do not.
+    assert cstr_rs.default_plan(64, memory_limit=300 << 20) == (1, 64)
     assert 1 <= cstr_rs.physical_cores() <= os.cpu_count()
     jobs, threads = cstr_rs.default_plan()
     assert jobs * threads <= cstr_rs.physical_cores()

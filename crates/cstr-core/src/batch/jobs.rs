@@ -17,10 +17,12 @@ use crate::{Backend, Error, Result, estimate_peak_bytes};
 /// threads, as the scaling model predicts it: each row is `threads.T.efficiency` from
 /// `CSTR_SCALING_JSON=scaling.json cargo bench -p cstr-benches --bench scaling` (the trace for T
 /// threads replayed on T workers, against the same trace on one), run on main after the task
-/// splits of issue 35 on the 2-core AMD EPYC (Zen 5 class) VM with nothing else running
-/// (2026-12-25). Rerun it and replace the rows when the splits change.
+/// splits of issue 35 and with the large-block cache of `cstr-alloc`, on the 2-core AMD EPYC (Zen
+/// 5 class) VM with nothing else running (2026-12-25, the later of two runs: 0.901 and 0.893 at
+/// 16, 0.827 and 0.822 at 32, 0.687 and 0.672 at 64). Rerun it and replace the rows when the
+/// splits change.
 pub const SCALING_CURVE: &[(usize, f64)] =
-    &[(1, 1.0), (2, 0.983), (4, 0.951), (8, 0.905), (16, 0.818), (32, 0.683), (64, 0.516)];
+    &[(1, 1.0), (2, 0.987), (4, 0.968), (8, 0.944), (16, 0.893), (32, 0.822), (64, 0.672)];
 
 /// The least predicted efficiency a pair's thread count may have: past it, the cores do more
 /// for the batch as another pair in flight than as more threads on this one. Running every pair
@@ -183,8 +185,9 @@ mod tests {
         assert_eq!(threads_per_pair(3), 2, "between rows: the row below");
         assert_eq!(threads_per_pair(15), 8, "between rows: the row below");
         assert_eq!(threads_per_pair(16), 16);
-        assert_eq!(threads_per_pair(31), 16, "at 32 the curve is under {MIN_EFFICIENCY}");
-        assert_eq!(threads_per_pair(64), 16);
+        assert_eq!(threads_per_pair(31), 16, "between rows: the row below");
+        assert_eq!(threads_per_pair(32), 32);
+        assert_eq!(threads_per_pair(64), 32, "at 64 the curve is under {MIN_EFFICIENCY}");
         assert_eq!(threads_per_pair(0), 1);
     }
 
@@ -195,14 +198,15 @@ mod tests {
         assert_eq!(default_jobs(8, Some(16 << 30), kitti), 1);
         assert_eq!(default_jobs(16, Some(16 << 30), kitti), 1);
         assert_eq!(default_jobs(15, Some(16 << 30), kitti), 1);
-        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 4);
-        assert_eq!(default_jobs(128, None, kitti), 8);
-        assert_eq!(default_jobs(44, None, kitti), 2, "44 cores: 2 jobs of 16 threads, 12 cores left");
+        assert_eq!(default_jobs(32, Some(16 << 30), kitti), 1);
+        assert_eq!(default_jobs(64, Some(200 << 30), kitti), 2);
+        assert_eq!(default_jobs(128, None, kitti), 4);
+        assert_eq!(default_jobs(100, None, kitti), 3, "100 cores: 3 jobs of 32 threads, 4 cores left");
     }
 
     #[test]
     fn tight_memory_holds_fewer_pairs() {
-        assert_eq!(default_jobs(64, Some(1000 * MIB), 300 * MIB), 3);
+        assert_eq!(default_jobs(128, Some(1000 * MIB), 300 * MIB), 3);
         assert_eq!(default_jobs(64, Some(100 * MIB), 300 * MIB), 1, "one pair even over the limit");
     }
 
@@ -210,10 +214,14 @@ mod tests {
     fn the_default_plan_splits_the_threads_on_the_native_engine_only() {
         let kitti = (375, 1242);
         let native = default_plan(Backend::Native, 64, None, kitti, 1000);
-        assert_eq!(native, JobPlan { jobs: 4, threads_per_job: 16 });
+        assert_eq!(native, JobPlan { jobs: 2, threads_per_job: 32 });
         assert_eq!(default_plan(Backend::Native, 64, None, kitti, 2), JobPlan { jobs: 2, threads_per_job: 32 });
-        let tight = default_plan(Backend::Native, 64, Some(600 * MIB), kitti, 1000);
-        assert_eq!(tight, JobPlan { jobs: 2, threads_per_job: 32 }, "two KITTI pairs' estimates fit in 600 MiB");
+        let tight = default_plan(Backend::Native, 64, Some(300 * MIB), kitti, 1000);
+        assert_eq!(
+            tight,
+            JobPlan { jobs: 1, threads_per_job: 64 },
+            "one KITTI pair's estimate fits in 300 MiB, two do not"
+        );
         assert_eq!(default_plan(Backend::Flex, 64, None, kitti, 1000), JobPlan { jobs: 1, threads_per_job: 64 });
     }
 

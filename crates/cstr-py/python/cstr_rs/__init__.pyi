@@ -156,7 +156,7 @@ def default_plan(
 
     Example:
         >>> cstr_rs.default_plan(64)
-        (4, 16)
+        (2, 32)
     """
 
 def isa_levels() -> List[str]:
