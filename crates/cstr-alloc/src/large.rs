@@ -3,7 +3,7 @@
 //!
 //! A forward pass allocates its activations afresh, about 190 blocks of 1–60 MB a frame at
 //! KITTI size, and frees each once the next stage has read it. Through mimalloc with the native
-//! engine's short purge delay (25 ms, for its resident memory) most of them were purged
+//! engine's short purge delay then (25 ms, for its resident memory) most of them were purged
 //! (`madvise(MADV_DONTNEED)`, about 650 MB a frame) on whichever thread allocated or freed next,
 //! which is often the one thread the others wait for between two parallel loops. The scaling
 //! bench counted about 45 ms of such serial gaps a frame, which no thread count shortens.

@@ -12,9 +12,9 @@
 //! 188×621 113 MB → 183–203 MB). Most of that is transparent huge pages: mimalloc advises its
 //! arenas `MADV_HUGEPAGE`, so a touched byte makes a 2 MiB page resident; the rest is the purge
 //! delay. For the native engine the CLI turns THP off for the process (what mimalloc's own
-//! `allow_thp=0` does at start-up, which is too early to know the engine) and shortens the
-//! purge delay to [`NATIVE_PURGE_DELAY_MS`], which gives the pre-mimalloc footprint back; what
-//! was freed before then is purged at once, or it would keep the default delay's expiry.
+//! `allow_thp=0` does at start-up, which is too early to know the engine) and sets the purge
+//! delay to [`NATIVE_PURGE_DELAY_MS`]; what was freed before then is purged at once, or it would
+//! keep the default delay's expiry.
 //!
 //! Its large blocks are not mimalloc's (module `large`): a block of 1 MiB or more is mapped by
 //! itself, kept when freed for the next request it fits (never more kept and in use together than
@@ -41,11 +41,14 @@ static ALLOCATOR: large::Allocator = large::Allocator;
 const PURGE_DELAY: c_int = 15;
 const ALLOW_THP: c_int = 43;
 
-/// The native engine's purge delay. KITTI, 2 threads, THP off (`MIMALLOC_PURGE_DELAY`, one run
-/// each on a loaded machine): 0 ms gives 209 MB but 0.94 s of system time (each freed page is
-/// handed back and faulted in again by the next buffer), 25 ms 218 MB and 0.34 s, 250 ms 244 MB
-/// and 0.25 s; mimalloc's 1000 ms with THP on, 294 MB and 1.03 s (zeroing huge pages).
-const NATIVE_PURGE_DELAY_MS: c_long = 25;
+/// The native engine's purge delay, now for blocks under 1 MiB only (the large ones are the
+/// `large` module's). While mimalloc held the large blocks too it was 25 ms (KITTI, 2 threads,
+/// THP off, one run each on a loaded machine: 0 ms 209 MB but 0.94 s of system time, 25 ms 218
+/// MB and 0.34 s, 250 ms 244 MB; mimalloc's 1000 ms with THP on, 294 MB). With the large blocks
+/// apart, 25 ms still purged small pages on the allocating thread between parallel loops (up to
+/// 1 ms at a time, in the gaps the scaling bench counts), and 1000 ms costs 2–4 MB of peak RSS at
+/// KITTI (5 alternated runs: 240 against 238 MB at 2 threads, 232 against 228 MB at 1).
+const NATIVE_PURGE_DELAY_MS: c_long = 1000;
 
 unsafe extern "C" {
     // The options' reads/writes are thread-safe, as is a collection; the symbols come from the
