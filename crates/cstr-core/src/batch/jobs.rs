@@ -17,12 +17,12 @@ use crate::{Backend, Error, Result, estimate_peak_bytes};
 /// threads, as the scaling model predicts it: each row is `threads.T.efficiency` from
 /// `CSTR_SCALING_JSON=scaling.json cargo bench -p cstr-benches --bench scaling` (the trace for T
 /// threads replayed on T workers, against the same trace on one), run on main after the task
-/// splits of issue 35 and with the large-block cache of `cstr-alloc`, on the 2-core AMD EPYC (Zen
-/// 5 class) VM with nothing else running (2026-12-25, the later of two runs: 0.901 and 0.893 at
-/// 16, 0.827 and 0.822 at 32, 0.687 and 0.672 at 64). Rerun it and replace the rows when the
-/// splits change.
+/// splits of issue 35, with the large-block cache of `cstr-alloc` and its 1000 ms purge delay, on
+/// the 2-core AMD EPYC (Zen 5 class) VM with nothing else running (2026-12-25 16:15 UTC; two
+/// earlier runs with a 25 ms delay gave 0.901 and 0.893 at 16, 0.827 and 0.822 at 32, 0.687 and
+/// 0.672 at 64). Rerun it and replace the rows when the splits change.
 pub const SCALING_CURVE: &[(usize, f64)] =
-    &[(1, 1.0), (2, 0.987), (4, 0.968), (8, 0.944), (16, 0.893), (32, 0.822), (64, 0.672)];
+    &[(1, 1.0), (2, 0.989), (4, 0.972), (8, 0.947), (16, 0.902), (32, 0.841), (64, 0.703)];
 
 /// The least predicted efficiency a pair's thread count may have: past it, the cores do more
 /// for the batch as another pair in flight than as more threads on this one. Running every pair
