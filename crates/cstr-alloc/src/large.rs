@@ -68,14 +68,16 @@ impl Victims {
     }
 
     fn push(&mut self, block: Block) {
-        self.blocks[self.count] = (block.addr, block.len);
+        self.push_mapping((block.addr, block.len));
+    }
+
+    fn push_mapping(&mut self, mapping: (usize, usize)) {
+        self.blocks[self.count] = mapping;
         self.count += 1;
     }
 
     fn append(&mut self, other: &Victims) {
-        for &(addr, len) in other.mappings() {
-            self.push(Block { addr, len, state: State::Kept(Instant::now()) });
-        }
+        other.mappings().iter().for_each(|&mapping| self.push_mapping(mapping));
     }
 
     /// `(address, length)` of each.
@@ -415,8 +417,8 @@ unsafe impl GlobalAlloc for Allocator {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if layout.size() >= LARGE
-            && ENABLED.load(Ordering::Relaxed)
+        // A layout `is_large` refuses was never mapped here.
+        if is_large(layout)
             && let Some(victims) = CACHE.lock().keep(ptr as usize, Instant::now())
         {
             return give_back(victims);
@@ -428,11 +430,7 @@ unsafe impl GlobalAlloc for Allocator {
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         // SAFETY: the caller's layout, with the size it asks for.
         let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
-        let mapped = if layout.size() >= LARGE && ENABLED.load(Ordering::Relaxed) {
-            CACHE.lock().len_in_use(ptr as usize)
-        } else {
-            None
-        };
+        let mapped = if is_large(layout) { CACHE.lock().len_in_use(ptr as usize) } else { None };
         match mapped {
             // Still large and within its mapping (a block shrunk below `LARGE` moves to
             // mimalloc, because its free will not look in the table).
