@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use cstr_kernels::{Isa, sinkhorn};
 
-use super::blocks::{Conv2d, ConvSpec, FeatureMap, relu_in_place};
+use super::blocks::{Conv2d, ConvSpec, FeatureMap};
 use crate::error::Result;
 use crate::weights::WeightTaker;
 
@@ -177,11 +177,8 @@ impl RegressionHead {
     /// The convex-upsampling logits `[144, h, w]` from the left image's tokens `[C, h, w]`.
     pub fn upsample_mask(&self, left_tokens: &FeatureMap) -> Vec<f32> {
         let (h, w) = (left_tokens.h, left_tokens.w);
-        let mut hidden = self.masknet[0].forward_host(&left_tokens.data, h, w);
-        // In parallel: serially, this ReLU over 128 planes was 1.5 ms of the KITTI forward
-        // pass that no thread count shortened.
-        relu_in_place(&mut hidden);
-        self.masknet[1].forward_host(&hidden, h, w)
+        let hidden = self.masknet[0].forward_map_relu(left_tokens);
+        self.masknet[1].forward_host(&hidden.data, h, w)
     }
 }
 
